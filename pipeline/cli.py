@@ -1,0 +1,124 @@
+"""The ``modalink`` click group. Subcommands live in ``pipeline/commands/<module>.py`` and are imported only
+when invoked, so ``modalink --help`` stays instant (no torch / faiss / trimesh import)."""
+from __future__ import annotations
+
+import importlib
+import logging
+import sys
+
+import click
+
+from pipeline import __version__
+
+# command name -> module in pipeline.commands exposing `command`
+COMMANDS: dict[str, tuple[str, str]] = {
+    "inspect": ("inspect_log", "Print a log's topics, rates, the roles modalink would use and its calibration."),
+    "ingest": ("ingest", "Stream drive logs into 5 m keyframe shards (cropped RGB + completed depth)."),
+    "simulate": ("simulate", "Simulate a drive through a procedural town into an MCAP or ROS 1 bag."),
+    "train": ("train", "Train the ModaLink encoder on the workspace's shards."),
+    "build-map": ("build_map", "Encode keyframe depth images into a new versioned descriptor map."),
+    "maps": ("maps", "List and show versioned maps."),
+    "localize": ("localize", "Localize a new drive's camera images against a map."),
+    "evaluate": ("evaluate", "Recall@N tables and plots from a poses.parquet."),
+    "export": ("export", "Export poses.parquet as TUM (evo) or MCAP (Foxglove)."),
+    "demo": ("demo", "Simulate, ingest, train, map, localize and evaluate end to end."),
+    "bench": ("bench", "Print performance figures (not tests)."),
+    "config": ("config_cmd", "Show the effective config (a preset, a TOML file and overrides)."),
+}
+
+
+class LazyGroup(click.Group):
+    """A group whose subcommands are imported on first use."""
+
+    def list_commands(self, ctx: click.Context) -> list[str]:
+        return sorted(COMMANDS)
+
+    def get_command(self, ctx: click.Context, name: str) -> click.Command | None:
+        if name not in COMMANDS:
+            return None
+        module_name, help_text = COMMANDS[name]
+        try:
+            module = importlib.import_module(f"pipeline.commands.{module_name}")
+        except ModuleNotFoundError as exc:
+            if exc.name == f"pipeline.commands.{module_name}":
+                return _missing(name, help_text)
+            raise
+        return module.command
+
+    def format_commands(self, ctx: click.Context, formatter: click.HelpFormatter) -> None:
+        # Short help from the table so --help never imports the commands.
+        with formatter.section("Commands"):
+            formatter.write_dl([(n, COMMANDS[n][1]) for n in self.list_commands(ctx)])
+
+
+def _missing(name: str, help_text: str) -> click.Command:
+    @click.command(name=name, help=help_text + " (not available in this build)")
+    def _cmd() -> None:
+        raise click.UsageError(f"`modalink {name}` is not available in this build")
+
+    return _cmd
+
+
+def _versions_text() -> str:
+    from pipeline.versions import schema_versions
+
+    lines = [f"modalink {__version__}"] + [f"  {name} {ver}" for name, ver in schema_versions().items()]
+    return "\n".join(lines)
+
+
+def _print_version(ctx: click.Context, _param: click.Parameter, value: bool) -> None:
+    if not value or ctx.resilient_parsing:
+        return
+    click.echo(_versions_text())
+    ctx.exit()
+
+
+@click.group(cls=LazyGroup, context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 100})
+@click.option("--version", is_flag=True, expose_value=False, is_eager=True, callback=_print_version,
+              help="Print the modalink version and the schema versions it reads and writes.")
+@click.option("--debug", is_flag=True, help="Show full tracebacks on errors.")
+@click.option("-v", "--verbose", count=True, help="More log output (repeatable).")
+@click.option("-q", "--quiet", is_flag=True, help="Only errors; no progress bars.")
+@click.pass_context
+def cli(ctx: click.Context, debug: bool, verbose: int, quiet: bool) -> None:
+    """modalink: localize a camera-only car in a LiDAR map (ModaLink place recognition)."""
+    from pipeline.ui import UI
+
+    ctx.obj = UI(debug=debug, verbose=verbose, quiet=quiet)
+    level = logging.ERROR if quiet else (logging.DEBUG if verbose > 1 else logging.INFO if verbose else logging.WARNING)
+    logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Console entry point: run the CLI, map ModalinkError to one stderr line and its exit code."""
+    from schemas.errors import ModalinkError
+
+    debug = "--debug" in (argv if argv is not None else sys.argv[1:])
+    try:
+        cli.main(args=argv, prog_name="modalink", standalone_mode=False)
+    except click.exceptions.Exit as exc:
+        return int(exc.exit_code or 0)
+    except click.ClickException as exc:
+        exc.show()
+        return exc.exit_code
+    except click.exceptions.Abort:
+        click.echo("modalink: aborted", err=True)
+        return 130
+    except ModalinkError as exc:
+        if debug:
+            raise
+        click.echo(f"modalink: error: {exc}", err=True)
+        return exc.exit_code
+    except KeyboardInterrupt:
+        click.echo("modalink: interrupted; rerun the same command to resume", err=True)
+        return 130
+    except Exception as exc:  # noqa: BLE001 - last resort: one line unless --debug
+        if debug:
+            raise
+        click.echo(f"modalink: internal error: {type(exc).__name__}: {exc} (rerun with --debug for a traceback)", err=True)
+        return 70
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""One module per CLI command; each exposes ``command`` (a click.Command). Loaded lazily by cli.py."""

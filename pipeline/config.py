@@ -1,0 +1,132 @@
+"""Config layer: named presets, a TOML file form and ``--set section.key=value`` overrides.
+
+Order of precedence: preset < TOML file (``--config FILE``) < ``--set`` overrides < explicit CLI flags.
+"""
+from __future__ import annotations
+
+import sys
+from dataclasses import replace
+from pathlib import Path
+from typing import Any, Iterable
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
+
+import click
+
+from schemas.config import FovConfig, ModalinkConfig, ModelConfig, TrainConfig, apply_mapping
+from schemas.errors import ConfigError
+
+
+def _paper() -> ModalinkConfig:
+    return ModalinkConfig(preset="paper")
+
+
+def _tiny() -> ModalinkConfig:
+    # Same structure as the paper (ResNet trunk to layer3 -> NMF -> 2 NetVLADs), narrower and smaller
+    # input, so it trains in minutes on 2 CPU cores.
+    return ModalinkConfig(
+        preset="tiny",
+        fov=FovConfig(out_width=320, out_height=64),
+        model=ModelConfig(
+            preset="tiny", width=16, blocks=(1, 1, 1), input_width=320, input_height=64,
+            nmf_components=16, nmf_iterations=8, netvlad_clusters=16,
+        ),
+        train=TrainConfig(epochs=12, batch_size=8, negatives=8, lr=1e-3, lr_step_epochs=8, cache_refresh_steps=50),
+    )
+
+
+PRESETS = {"paper": _paper, "tiny": _tiny}
+
+
+def preset(name: str) -> ModalinkConfig:
+    """The config of a named preset."""
+    try:
+        return PRESETS[name]()
+    except KeyError:
+        raise ConfigError(f"unknown preset {name!r}; choose one of: {', '.join(PRESETS)}") from None
+
+
+def load_toml(path: Path) -> dict[str, Any]:
+    """Read a TOML config file into a dict."""
+    try:
+        with open(path, "rb") as fh:
+            return tomllib.load(fh)
+    except FileNotFoundError:
+        raise ConfigError(f"config file {path} not found") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: invalid TOML ({exc}); fix the file or pass --set overrides instead") from None
+
+
+def parse_overrides(items: Iterable[str]) -> dict[str, Any]:
+    """``["train.epochs=3", "fov.out_width=400"]`` -> nested dict (values parsed as TOML scalars)."""
+    out: dict[str, Any] = {}
+    for item in items:
+        if "=" not in item:
+            raise ConfigError(f"--set {item!r}: expected SECTION.KEY=VALUE, e.g. --set train.epochs=3")
+        key, raw = item.split("=", 1)
+        try:
+            value = tomllib.loads(f"v = {raw}")["v"]
+        except tomllib.TOMLDecodeError:
+            value = raw  # bare strings need no quotes
+        node = out
+        parts = key.strip().split(".")
+        for p in parts[:-1]:
+            node = node.setdefault(p, {})
+        node[parts[-1]] = value
+    return out
+
+
+def build_config(preset_name: str | None = None, toml_path: Path | None = None, overrides: Iterable[str] = ()) -> ModalinkConfig:
+    """Compose preset, TOML file and overrides into one validated config."""
+    file_values = load_toml(toml_path) if toml_path else {}
+    name = preset_name or file_values.pop("preset", None) or "paper"
+    file_values.pop("preset", None)
+    cfg = preset(name)
+    if file_values:
+        cfg = apply_mapping(cfg, file_values, str(toml_path))
+    over = parse_overrides(overrides)
+    if over:
+        cfg = apply_mapping(cfg, over, "--set")
+    return cfg
+
+
+def dump_toml(cfg: ModalinkConfig) -> str:
+    """The config as TOML text (what `modalink config` prints and manifests embed as a dict)."""
+    import tomli_w
+
+    return tomli_w.dumps(cfg.to_dict())
+
+
+# --- shared click options -------------------------------------------------------------------------
+
+def workspace_option(f):
+    """``--workspace DIR`` (env MODALINK_WORKSPACE, default ./modalink-workspace)."""
+    return click.option("--workspace", "-w", "workspace", type=click.Path(file_okay=False), default=None,
+                        help="Workspace folder (default: $MODALINK_WORKSPACE or ./modalink-workspace).")(f)
+
+
+def config_options(f):
+    """``--preset``, ``--config FILE`` and repeatable ``--set KEY=VALUE``."""
+    f = click.option("--set", "overrides", multiple=True, metavar="SECTION.KEY=VALUE",
+                     help="Override one config value, e.g. --set train.epochs=3 (repeatable).")(f)
+    f = click.option("--config", "config_path", type=click.Path(dir_okay=False, path_type=Path), default=None,
+                     help="TOML config file (see `modalink config`).")(f)
+    f = click.option("--preset", type=click.Choice(sorted(PRESETS)), default=None,
+                     help="Named preset (default: paper, or the file's `preset`).")(f)
+    return f
+
+
+def config_from_options(preset_name: str | None, config_path: Path | None, overrides: Iterable[str]) -> ModalinkConfig:
+    """Build the config from the standard options."""
+    return build_config(preset_name, config_path, overrides)
+
+
+def with_section(cfg: ModalinkConfig, section: str, **values: Any) -> ModalinkConfig:
+    """Return ``cfg`` with explicit CLI flag values (None = not given) applied to one section."""
+    given = {k: v for k, v in values.items() if v is not None}
+    if not given:
+        return cfg
+    return replace(cfg, **{section: replace(getattr(cfg, section), **given)})

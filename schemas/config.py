@@ -1,0 +1,190 @@
+"""Typed configuration. Defaults reproduce the paper (ModaLink, Xie et al. 2024).
+
+Config sections are plain frozen dataclasses so stages can take exactly the section they need and every
+output manifest can embed ``asdict(config)``. Presets (``paper``, ``tiny``) and the TOML/CLI layer live in
+``pipeline/config.py``; this module only defines the types and their validation.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field, asdict, fields, is_dataclass, replace
+from typing import Any
+
+from schemas.errors import ConfigError
+
+
+@dataclass(frozen=True)
+class SourceConfig:
+    """How a drive log is read: topic choice (None = find by message type) and sensor pairing."""
+
+    camera_topic: str | None = None
+    lidar_topic: str | None = None
+    pose_topic: str | None = None
+    camera_info_topic: str | None = None
+    world_frame: str | None = None  # None: the pose source's own parent frame (e.g. 'map', 'odom')
+    sync_tolerance_ms: float = 50.0  # camera/LiDAR nearest-stamp pairing window
+
+
+@dataclass(frozen=True)
+class KeyframeConfig:
+    """Keyframe rule: the first paired frame, then each frame >= spacing_m travelled since the last."""
+
+    spacing_m: float = 5.0
+
+
+@dataclass(frozen=True)
+class FovConfig:
+    """FoV transform (paper section III-A): projection, overlap crop, resize, depth completion."""
+
+    lidar_max_elevation_deg: float = 5.0  # rows above this elevation are outside the LiDAR's view: cut
+    out_width: int = 800  # paper: 800 x 128 (W x H) after crop
+    out_height: int = 128
+    completion_search_px: int = 16  # how far up/down a column the nearest valid pixel is searched
+    completion_sigma_m: float = 1.0  # paper's sigma: above it the nearer (foreground) depth wins (eq. 2)
+    max_depth_m: float = 80.0  # depth beyond this is treated as empty
+    depth_scale_m: float = 0.001  # uint16 depth unit in shards (1 mm)
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """The shared-weight encoder: ResNet34 trunk to layer3 -> NMF(K) -> 2 x NetVLAD."""
+
+    preset: str = "paper"
+    width: int = 64  # ResNet stem width; 64 = torchvision ResNet34 (ImageNet weights load)
+    blocks: tuple[int, ...] = (3, 4, 6)  # BasicBlocks in layer1..layer3 (ResNet34)
+    input_width: int = 800
+    input_height: int = 128
+    nmf_components: int = 16  # paper K = 16
+    nmf_iterations: int = 10
+    netvlad_clusters: int = 64
+    depth_input: str = "replicate3"  # 'replicate3' (same 3-channel stem) or 'stem1' (own 1-channel stem)
+    depth_min_m: float = 0.0
+    depth_max_m: float = 80.0  # depth mapped linearly [min, max] -> [0, 1]; empty pixels -> fill value
+    depth_empty_value: float = 0.0
+
+    @property
+    def feature_channels(self) -> int:
+        """Channels out of layer3 (256 for the paper preset)."""
+        return self.width * 4
+
+    @property
+    def descriptor_dim(self) -> int:
+        """Final descriptor length: C*clusters + K*clusters (17408 for the paper preset)."""
+        return (self.feature_channels + self.nmf_components) * self.netvlad_clusters
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Lazy-triplet training (paper eq. 4) with hard-negative mining."""
+
+    epochs: int = 30
+    batch_size: int = 8  # queries per step
+    negatives: int = 10  # negatives per query (hard + random)
+    hard_fraction: float = 0.5
+    margin: float = 0.3  # paper
+    positive_radius_m: float = 5.0  # paper
+    negative_radius_m: float = 5.0  # paper: everything beyond 5 m is a negative
+    lr: float = 1e-4  # Adam, paper
+    lr_step_epochs: int = 10
+    lr_gamma: float = 0.5
+    weight_decay: float = 0.0
+    cache_refresh_steps: int = 200  # descriptor cache for mining refreshed this often
+    val_fraction: float = 0.15
+    val_threshold_m: float = 10.0
+    augment_rotation_deg: float = 5.0  # paper: cloud rotated +-5 deg before projection
+    augment_shift_m: float = 0.1  # paper: cloud shifted +-0.1 m
+    seed: int = 0
+    num_threads: int = 0  # 0 = torch default
+    device: str = "auto"  # 'auto' | 'cpu' | 'cuda'
+    max_minutes: float = 0.0  # 0 = no time budget
+
+
+@dataclass(frozen=True)
+class MapConfig:
+    """Descriptor map index."""
+
+    index: str = "flat"  # 'flat' exact IP | 'compact' PCA-whitened + IVF/PQ
+    compact_dim: int = 256
+    batch_size: int = 16
+
+
+@dataclass(frozen=True)
+class LocalizeConfig:
+    """Localization of a new drive's camera images against a map."""
+
+    top_k: int = 10
+    every: int = 1  # take every Nth camera frame (ignored when keyframes_m > 0)
+    keyframes_m: float = 0.0  # > 0: queries every so many metres (needs the drive's poses)
+    batch_size: int = 16
+
+
+@dataclass(frozen=True)
+class ModalinkConfig:
+    """All sections; written into every output manifest."""
+
+    preset: str = "paper"
+    source: SourceConfig = field(default_factory=SourceConfig)
+    keyframes: KeyframeConfig = field(default_factory=KeyframeConfig)
+    fov: FovConfig = field(default_factory=FovConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    map: MapConfig = field(default_factory=MapConfig)
+    localize: LocalizeConfig = field(default_factory=LocalizeConfig)
+
+    def to_dict(self) -> dict[str, Any]:
+        """A JSON/TOML-ready dict (tuples become lists)."""
+        return _plain(asdict(self))
+
+
+def _plain(obj: Any) -> Any:
+    if isinstance(obj, dict):
+        return {k: _plain(v) for k, v in obj.items() if v is not None}
+    if isinstance(obj, (list, tuple)):
+        return [_plain(v) for v in obj]
+    return obj
+
+
+def apply_mapping(obj: Any, values: dict[str, Any], where: str) -> Any:
+    """Return a copy of dataclass ``obj`` with ``values`` (nested dicts for nested sections) applied.
+
+    Unknown keys and wrongly typed values raise :class:`ConfigError` naming ``where`` and the key.
+    """
+    known = {f.name: f for f in fields(obj)}
+    changes: dict[str, Any] = {}
+    for key, value in values.items():
+        if key not in known:
+            raise ConfigError(f"{where}: unknown config key {key!r}; known keys: {', '.join(sorted(known))}")
+        current = getattr(obj, key)
+        if is_dataclass(current):
+            if not isinstance(value, dict):
+                raise ConfigError(f"{where}: {key!r} is a section; give a table of keys, not {value!r}")
+            changes[key] = apply_mapping(current, value, f"{where}.{key}")
+        else:
+            changes[key] = _coerce(current, value, f"{where}.{key}")
+    return replace(obj, **changes)
+
+
+def _coerce(current: Any, value: Any, where: str) -> Any:
+    if current is None or value is None:
+        return value
+    try:
+        if isinstance(current, bool):
+            if isinstance(value, str):
+                if value.lower() in ("1", "true", "yes", "on"):
+                    return True
+                if value.lower() in ("0", "false", "no", "off"):
+                    return False
+                raise ValueError(value)
+            return bool(value)
+        if isinstance(current, tuple):
+            if isinstance(value, str):
+                value = [v for v in value.replace("(", "").replace(")", "").split(",") if v.strip()]
+            return tuple(type(current[0])(v) for v in value) if current else tuple(value)
+        if isinstance(current, float):
+            return float(value)
+        if isinstance(current, int):
+            if isinstance(value, float) and not value.is_integer():
+                raise ValueError(value)
+            return int(value)
+        return type(current)(value)
+    except (TypeError, ValueError):
+        raise ConfigError(f"{where}: expected a {type(current).__name__}, got {value!r}") from None

@@ -1,0 +1,102 @@
+"""The keyframe shard contract: one Parquet row per keyframe (cropped RGB + completed depth + geometry).
+
+Layout: ``<workspace>/shards/<drive_id>/part-NNNNN.parquet`` plus ``manifest.json`` (a shard-set manifest).
+Pixels are binary PNG columns (RGB 8-bit, depth 16-bit in units of ``depth_scale_m``, mask 8-bit), so
+duckdb/polars read the table without modalink and any PNG decoder opens a pixel cell.
+
+Matrices are row-major float64 lists: ``T_a_b`` (16 values) maps points in frame b into frame a;
+``K`` (9 values) is the intrinsic matrix of the cropped-and-resized image.
+
+Depth mask values: 0 = empty, 1 = measured (a LiDAR return), 2 = interpolated (paper eq. 2).
+
+Version history:
+    1.0 -- first version.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import pyarrow as pa
+
+from schemas.versioning import ContractVersion
+
+SHARD_CONTRACT = ContractVersion("modalink.shard", 1, 0)
+SHARD_SET_CONTRACT = ContractVersion("modalink.shard_set", 1, 0)
+
+MASK_EMPTY = 0
+MASK_MEASURED = 1
+MASK_INTERPOLATED = 2
+
+_mat16 = pa.list_(pa.float64(), 16)
+_mat9 = pa.list_(pa.float64(), 9)
+
+SHARD_SCHEMA = pa.schema(
+    [
+        pa.field("drive_id", pa.string(), nullable=False),
+        pa.field("keyframe_index", pa.int32(), nullable=False),  # 0.. within the drive
+        pa.field("frame_index", pa.int32(), nullable=False),  # index of the camera frame in the log
+        pa.field("stamp_ns", pa.int64(), nullable=False),  # camera stamp
+        pa.field("lidar_stamp_ns", pa.int64(), nullable=False),
+        pa.field("travelled_m", pa.float64(), nullable=False),
+        pa.field("T_world_cam", _mat16, nullable=False),
+        pa.field("T_world_lidar", _mat16, nullable=False),
+        pa.field("T_cam_lidar", _mat16, nullable=False),
+        pa.field("K", _mat9, nullable=False),  # after crop + resize
+        pa.field("width", pa.int32(), nullable=False),
+        pa.field("height", pa.int32(), nullable=False),
+        pa.field("rgb_png", pa.binary(), nullable=False),
+        pa.field("depth_png", pa.binary(), nullable=False),  # uint16, depth_m = value * depth_scale_m
+        pa.field("mask_png", pa.binary(), nullable=False),
+        pa.field("depth_scale_m", pa.float32(), nullable=False),
+        # Points (LiDAR frame, float32 x,y,z) that fall in the camera frustum before the crop; lets
+        # training re-project with the paper's augmentation (rotate +-5 deg, shift +-0.1 m).
+        pa.field("cloud_xyz_f32", pa.binary(), nullable=False),
+        # Crop window in the original image (rows [crop_top, crop_bottom), all columns) and original K.
+        pa.field("crop_top", pa.int32(), nullable=False),
+        pa.field("crop_bottom", pa.int32(), nullable=False),
+        pa.field("source_width", pa.int32(), nullable=False),
+        pa.field("source_height", pa.int32(), nullable=False),
+        pa.field("K_source", _mat9, nullable=False),
+        pa.field("world_frame", pa.string(), nullable=False),
+        pa.field("source", pa.string(), nullable=False),  # log file name (no directories)
+        pa.field("camera_topic", pa.string(), nullable=False),
+        pa.field("lidar_topic", pa.string(), nullable=False),
+    ],
+    metadata=SHARD_CONTRACT.metadata(),
+)
+
+# Rows per Parquet row group: ~64 keyframes (a few MB) keeps streaming reads bounded in memory.
+ROWS_PER_ROW_GROUP = 64
+ROWS_PER_PART = 512
+
+
+@dataclass
+class KeyframeRecord:
+    """One keyframe, decoded: what a shard row holds, as arrays (the shard sink encodes the pixels)."""
+
+    drive_id: str
+    keyframe_index: int
+    frame_index: int
+    stamp_ns: int
+    lidar_stamp_ns: int
+    travelled_m: float
+    T_world_cam: np.ndarray  # (4, 4)
+    T_world_lidar: np.ndarray  # (4, 4)
+    T_cam_lidar: np.ndarray  # (4, 4)
+    K: np.ndarray  # (3, 3) after crop + resize
+    rgb: np.ndarray  # (H, W, 3) uint8, RGB order
+    depth_m: np.ndarray  # (H, W) float32, 0 = empty
+    mask: np.ndarray  # (H, W) uint8: MASK_EMPTY / MASK_MEASURED / MASK_INTERPOLATED
+    cloud_xyz: np.ndarray  # (N, 3) float32, LiDAR frame
+    crop_top: int
+    crop_bottom: int
+    source_width: int
+    source_height: int
+    K_source: np.ndarray  # (3, 3)
+    world_frame: str
+    source: str
+    camera_topic: str
+    lidar_topic: str
+    depth_scale_m: float = 0.001
+    extra: dict = field(default_factory=dict)

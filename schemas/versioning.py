@@ -1,0 +1,54 @@
+"""Contract versions: ``name`` + ``MAJOR.MINOR`` written into Parquet key-value metadata and manifests.
+
+Rule: a reader accepts any version whose major it knows (older minors and newer minors both read, a newer
+minor only adds optional fields); it refuses a newer major with :class:`SchemaVersionError`.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from schemas.errors import SchemaVersionError, InputError
+
+
+@dataclass(frozen=True)
+class ContractVersion:
+    """A named, versioned contract, e.g. ``ContractVersion("modalink.shard", 1, 0)``."""
+
+    name: str
+    major: int
+    minor: int
+
+    def __str__(self) -> str:
+        return f"{self.major}.{self.minor}"
+
+    def metadata(self) -> dict[bytes, bytes]:
+        """Key-value pairs for Parquet/Arrow schema metadata."""
+        return {b"modalink.schema": self.name.encode(), b"modalink.schema_version": str(self).encode()}
+
+    def check(self, found: str, where: str) -> tuple[int, int]:
+        """Validate a version string read from ``where``; return (major, minor) or raise.
+
+        Raises:
+            SchemaVersionError: if ``found`` has a newer major than this reader supports.
+            InputError: if ``found`` is not of the form ``MAJOR.MINOR``.
+        """
+        try:
+            major_s, minor_s = str(found).split(".", 1)
+            major, minor = int(major_s), int(minor_s)
+        except ValueError:
+            raise InputError(f"{where}: unreadable {self.name} version {found!r}; the file is not a modalink {self.name} file") from None
+        if major > self.major:
+            raise SchemaVersionError(
+                f"{where}: {self.name} version {found} is newer than this modalink supports ({self}); "
+                f"upgrade modalink to read it"
+            )
+        return major, minor
+
+
+def read_metadata_version(metadata: dict[bytes, bytes] | None, contract: ContractVersion, where: str) -> tuple[int, int]:
+    """Check the contract name and version stored in Arrow metadata against ``contract``."""
+    metadata = metadata or {}
+    name = metadata.get(b"modalink.schema", b"").decode()
+    if name != contract.name:
+        raise InputError(f"{where}: not a {contract.name} file (schema {name or 'missing'}); point at a file modalink wrote")
+    return contract.check(metadata.get(b"modalink.schema_version", b"").decode(), where)

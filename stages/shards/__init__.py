@@ -1,0 +1,1 @@
+"""Shard sink and reader: Parquet parts of keyframes (see schemas/shard.py)."""

@@ -1,0 +1,37 @@
+"""Pixel codecs for shard cells (PNG via cv2) and matrix flattening."""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from schemas.errors import InputError
+
+
+def encode_png(image: np.ndarray) -> bytes:
+    """PNG bytes of an (H,W) uint8/uint16 or (H,W,3) uint8 RGB image (stored as RGB, not BGR)."""
+    if image.ndim == 3:
+        image = cv2.cvtColor(image, cv2.COLOR_RGB2BGR)  # cv2 writes BGR; PNG then holds RGB
+    ok, buf = cv2.imencode(".png", np.ascontiguousarray(image), [cv2.IMWRITE_PNG_COMPRESSION, 1])
+    if not ok:  # pragma: no cover - cv2 failing on a valid array
+        raise InputError("could not PNG-encode an image for the shard")
+    return buf.tobytes()
+
+
+def decode_png(data: bytes, color: bool = False) -> np.ndarray:
+    """Decode a shard PNG cell; RGB order for colour images, dtype preserved for depth."""
+    flag = cv2.IMREAD_COLOR if color else cv2.IMREAD_UNCHANGED
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), flag)
+    if img is None:
+        raise InputError("a shard PNG cell does not decode; the shard is corrupt, re-run ingest")
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB) if color else img
+
+
+def depth_to_u16(depth_m: np.ndarray, scale_m: float) -> np.ndarray:
+    """Metres -> uint16 in units of ``scale_m`` (0 stays 0 = empty), clipped to the uint16 range."""
+    q = np.rint(np.nan_to_num(depth_m, nan=0.0) / scale_m)
+    return np.clip(q, 0, 65535).astype(np.uint16)
+
+
+def flat(m: np.ndarray) -> list[float]:
+    """Row-major list of a matrix, for a fixed-size list column."""
+    return [float(v) for v in np.asarray(m, dtype=np.float64).reshape(-1)]
