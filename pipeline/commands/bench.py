@@ -1,0 +1,38 @@
+"""`modalink bench ...`: performance figures (median of repeats, ratios against a baseline measured in the
+same run). Benchmarks are not tests. Each subcommand calls a ``stages.bench.<area>`` function that returns
+a dict of figures; this module only prints them (and writes them as JSON with ``--json``).
+
+Engineers: add a subcommand per area below; keep the figure functions in stages/bench/.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import click
+
+
+def emit(figures: dict, json_path: Path | None) -> None:
+    """Print figures as aligned `key: value` lines; optionally write them as JSON (atomically)."""
+    from stages.io.atomic import write_json_atomic
+
+    def walk(prefix: str, obj: object) -> None:
+        if isinstance(obj, dict):
+            for k, v in obj.items():
+                walk(f"{prefix}.{k}" if prefix else str(k), v)
+        else:
+            click.echo(f"{prefix}: {obj:.4g}" if isinstance(obj, float) else f"{prefix}: {obj}")
+
+    walk("", figures)
+    if json_path:
+        write_json_atomic(json_path, figures)
+        click.echo(f"wrote {json_path}")
+
+
+json_option = click.option("--json", "json_path", type=click.Path(dir_okay=False, path_type=Path), default=None,
+                           help="Also write the figures to this JSON file.")
+
+
+@click.group(name="bench")
+def command() -> None:
+    """Performance figures for each stage (not tests)."""
