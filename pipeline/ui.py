@@ -34,14 +34,18 @@ class UI:
 
     @contextmanager
     def progress(self, total: int | None, desc: str, unit: str = "it") -> Iterator[Callable[..., None]]:
-        """Yield ``update(n=1, **postfix)``; draws a tqdm bar on stderr when it is a terminal."""
+        """Yield ``update(n=1, total=None, **postfix)``; draws a tqdm bar on stderr when it is a terminal."""
         from tqdm import tqdm
 
         disable = self.quiet or not sys.stderr.isatty()
         bar = tqdm(total=total, desc=desc, unit=unit, disable=disable, leave=False, dynamic_ncols=True)
 
-        def update(n: int = 1, **postfix: object) -> None:
-            bar.update(n)
+        def update(n: int = 1, total: int | None = None, **postfix: object) -> None:
+            if total is not None:
+                bar.total = total
+                bar.refresh()
+            if n:
+                bar.update(n)
             if postfix:
                 bar.set_postfix({k: (f"{v:.3g}" if isinstance(v, float) else v) for k, v in postfix.items()}, refresh=False)
 

@@ -1,0 +1,243 @@
+"""Ingest: one drive log -> keyframe shards (``<shards>/<drive_id>/part-NNNNN.parquet`` + manifest.json).
+
+Flow (the design's data flow): build the reader's light index (stamps, poses, calibration) -> pair camera
+and LiDAR by nearest stamp -> camera poses on the interpolated trajectory -> keyframes every
+``spacing_m`` of travel, chosen from poses alone -> decode only the keyframes' image and cloud -> FoV
+transform -> shard sink. The shard-set manifest is written last: a drive folder without it is not a
+complete shard set, and readers ignore it.
+
+Resume and no-op: parts hold a fixed number of keyframes and are written atomically, so an interrupted run
+keeps its finished parts; a ``.progress.json`` beside them records the input fingerprint and config they
+were made with. A rerun with the same fingerprint and config skips finished parts (or the whole drive when
+the manifest exists), so a finished rerun changes no byte.
+"""
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from schemas.config import ModalinkConfig
+from schemas.errors import CalibrationError, InputError
+from schemas.shard import ROWS_PER_PART, SHARD_CONTRACT, SHARD_SET_CONTRACT, KeyframeRecord
+from stages.fov.transform import fov_transform
+from stages.ingest.fingerprint import log_fingerprint
+from stages.io.atomic import remove_stale_temps, sha256_file, write_json_atomic
+from stages.poses.keyframes import select_keyframes
+from stages.poses.sync import pair_nearest
+from stages.poses.trajectory import Trajectory, travelled_m
+from stages.shards.writer import ShardSink, part_name
+from stages.sources.open import open_log
+from stages.sources.records import DriveIndex
+
+MANIFEST = "manifest.json"
+PROGRESS = ".progress.json"
+
+
+@dataclass
+class KeyframePlan:
+    """Which frames become keyframes, decided from poses alone (nothing heavy decoded yet)."""
+
+    cam_idx: np.ndarray  # indices into index.camera of the keyframes
+    lidar_idx: np.ndarray  # indices into index.lidar, paired with cam_idx
+    T_world_cam: np.ndarray  # (K, 4, 4)
+    travelled_m: np.ndarray  # (K,) travelled distance at each keyframe
+    drive_length_m: float
+    counts: dict[str, int] = field(default_factory=dict)
+
+
+@dataclass
+class IngestResult:
+    """What one ingest did: counts for the summary line and the manifest path."""
+
+    drive_id: str
+    shard_dir: Path
+    keyframes: int
+    skipped: dict[str, int]
+    bytes_read: int
+    wall_s: float
+    up_to_date: bool = False
+    warnings: list[str] = field(default_factory=list)
+    manifest: dict = field(default_factory=dict)
+
+
+def plan_keyframes(index: DriveIndex, cfg: ModalinkConfig) -> KeyframePlan:
+    """Pair camera/LiDAR, put camera frames on the trajectory and pick keyframes every spacing_m."""
+    where = str(index.log_path)
+    if not index.camera:
+        raise InputError(f"{where}: no camera images on {index.camera_topic or 'any topic'}; check `modalink inspect {where}`")
+    if not index.lidar:
+        raise InputError(f"{where}: no LiDAR point clouds found; check `modalink inspect {where}` or pass --lidar-topic")
+    if index.poses is None:
+        raise InputError(f"{where}: no poses (Odometry, PoseStamped, TF or NavSatFix); record a pose source or pass --pose-topic")
+    if index.T_cam_lidar is None:
+        raise CalibrationError(f"{where}: no LiDAR->camera extrinsic (TF or KITTI calib); add /tf_static or calib files")
+    if index.camera_calibration is None:
+        raise CalibrationError(f"{where}: no camera intrinsics (CameraInfo or KITTI calib_cam_to_cam.txt)")
+    T_body_cam = np.eye(4) if index.T_body_cam is None else index.T_body_cam
+
+    cam_ns = np.array([r.stamp_ns for r in index.camera], dtype=np.int64)
+    lidar_ns = np.array([r.stamp_ns for r in index.lidar], dtype=np.int64)
+    tol_ns = int(round(cfg.source.sync_tolerance_ms * 1e6))
+    cam_idx, lidar_idx = pair_nearest(cam_ns, lidar_ns, tol_ns)
+    counts = {"camera_frames": len(cam_ns), "lidar_scans": len(lidar_ns), "unpaired_camera": len(cam_ns) - len(cam_idx)}
+
+    traj = Trajectory(index.poses.stamps_ns, index.poses.T_world_body)
+    covered = traj.covers(cam_ns[cam_idx])
+    counts["outside_poses"] = int((~covered).sum())
+    cam_idx, lidar_idx = cam_idx[covered], lidar_idx[covered]
+    if len(cam_idx) == 0:
+        raise InputError(
+            f"{where}: no camera frame has a LiDAR scan within {cfg.source.sync_tolerance_ms:g} ms and a pose; "
+            f"check the clocks or raise --set source.sync_tolerance_ms"
+        )
+    T_world_cam_all = traj.interpolate(cam_ns[cam_idx]) @ T_body_cam
+    travelled = travelled_m(T_world_cam_all)
+    length = float(travelled[-1])
+    if length < cfg.keyframes.spacing_m:
+        raise InputError(
+            f"{where}: the drive is only {length:.1f} m long, shorter than the {cfg.keyframes.spacing_m:g} m keyframe spacing; "
+            f"give a longer drive or lower --set keyframes.spacing_m"
+        )
+    kf = select_keyframes(travelled, cfg.keyframes.spacing_m)
+    counts["paired_frames"] = len(cam_idx)
+    counts["keyframes_planned"] = len(kf)
+    return KeyframePlan(cam_idx[kf], lidar_idx[kf], T_world_cam_all[kf], travelled[kf], length, counts)
+
+
+def _inputs_key(fingerprint: dict, cfg: ModalinkConfig, drive_id: str) -> dict:
+    # Only what changes the shard bytes: the log, the drive id and the config sections ingest uses.
+    c = cfg.to_dict()
+    return {"drive_id": drive_id, "input": fingerprint,
+            "config": {k: c[k] for k in ("source", "keyframes", "fov")}}
+
+
+def ingest_log(
+    log_path: Path,
+    shard_dir: Path,
+    cfg: ModalinkConfig,
+    drive_id: str,
+    on_plan: Callable[[int], None] | None = None,
+    on_keyframe: Callable[[], None] | None = None,
+    rows_per_part: int = ROWS_PER_PART,
+) -> IngestResult:
+    """Ingest one drive log into ``shard_dir``; resumes an interrupted run, no-op when up to date."""
+    t0 = time.perf_counter()
+    log_path = Path(log_path)
+    shard_dir = Path(shard_dir)
+    key = _inputs_key(log_fingerprint(log_path), cfg, drive_id)
+    manifest_path = shard_dir / MANIFEST
+    if manifest_path.is_file():
+        manifest = json.loads(manifest_path.read_text())
+        if manifest.get("inputs_key") == key:
+            return IngestResult(drive_id, shard_dir, manifest["counts"]["keyframes"], manifest["skipped"], 0,
+                                time.perf_counter() - t0, up_to_date=True, manifest=manifest)
+    done = _resumable_parts(shard_dir, key, rows_per_part)
+
+    log = open_log(log_path)
+    try:
+        index = log.index(cfg.source, need_lidar=True)
+        plan = plan_keyframes(index, cfg)
+        if on_plan:
+            on_plan(len(plan.cam_idx))
+        skipped = dict(index.skipped)
+        skipped.update({k: v for k, v in plan.counts.items() if k in ("unpaired_camera", "outside_poses") and v})
+        warnings = list(index.warnings)
+        progress = {"inputs_key": key, "rows_per_part": rows_per_part, "parts": done}
+        write_json_atomic(shard_dir / PROGRESS, progress)
+
+        # Resume after the last finished part: `plan_end` is the plan position it covered.
+        start = done[-1]["plan_end"] if done else 0
+        n_written = len(done) * rows_per_part
+        empty_clouds = done[-1]["empty_clouds"] if done else 0  # cumulative at each flush
+        # Parts are flushed here (not by the sink) so each flush can be recorded for resume.
+        sink = ShardSink(shard_dir, rows_per_part=1 << 30, first_part=len(done))
+        cam_refs = [index.camera[i] for i in plan.cam_idx[start:]]
+        lidar_refs = [index.lidar[i] for i in plan.lidar_idx[start:]]
+        calib = index.camera_calibration
+        images = log.read_images(cam_refs)
+        clouds = log.read_clouds(lidar_refs)
+        for k, ((cam_ref, rgb), (lidar_ref, xyz)) in enumerate(zip(images, clouds), start=start):
+            if on_keyframe:
+                on_keyframe()
+            if xyz.shape[0] == 0:
+                # An empty or all-NaN scan cannot make a depth image: skip the keyframe, count it.
+                empty_clouds += 1
+                continue
+            fov = fov_transform(rgb, xyz, calib.K, index.T_cam_lidar, cfg.fov)
+            T_world_cam = plan.T_world_cam[k]
+            sink.add(KeyframeRecord(
+                drive_id=drive_id, keyframe_index=n_written, frame_index=int(cam_ref.index),
+                stamp_ns=int(cam_ref.stamp_ns), lidar_stamp_ns=int(lidar_ref.stamp_ns),
+                travelled_m=float(plan.travelled_m[k]), T_world_cam=T_world_cam,
+                T_world_lidar=T_world_cam @ index.T_cam_lidar, T_cam_lidar=index.T_cam_lidar,
+                K=fov.K, rgb=fov.rgb, depth_m=fov.depth_m, mask=fov.mask, cloud_xyz=fov.cloud_in_frustum,
+                crop_top=fov.crop_top, crop_bottom=fov.crop_bottom,
+                source_width=int(rgb.shape[1]), source_height=int(rgb.shape[0]), K_source=calib.K,
+                world_frame=index.poses.world_frame, source=log_path.name,
+                camera_topic=index.camera_topic, lidar_topic=index.lidar_topic or "",
+                depth_scale_m=cfg.fov.depth_scale_m,
+            ))
+            n_written += 1
+            if len(sink.rows) >= rows_per_part:
+                sink.flush()
+                progress["parts"].append({"plan_end": k + 1, "empty_clouds": empty_clouds})
+                write_json_atomic(shard_dir / PROGRESS, progress)
+        sink.close()
+        if empty_clouds:
+            skipped["empty_cloud"] = skipped.get("empty_cloud", 0) + empty_clouds
+            warnings.append(f"{empty_clouds} keyframe(s) skipped: empty or all-NaN LiDAR scan")
+        if n_written == 0:
+            raise InputError(f"{log_path}: every keyframe's LiDAR scan was empty; nothing to write")
+        bytes_read = log.bytes_read()
+    finally:
+        log.close()
+
+    parts = sorted(shard_dir.glob("part-*.parquet"))
+    manifest = {
+        "schema": SHARD_SET_CONTRACT.name, "schema_version": str(SHARD_SET_CONTRACT),
+        "shard_schema": SHARD_CONTRACT.name, "shard_schema_version": str(SHARD_CONTRACT),
+        "drive_id": drive_id, "inputs_key": key,
+        "inputs": [key["input"]], "config": cfg.to_dict(),
+        "counts": {**{k: int(v) for k, v in plan.counts.items()}, "keyframes": n_written},
+        "skipped": {k: int(v) for k, v in skipped.items()},
+        "drive_length_m": round(plan.drive_length_m, 3),
+        "world_frame": index.poses.world_frame, "pose_source": index.pose_source,
+        "camera_topic": index.camera_topic, "lidar_topic": index.lidar_topic,
+        "calibration_source": index.calibration_source,
+        "parts": [{"name": p.name, "size": p.stat().st_size, "sha256": sha256_file(p)} for p in parts],
+    }
+    write_json_atomic(manifest_path, manifest)
+    (shard_dir / PROGRESS).unlink(missing_ok=True)
+    return IngestResult(drive_id, shard_dir, n_written, manifest["skipped"], bytes_read,
+                        time.perf_counter() - t0, warnings=warnings, manifest=manifest)
+
+
+def _resumable_parts(shard_dir: Path, key: dict, rows_per_part: int) -> list[dict]:
+    """The finished parts an interrupted run with these inputs left (from .progress.json); clears the rest."""
+    remove_stale_temps(shard_dir)
+    if not shard_dir.is_dir():
+        return []
+    done: list[dict] = []
+    progress = shard_dir / PROGRESS
+    if progress.is_file():
+        try:
+            saved = json.loads(progress.read_text())
+            if saved.get("inputs_key") == key and saved.get("rows_per_part") == rows_per_part:
+                done = list(saved.get("parts", []))
+        except (json.JSONDecodeError, OSError):
+            done = []
+    # Keep the longest prefix of recorded parts that are all still on disk.
+    n = 0
+    while n < len(done) and (shard_dir / part_name(n)).is_file():
+        n += 1
+    done = done[:n]
+    (shard_dir / MANIFEST).unlink(missing_ok=True)  # the set is being rewritten: not complete any more
+    for p in shard_dir.glob("part-*.parquet"):
+        if int(p.stem.split("-")[1]) >= n:
+            p.unlink()
+    return done
