@@ -1,7 +1,6 @@
 """Shared fixtures: paths to the real KITTI recording (skips when absent) and a CLI runner."""
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import pytest
@@ -20,34 +19,19 @@ def kitti_drive() -> Path:
 
 
 @pytest.fixture
-def run_cli(tmp_path, monkeypatch):
-    """Run the modalink CLI in-process; returns (exit_code, stdout, stderr)."""
-    from click.testing import CliRunner
+def run_cli(tmp_path, monkeypatch, capsys):
+    """Run the modalink CLI in-process as a user would; returns (exit_code, stdout, stderr).
 
-    from pipeline import cli as cli_module
+    The workspace defaults to ``tmp_path/ws`` through $MODALINK_WORKSPACE.
+    """
+    from pipeline.cli import main
 
     monkeypatch.setenv("MODALINK_WORKSPACE", str(tmp_path / "ws"))
 
     def _run(*args: str):
-        runner = CliRunner()
-        import sys
-
-        result = {}
-
-        def invoke():
-            result["code"] = cli_module.main(list(args))
-
-        out = runner.invoke(_wrap(invoke), [], catch_exceptions=False)
-        return result.get("code", out.exit_code), out.stdout, out.stderr
+        capsys.readouterr()
+        code = main([str(a) for a in args])
+        out, err = capsys.readouterr()
+        return code, out, err
 
     return _run
-
-
-def _wrap(fn):
-    import click
-
-    @click.command()
-    def _c():
-        fn()
-
-    return _c

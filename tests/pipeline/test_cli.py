@@ -1,0 +1,54 @@
+"""The CLI shell: --version, error mapping to one stderr line + exit code, --debug tracebacks."""
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import pytest
+
+from pipeline.cli import COMMANDS
+
+
+def test_version_lists_schema_versions(run_cli):
+    code, out, _ = run_cli("--version")
+    assert code == 0
+    assert out.splitlines()[0] == "modalink 0.1.0"
+    assert "modalink.shard 1.0" in out
+
+
+def test_help_lists_every_command_without_importing_them():
+    # --help must stay instant: no torch/faiss/trimesh import.
+    code = (
+        "import sys; from pipeline.cli import main; rc = main(['--help']);"
+        "heavy = [m for m in ('torch', 'faiss', 'trimesh', 'pyarrow', 'cv2') if m in sys.modules];"
+        "print('HEAVY', heavy); sys.exit(rc)"
+    )
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert res.returncode == 0, res.stderr
+    assert "HEAVY []" in res.stdout
+    for name in COMMANDS:
+        assert name in res.stdout
+
+
+def test_modalink_error_is_one_line_with_its_exit_code(run_cli, tmp_path):
+    bad = tmp_path / "c.toml"
+    bad.write_text("[train\n")
+    code, out, err = run_cli("config", "--config", bad)
+    assert code == 5
+    assert err.count("\n") == 1 and err.startswith(f"modalink: error: {bad}: invalid TOML")
+    assert "Traceback" not in err
+
+
+def test_debug_shows_the_traceback(tmp_path):
+    bad = tmp_path / "c.toml"
+    bad.write_text("[train\n")
+    res = subprocess.run([sys.executable, "-m", "pipeline.cli", "--debug", "config", "--config", str(bad)],
+                         capture_output=True, text=True, timeout=60)
+    assert res.returncode != 0
+    assert "Traceback" in res.stderr and "ConfigError" in res.stderr
+
+
+def test_usage_error_exit_2(run_cli):
+    code, _, err = run_cli("config", "--preset", "huge")
+    assert code == 2
+    assert "Invalid value for '--preset'" in err

@@ -1,0 +1,79 @@
+"""Shard sink/reader round trip, contract versions, and reading without modalink (duckdb, plain PNG)."""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+
+from schemas.errors import InputError, SchemaVersionError
+from schemas.shard import MASK_INTERPOLATED, MASK_MEASURED, SHARD_SCHEMA, KeyframeRecord
+from stages.shards.reader import iter_records, list_parts, read_meta
+from stages.shards.writer import write_records
+
+
+def make_record(i: int, w: int = 40, h: int = 16) -> KeyframeRecord:
+    rng = np.random.default_rng(i)
+    depth = np.zeros((h, w), np.float32)
+    depth[h // 2:, :] = 7.25 + i
+    mask = np.where(depth > 0, MASK_MEASURED, 0).astype(np.uint8)
+    mask[-1, :] = MASK_INTERPOLATED
+    T = np.eye(4)
+    T[0, 3] = 5.0 * i
+    return KeyframeRecord(
+        drive_id="d0", keyframe_index=i, frame_index=10 * i, stamp_ns=1_000_000_000 * i + 7, lidar_stamp_ns=1_000_000_000 * i,
+        travelled_m=5.0 * i, T_world_cam=T, T_world_lidar=T, T_cam_lidar=np.eye(4),
+        K=np.array([[100.0, 0, 20], [0, 100.0, 8], [0, 0, 1]]),
+        rgb=rng.integers(0, 255, (h, w, 3), dtype=np.uint8), depth_m=depth, mask=mask,
+        cloud_xyz=rng.normal(size=(5, 3)).astype(np.float32), crop_top=3, crop_bottom=19,
+        source_width=w, source_height=19, K_source=np.eye(3), world_frame="map", source="x.mcap",
+        camera_topic="/cam", lidar_topic="/lidar",
+    )
+
+
+def test_round_trip_exact(tmp_path):
+    recs = [make_record(i) for i in range(5)]
+    parts = write_records(tmp_path, recs, rows_per_part=2)
+    assert [p.name for p in parts] == ["part-00000.parquet", "part-00001.parquet", "part-00002.parquet"]
+    back = list(iter_records(list_parts(tmp_path)))
+    assert len(back) == 5
+    for a, b in zip(recs, back):
+        assert np.array_equal(a.rgb, b.rgb)
+        assert np.allclose(a.depth_m, b.depth_m, atol=0.0005)  # 1 mm units
+        assert np.array_equal(a.mask, b.mask)
+        assert np.array_equal(a.cloud_xyz, b.cloud_xyz)
+        assert np.array_equal(a.T_world_cam, b.T_world_cam)
+        assert b.stamp_ns == a.stamp_ns
+    meta = read_meta(list_parts(tmp_path))
+    assert meta.column("keyframe_index").to_pylist() == [0, 1, 2, 3, 4]
+    assert pq.ParquetFile(parts[0]).metadata.row_group(0).column(0).compression == "ZSTD"
+
+
+def test_readable_without_modalink(tmp_path):
+    duckdb = pytest.importorskip("duckdb")
+    write_records(tmp_path, [make_record(i) for i in range(3)])
+    glob = str(tmp_path / "part-*.parquet")
+    rows = duckdb.sql(f"select keyframe_index, travelled_m, width, height, T_world_cam[4] as x "
+                      f"from read_parquet('{glob}') order by keyframe_index").fetchall()
+    assert rows == [(0, 0.0, 40, 16, 0.0), (1, 5.0, 40, 16, 5.0), (2, 10.0, 40, 16, 10.0)]
+    png, scale = duckdb.sql(f"select depth_png, depth_scale_m from read_parquet('{glob}') where keyframe_index = 1").fetchall()[0]
+    depth = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_UNCHANGED)
+    assert depth.dtype == np.uint16 and depth[-1, 0] == 8250 and abs(scale - 0.001) < 1e-9
+
+
+def test_newer_major_refused_and_foreign_file_rejected(tmp_path):
+    import pyarrow as pa
+
+    table = pa.Table.from_pylist([], schema=SHARD_SCHEMA)
+    newer = SHARD_SCHEMA.with_metadata({b"modalink.schema": b"modalink.shard", b"modalink.schema_version": b"2.0"})
+    pq.write_table(table.cast(newer), tmp_path / "part-00000.parquet")
+    with pytest.raises(SchemaVersionError, match=r"modalink.shard version 2.0 is newer than this modalink supports \(1.0\)"):
+        read_meta(list_parts(tmp_path))
+    other = tmp_path / "o"
+    other.mkdir()
+    pq.write_table(pa.table({"a": [1]}), other / "part-00000.parquet")
+    with pytest.raises(InputError, match="not a modalink.shard file"):
+        read_meta(list_parts(other))
+    (other / "part-00000.parquet").write_bytes(b"garbage")
+    with pytest.raises(InputError, match="not a readable Parquet shard"):
+        read_meta(list_parts(other))
