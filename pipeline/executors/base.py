@@ -1,0 +1,115 @@
+"""The executor interface: map a function over named items, retry failures, report them by name.
+
+An item that still fails after its retries becomes a failed :class:`TaskResult` (its name and a one-line
+error) while the other items finish; nothing is raised for it. The caller decides what a failure means
+(the ingest command prints each failed log and exits non-zero).
+"""
+from __future__ import annotations
+
+import abc
+import os
+from dataclasses import dataclass
+from typing import Any, Callable, Sequence
+
+from schemas.errors import ConfigError, ModalinkError
+
+EXECUTORS = ("local", "ray")
+
+# (name, payload): the name identifies the item in results and error lines (a drive id, a batch id).
+Item = tuple[str, Any]
+ResultCallback = Callable[["TaskResult"], None]
+
+
+@dataclass(frozen=True)
+class TaskResult:
+    """The outcome of one item: ``ok`` with ``value``, or not ok with ``error`` (one line)."""
+
+    name: str
+    ok: bool
+    value: Any = None
+    error: str = ""
+    attempts: int = 1
+
+
+def error_line(exc: BaseException) -> str:
+    """One line for a failed item: a ModalinkError's own message, else ``Type: message``."""
+    if isinstance(exc, ModalinkError):
+        return str(exc)
+    text = str(exc).strip().splitlines()
+    return f"{type(exc).__name__}: {text[0] if text else ''}".rstrip(": ")
+
+
+class Executor(abc.ABC):
+    """Runs ``fn(payload)`` for each ``(name, payload)`` item; results come back in item order."""
+
+    name: str = ""
+
+    @abc.abstractmethod
+    def map_tasks(self, fn: Callable[[Any], Any], items: Sequence[Item], retries: int = 1,
+                  on_result: ResultCallback | None = None) -> list[TaskResult]:
+        """Run ``fn`` over ``items``; each failing item is retried ``retries`` times, then reported.
+
+        Args:
+            fn: a module-level function (it is sent to worker processes).
+            items: ``(name, payload)`` pairs; names should be unique.
+            retries: extra attempts for a failed item (0 = no retry).
+            on_result: called in this process as each item finishes (for progress lines).
+        """
+
+    @property
+    @abc.abstractmethod
+    def workers(self) -> int:
+        """How many items can run at once."""
+
+    def runs_inline(self, n_items: int) -> bool:
+        """Whether ``n_items`` would run in this process (then payloads may carry callbacks)."""
+        return False
+
+    def close(self) -> None:
+        """Release the workers (a no-op where there is nothing to release)."""
+
+    def __enter__(self) -> "Executor":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def check_items(items: Sequence[Item], retries: int) -> list[Item]:
+    """Validate the item list (unique names, retries >= 0)."""
+    items = list(items)
+    names = [n for n, _ in items]
+    dupes = sorted({n for n in names if names.count(n) > 1})
+    if dupes:
+        raise ConfigError(f"executor items must have unique names; repeated: {', '.join(map(str, dupes))}")
+    if retries < 0:
+        raise ConfigError(f"retries must be >= 0, got {retries}")
+    return items
+
+
+def default_workers(n_items: int) -> int:
+    """min(items, CPUs), at least 1."""
+    return max(1, min(n_items, os.cpu_count() or 1))
+
+
+def get_executor(name: str = "local", ray_address: str | None = None, workers: int | None = None) -> Executor:
+    """The executor called ``name``: 'local' (process pool) or 'ray' (``ray_address`` or a local cluster).
+
+    Args:
+        name: 'local' or 'ray'.
+        ray_address: an existing cluster ('auto', 'ray://host:10001', 'host:6379'); None starts a local one.
+        workers: local processes / local Ray CPUs (default: the CPU count; local also caps it at the items).
+    """
+    if workers is not None and workers < 1:
+        raise ConfigError(f"--workers must be >= 1, got {workers}")
+    if name == "local":
+        if ray_address:
+            raise ConfigError("--ray-address needs --executor ray")
+        from pipeline.executors.local import LocalExecutor
+
+        return LocalExecutor(workers)
+    if name == "ray":
+        from pipeline.executors.ray_executor import RayExecutor
+
+        return RayExecutor(address=ray_address, num_cpus=workers)
+    raise ConfigError(f"unknown executor {name!r}; choose one of: {', '.join(EXECUTORS)}")

@@ -1,0 +1,141 @@
+"""Ray executor: one Ray task per item (one per log for ingest) and a pool of batched encoding actors.
+
+``ray`` is an optional extra (``pip install 'modalink[ray]'``) imported only here, when ``--executor ray``
+is asked for. ``address=None`` starts a local cluster with ``num_cpus`` CPUs (default: all) and shuts it
+down on :meth:`close`; an address ('auto', 'ray://head:10001', 'head:6379') joins an existing cluster and
+leaves it running. Workers must be able to import modalink (install it on every node, or run from a
+shared checkout) and to reach the paths given: a shared filesystem mounted at the same path on every
+node, or a pyarrow filesystem URI (see :mod:`pipeline.executors.storage`).
+"""
+from __future__ import annotations
+
+import os
+import sys
+from typing import Any, Callable, Iterable, Iterator, Sequence
+
+from pipeline.executors.base import Executor, Item, ResultCallback, TaskResult, check_items, error_line
+from schemas.errors import ConfigError
+
+
+def _ray():
+    try:
+        import ray
+    except ImportError:
+        raise ConfigError("--executor ray needs Ray: pip install 'modalink[ray]' (or pip install 'ray[default]')") from None
+    return ray
+
+
+def _cause(exc: BaseException) -> BaseException:
+    """The user's exception inside a RayTaskError (so the line shows the stage's own message)."""
+    cause = getattr(exc, "cause", None)
+    return cause if isinstance(cause, BaseException) else exc
+
+
+class RayExecutor(Executor):
+    """Run items as Ray tasks on a local or existing cluster."""
+
+    name = "ray"
+
+    def __init__(self, address: str | None = None, num_cpus: int | None = None):
+        ray = _ray()
+        self._owns_cluster = False
+        if not ray.is_initialized():
+            try:
+                if address:
+                    ray.init(address=address, log_to_driver=False)
+                else:
+                    # A local cluster's workers import what this process imports (a checkout, test helpers).
+                    path = os.pathsep.join(p for p in sys.path if p)
+                    ray.init(num_cpus=num_cpus, include_dashboard=False, log_to_driver=False,
+                             runtime_env={"env_vars": {"PYTHONPATH": path}})
+                    self._owns_cluster = True
+            except (ConnectionError, RuntimeError, ValueError) as exc:
+                where = address or "a local cluster"
+                raise ConfigError(f"cannot start Ray on {where} ({error_line(exc)}); check --ray-address "
+                                  f"(e.g. 'auto' or 'ray://head:10001') or drop it to start a local cluster") from None
+        self._ray = ray
+
+    @property
+    def workers(self) -> int:
+        return max(1, int(self._ray.cluster_resources().get("CPU", 1)))
+
+    @property
+    def gpus(self) -> int:
+        """GPUs in the cluster (encoding actors take one each when there are any)."""
+        return int(self._ray.cluster_resources().get("GPU", 0))
+
+    def map_tasks(self, fn: Callable[[Any], Any], items: Sequence[Item], retries: int = 1,
+                  on_result: ResultCallback | None = None) -> list[TaskResult]:
+        """One Ray task per item; a failed item is resubmitted ``retries`` times, then reported by name."""
+        ray = self._ray
+        items = check_items(items, retries)
+        # Retries are counted here, not by Ray, so each failure is reported with its attempts and cause.
+        remote = ray.remote(num_cpus=1, max_retries=0)(fn)
+        payloads = dict(items)
+        attempts = {name: 0 for name, _ in items}
+        pending: dict[Any, str] = {}
+        results: dict[str, TaskResult] = {}
+
+        def submit(name: str) -> None:
+            attempts[name] += 1
+            pending[remote.remote(payloads[name])] = name
+
+        for name, _ in items:
+            submit(name)
+        while pending:
+            done, _ = ray.wait(list(pending), num_returns=1)
+            for ref in done:
+                name = pending.pop(ref)
+                try:
+                    res = TaskResult(name, True, ray.get(ref), attempts=attempts[name])
+                except Exception as exc:  # noqa: BLE001 -- task errors and worker deaths alike
+                    if attempts[name] <= retries:
+                        submit(name)
+                        continue
+                    res = TaskResult(name, False, error=error_line(_cause(exc)), attempts=attempts[name])
+                results[name] = res
+                if on_result:
+                    on_result(res)
+        return [results[name] for name, _ in items]
+
+    def encode_batches(self, model_path: str, modality: str, batches: Iterable[Any], actors: int | None = None,
+                       device: str = "auto") -> Iterator[Any]:
+        """Encode batches through an ActorPool of encoder actors; yields (B, D) arrays in batch order.
+
+        Each actor loads the model once; with GPUs in the cluster each actor holds one (``num_gpus=1``),
+        else one CPU. ``actors`` defaults to the GPU count, else the CPU count.
+        """
+        from ray.util import ActorPool
+
+        from pipeline.executors.encode_tasks import EncodeWorker
+
+        ray = self._ray
+        gpus = self.gpus
+        n = actors or (gpus if gpus else self.workers)
+        opts = {"num_gpus": 1, "num_cpus": 1} if gpus else {"num_cpus": 1}
+        actor_cls = ray.remote(**opts)(EncodeWorker)
+        dev = "cuda" if gpus and device == "auto" else ("cpu" if device == "auto" else device)
+        threads = 0 if gpus else max(1, self.workers // n)
+        pool_actors = [actor_cls.remote(model_path, dev, threads) for _ in range(n)]
+        pool = ActorPool(pool_actors)
+        # At most two batches in flight per actor: the driver never holds the whole map in memory.
+        in_flight, limit = 0, 2 * n
+        try:
+            for batch in batches:
+                if in_flight >= limit:
+                    yield pool.get_next()
+                    in_flight -= 1
+                pool.submit(lambda a, b: a.encode.remote(modality, b), batch)
+                in_flight += 1
+            while in_flight:
+                yield pool.get_next()
+                in_flight -= 1
+        finally:
+            for a in pool_actors:
+                ray.kill(a)
+
+    def close(self) -> None:
+        """Shut down the local cluster this executor started (a joined cluster keeps running)."""
+        if self._owns_cluster and self._ray.is_initialized():
+            self._ray.shutdown()
+        self._owns_cluster = False

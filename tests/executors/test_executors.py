@@ -1,0 +1,69 @@
+"""Executors on real worker processes and a real local Ray cluster (2 CPUs): order, retries, failures."""
+from __future__ import annotations
+
+import pytest
+
+import task_fns
+from pipeline.executors import TaskResult, get_executor
+from schemas.errors import ConfigError
+
+
+@pytest.fixture(scope="module")
+def ray_ex():
+    ex = get_executor("ray", workers=2)
+    yield ex
+    ex.close()
+
+
+@pytest.fixture(params=["local", "ray"])
+def ex(request):
+    if request.param == "ray":
+        return request.getfixturevalue("ray_ex")
+    return get_executor("local", workers=2)
+
+
+def test_results_in_item_order_with_values(ex):
+    res = ex.map_tasks(task_fns.square, [(f"n{i}", i) for i in range(5)])
+    assert [r.name for r in res] == ["n0", "n1", "n2", "n3", "n4"]
+    assert [r.value for r in res] == [0, 1, 4, 9, 16]
+    assert all(r.ok and r.attempts == 1 for r in res)
+
+
+def test_failed_item_retried_then_reported_by_name_others_finish(ex):
+    seen: list[str] = []
+    res = ex.map_tasks(task_fns.fail_on_negative, [("a", 1), ("bad", -3), ("c", 5)], retries=1,
+                       on_result=lambda r: seen.append(r.name))
+    assert res[0] == TaskResult("a", True, 2, attempts=1)
+    assert res[2] == TaskResult("c", True, 6, attempts=1)
+    assert res[1].ok is False and res[1].attempts == 2
+    assert res[1].error == "item -3 is negative"
+    assert sorted(seen) == ["a", "bad", "c"]
+
+
+def test_transient_failure_succeeds_on_retry(ex, tmp_path):
+    res = ex.map_tasks(task_fns.fail_first_attempt, [("t", str(tmp_path))], retries=1)
+    assert res == [TaskResult("t", True, "ok", attempts=2)]
+    (tmp_path / "attempted").unlink()
+    res = ex.map_tasks(task_fns.fail_first_attempt, [("t", str(tmp_path))], retries=0)
+    assert res == [TaskResult("t", False, error="OSError: transient: disk hiccup", attempts=1)]
+
+
+def test_local_inline_with_one_worker():
+    ex = get_executor("local", workers=1)
+    assert ex.runs_inline(3) and not get_executor("local", workers=2).runs_inline(3)
+    assert [r.value for r in ex.map_tasks(lambda x: x + 1, [("a", 1), ("b", 2)])] == [2, 3]
+
+
+def test_ray_cluster_has_two_cpus(ray_ex):
+    assert ray_ex.workers == 2 and ray_ex.gpus == 0
+
+
+def test_bad_executor_options():
+    with pytest.raises(ConfigError, match="unknown executor 'spark'; choose one of: local, ray"):
+        get_executor("spark")
+    with pytest.raises(ConfigError, match="--ray-address needs --executor ray"):
+        get_executor("local", ray_address="auto")
+    with pytest.raises(ConfigError, match="--workers must be >= 1, got 0"):
+        get_executor("local", workers=0)
+    with pytest.raises(ConfigError, match="executor items must have unique names; repeated: a"):
+        get_executor("local").map_tasks(task_fns.square, [("a", 1), ("a", 2)])
