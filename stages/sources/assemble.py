@@ -1,0 +1,272 @@
+"""Builds a :class:`DriveIndex` from what a ROS-style reader saw in its index pass.
+
+MCAP, ROS 1 and ROS 2 readers feed the same builder: decoded light messages (camera_info, tf, poses,
+imu) and the stamps of heavy messages (images, clouds) they did not decode. The builder sorts and
+de-duplicates stamps, resolves TF, picks the pose source and the extrinsics, and names what is missing.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial.transform import Rotation, Slerp
+
+from schemas.errors import CalibrationError, InputError
+from stages.sources import decode as dec
+from stages.sources import topics as tp
+from stages.sources.records import CameraCalibration, DriveIndex, PoseSamples, SensorRef
+from stages.sources.tf_tree import TfBuffer
+
+
+class IndexBuilder:
+    """Collects one index pass; ``finish()`` returns the DriveIndex."""
+
+    def __init__(self, log_name: str, roles: tp.Roles) -> None:
+        self.log_name = log_name
+        self.roles = roles
+        self.tf = TfBuffer()
+        self.heavy: dict[str, list[SensorRef]] = {}
+        self.heavy_frames: dict[str, str] = {}
+        self.camera_info = None
+        self.pose_msgs: list[tuple[int, object]] = []
+        self.imu_msgs: list[tuple[int, object]] = []
+        self.skipped: dict[str, int] = {}
+        self.warnings: list[str] = []
+
+    def light_topics(self) -> set[str]:
+        """Topics whose messages the reader must decode and pass to :meth:`add_light`."""
+        r = self.roles
+        out = set(r.tf_topics)
+        for t in (r.camera_info, r.pose, r.imu if r.pose_kind == tp.NAVSATFIX else None):
+            if t:
+                out.add(t)
+        return out
+
+    def heavy_topics(self) -> set[str]:
+        """Topics whose messages are only stamped in the index pass."""
+        return {t for t in (self.roles.camera, self.roles.lidar) if t}
+
+    def add_light(self, topic: str, log_time_ns: int, msg) -> None:
+        """Feed one decoded light message (any order)."""
+        r = self.roles
+        if topic in r.tf_topics:
+            static = "static" in topic
+            for stamp, parent, child, T in dec.tf_message_edges(msg):
+                self.tf.add(parent, child, T, stamp if stamp > 0 else log_time_ns, static=static)
+        if topic == r.camera_info and self.camera_info is None:
+            self.camera_info = msg
+        if topic == r.pose and r.pose_kind != tp.TF:
+            self.pose_msgs.append((dec.header_stamp_ns(msg, log_time_ns), msg))
+        if topic == r.imu and r.pose_kind == tp.NAVSATFIX:
+            self.imu_msgs.append((dec.header_stamp_ns(msg, log_time_ns), msg))
+
+    def add_heavy(self, topic: str, ordinal: int, stamp_ns: int, handle, frame_id: str | None = None) -> None:
+        """Feed the stamp of one heavy message not decoded (``ordinal``: its position in the topic)."""
+        self.heavy.setdefault(topic, []).append(SensorRef(topic=topic, index=ordinal, stamp_ns=int(stamp_ns),
+                                                          handle=handle))
+        if frame_id and topic not in self.heavy_frames:
+            self.heavy_frames[topic] = dec.normalize_frame(frame_id)
+
+    # ---- finishing -------------------------------------------------------------------------------
+
+    def _clean_refs(self, topic: str | None, role: str) -> list[SensorRef]:
+        refs = self.heavy.get(topic, []) if topic else []
+        if not refs:
+            return []
+        out_of_order = sum(1 for a, b in zip(refs, refs[1:]) if b.stamp_ns < a.stamp_ns)
+        refs = sorted(refs, key=lambda r: r.stamp_ns)
+        kept = [refs[0]]
+        for r in refs[1:]:
+            if r.stamp_ns != kept[-1].stamp_ns:
+                kept.append(r)
+        dups = len(refs) - len(kept)
+        if dups:
+            self.skipped[f"{role}_duplicate_stamp"] = self.skipped.get(f"{role}_duplicate_stamp", 0) + dups
+            self.warnings.append(f"{topic}: {dups} message(s) with a duplicate stamp dropped")
+        if out_of_order:
+            self.warnings.append(f"{topic}: {out_of_order} message(s) out of stamp order, sorted")
+        return kept
+
+    def _pose_samples(self, camera_frame: str, first_stamp: int) -> PoseSamples | None:
+        r = self.roles
+        kind = r.pose_kind
+        if kind == tp.ODOMETRY and self.pose_msgs:
+            stamps, Ts = [], []
+            world = body = ""
+            for s, m in self.pose_msgs:
+                world, body, T = dec.odometry_pose(m)
+                stamps.append(s)
+                Ts.append(T)
+            return self._clean_poses(stamps, Ts, world, body or self._guess_body(camera_frame), r.pose)
+        if kind == tp.POSE_STAMPED and self.pose_msgs:
+            stamps, Ts = [], []
+            world = ""
+            for s, m in self.pose_msgs:
+                world, T = dec.pose_stamped_pose(m)
+                stamps.append(s)
+                Ts.append(T)
+            return self._clean_poses(stamps, Ts, world, self._guess_body(camera_frame), r.pose)
+        if kind == tp.TF:
+            return self._tf_poses(camera_frame)
+        if kind == tp.NAVSATFIX and self.pose_msgs:
+            return self._navsat_poses()
+        return None
+
+    def _guess_body(self, camera_frame: str) -> str:
+        """Body frame of a pose source without a child frame: base_link if TF links it, else the top of
+        the camera's static chain, else the camera itself."""
+        for name in ("base_link", "base_footprint"):
+            if self.tf.can_transform(name, camera_frame) and name in self.tf.frames():
+                return name
+        path = self.tf.path_to_root(camera_frame)
+        top = camera_frame
+        for child, parent in zip(path, path[1:]):
+            if self.tf.is_dynamic(child):
+                break
+            top = parent
+        if top == camera_frame:
+            self.warnings.append(f"{self.roles.pose}: no TF links the poses to the camera; "
+                                 f"assuming they are the camera's ({camera_frame})")
+        return top
+
+    def _tf_poses(self, camera_frame: str) -> PoseSamples | None:
+        path = self.tf.path_to_root(camera_frame)
+        dyn = [c for c in path[:-1] if self.tf.is_dynamic(c)]
+        if not dyn:
+            return None
+        body = dyn[0]  # lowest dynamic edge above the camera: the moving body
+        world = path[-1]
+        stamps = self.tf.dynamic_stamps(body)
+        Ts = self.tf.lookup_many(world, body, stamps)
+        return self._clean_poses(list(stamps), list(Ts), world, body, "/tf")
+
+    def _navsat_poses(self) -> PoseSamples:
+        stamps, lat, lon, alt = [], [], [], []
+        frame = ""
+        bad = 0
+        for s, m in self.pose_msgs:
+            if int(m.status.status) < 0 or not np.isfinite([m.latitude, m.longitude, m.altitude]).all():
+                bad += 1
+                continue
+            stamps.append(s)
+            lat.append(m.latitude)
+            lon.append(m.longitude)
+            alt.append(m.altitude)
+            frame = dec.normalize_frame(m.header.frame_id)
+        if bad:
+            self.skipped["pose_no_fix"] = bad
+            self.warnings.append(f"{self.roles.pose}: {bad} NavSatFix message(s) without a fix dropped")
+        if len(stamps) < 2:
+            raise InputError(f"{self.log_name}: {self.roles.pose} has {len(stamps)} valid GPS fix(es); "
+                             "at least 2 are needed for a trajectory")
+        order = np.argsort(np.asarray(stamps), kind="stable")
+        st = np.asarray(stamps, dtype=np.int64)[order]
+        enu = dec.geodetic_to_local_enu(np.asarray(lat)[order], np.asarray(lon)[order], np.asarray(alt)[order])
+        if self.imu_msgs:
+            imu_st = np.asarray([s for s, _ in self.imu_msgs], dtype=np.int64)
+            q = np.asarray([[m.orientation.x, m.orientation.y, m.orientation.z, m.orientation.w]
+                            for _, m in self.imu_msgs])
+            o = np.argsort(imu_st, kind="stable")
+            imu_st, q = imu_st[o], q[o]
+            keep = np.concatenate([[True], np.diff(imu_st) > 0])
+            imu_st, q = imu_st[keep], q[keep]
+            if imu_st.size > 1:
+                R = Slerp(imu_st.astype(float), Rotation.from_quat(q))(
+                    np.clip(st.astype(float), imu_st[0], imu_st[-1])).as_matrix()
+            else:
+                R = np.repeat(Rotation.from_quat(q[0]).as_matrix()[None], st.size, axis=0)
+            source = f"{self.roles.pose} + {self.roles.imu}"
+        else:
+            # Heading from motion (REP-103: body x forward, ENU yaw from east, counter-clockwise).
+            d = np.diff(enu[:, :2], axis=0)
+            yaw = np.arctan2(d[:, 1], d[:, 0])
+            yaw = np.concatenate([yaw, yaw[-1:]])
+            R = Rotation.from_euler("z", yaw).as_matrix()
+            source = f"{self.roles.pose} (heading from motion)"
+            self.warnings.append(f"{self.roles.pose}: no orientation source (sensor_msgs/Imu); "
+                                 "heading taken from the direction of motion")
+        Ts = np.repeat(np.eye(4)[None], st.size, axis=0)
+        Ts[:, :3, :3] = R
+        Ts[:, :3, 3] = enu
+        return self._clean_poses(list(st), list(Ts), "enu", frame or "gps", source)
+
+    def _clean_poses(self, stamps, Ts, world: str, body: str, source: str) -> PoseSamples:
+        st = np.asarray(stamps, dtype=np.int64)
+        T = np.asarray(Ts, dtype=np.float64).reshape(-1, 4, 4)
+        finite = np.isfinite(T).all(axis=(1, 2))
+        if (~finite).any():
+            self.skipped["pose_non_finite"] = int((~finite).sum())
+            self.warnings.append(f"{source}: {int((~finite).sum())} pose(s) with NaN dropped")
+        st, T = st[finite], T[finite]
+        order = np.argsort(st, kind="stable")
+        st, T = st[order], T[order]
+        keep = np.concatenate([[True], np.diff(st) > 0]) if st.size else np.zeros(0, bool)
+        dups = int((~keep).sum())
+        if dups:
+            self.skipped["pose_duplicate_stamp"] = dups
+            self.warnings.append(f"{source}: {dups} pose(s) with a duplicate stamp dropped")
+        return PoseSamples(stamps_ns=st[keep], T_world_body=T[keep], world_frame=world, body_frame=body,
+                           source=source)
+
+    def finish(self, log_path: Path, drive_id: str, config, need_lidar: bool = True) -> DriveIndex:
+        """Resolve everything and return the DriveIndex (raises on what cannot be resolved)."""
+        r = self.roles
+        camera = self._clean_refs(r.camera, "camera")
+        if not camera:
+            raise InputError(f"{self.log_name}: camera topic {r.camera} has no messages")
+        lidar = self._clean_refs(r.lidar, "lidar") if need_lidar else []
+        if need_lidar and not lidar:
+            raise InputError(f"{self.log_name}: lidar topic {r.lidar} has no messages")
+
+        if self.camera_info is None:
+            raise CalibrationError(
+                f"{self.log_name}: no sensor_msgs/CameraInfo for camera {r.camera}; the intrinsics K are "
+                "needed: record the camera_info topic (or pass --camera-info-topic)")
+        calib = dec.camera_info_to_calibration(self.camera_info)
+        if calib.width <= 0 or calib.height <= 0 or not np.isfinite(calib.K).all() or calib.K[0, 0] <= 0:
+            raise CalibrationError(
+                f"{self.log_name}: {r.camera_info} has no usable intrinsics (K={calib.K.reshape(-1).tolist()}, "
+                f"{calib.width}x{calib.height}); record a calibrated camera_info")
+        cam_frame = calib.frame_id or self.heavy_frames.get(r.camera, "")
+        if not calib.frame_id:
+            calib.frame_id = cam_frame
+        first = camera[0].stamp_ns
+
+        T_cam_lidar = None
+        calib_source = ""
+        if need_lidar:
+            lidar_frame = self.heavy_frames.get(r.lidar, "")
+            if not cam_frame or not lidar_frame:
+                raise CalibrationError(
+                    f"{self.log_name}: cannot resolve the LiDAR->camera extrinsic: camera frame "
+                    f"{cam_frame or '(empty)'}, lidar frame {lidar_frame or '(empty)'}; set header.frame_id")
+            T_cam_lidar = self.tf.lookup(cam_frame, lidar_frame, first)
+            calib_source = "/tf_static" if self.tf.chain_is_static(cam_frame, lidar_frame) else "/tf"
+
+        poses = self._pose_samples(cam_frame, first)
+        if poses is None or poses.stamps_ns.size == 0:
+            if need_lidar:
+                raise InputError(
+                    f"{self.log_name}: no pose source: none of nav_msgs/Odometry, geometry_msgs/PoseStamped, "
+                    "a dynamic /tf chain above the camera, or sensor_msgs/NavSatFix; record odometry "
+                    "or choose a topic with --pose-topic")
+            poses = None
+        T_body_cam = None
+        if poses is not None:
+            if poses.body_frame == cam_frame:
+                T_body_cam = np.eye(4)
+            else:
+                T_body_cam = self.tf.lookup(poses.body_frame, cam_frame, first)
+            wf = getattr(config, "world_frame", None)
+            if wf and wf != poses.world_frame:
+                T_w = self.tf.lookup(wf, poses.world_frame, first)
+                poses.T_world_body = T_w[None] @ poses.T_world_body
+                poses.world_frame = wf
+        return DriveIndex(
+            log_path=Path(log_path), drive_id=drive_id, camera_topic=r.camera, lidar_topic=r.lidar,
+            pose_source=poses.source if poses is not None else None, camera=camera, lidar=lidar, poses=poses,
+            camera_calibration=calib, T_body_cam=T_body_cam, T_cam_lidar=T_cam_lidar, skipped=dict(self.skipped),
+            warnings=list(self.warnings), calibration_source=calib_source)
+
+
+__all__ = ["IndexBuilder", "CameraCalibration"]

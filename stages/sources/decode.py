@@ -1,0 +1,295 @@
+"""Pure decoders from deserialised ROS messages (rosbags typestore objects, ROS 1 or ROS 2) to numpy.
+
+Every function takes a message object as rosbags returns it (same shape for MCAP, ROS 1 and ROS 2 logs)
+and returns arrays; bad content raises :class:`InputError` naming the topic and stamp.
+"""
+from __future__ import annotations
+
+import math
+import struct
+
+import numpy as np
+
+from schemas.errors import InputError
+from stages.sources.records import CameraCalibration
+
+# bytes per pixel and the channel order of each supported raw encoding
+IMAGE_ENCODINGS: dict[str, tuple[int, str]] = {
+    "rgb8": (3, "rgb"),
+    "bgr8": (3, "bgr"),
+    "rgba8": (4, "rgba"),
+    "bgra8": (4, "bgra"),
+    "mono8": (1, "mono"),
+}
+
+# sensor_msgs/PointField datatype -> numpy base type
+_POINTFIELD_DTYPES = {1: "i1", 2: "u1", 3: "i2", 4: "u2", 5: "i4", 6: "u4", 7: "f4", 8: "f8"}
+
+
+def normalize_msgtype(name: str) -> str:
+    """'sensor_msgs/Image' (ROS 1 style) -> 'sensor_msgs/msg/Image'; ROS 2 names are unchanged."""
+    parts = name.strip("/").split("/")
+    if len(parts) == 2:
+        return f"{parts[0]}/msg/{parts[1]}"
+    return "/".join(parts)
+
+
+def normalize_frame(frame_id: str) -> str:
+    """TF frame names without the ROS 1 leading slash ('/base_link' -> 'base_link')."""
+    return frame_id.strip().lstrip("/")
+
+
+def time_to_ns(stamp) -> int:
+    """builtin_interfaces/Time (``sec``/``nanosec``, also how rosbags exposes ROS 1 time) -> int ns."""
+    sec = getattr(stamp, "sec", None)
+    if sec is None:
+        sec = getattr(stamp, "secs")
+        nsec = getattr(stamp, "nsecs")
+    else:
+        nsec = stamp.nanosec
+    return int(sec) * 1_000_000_000 + int(nsec)
+
+
+def header_stamp_ns(msg, fallback_ns: int) -> int:
+    """The message's header stamp in ns, or ``fallback_ns`` (the log time) when the stamp is unset (0)."""
+    header = getattr(msg, "header", None)
+    if header is None:
+        return int(fallback_ns)
+    ns = time_to_ns(header.stamp)
+    return ns if ns > 0 else int(fallback_ns)
+
+
+def parse_header_prefix(raw: bytes | memoryview, ros1: bool) -> tuple[int, str] | None:
+    """Stamp (ns) and frame_id from the first bytes of a serialised message whose first field is a Header.
+
+    Lets an index pass learn a heavy message's stamp from ~100 bytes without reading its pixels.
+    ROS 2 CDR: 4-byte encapsulation, int32 sec, uint32 nanosec, uint32 len + chars (NUL included).
+    ROS 1: uint32 seq, uint32 secs, uint32 nsecs, uint32 len + chars. Returns None when too short.
+    """
+    raw = bytes(raw)
+    if ros1:
+        if len(raw) < 16:
+            return None
+        _seq, sec, nsec, n = struct.unpack_from("<IIII", raw, 0)
+        start = 16
+    else:
+        if len(raw) < 16:
+            return None
+        endian = "<" if raw[1] in (1, 3) else ">"
+        sec, nsec, n = struct.unpack_from(endian + "iII", raw, 4)
+        start = 16
+    name = raw[start:start + n].split(b"\0", 1)[0].decode("utf-8", "replace") if n < 4096 else ""
+    return int(sec) * 1_000_000_000 + int(nsec), name
+
+
+def _where(topic: str, stamp_ns: int) -> str:
+    return f"{topic} at stamp {stamp_ns} ns"
+
+
+def decode_image(msg, topic: str = "", stamp_ns: int = 0) -> np.ndarray:
+    """sensor_msgs/Image -> (H, W, 3) uint8 RGB, honouring ``step`` row padding.
+
+    Raises:
+        InputError: unknown encoding (lists the supported ones), or data shorter than step x height.
+    """
+    enc = str(msg.encoding).lower()
+    if enc not in IMAGE_ENCODINGS:
+        raise InputError(
+            f"{_where(topic, stamp_ns)}: unsupported image encoding {msg.encoding!r}; "
+            f"supported: {', '.join(IMAGE_ENCODINGS)} (or sensor_msgs/CompressedImage jpeg/png)")
+    bpp, order = IMAGE_ENCODINGS[enc]
+    h, w, step = int(msg.height), int(msg.width), int(msg.step)
+    data = np.asarray(msg.data, dtype=np.uint8).reshape(-1)
+    if h == 0 or w == 0:
+        raise InputError(f"{_where(topic, stamp_ns)}: empty image ({w}x{h}); the camera published no pixels")
+    if step < w * bpp:
+        raise InputError(
+            f"{_where(topic, stamp_ns)}: image step {step} is smaller than width x {bpp} bytes = {w * bpp}; "
+            "the message is malformed")
+    if data.size < step * h:
+        raise InputError(
+            f"{_where(topic, stamp_ns)}: image data has {data.size} bytes, fewer than step x height = "
+            f"{step} x {h} = {step * h}; the message is truncated or malformed")
+    # A strided view skips the row padding without copying it.
+    view = np.lib.stride_tricks.as_strided(data, shape=(h, w, bpp), strides=(step, bpp, 1), writeable=False)
+    if order == "rgb":
+        return np.ascontiguousarray(view)
+    if order == "bgr":
+        return np.ascontiguousarray(view[:, :, ::-1])
+    if order == "rgba":
+        return np.ascontiguousarray(view[:, :, :3])
+    if order == "bgra":
+        return np.ascontiguousarray(view[:, :, 2::-1])
+    return np.ascontiguousarray(np.repeat(view, 3, axis=2))
+
+
+def decode_compressed_image(msg, topic: str = "", stamp_ns: int = 0) -> np.ndarray:
+    """sensor_msgs/CompressedImage (jpeg or png) -> (H, W, 3) uint8 RGB via cv2."""
+    import cv2
+
+    buf = np.asarray(msg.data, dtype=np.uint8).reshape(-1)
+    img = cv2.imdecode(buf, cv2.IMREAD_COLOR) if buf.size else None
+    if img is None:
+        raise InputError(
+            f"{_where(topic, stamp_ns)}: cannot decode CompressedImage (format {msg.format!r}, {buf.size} bytes); "
+            "only jpeg and png are supported")
+    return np.ascontiguousarray(img[:, :, ::-1])
+
+
+def camera_info_to_calibration(msg) -> CameraCalibration:
+    """sensor_msgs/CameraInfo -> CameraCalibration. Uses P[:3,:3] (rectified) when P is set, else K.
+
+    Accepts ROS 2 (``k``, ``p``, ``d``) and ROS 1 (``K``, ``P``, ``D``) field names.
+    """
+    k = _first_attr(msg, "k", "K")
+    p = _first_attr(msg, "p", "P")
+    d = _first_attr(msg, "d", "D")
+    K = np.asarray(k, dtype=np.float64).reshape(3, 3)
+    if p is not None:
+        P = np.asarray(p, dtype=np.float64).reshape(3, 4)
+        if P[0, 0] > 0 and P[1, 1] > 0:
+            K = P[:, :3].copy()
+    frame = normalize_frame(msg.header.frame_id) if getattr(msg, "header", None) is not None else ""
+    dist = np.asarray(d, dtype=np.float64).reshape(-1) if d is not None and len(d) else None
+    return CameraCalibration(K=K, width=int(msg.width), height=int(msg.height), frame_id=frame, distortion=dist)
+
+
+def _first_attr(obj, *names):
+    for n in names:
+        if hasattr(obj, n):
+            return getattr(obj, n)
+    return None
+
+
+def decode_pointcloud2(msg, topic: str = "", stamp_ns: int = 0) -> np.ndarray:
+    """sensor_msgs/PointCloud2 -> (N, 3) float32 x, y, z in the cloud's frame, non-finite points dropped.
+
+    Any field order, offsets, point_step and row_step padding; float32 or float64 x/y/z; big or little
+    endian. Vectorised through a structured dtype over the raw buffer (no per-point Python loop).
+    """
+    fields = {f.name: f for f in msg.fields}
+    missing = [n for n in ("x", "y", "z") if n not in fields]
+    if missing:
+        raise InputError(
+            f"{_where(topic, stamp_ns)}: PointCloud2 has no field(s) {', '.join(missing)} "
+            f"(fields: {', '.join(fields) or 'none'}); a cloud needs x, y, z")
+    endian = ">" if msg.is_bigendian else "<"
+    names, formats, offsets = [], [], []
+    for n in ("x", "y", "z"):
+        f = fields[n]
+        if int(f.datatype) not in (7, 8):
+            raise InputError(
+                f"{_where(topic, stamp_ns)}: PointCloud2 field {n} has datatype {int(f.datatype)}; "
+                "x, y, z must be float32 (7) or float64 (8)")
+        names.append(n)
+        formats.append(endian + _POINTFIELD_DTYPES[int(f.datatype)])
+        offsets.append(int(f.offset))
+    point_step, row_step = int(msg.point_step), int(msg.row_step)
+    h, w = int(msg.height), int(msg.width)
+    if h * w == 0:
+        return np.zeros((0, 3), dtype=np.float32)
+    end_field = max(o + np.dtype(fm).itemsize for o, fm in zip(offsets, formats))
+    if point_step < end_field:
+        raise InputError(
+            f"{_where(topic, stamp_ns)}: PointCloud2 point_step {point_step} is smaller than its x/y/z fields "
+            f"({end_field} bytes); the message is malformed")
+    if row_step == 0 and h == 1:
+        row_step = w * point_step
+    if row_step < w * point_step:
+        raise InputError(
+            f"{_where(topic, stamp_ns)}: PointCloud2 row_step {row_step} < width x point_step = {w * point_step}; "
+            "the message is malformed")
+    data = np.asarray(msg.data, dtype=np.uint8).reshape(-1)
+    need = (h - 1) * row_step + w * point_step
+    if data.size < need:
+        raise InputError(
+            f"{_where(topic, stamp_ns)}: PointCloud2 data has {data.size} bytes, fewer than the {need} its "
+            f"{h}x{w} points at point_step {point_step} need; the message is truncated")
+    dtype = np.dtype({"names": names, "formats": formats, "offsets": offsets, "itemsize": point_step})
+    pts = np.ndarray(shape=(h, w), dtype=dtype, buffer=data, offset=0, strides=(row_step, point_step))
+    xyz = np.empty((h * w, 3), dtype=np.float32)
+    for i, n in enumerate(names):
+        xyz[:, i] = pts[n].reshape(-1)
+    return xyz[np.isfinite(xyz).all(axis=1)]
+
+
+def quat_to_matrix(qx: float, qy: float, qz: float, qw: float) -> np.ndarray:
+    """Unit quaternion (normalised here) -> 3x3 rotation matrix."""
+    q = np.array([qx, qy, qz, qw], dtype=np.float64)
+    n = np.linalg.norm(q)
+    if not np.isfinite(n) or n < 1e-12:
+        return np.full((3, 3), np.nan)
+    x, y, z, w = q / n
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+    ])
+
+
+def make_T(R: np.ndarray, t) -> np.ndarray:
+    """4x4 homogeneous transform from a 3x3 rotation and a translation."""
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = np.asarray(t, dtype=np.float64).reshape(3)
+    return T
+
+
+def pose_to_matrix(pose) -> np.ndarray:
+    """geometry_msgs/Pose -> 4x4 T_parent_child."""
+    p, q = pose.position, pose.orientation
+    return make_T(quat_to_matrix(q.x, q.y, q.z, q.w), (p.x, p.y, p.z))
+
+
+def transform_to_matrix(transform) -> np.ndarray:
+    """geometry_msgs/Transform -> 4x4 T_parent_child (maps child-frame points into the parent frame)."""
+    t, q = transform.translation, transform.rotation
+    return make_T(quat_to_matrix(q.x, q.y, q.z, q.w), (t.x, t.y, t.z))
+
+
+def tf_message_edges(msg) -> list[tuple[int, str, str, np.ndarray]]:
+    """tf2_msgs/TFMessage -> [(stamp_ns, parent_frame, child_frame, T_parent_child)]."""
+    out = []
+    for ts in msg.transforms:
+        out.append((time_to_ns(ts.header.stamp), normalize_frame(ts.header.frame_id),
+                    normalize_frame(ts.child_frame_id), transform_to_matrix(ts.transform)))
+    return out
+
+
+def odometry_pose(msg) -> tuple[str, str, np.ndarray]:
+    """nav_msgs/Odometry -> (world_frame, body_frame, T_world_body)."""
+    return normalize_frame(msg.header.frame_id), normalize_frame(msg.child_frame_id), pose_to_matrix(msg.pose.pose)
+
+
+def pose_stamped_pose(msg) -> tuple[str, np.ndarray]:
+    """geometry_msgs/PoseStamped -> (world_frame, T_world_body)."""
+    return normalize_frame(msg.header.frame_id), pose_to_matrix(msg.pose)
+
+
+# WGS84
+_A = 6378137.0
+_E2 = 6.69437999014e-3
+
+
+def geodetic_to_ecef(lat_deg: np.ndarray, lon_deg: np.ndarray, alt_m: np.ndarray) -> np.ndarray:
+    """WGS84 latitude/longitude/altitude -> (N, 3) ECEF metres."""
+    lat, lon = np.radians(lat_deg), np.radians(lon_deg)
+    n = _A / np.sqrt(1 - _E2 * np.sin(lat) ** 2)
+    return np.stack([(n + alt_m) * np.cos(lat) * np.cos(lon),
+                     (n + alt_m) * np.cos(lat) * np.sin(lon),
+                     (n * (1 - _E2) + alt_m) * np.sin(lat)], axis=1)
+
+
+def geodetic_to_local_enu(lat_deg, lon_deg, alt_m) -> np.ndarray:
+    """Fixes -> (N, 3) local East-North-Up metres with the origin at the first fix."""
+    lat = np.asarray(lat_deg, dtype=np.float64)
+    lon = np.asarray(lon_deg, dtype=np.float64)
+    alt = np.asarray(alt_m, dtype=np.float64)
+    ecef = geodetic_to_ecef(lat, lon, alt)
+    la, lo = math.radians(lat[0]), math.radians(lon[0])
+    R_enu_ecef = np.array([
+        [-math.sin(lo), math.cos(lo), 0.0],
+        [-math.sin(la) * math.cos(lo), -math.sin(la) * math.sin(lo), math.cos(la)],
+        [math.cos(la) * math.cos(lo), math.cos(la) * math.sin(lo), math.sin(la)],
+    ])
+    return (ecef - ecef[0]) @ R_enu_ecef.T

@@ -1,0 +1,242 @@
+"""KITTI raw drive folders (synced + rectified): image_02, velodyne_points, oxts and calib_*.txt.
+
+Layout: ``<date>/<date>_drive_NNNN_sync/{image_02,velodyne_points,oxts}/{data/*, timestamps.txt}`` with
+``calib_cam_to_cam.txt``, ``calib_velo_to_cam.txt``, ``calib_imu_to_velo.txt`` in the date folder (or the
+drive folder). Line k of a ``timestamps.txt`` belongs to the k-th file of ``data/`` (sorted by name), so a
+copy that keeps only some frames (e.g. every second one) reads correctly; the frame number in the file
+name is kept in each ref's handle.
+
+Frames: T_cam2_velo = [I | t2] · R_rect_00 · T_cam0_velo, where P_rect_02 = K2 [I | t2] (t2 = K2⁻¹ P[:, 3],
+the offset of rectified camera 2 from rectified camera 0). Then K2 · (T_cam2_velo X) reproduces the
+devkit projection P_rect_02 · R_rect_00 · Tr_velo_to_cam · X. Poses: oxts lat/lon/alt/roll/pitch/yaw with
+the devkit's Mercator convention (scale = cos(lat0), earth radius 6378137 m), expressed relative to the
+first oxts pose, as T_world_imu.
+"""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Iterator
+
+import numpy as np
+
+from schemas.errors import CalibrationError, InputError
+from stages.sources.records import CameraCalibration, DriveIndex, PoseSamples, SensorRef, TopicInfo
+
+SENSOR_DIRS = ("image_02", "velodyne_points", "oxts")
+CALIB_FILES = ("calib_cam_to_cam.txt", "calib_velo_to_cam.txt", "calib_imu_to_velo.txt")
+EARTH_RADIUS_M = 6378137.0
+
+
+def is_kitti_drive(path: Path) -> bool:
+    """Whether ``path`` looks like a KITTI raw drive folder."""
+    return path.is_dir() and sum((path / d).is_dir() for d in SENSOR_DIRS) >= 2
+
+
+def read_calib_file(path: Path) -> dict[str, np.ndarray]:
+    """'key: v1 v2 ...' lines -> {key: float array}; non-numeric lines (calib_time) are skipped."""
+    out = {}
+    for line in path.read_text().splitlines():
+        if ":" not in line:
+            continue
+        key, val = line.split(":", 1)
+        try:
+            out[key.strip()] = np.array([float(x) for x in val.split()], dtype=np.float64)
+        except ValueError:
+            continue
+    return out
+
+
+def parse_timestamps(path: Path) -> np.ndarray:
+    """KITTI 'YYYY-MM-DD HH:MM:SS.fffffffff' lines -> (N,) int64 ns since the epoch (UTC)."""
+    lines = [ln.strip() for ln in path.read_text().splitlines() if ln.strip()]
+    try:
+        return np.array([np.datetime64(ln.replace(" ", "T"), "ns").astype(np.int64) for ln in lines], dtype=np.int64)
+    except ValueError as exc:
+        raise InputError(f"{path}: unreadable timestamp ({exc}); expected 'YYYY-MM-DD HH:MM:SS.nnnnnnnnn' lines") from None
+
+
+def oxts_to_poses(oxts: np.ndarray) -> np.ndarray:
+    """(N, >=6) oxts rows [lat, lon, alt, roll, pitch, yaw, ...] -> (N, 4, 4) T_world_imu (devkit convention),
+    relative to the first pose."""
+    lat, lon, alt = oxts[:, 0], oxts[:, 1], oxts[:, 2]
+    roll, pitch, yaw = oxts[:, 3], oxts[:, 4], oxts[:, 5]
+    scale = math.cos(math.radians(lat[0]))
+    tx = scale * lon * math.pi * EARTH_RADIUS_M / 180.0
+    ty = scale * EARTH_RADIUS_M * np.log(np.tan((90.0 + lat) * math.pi / 360.0))
+    cr, sr, cp, sp, cy, sy = np.cos(roll), np.sin(roll), np.cos(pitch), np.sin(pitch), np.cos(yaw), np.sin(yaw)
+    n = lat.shape[0]
+    R = np.empty((n, 3, 3))
+    # R = Rz(yaw) · Ry(pitch) · Rx(roll)
+    R[:, 0, 0] = cy * cp
+    R[:, 0, 1] = cy * sp * sr - sy * cr
+    R[:, 0, 2] = cy * sp * cr + sy * sr
+    R[:, 1, 0] = sy * cp
+    R[:, 1, 1] = sy * sp * sr + cy * cr
+    R[:, 1, 2] = sy * sp * cr - cy * sr
+    R[:, 2, 0] = -sp
+    R[:, 2, 1] = cp * sr
+    R[:, 2, 2] = cp * cr
+    T = np.repeat(np.eye(4)[None], n, axis=0)
+    T[:, :3, :3] = R
+    T[:, :3, 3] = np.stack([tx, ty, alt], axis=1)
+    return np.linalg.inv(T[0])[None] @ T
+
+
+def kitti_calibration(calib_dir: Path) -> tuple[CameraCalibration, np.ndarray, np.ndarray]:
+    """(camera_02 calibration, T_cam2_velo, T_velo_imu) from the three calib files in ``calib_dir``."""
+    missing = [f for f in CALIB_FILES if not (calib_dir / f).is_file()]
+    if missing:
+        raise CalibrationError(f"{calib_dir}: KITTI calibration file(s) missing: {', '.join(missing)}; "
+                               "put the date folder's calib_*.txt next to the drive folder")
+    c2c = read_calib_file(calib_dir / "calib_cam_to_cam.txt")
+    v2c = read_calib_file(calib_dir / "calib_velo_to_cam.txt")
+    i2v = read_calib_file(calib_dir / "calib_imu_to_velo.txt")
+    try:
+        P2 = c2c["P_rect_02"].reshape(3, 4)
+        R0 = c2c["R_rect_00"].reshape(3, 3)
+        size = c2c["S_rect_02"]
+        T_cam0_velo = _rt(v2c["R"], v2c["T"])
+        T_velo_imu = _rt(i2v["R"], i2v["T"])
+    except (KeyError, ValueError) as exc:
+        raise CalibrationError(f"{calib_dir}: KITTI calibration entry {exc} missing or malformed "
+                               "(need P_rect_02, R_rect_00, S_rect_02, and R/T in the velo and imu files)") from None
+    K = P2[:, :3].copy()
+    T_cam2_rect0 = np.eye(4)
+    T_cam2_rect0[:3, 3] = np.linalg.solve(K, P2[:, 3])
+    R_rect = np.eye(4)
+    R_rect[:3, :3] = R0
+    T_cam2_velo = T_cam2_rect0 @ R_rect @ T_cam0_velo
+    calib = CameraCalibration(K=K, width=int(round(size[0])), height=int(round(size[1])), frame_id="camera_02")
+    return calib, T_cam2_velo, T_velo_imu
+
+
+def _rt(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = R.reshape(3, 3)
+    T[:3, 3] = t.reshape(3)
+    return T
+
+
+class KittiDriveLog:
+    """A KITTI raw drive folder read as a drive log."""
+
+    def __init__(self, path: Path, drive_id: str | None = None) -> None:
+        from stages.sources.open import drive_id_for
+
+        self.path = Path(path)
+        self.drive_id = drive_id or drive_id_for(self.path)
+        self.name = self.path.name
+        self._bytes = 0
+
+    def _sensor(self, sub: str, ext: str, required: bool = True) -> tuple[list[Path], np.ndarray] | None:
+        d = self.path / sub
+        if not d.is_dir():
+            if required:
+                raise InputError(f"{self.path}: KITTI folder has no {sub}/ (needs {', '.join(SENSOR_DIRS)})")
+            return None
+        files = sorted((d / "data").glob(f"*.{ext}"))
+        ts_path = d / "timestamps.txt"
+        if not ts_path.is_file():
+            raise InputError(f"{d}: timestamps.txt missing; KITTI raw needs one stamp line per data file")
+        stamps = parse_timestamps(ts_path)
+        self._bytes += ts_path.stat().st_size
+        if len(files) != len(stamps):
+            raise InputError(f"{d}: {len(files)} data file(s) but {len(stamps)} timestamp line(s); "
+                             "line k of timestamps.txt must belong to the k-th data file")
+        return files, stamps
+
+    def topics(self) -> list[TopicInfo]:
+        """The three sensors as pseudo-topics with counts and spans."""
+        out = []
+        for sub, ext, mt in (("image_02", "png", "kitti/image_png"), ("velodyne_points", "bin", "kitti/velodyne_bin"),
+                             ("oxts", "txt", "kitti/oxts_txt")):
+            s = self._sensor(sub, ext, required=False)
+            if s is not None:
+                files, st = s
+                out.append(TopicInfo(sub, mt, len(files), int(st.min()) if len(st) else None,
+                                     int(st.max()) if len(st) else None))
+        return out
+
+    def _refs(self, topic: str, files: list[Path], stamps: np.ndarray, skipped: dict, warnings: list) -> list[SensorRef]:
+        refs = [SensorRef(topic=topic, index=k, stamp_ns=int(s), handle=(int(f.stem), str(f)))
+                for k, (f, s) in enumerate(zip(files, stamps))]
+        refs.sort(key=lambda r: r.stamp_ns)
+        kept = [r for i, r in enumerate(refs) if i == 0 or r.stamp_ns != refs[i - 1].stamp_ns]
+        if len(kept) != len(refs):
+            key = "camera_duplicate_stamp" if topic == "image_02" else "lidar_duplicate_stamp"
+            skipped[key] = len(refs) - len(kept)
+            warnings.append(f"{topic}: {len(refs) - len(kept)} frame(s) with a duplicate stamp dropped")
+        return kept
+
+    def index(self, config=None, need_lidar: bool = True) -> DriveIndex:
+        """Stamps of every image and scan, the oxts trajectory and the calibration chain."""
+        skipped: dict[str, int] = {}
+        warnings: list[str] = []
+        cam_files, cam_st = self._sensor("image_02", "png")
+        camera = self._refs("image_02", cam_files, cam_st, skipped, warnings)
+        lidar: list[SensorRef] = []
+        if need_lidar:
+            lid_files, lid_st = self._sensor("velodyne_points", "bin")
+            lidar = self._refs("velodyne_points", lid_files, lid_st, skipped, warnings)
+        ox = self._sensor("oxts", "txt", required=need_lidar)
+        poses = None
+        if ox is not None:
+            ox_files, ox_st = ox
+            rows = []
+            for f in ox_files:
+                txt = f.read_text()
+                self._bytes += len(txt)
+                vals = txt.split()
+                if len(vals) < 6:
+                    raise InputError(f"{f}: oxts record has {len(vals)} values, expected 30")
+                rows.append([float(v) for v in vals])
+            T = oxts_to_poses(np.asarray([r[:6] for r in rows]))
+            order = np.argsort(ox_st, kind="stable")
+            st, T = ox_st[order], T[order]
+            keep = np.concatenate([[True], np.diff(st) > 0])
+            if (~keep).any():
+                skipped["pose_duplicate_stamp"] = int((~keep).sum())
+                warnings.append(f"oxts: {int((~keep).sum())} record(s) with a duplicate stamp dropped")
+            poses = PoseSamples(stamps_ns=st[keep], T_world_body=T[keep], world_frame="kitti_oxts_first",
+                                body_frame="imu", source="oxts")
+        calib_dir = self.path.parent if (self.path.parent / CALIB_FILES[0]).is_file() else self.path
+        calib, T_cam2_velo, T_velo_imu = kitti_calibration(calib_dir)
+        T_body_cam = np.linalg.inv(T_cam2_velo @ T_velo_imu)  # T_imu_cam2
+        return DriveIndex(
+            log_path=self.path, drive_id=self.drive_id, camera_topic="image_02",
+            lidar_topic="velodyne_points" if need_lidar else None, pose_source="oxts" if poses is not None else None,
+            camera=camera, lidar=lidar, poses=poses, camera_calibration=calib, T_body_cam=T_body_cam,
+            T_cam_lidar=T_cam2_velo if need_lidar else None, skipped=skipped, warnings=warnings,
+            calibration_source="calib_cam_to_cam.txt + calib_velo_to_cam.txt + calib_imu_to_velo.txt")
+
+    def read_images(self, refs: list[SensorRef]) -> Iterator[tuple[SensorRef, np.ndarray]]:
+        """Yield ``(ref, rgb)`` (H, W, 3) uint8 from the PNGs."""
+        import cv2
+
+        for r in refs:
+            path = Path(r.handle[1])
+            buf = np.fromfile(path, dtype=np.uint8)
+            self._bytes += buf.size
+            img = cv2.imdecode(buf, cv2.IMREAD_COLOR) if buf.size else None
+            if img is None:
+                raise InputError(f"{path}: cannot decode this PNG; the file is corrupt")
+            yield r, np.ascontiguousarray(img[:, :, ::-1])
+
+    def read_clouds(self, refs: list[SensorRef]) -> Iterator[tuple[SensorRef, np.ndarray]]:
+        """Yield ``(ref, xyz)`` (N, 3) float32 from the Velodyne .bin scans (x, y, z, reflectance)."""
+        for r in refs:
+            path = Path(r.handle[1])
+            raw = np.fromfile(path, dtype=np.float32)
+            self._bytes += raw.nbytes
+            if raw.size % 4:
+                raise InputError(f"{path}: {raw.size * 4} bytes is not a whole number of 16-byte points; truncated scan")
+            xyz = raw.reshape(-1, 4)[:, :3]
+            yield r, np.ascontiguousarray(xyz[np.isfinite(xyz).all(axis=1)])
+
+    def bytes_read(self) -> int:
+        """Bytes of data files read so far."""
+        return self._bytes
+
+    def close(self) -> None:
+        """Nothing to release (files are opened per read)."""

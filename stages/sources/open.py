@@ -1,0 +1,59 @@
+"""Open any supported drive log by what the path is: .mcap, .bag, ROS 2 bag folder or KITTI drive folder."""
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+from schemas.errors import InputError
+from stages.sources.records import DriveLog
+
+SUPPORTED = ("an .mcap file, a ROS 1 .bag file, a ROS 2 bag folder (with metadata.yaml) "
+             "or a KITTI raw drive folder (image_02/, velodyne_points/, oxts/)")
+
+
+def drive_id_for(path: Path) -> str:
+    """A safe drive name from the file or folder name ('town0_drive1.mcap' -> 'town0_drive1')."""
+    p = Path(path)
+    name = p.name if p.is_dir() else p.stem
+    if not name:
+        name = p.resolve().name
+    safe = re.sub(r"[^A-Za-z0-9._-]+", "_", name).strip("._-")
+    return (safe or "drive")[:128]
+
+
+def open_log(path: Path) -> DriveLog:
+    """Open ``path`` with the reader its kind needs.
+
+    Raises:
+        InputError: the path is missing or of no supported kind (says which kinds are).
+    """
+    from stages.sources.kitti_reader import is_kitti_drive
+
+    p = Path(path)
+    if not p.exists():
+        raise InputError(f"{p}: no such file or folder; give {SUPPORTED}")
+    if p.is_file():
+        suffix = p.suffix.lower()
+        if suffix == ".mcap":
+            from stages.sources.mcap_reader import McapDriveLog
+
+            return McapDriveLog(p)
+        if suffix == ".bag":
+            from stages.sources.rosbag_reader import RosbagDriveLog
+
+            return RosbagDriveLog(p)
+        if suffix in (".db3", ".yaml") and (p.parent / "metadata.yaml").is_file():
+            from stages.sources.rosbag_reader import RosbagDriveLog
+
+            return RosbagDriveLog(p.parent)
+        raise InputError(f"{p}: unsupported file type {p.suffix or '(no suffix)'}; give {SUPPORTED}")
+    if (p / "metadata.yaml").is_file():
+        from stages.sources.rosbag_reader import RosbagDriveLog
+
+        return RosbagDriveLog(p)
+    if is_kitti_drive(p):
+        from stages.sources.kitti_reader import KittiDriveLog
+
+        return KittiDriveLog(p)
+    raise InputError(f"{p}: folder is neither a ROS 2 bag (no metadata.yaml) nor a KITTI drive "
+                     f"(no image_02/, velodyne_points/, oxts/); give {SUPPORTED}")

@@ -1,0 +1,283 @@
+"""Writers of tiny real drive logs (MCAP, ROS 1 bag, ROS 2 bag) with known content, for tests.
+
+The drive: a body moving along +x at ``speed_mps``; TF static base_link->camera and base_link->lidar;
+nav_msgs/Odometry odom->base_link; a CameraInfo; Images whose pixels are :func:`expected_image` and
+PointCloud2 clouds whose points are :func:`expected_cloud`. All numbers are deterministic, so a test
+can assert exactly what a reader returns. Everything goes through the real writers (mcap, rosbags).
+
+    write_mcap_drive(path, n_frames=10)                 # one .mcap (uncompressed chunks by default)
+    write_ros1_bag_drive(path, n_frames=10)             # a ROS 1 .bag
+    write_ros2_bag_drive(path, storage='sqlite3'|'mcap')  # a ROS 2 bag folder
+    drive_messages(ros1=False, ...)                     # the (topic, msgtype, log_time_ns, msg) list itself
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+T0_NS = 1_700_000_000_000_000_000
+CAMERA_TOPIC = "/camera/image_raw"
+CAMERA_INFO_TOPIC = "/camera/camera_info"
+LIDAR_TOPIC = "/lidar/points"
+ODOM_TOPIC = "/odom"
+K_DEFAULT = np.array([[20.0, 0.0, 8.0], [0.0, 20.0, 4.0], [0.0, 0.0, 1.0]])
+# base_link -> camera: camera 1.5 m up, optical axes (z forward = base x, x right = base -y, y down = base -z)
+R_BASE_CAM = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+T_BASE_CAM = np.eye(4)
+T_BASE_CAM[:3, :3] = R_BASE_CAM
+T_BASE_CAM[:3, 3] = [0.5, 0.0, 1.5]
+T_BASE_LIDAR = np.eye(4)
+T_BASE_LIDAR[:3, 3] = [0.0, 0.0, 1.8]
+
+
+def store_for(ros1: bool):
+    """The rosbags typestore the writers use (ROS 1 Noetic or ROS 2 Humble)."""
+    from rosbags.typesys import Stores, get_typestore
+
+    store = get_typestore(Stores.ROS1_NOETIC if ros1 else Stores.ROS2_HUMBLE)
+    if "tf2_msgs/msg/TFMessage" not in store.fielddefs:  # the Noetic store lacks tf2_msgs
+        from rosbags.typesys import get_types_from_msg
+
+        store.register(get_types_from_msg("geometry_msgs/TransformStamped[] transforms", "tf2_msgs/msg/TFMessage"))
+    return store
+
+
+def expected_image(k: int, width: int = 16, height: int = 8) -> np.ndarray:
+    """(H, W, 3) uint8 RGB of frame ``k``."""
+    r = np.arange(height)[:, None]
+    c = np.arange(width)[None, :]
+    shape = (height, width)
+    rgb = np.stack([np.broadcast_to((k * 7 + r * 3 + c) % 256, shape), np.broadcast_to((k * 11 + 2 * c) % 256, shape),
+                    np.broadcast_to((k + 5 * r) % 256, shape)], axis=2)
+    return rgb.astype(np.uint8)
+
+
+def expected_cloud(k: int, n_points: int = 40) -> np.ndarray:
+    """(N, 3) float32 xyz of scan ``k`` in the lidar frame."""
+    i = np.arange(n_points, dtype=np.float64)
+    return np.stack([5.0 + 0.25 * i + k, np.sin(i) * 2.0, 0.1 * (i % 5) - 0.5], axis=1).astype(np.float32)
+
+
+def _header(store, ros1: bool, stamp_ns: int, frame: str):
+    Time = store.types["builtin_interfaces/msg/Time"]
+    Header = store.types["std_msgs/msg/Header"]
+    t = Time(sec=stamp_ns // 1_000_000_000, nanosec=stamp_ns % 1_000_000_000)
+    return Header(seq=0, stamp=t, frame_id=frame) if ros1 else Header(stamp=t, frame_id=frame)
+
+
+def image_msg(store, ros1: bool, stamp_ns: int, rgb: np.ndarray, encoding: str = "rgb8", pad: int = 0,
+              frame: str = "camera"):
+    """sensor_msgs/Image of ``rgb`` in ``encoding`` with ``pad`` bytes of row padding."""
+    h, w, _ = rgb.shape
+    if encoding == "rgb8":
+        px = rgb
+    elif encoding == "bgr8":
+        px = rgb[:, :, ::-1]
+    elif encoding == "rgba8":
+        px = np.concatenate([rgb, np.full((h, w, 1), 255, np.uint8)], axis=2)
+    elif encoding == "bgra8":
+        px = np.concatenate([rgb[:, :, ::-1], np.full((h, w, 1), 255, np.uint8)], axis=2)
+    elif encoding == "mono8":
+        px = rgb[:, :, :1]
+    else:
+        px = rgb
+    rows = px.reshape(h, -1)
+    step = rows.shape[1] + pad
+    buf = np.zeros((h, step), np.uint8)
+    buf[:, :rows.shape[1]] = rows
+    Image = store.types["sensor_msgs/msg/Image"]
+    return Image(header=_header(store, ros1, stamp_ns, frame), height=h, width=w, encoding=encoding,
+                 is_bigendian=0, step=step, data=buf.reshape(-1))
+
+
+def cloud_msg(store, ros1: bool, stamp_ns: int, xyz: np.ndarray, frame: str = "lidar"):
+    """sensor_msgs/PointCloud2 with x, y, z, intensity float32 (point_step 16)."""
+    PointField = store.types["sensor_msgs/msg/PointField"]
+    PC2 = store.types["sensor_msgs/msg/PointCloud2"]
+    n = xyz.shape[0]
+    arr = np.zeros((n, 4), np.float32)
+    arr[:, :3] = xyz
+    arr[:, 3] = 1.0
+    fields = [PointField(name=nm, offset=4 * i, datatype=7, count=1) for i, nm in enumerate("xyz")]
+    fields.append(PointField(name="intensity", offset=12, datatype=7, count=1))
+    return PC2(header=_header(store, ros1, stamp_ns, frame), height=1, width=n, fields=fields, is_bigendian=False,
+               point_step=16, row_step=16 * n, data=arr.view(np.uint8).reshape(-1), is_dense=True)
+
+
+def camera_info_msg(store, ros1: bool, stamp_ns: int, K: np.ndarray, width: int, height: int, frame: str = "camera"):
+    """sensor_msgs/CameraInfo with K and P = [K | 0]."""
+    Info = store.types["sensor_msgs/msg/CameraInfo"]
+    ROI = store.types["sensor_msgs/msg/RegionOfInterest"]
+    P = np.zeros(12)
+    P.reshape(3, 4)[:, :3] = K
+    kw = {"d": np.zeros(5), "k": K.reshape(-1).astype(np.float64), "r": np.eye(3).reshape(-1), "p": P}
+    if ros1:
+        kw = {k.upper(): v for k, v in kw.items()}
+    return Info(header=_header(store, ros1, stamp_ns, frame), height=height, width=width, distortion_model="plumb_bob",
+                binning_x=0, binning_y=0, roi=ROI(x_offset=0, y_offset=0, height=0, width=0, do_rectify=False), **kw)
+
+
+def _quat(R: np.ndarray) -> np.ndarray:
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_matrix(R).as_quat()
+
+
+def transform_stamped(store, ros1: bool, stamp_ns: int, parent: str, child: str, T: np.ndarray):
+    """geometry_msgs/TransformStamped of T_parent_child."""
+    g = store.types
+    q = _quat(T[:3, :3])
+    return g["geometry_msgs/msg/TransformStamped"](
+        header=_header(store, ros1, stamp_ns, parent), child_frame_id=child,
+        transform=g["geometry_msgs/msg/Transform"](
+            translation=g["geometry_msgs/msg/Vector3"](x=T[0, 3], y=T[1, 3], z=T[2, 3]),
+            rotation=g["geometry_msgs/msg/Quaternion"](x=q[0], y=q[1], z=q[2], w=q[3])))
+
+
+def tf_msg(store, transforms: list):
+    """tf2_msgs/TFMessage of TransformStamped messages."""
+    return store.types["tf2_msgs/msg/TFMessage"](transforms=transforms)
+
+
+def odometry_msg(store, ros1: bool, stamp_ns: int, T: np.ndarray, parent: str = "odom", child: str = "base_link"):
+    """nav_msgs/Odometry with pose T_parent_child and zero covariance/twist."""
+    g = store.types
+    q = _quat(T[:3, :3])
+    pose = g["geometry_msgs/msg/Pose"](position=g["geometry_msgs/msg/Point"](x=T[0, 3], y=T[1, 3], z=T[2, 3]),
+                                       orientation=g["geometry_msgs/msg/Quaternion"](x=q[0], y=q[1], z=q[2], w=q[3]))
+    v0 = g["geometry_msgs/msg/Vector3"](x=0.0, y=0.0, z=0.0)
+    twist = g["geometry_msgs/msg/Twist"](linear=v0, angular=v0)
+    return g["nav_msgs/msg/Odometry"](
+        header=_header(store, ros1, stamp_ns, parent), child_frame_id=child,
+        pose=g["geometry_msgs/msg/PoseWithCovariance"](pose=pose, covariance=np.zeros(36)),
+        twist=g["geometry_msgs/msg/TwistWithCovariance"](twist=twist, covariance=np.zeros(36)))
+
+
+def body_pose(t_s: float, speed_mps: float) -> np.ndarray:
+    """T_odom_base at time ``t_s``: straight along +x."""
+    T = np.eye(4)
+    T[0, 3] = speed_mps * t_s
+    return T
+
+
+def drive_messages(ros1: bool = False, n_frames: int = 10, rate_hz: float = 10.0, speed_mps: float = 10.0,
+                   width: int = 16, height: int = 8, n_points: int = 40, encoding: str = "rgb8", pad: int = 0,
+                   camera_topics: tuple[str, ...] = (CAMERA_TOPIC,), lidar_topics: tuple[str, ...] = (LIDAR_TOPIC,),
+                   with_info: bool = True, with_tf: bool = True, with_odom: bool = True,
+                   odom_rate_factor: int = 2, duplicate_camera_frames: tuple[int, ...] = (),
+                   nan_cloud_frames: tuple[int, ...] = ()) -> list[tuple[str, str, int, object]]:
+    """The messages of a tiny drive, sorted by log time: (topic, msgtype, log_time_ns, message)."""
+    store = store_for(ros1)
+    out = []
+    dt = int(1e9 / rate_hz)
+    if with_tf:
+        out.append(("/tf_static", "tf2_msgs/msg/TFMessage", T0_NS, tf_msg(store, [
+            transform_stamped(store, ros1, T0_NS, "base_link", "camera", T_BASE_CAM),
+            transform_stamped(store, ros1, T0_NS, "base_link", "lidar", T_BASE_LIDAR)])))
+    if with_info:
+        out.append((CAMERA_INFO_TOPIC, "sensor_msgs/msg/CameraInfo", T0_NS + 1,
+                    camera_info_msg(store, ros1, T0_NS, K_DEFAULT, width, height)))
+    if with_odom:
+        n_odom = n_frames * odom_rate_factor + 2
+        for j in range(n_odom):
+            s = T0_NS + j * dt // odom_rate_factor
+            out.append((ODOM_TOPIC, "nav_msgs/msg/Odometry", s + 2,
+                        odometry_msg(store, ros1, s, body_pose((s - T0_NS) * 1e-9, speed_mps))))
+    for k in range(n_frames):
+        s = T0_NS + k * dt
+        for topic in camera_topics:
+            m = image_msg(store, ros1, s, expected_image(k, width, height), encoding, pad)
+            out.append((topic, "sensor_msgs/msg/Image", s + 3, m))
+            if k in duplicate_camera_frames:
+                out.append((topic, "sensor_msgs/msg/Image", s + 4, m))
+        for topic in lidar_topics:
+            xyz = expected_cloud(k, n_points)
+            if k in nan_cloud_frames:
+                xyz = np.full_like(xyz, np.nan)
+            out.append((topic, "sensor_msgs/msg/PointCloud2", s + 5, cloud_msg(store, ros1, s, xyz)))
+    out.sort(key=lambda m: m[2])
+    return out
+
+
+def _serialize(store, msg, msgtype: str, ros1: bool) -> bytes:
+    return bytes(store.serialize_ros1(msg, msgtype) if ros1 else store.serialize_cdr(msg, msgtype))
+
+
+def write_messages_mcap(path: Path, messages, compression: str = "none", chunk_size: int = 1 << 20,
+                        index: bool = True) -> Path:
+    """Write (topic, msgtype, log_time_ns, msg) ROS 2 messages into an MCAP with the mcap writer."""
+    from mcap.writer import CompressionType, IndexType, Writer
+
+    store = store_for(False)
+    comp = {"none": CompressionType.NONE, "zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4}[compression]
+    path = Path(path)
+    with open(path, "wb") as f:
+        kw = {} if index else {"index_types": IndexType.NONE, "use_summary_offsets": False,
+                               "repeat_channels": False, "repeat_schemas": False, "use_statistics": False}
+        w = Writer(f, chunk_size=chunk_size, compression=comp, **kw)
+        w.start(profile="ros2", library="modalink-tests")
+        schemas, channels = {}, {}
+        for topic, msgtype, stamp, msg in messages:
+            if msgtype not in schemas:
+                text = store.generate_msgdef(msgtype, ros_version=2)[0]
+                schemas[msgtype] = w.register_schema(name=msgtype, encoding="ros2msg", data=text.encode())
+            if topic not in channels:
+                channels[topic] = w.register_channel(topic=topic, message_encoding="cdr", schema_id=schemas[msgtype])
+            w.add_message(channel_id=channels[topic], log_time=stamp, publish_time=stamp,
+                          data=_serialize(store, msg, msgtype, False))
+        w.finish()
+    if not index:
+        _strip_summary(path)
+    return path
+
+
+def _strip_summary(path: Path) -> None:
+    """Rewrite an MCAP's footer to summary_start = 0 (a file without a summary, like a live recording)."""
+    import struct
+    import zlib
+
+    data = bytearray(path.read_bytes())
+    foot = len(data) - 8 - 29
+    struct.pack_into("<QQ", data, foot + 9, 0, 0)
+    struct.pack_into("<I", data, foot + 25, 0)
+    _ = zlib  # no summary CRC without a summary
+    path.write_bytes(bytes(data))
+
+
+def write_mcap_drive(path: Path, n_frames: int = 10, compression: str = "none", chunk_size: int = 1 << 20,
+                     index: bool = True, **kw) -> Path:
+    """A tiny drive as an MCAP file (ROS 2 CDR). ``kw`` go to :func:`drive_messages`."""
+    return write_messages_mcap(path, drive_messages(ros1=False, n_frames=n_frames, **kw), compression,
+                               chunk_size, index)
+
+
+def write_ros1_bag_drive(path: Path, n_frames: int = 10, **kw) -> Path:
+    """A tiny drive as a ROS 1 bag (rosbags' rosbag1 writer)."""
+    from rosbags.rosbag1 import Writer
+
+    store = store_for(True)
+    path = Path(path)
+    with Writer(path) as w:
+        conns = {}
+        for topic, msgtype, stamp, msg in drive_messages(ros1=True, n_frames=n_frames, **kw):
+            if topic not in conns:
+                conns[topic] = w.add_connection(topic, msgtype, typestore=store)
+            w.write(conns[topic], stamp, _serialize(store, msg, msgtype, True))
+    return path
+
+
+def write_ros2_bag_drive(path: Path, n_frames: int = 10, storage: str = "sqlite3", **kw) -> Path:
+    """A tiny drive as a ROS 2 bag folder with sqlite3 or mcap storage (rosbags' rosbag2 writer)."""
+    from rosbags.rosbag2 import StoragePlugin, Writer
+
+    store = store_for(False)
+    plugin = {"sqlite3": StoragePlugin.SQLITE3, "mcap": StoragePlugin.MCAP}[storage]
+    path = Path(path)
+    with Writer(path, version=9, storage_plugin=plugin) as w:
+        conns = {}
+        for topic, msgtype, stamp, msg in drive_messages(ros1=False, n_frames=n_frames, **kw):
+            if topic not in conns:
+                conns[topic] = w.add_connection(topic, msgtype, typestore=store)
+            w.write(conns[topic], stamp, _serialize(store, msg, msgtype, False))
+    return path
