@@ -1,19 +1,21 @@
 """Batched encoding through an executor, for build-map and localize.
 
-    from pipeline.executors import get_executor
-    from pipeline.executors.encode_tasks import encode_batches
-    with get_executor("ray") as ex:
-        for desc in encode_batches(ex, "ws/models/tiny/model.pt", "depth", batches):
-            ...   # (B, D) float32, in the order of ``batches``
+:class:`PooledEncoder` looks like the encoder the map and localize stages take (``encode_depth``,
+``encode_rgb``, ``descriptor_dim``, ``checksum``, ``config``) but runs the network on a pool of workers
+that each load the model once:
 
-``batches`` is any iterable of arrays: (B, H, W) float32 depth in metres for ``"depth"``, (B, H, W, 3)
-uint8 RGB for ``"rgb"``. Local: in this process (torch already uses every core) or, with ``workers > 1``,
-a process pool whose workers each load the model once. Ray: an ActorPool of :class:`EncodeWorker` actors,
-one GPU each when the cluster has GPUs.
+    with get_executor("ray") as ex, PooledEncoder(ex, "ws/models/tiny/model.pt") as enc:
+        d = enc.encode_depth(depth_m)                 # one call, split across the workers
+        for d in enc.map("rgb", rgb_batches): ...      # pipelined: batches in flight on every worker
+
+Local executor: the model runs in this process (torch already uses every core) or, with ``workers > 1``,
+in a process pool. Ray: an ActorPool of :class:`EncodeWorker` actors, one GPU each when the cluster has
+GPUs. A call is split into contiguous chunks (one per worker) and put back together in order.
 """
 from __future__ import annotations
 
 import multiprocessing
+import os
 from collections import deque
 from concurrent.futures import ProcessPoolExecutor
 from typing import Iterable, Iterator
@@ -31,14 +33,11 @@ class EncodeWorker:
     def __init__(self, model_path: str, device: str = "cpu", threads: int = 0):
         import torch
 
-        from pipeline.executors.storage import local_copy
         from stages.encoder.api import load_encoder
 
         if threads:
             torch.set_num_threads(threads)
-        self._path_ctx = local_copy(str(model_path))
-        local = self._path_ctx.__enter__()
-        self.encoder = load_encoder(local, device=device)
+        self.encoder = load_encoder(_local_model(model_path), device=device)
 
     def encode(self, modality: str, batch: np.ndarray) -> np.ndarray:
         """Encode one batch of depth (metres) or RGB (uint8) images."""
@@ -49,10 +48,23 @@ class EncodeWorker:
         raise ConfigError(f"unknown modality {modality!r}; choose one of: {', '.join(MODALITIES)}")
 
     def checksum(self) -> str:
-        """sha256 of the loaded checkpoint (to check every actor runs the same model)."""
+        """sha256 of the loaded checkpoint (every worker must run the same model)."""
         return self.encoder.checksum
 
 
+def _local_model(model_path: str) -> str:
+    """A model URI is copied once per worker process into a temp folder kept for the process's life."""
+    from pipeline.executors import storage
+
+    if not storage.is_uri(model_path):
+        return model_path
+    ctx = storage.local_copy(model_path)
+    local = ctx.__enter__()
+    _KEEP.append(ctx)
+    return str(local)
+
+
+_KEEP: list = []
 _WORKER: EncodeWorker | None = None
 
 
@@ -66,31 +78,104 @@ def _encode_in_worker(args: tuple[str, np.ndarray]) -> np.ndarray:
     return _WORKER.encode(*args)
 
 
-def encode_batches(executor, model_path: str, modality: str, batches: Iterable[np.ndarray],
-                   device: str = "auto") -> Iterator[np.ndarray]:
-    """Encode ``batches`` of images with the model at ``model_path`` on ``executor``; yields in order."""
+def _check(modality: str) -> None:
     if modality not in MODALITIES:
         raise ConfigError(f"unknown modality {modality!r}; choose one of: {', '.join(MODALITIES)}")
-    if executor.name == "ray":
-        yield from executor.encode_batches(str(model_path), modality, batches, device=device)
-        return
-    workers = getattr(executor, "_workers", None) or 1
-    if workers == 1:
-        worker = EncodeWorker(str(model_path), "cpu" if device == "auto" else device)
-        for b in batches:
-            yield worker.encode(modality, b)
-        return
-    import os
 
-    threads = max(1, (os.cpu_count() or 1) // workers)
-    ctx = multiprocessing.get_context("spawn")
-    with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker,
-                             initargs=(str(model_path), "cpu", threads)) as pool:
-        # Bounded look-ahead (two batches per worker) keeps memory flat on a large map.
+
+class PooledEncoder:
+    """An encoder whose forward passes run on the executor's workers (see module docstring)."""
+
+    def __init__(self, executor, model_path: str, device: str = "auto", workers: int | None = None):
+        from stages.encoder.api import load_encoder
+
+        model_path = str(model_path)
+        # The driver keeps its own copy for the metadata the stages check (checksum, config, dim).
+        self._local = EncodeWorker(model_path, "cpu").encoder
+        self.config = self._local.config
+        self.descriptor_dim = self._local.descriptor_dim
+        self.checksum = self._local.checksum
+        self.manifest = self._local.manifest
+        self.executor_name = executor.name
+        self._pool = None
+        self._actors: list = []
+        self._ex = executor
+        if executor.name == "ray":
+            from ray.util import ActorPool
+
+            self._actors = executor.encoder_actors(model_path, device, workers)
+            import ray
+
+            sums = set(ray.get([a.checksum.remote() for a in self._actors]))
+            if sums != {self.checksum}:
+                raise ConfigError(f"Ray workers loaded a different model than {model_path} "
+                                  f"(checksums {', '.join(sorted(sums))}); give a path every node sees the same")
+            self._actor_pool = ActorPool(self._actors)
+            self.workers = len(self._actors)
+        else:
+            n = workers or getattr(executor, "_workers", None) or 1
+            self.workers = n
+            if n > 1:
+                threads = max(1, (os.cpu_count() or 1) // n)
+                self._pool = ProcessPoolExecutor(n, mp_context=multiprocessing.get_context("spawn"),
+                                                 initializer=_init_worker, initargs=(model_path, "cpu", threads))
+            elif device not in ("auto", "cpu"):
+                self._local = load_encoder(model_path, device=device)
+
+    def encode_depth(self, depth_m: np.ndarray) -> np.ndarray:
+        """(B, H, W) float32 depth in metres -> (B, D) descriptors, the batch split across workers."""
+        return self._encode_split("depth", np.asarray(depth_m, dtype=np.float32))
+
+    def encode_rgb(self, rgb: np.ndarray) -> np.ndarray:
+        """(B, H, W, 3) uint8 RGB -> (B, D) descriptors, the batch split across workers."""
+        return self._encode_split("rgb", np.asarray(rgb))
+
+    def _encode_split(self, modality: str, x: np.ndarray) -> np.ndarray:
+        if x.ndim == (2 if modality == "depth" else 3):
+            x = x[None]
+        if self.workers == 1 or len(x) <= 1:
+            return np.concatenate(list(self.map(modality, [x])))
+        chunks = [c for c in np.array_split(x, min(self.workers, len(x))) if len(c)]
+        return np.concatenate(list(self.map(modality, chunks)))
+
+    def map(self, modality: str, batches: Iterable[np.ndarray]) -> Iterator[np.ndarray]:
+        """Encode many batches, at most two in flight per worker; yields (B, D) arrays in order."""
+        _check(modality)
+        if self._actors:
+            pool, in_flight = self._actor_pool, 0
+            for b in batches:
+                if in_flight >= 2 * self.workers:
+                    yield pool.get_next()
+                    in_flight -= 1
+                pool.submit(lambda a, v: a.encode.remote(modality, v), b)
+                in_flight += 1
+            while in_flight:
+                yield pool.get_next()
+                in_flight -= 1
+            return
+        if self._pool is None:
+            for b in batches:
+                yield self._local.encode_depth(b) if modality == "depth" else self._local.encode_rgb(b)
+            return
         pending: deque = deque()
         for b in batches:
-            if len(pending) >= 2 * workers:
+            if len(pending) >= 2 * self.workers:
                 yield pending.popleft().result()
-            pending.append(pool.submit(_encode_in_worker, (modality, b)))
+            pending.append(self._pool.submit(_encode_in_worker, (modality, b)))
         while pending:
             yield pending.popleft().result()
+
+    def close(self) -> None:
+        """Stop the workers (actors or processes)."""
+        if self._actors:
+            self._ex.kill(self._actors)
+            self._actors = []
+        if self._pool is not None:
+            self._pool.shutdown()
+            self._pool = None
+
+    def __enter__(self) -> "PooledEncoder":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import os
 import sys
-from typing import Any, Callable, Iterable, Iterator, Sequence
+from typing import Any, Callable, Sequence
 
 from pipeline.executors.base import Executor, Item, ResultCallback, TaskResult, check_items, error_line
 from schemas.errors import ConfigError
@@ -98,41 +98,23 @@ class RayExecutor(Executor):
                     on_result(res)
         return [results[name] for name, _ in items]
 
-    def encode_batches(self, model_path: str, modality: str, batches: Iterable[Any], actors: int | None = None,
-                       device: str = "auto") -> Iterator[Any]:
-        """Encode batches through an ActorPool of encoder actors; yields (B, D) arrays in batch order.
-
-        Each actor loads the model once; with GPUs in the cluster each actor holds one (``num_gpus=1``),
-        else one CPU. ``actors`` defaults to the GPU count, else the CPU count.
-        """
-        from ray.util import ActorPool
-
+    def encoder_actors(self, model_path: str, device: str = "auto", actors: int | None = None) -> list:
+        """Start encoder actors that each load the model once: one GPU each when the cluster has GPUs
+        (``num_gpus=1``), else one CPU each. ``actors`` defaults to the GPU count, else the CPU count."""
         from pipeline.executors.encode_tasks import EncodeWorker
 
-        ray = self._ray
         gpus = self.gpus
         n = actors or (gpus if gpus else self.workers)
         opts = {"num_gpus": 1, "num_cpus": 1} if gpus else {"num_cpus": 1}
-        actor_cls = ray.remote(**opts)(EncodeWorker)
-        dev = "cuda" if gpus and device == "auto" else ("cpu" if device == "auto" else device)
+        dev = ("cuda" if gpus else "cpu") if device == "auto" else device
         threads = 0 if gpus else max(1, self.workers // n)
-        pool_actors = [actor_cls.remote(model_path, dev, threads) for _ in range(n)]
-        pool = ActorPool(pool_actors)
-        # At most two batches in flight per actor: the driver never holds the whole map in memory.
-        in_flight, limit = 0, 2 * n
-        try:
-            for batch in batches:
-                if in_flight >= limit:
-                    yield pool.get_next()
-                    in_flight -= 1
-                pool.submit(lambda a, b: a.encode.remote(modality, b), batch)
-                in_flight += 1
-            while in_flight:
-                yield pool.get_next()
-                in_flight -= 1
-        finally:
-            for a in pool_actors:
-                ray.kill(a)
+        actor_cls = self._ray.remote(**opts)(EncodeWorker)
+        return [actor_cls.remote(str(model_path), dev, threads) for _ in range(n)]
+
+    def kill(self, actors: list) -> None:
+        """Stop actors started by :meth:`encoder_actors`."""
+        for a in actors:
+            self._ray.kill(a)
 
     def close(self) -> None:
         """Shut down the local cluster this executor started (a joined cluster keeps running)."""

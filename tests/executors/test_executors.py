@@ -8,13 +8,6 @@ from pipeline.executors import TaskResult, get_executor
 from schemas.errors import ConfigError
 
 
-@pytest.fixture(scope="module")
-def ray_ex():
-    ex = get_executor("ray", workers=2)
-    yield ex
-    ex.close()
-
-
 @pytest.fixture(params=["local", "ray"])
 def ex(request):
     if request.param == "ray":
