@@ -36,7 +36,7 @@ _OP_FOOTER, _OP_STATISTICS = 0x02, 0x0B
 _FOOTER_LEN = 1 + 8 + 8 + 8 + 4
 _MSG_HEAD = 1 + 8 + 2 + 4 + 8 + 8  # opcode, length, channel, sequence, log_time, publish_time
 _PREFIX = 96  # bytes of a heavy message's data read in the index pass (header stamp + frame_id)
-_WHOLE_CHUNK_FRACTION = 0.5  # read a whole chunk (and check its CRC) when we need at least this share of it
+_WHOLE_CHUNK_FRACTION = 0.8  # read a whole chunk (and check its CRC) when we need at least this share of it
 
 
 class CountingFile:

@@ -1,0 +1,89 @@
+"""`modalink inspect LOG`: topics, types, counts, rates, the roles modalink would use, and the calibration."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+import numpy as np
+
+from pipeline.config import config_from_options, config_options, with_section
+
+
+def _matrix_lines(M: np.ndarray, indent: str = "    ") -> list[str]:
+    return [indent + "[" + " ".join(f"{v:+.6f}" for v in row) + "]" for row in M]
+
+
+def _rpy_deg(R: np.ndarray) -> np.ndarray:
+    import warnings
+
+    from scipy.spatial.transform import Rotation
+
+    with warnings.catch_warnings():  # gimbal lock (pitch +-90 deg) is normal for LiDAR->optical frames
+        warnings.simplefilter("ignore")
+        return Rotation.from_matrix(R).as_euler("xyz", degrees=True)
+
+
+def _kind(path: Path) -> str:
+    if path.is_file():
+        return {".mcap": "MCAP", ".bag": "ROS 1 bag"}.get(path.suffix.lower(), "file")
+    return "ROS 2 bag" if (path / "metadata.yaml").is_file() else "KITTI raw drive"
+
+
+@click.command(name="inspect")
+@click.argument("log_path", metavar="LOG", type=click.Path(path_type=Path))
+@click.option("--camera-topic", default=None, help="Camera topic when several fit (Image or CompressedImage).")
+@click.option("--camera-info-topic", default=None, help="CameraInfo topic when several fit.")
+@click.option("--lidar-topic", default=None, help="LiDAR topic when several fit (PointCloud2).")
+@click.option("--pose-topic", default=None, help="Pose topic (Odometry, PoseStamped, /tf or NavSatFix).")
+@config_options
+@click.pass_obj
+def command(ui, log_path: Path, camera_topic, camera_info_topic, lidar_topic, pose_topic,
+            preset, config_path, overrides) -> None:
+    """Print LOG's topics, rates, the roles modalink would use and the calibration it found."""
+    from stages.sources.open import drive_id_for, open_log
+
+    cfg = with_section(config_from_options(preset, config_path, overrides), "source", camera_topic=camera_topic,
+                       camera_info_topic=camera_info_topic, lidar_topic=lidar_topic, pose_topic=pose_topic)
+    log = open_log(log_path)
+    try:
+        size = sum(f.stat().st_size for f in log_path.rglob("*") if f.is_file()) if log_path.is_dir() \
+            else log_path.stat().st_size
+        ui.info(f"{log_path}  ({_kind(log_path)}, {size / 1e6:.1f} MB)  drive id: {drive_id_for(log_path)}")
+        topics = log.topics()
+        rows = []
+        for t in topics:
+            span = (t.last_ns - t.first_ns) * 1e-9 if t.first_ns is not None and t.last_ns is not None else None
+            rows.append([t.topic, t.msgtype, t.count, f"{t.rate_hz:.2f}" if t.rate_hz else "-",
+                         f"{span:.2f}" if span is not None else "-"])
+        ui.table(["topic", "type", "count", "rate_hz", "span_s"], rows)
+        idx = log.index(cfg.source, need_lidar=True)
+        types = {t.topic: t.msgtype for t in topics}
+        ui.info("roles:")
+        ui.info(f"  camera       {idx.camera_topic} ({types.get(idx.camera_topic, '?')}), {len(idx.camera)} frames")
+        ui.info(f"  lidar        {idx.lidar_topic} ({types.get(idx.lidar_topic, '?')}), {len(idx.lidar)} scans")
+        if idx.poses is not None:
+            p = idx.poses
+            travelled = float(np.linalg.norm(np.diff(p.T_world_body[:, :3, 3], axis=0), axis=1).sum())
+            ui.info(f"  pose         {p.source}: {p.body_frame} in {p.world_frame}, {p.stamps_ns.size} samples, "
+                    f"{travelled:.1f} m travelled")
+        cal = idx.camera_calibration
+        ui.info(f"calibration ({idx.calibration_source or 'camera_info'}):")
+        ui.info(f"  camera frame {cal.frame_id or '-'}, image {cal.width}x{cal.height}")
+        ui.info("  K =")
+        for line in _matrix_lines(cal.K):
+            ui.info(line)
+        for name, T in (("T_cam_lidar (LiDAR -> camera)", idx.T_cam_lidar), ("T_body_cam (camera -> body)", idx.T_body_cam)):
+            if T is None:
+                continue
+            ui.info(f"  {name} =")
+            for line in _matrix_lines(T):
+                ui.info(line)
+            t, rpy = T[:3, 3], _rpy_deg(T[:3, :3])
+            ui.info(f"    translation [{t[0]:+.4f} {t[1]:+.4f} {t[2]:+.4f}] m, "
+                    f"roll/pitch/yaw [{rpy[0]:+.3f} {rpy[1]:+.3f} {rpy[2]:+.3f}] deg")
+        for k, v in sorted(idx.skipped.items()):
+            ui.info(f"  skipped {k}: {v}")
+        for w in idx.warnings:
+            ui.warn(w)
+    finally:
+        log.close()

@@ -1,0 +1,147 @@
+"""Decoders: image encodings with row padding, CompressedImage, CameraInfo K vs k, PointCloud2 layouts."""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from fixtures_logs import expected_image, image_msg, store_for
+from schemas.errors import InputError
+from stages.sources import decode as dec
+
+ROS2 = store_for(False)
+ROS1 = store_for(True)
+
+
+@pytest.mark.parametrize("encoding", ["rgb8", "bgr8", "rgba8", "bgra8"])
+@pytest.mark.parametrize("pad", [0, 5])
+def test_image_encodings_with_row_padding(encoding, pad):
+    rgb = expected_image(3, width=7, height=5)
+    msg = image_msg(ROS2, False, 10, rgb, encoding, pad)
+    bpp = 4 if encoding.endswith("a8") else 3
+    assert msg.step == 7 * bpp + pad
+    out = dec.decode_image(msg, "/cam", 10)
+    assert out.shape == (5, 7, 3) and out.dtype == np.uint8
+    np.testing.assert_array_equal(out, rgb)
+
+
+def test_mono8_replicates_gray():
+    rgb = expected_image(1, width=4, height=3)
+    out = dec.decode_image(image_msg(ROS2, False, 0, rgb, "mono8", pad=2), "/cam", 0)
+    np.testing.assert_array_equal(out, np.repeat(rgb[:, :, :1], 3, axis=2))
+
+
+def test_image_short_data_names_topic_and_stamp():
+    msg = image_msg(ROS2, False, 0, expected_image(0, 6, 4), "rgb8", pad=2)
+    msg.data = msg.data[:-3]
+    with pytest.raises(InputError, match=r"/cam at stamp 123 ns: image data has 77 bytes, fewer than step x height = 20 x 4 = 80"):
+        dec.decode_image(msg, "/cam", 123)
+
+
+def test_unknown_encoding_lists_supported():
+    msg = image_msg(ROS2, False, 0, expected_image(0, 4, 2), "rgb8")
+    msg.encoding = "bayer_rggb8"
+    with pytest.raises(InputError, match=r"unsupported image encoding 'bayer_rggb8'; supported: rgb8, bgr8, rgba8, bgra8, mono8"):
+        dec.decode_image(msg, "/cam", 5)
+
+
+@pytest.mark.parametrize("fmt", ["png", "jpeg"])
+def test_compressed_image(fmt):
+    rgb = np.zeros((16, 24, 3), np.uint8)
+    rgb[:, :12] = (200, 30, 10)
+    rgb[:, 12:] = (10, 60, 220)
+    ok, buf = cv2.imencode("." + ("jpg" if fmt == "jpeg" else "png"), rgb[:, :, ::-1])
+    assert ok
+    Msg = ROS2.types["sensor_msgs/msg/CompressedImage"]
+    msg = Msg(header=ROS2.types["std_msgs/msg/Header"](stamp=ROS2.types["builtin_interfaces/msg/Time"](sec=1, nanosec=0),
+                                                       frame_id="cam"), format=fmt, data=buf.reshape(-1))
+    out = dec.decode_compressed_image(msg, "/cam/compressed", 1)
+    assert out.shape == (16, 24, 3)
+    tol = 0 if fmt == "png" else 8
+    assert np.abs(out[8, 4].astype(int) - (200, 30, 10)).max() <= tol
+    assert np.abs(out[8, 20].astype(int) - (10, 60, 220)).max() <= tol
+    msg.data = np.frombuffer(b"not an image", np.uint8)
+    with pytest.raises(InputError, match=r"/cam/compressed at stamp 1 ns: cannot decode CompressedImage \(format"):
+        dec.decode_compressed_image(msg, "/cam/compressed", 1)
+
+
+def test_camera_info_ros1_and_ros2_field_names():
+    from fixtures_logs import camera_info_msg
+
+    K = np.array([[500.0, 0, 320], [0, 510.0, 240], [0, 0, 1]])
+    for store, ros1 in ((ROS2, False), (ROS1, True)):
+        msg = camera_info_msg(store, ros1, 0, K, 640, 480, frame="cam_optical")
+        assert hasattr(msg, "K") == ros1 and hasattr(msg, "k") == (not ros1)
+        cal = dec.camera_info_to_calibration(msg)
+        np.testing.assert_allclose(cal.K, K)
+        assert (cal.width, cal.height, cal.frame_id) == (640, 480, "cam_optical")
+
+
+def _cloud(fields, point_step, rows, width, height=1, row_step=None, big=False):
+    """Build a PointCloud2 from per-point byte rows (bytes of length point_step each)."""
+    PF = ROS2.types["sensor_msgs/msg/PointField"]
+    PC2 = ROS2.types["sensor_msgs/msg/PointCloud2"]
+    row_step = row_step or point_step * width
+    buf = bytearray(row_step * height)
+    for i, r in enumerate(rows):
+        y, x = divmod(i, width)
+        buf[y * row_step + x * point_step:y * row_step + x * point_step + point_step] = r
+    hdr = ROS2.types["std_msgs/msg/Header"](stamp=ROS2.types["builtin_interfaces/msg/Time"](sec=0, nanosec=0), frame_id="l")
+    return PC2(header=hdr, height=height, width=width,
+               fields=[PF(name=n, offset=o, datatype=d, count=1) for n, o, d in fields], is_bigendian=big,
+               point_step=point_step, row_step=row_step, data=np.frombuffer(bytes(buf), np.uint8), is_dense=False)
+
+
+def test_pointcloud2_xyz_not_first_with_padding_and_nans():
+    # layout: intensity f32 @0, ring u16 @4, pad, z @8, x @12, y @16, 12 bytes of padding -> point_step 32
+    pts = np.array([[1, 2, 3], [4, 5, 6], [np.nan, 1, 1], [7.5, -8.25, 0.125]], np.float32)
+    rows = []
+    for i, (x, y, z) in enumerate(pts):
+        r = bytearray(32)
+        r[0:4] = np.float32(0.5 * i).tobytes()
+        r[4:6] = np.uint16(i).tobytes()
+        r[8:12] = np.float32(z).tobytes()
+        r[12:16] = np.float32(x).tobytes()
+        r[16:20] = np.float32(y).tobytes()
+        rows.append(bytes(r))
+    msg = _cloud([("intensity", 0, 7), ("ring", 4, 4), ("z", 8, 7), ("x", 12, 7), ("y", 16, 7)], 32, rows, 2, height=2,
+                 row_step=80)
+    out = dec.decode_pointcloud2(msg, "/l", 0)
+    np.testing.assert_array_equal(out, pts[[0, 1, 3]])
+    assert out.dtype == np.float32
+
+
+def test_pointcloud2_float64_and_big_endian():
+    pts = np.array([[1.5, -2.0, 3.25], [100.0, 0.0, -1.0]])
+    rows = [np.asarray(p, ">f8").tobytes() + b"\0" * 8 for p in pts]
+    msg = _cloud([("x", 0, 8), ("y", 8, 8), ("z", 16, 8)], 32, rows, 2, big=True)
+    np.testing.assert_array_equal(dec.decode_pointcloud2(msg, "/l", 0), pts.astype(np.float32))
+
+
+def test_pointcloud2_all_nan_gives_empty_and_short_data_errors():
+    rows = [np.full(3, np.nan, np.float32).tobytes() + b"\0" * 4 for _ in range(3)]
+    msg = _cloud([("x", 0, 7), ("y", 4, 7), ("z", 8, 7)], 16, rows, 3)
+    assert dec.decode_pointcloud2(msg, "/l", 0).shape == (0, 3)
+    msg.data = msg.data[:40]
+    with pytest.raises(InputError, match=r"/l at stamp 9 ns: PointCloud2 data has 40 bytes, fewer than the 48"):
+        dec.decode_pointcloud2(msg, "/l", 9)
+    msg2 = _cloud([("x", 0, 7), ("y", 4, 7)], 16, rows, 3)
+    with pytest.raises(InputError, match=r"PointCloud2 has no field\(s\) z \(fields: x, y\)"):
+        dec.decode_pointcloud2(msg2, "/l", 0)
+
+
+def test_header_prefix_parse_ros1_and_cdr():
+    msg = image_msg(ROS2, False, 1_500_000_000_123, expected_image(0, 2, 2), frame="cam_front")
+    raw = bytes(ROS2.serialize_cdr(msg, "sensor_msgs/msg/Image"))
+    assert dec.parse_header_prefix(raw[:64], ros1=False) == (1_500_000_000_123, "cam_front")
+    msg1 = image_msg(ROS1, True, 2_000_000_000_007, expected_image(0, 2, 2), frame="/cam1")
+    raw1 = bytes(ROS1.serialize_ros1(msg1, "sensor_msgs/msg/Image"))
+    assert dec.parse_header_prefix(raw1[:64], ros1=True) == (2_000_000_000_007, "/cam1")
+
+
+def test_local_enu_from_fixes():
+    # 0.001 deg of latitude north ~ 111.2 m; 0.001 deg east at 49 deg ~ 73.1 m
+    enu = dec.geodetic_to_local_enu([49.0, 49.001, 49.0], [8.4, 8.4, 8.401], [100.0, 100.0, 101.0])
+    np.testing.assert_allclose(enu[0], 0, atol=1e-9)
+    assert abs(enu[1, 1] - 111.25) < 0.1 and abs(enu[1, 0]) < 1e-3
+    assert abs(enu[2, 0] - 73.18) < 0.1 and abs(enu[2, 2] - 1.0) < 1e-3
