@@ -98,5 +98,5 @@ class KeyframeRecord:
     source: str
     camera_topic: str
     lidar_topic: str
-    depth_scale_m: float = 0.001
+    depth_scale_m: float = 0.002
     extra: dict = field(default_factory=dict)

@@ -39,12 +39,12 @@ def test_mcap_keyframes_every_5m_with_exact_poses_and_depths(tmp_path):
         assert np.allclose(r.T_world_cam[:3, 3], [10.0 * t_s + 0.5, 0.0, 1.5], atol=1e-6)
         assert np.allclose(r.T_world_cam[:3, :3], fx.R_BASE_CAM, atol=1e-9)
         assert np.allclose(r.T_cam_lidar, np.linalg.inv(fx.T_BASE_CAM) @ fx.T_BASE_LIDAR, atol=1e-9)
-    # Every measured depth is the LiDAR-frame range of one of that scan's points (1 mm storage unit).
+    # Every measured depth is the LiDAR-frame range of one of that scan's points (2 mm storage unit).
     r = recs[2]
     ranges = np.linalg.norm(fx.expected_cloud(10).astype(np.float64), axis=1)
     measured = r.depth_m[r.mask == MASK_MEASURED]
     assert measured.size >= 5
-    assert np.all(np.min(np.abs(measured[:, None] - ranges[None, :]), axis=1) < 0.0006)
+    assert np.all(np.min(np.abs(measured[:, None] - ranges[None, :]), axis=1) < 0.0011)
     m = res.manifest
     assert m["counts"]["keyframes"] == 5 and m["counts"]["camera_frames"] == 23
     assert m["drive_length_m"] == pytest.approx(22.0, abs=1e-6)

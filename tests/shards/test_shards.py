@@ -39,7 +39,7 @@ def test_round_trip_exact(tmp_path):
     assert len(back) == 5
     for a, b in zip(recs, back):
         assert np.array_equal(a.rgb, b.rgb)
-        assert np.allclose(a.depth_m, b.depth_m, atol=0.0005)  # 1 mm units
+        assert np.allclose(a.depth_m, b.depth_m, atol=0.001)  # 2 mm units
         assert np.array_equal(a.mask, b.mask)
         assert np.array_equal(a.cloud_xyz, b.cloud_xyz)
         assert np.array_equal(a.T_world_cam, b.T_world_cam)
@@ -58,7 +58,7 @@ def test_readable_without_modalink(tmp_path):
     assert rows == [(0, 0.0, 40, 16, 0.0), (1, 5.0, 40, 16, 5.0), (2, 10.0, 40, 16, 10.0)]
     png, scale = duckdb.sql(f"select depth_png, depth_scale_m from read_parquet('{glob}') where keyframe_index = 1").fetchall()[0]
     depth = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_UNCHANGED)
-    assert depth.dtype == np.uint16 and depth[-1, 0] == 8250 and abs(scale - 0.001) < 1e-9
+    assert depth.dtype == np.uint16 and depth[-1, 0] == 4125 and abs(scale - 0.002) < 1e-9
 
 
 def test_newer_major_refused_and_foreign_file_rejected(tmp_path):
