@@ -41,7 +41,8 @@ class FovConfig:
     completion_search_px: int = 16  # how far up/down a column the nearest valid pixel is searched
     completion_sigma_m: float = 1.0  # paper's sigma: above it the nearer (foreground) depth wins (eq. 2)
     max_depth_m: float = 80.0  # depth beyond this is treated as empty
-    depth_scale_m: float = 0.001  # uint16 depth unit in shards (1 mm)
+    # uint16 depth unit in shards: 2 mm keeps up to 131 m (1 mm would clip at 65.5 m < max_depth_m).
+    depth_scale_m: float = 0.002
 
 
 @dataclass(frozen=True)
@@ -58,7 +59,9 @@ class ModelConfig:
     netvlad_clusters: int = 64
     depth_input: str = "replicate3"  # 'replicate3' (same 3-channel stem) or 'stem1' (own 1-channel stem)
     depth_min_m: float = 0.0
-    depth_max_m: float = 80.0  # depth mapped linearly [min, max] -> [0, 1]; empty pixels -> fill value
+    # Depth clipped to [min, max] and mapped linearly, inverted, to [1, 0] (near = 1, max range = 0);
+    # empty pixels (no return: sky, beyond range) take depth_empty_value, i.e. "as far as it sees".
+    depth_max_m: float = 80.0
     depth_empty_value: float = 0.0
 
     @property
@@ -96,6 +99,11 @@ class TrainConfig:
     num_threads: int = 0  # 0 = torch default
     device: str = "auto"  # 'auto' | 'cpu' | 'cuda'
     max_minutes: float = 0.0  # 0 = no time budget
+    positive_choice: str = "descriptor"  # 'descriptor': closest cached descriptor among positives | 'nearest': nearest in space
+    augment_prob: float = 0.5  # share of depth images re-projected from a perturbed cloud
+    cache_rows: int = 4096  # decoded keyframes kept in memory (LRU); the rest stream from Parquet
+    init_samples: int = 64  # keyframes whose features initialise the NMF basis and NetVLAD centroids
+    val_block: int = 8  # validation holds out whole runs of this many consecutive keyframes
 
 
 @dataclass(frozen=True)
