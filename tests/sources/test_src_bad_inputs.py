@@ -1,0 +1,177 @@
+"""Every bad input gives one clear error (message pinned) or a counted skip."""
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import pytest
+
+from fixtures_logs import drive_messages, write_mcap_drive, write_messages_mcap, write_ros1_bag_drive
+from schemas.config import SourceConfig
+from schemas.errors import CalibrationError, InputError
+from stages.sources.mcap_reader import McapDriveLog
+from stages.sources.open import open_log
+
+
+def _index(path, **cfg):
+    log = open_log(path)
+    try:
+        return log.index(SourceConfig(**cfg))
+    finally:
+        log.close()
+
+
+def test_truncated_mcap(tmp_path):
+    p = write_mcap_drive(tmp_path / "drive.mcap", n_frames=4)
+    data = p.read_bytes()
+    p.write_bytes(data[: len(data) // 2])
+    with pytest.raises(InputError, match=r"drive.mcap: the MCAP file is truncated \(no footer and end magic in its last "
+                                         r"bytes, \d+ bytes in all\): the recording was cut off; repair it with "
+                                         r"`mcap recover drive.mcap -o fixed.mcap`"):
+        open_log(p)
+
+
+def test_bit_flipped_chunk_crc(tmp_path):
+    p = write_mcap_drive(tmp_path / "drive.mcap", n_frames=6, chunk_size=300)
+    log = McapDriveLog(p)
+    idx = log.index(SourceConfig())
+    ci, off, size = idx.camera[2].handle[1:]
+    chunk = log.chunks[ci]
+    where = log._chunk_records_start(chunk) + off + size // 2  # inside image 2's pixels
+    log.close()
+    data = bytearray(p.read_bytes())
+    data[where] ^= 0x10
+    p.write_bytes(bytes(data))
+    log = McapDriveLog(p)
+    idx = log.index(SourceConfig())  # the index pass only reads prefixes of heavy messages
+    with pytest.raises(InputError, match=rf"drive.mcap: MCAP chunk CRC mismatch at offset {chunk.offset}: the file is "
+                                         r"corrupt; re-record it or repair it with `mcap recover drive.mcap -o fixed.mcap`"):
+        list(log.read_images(idx.camera))
+    log.close()
+
+
+def test_bit_flipped_compressed_chunk(tmp_path):
+    p = write_mcap_drive(tmp_path / "z.mcap", n_frames=6, compression="zstd", chunk_size=400)
+    log = McapDriveLog(p)
+    c = log.chunks[len(log.chunks) // 2]
+    log.close()
+    data = bytearray(p.read_bytes())
+    data[c.offset + c.length - 20] ^= 0x01
+    p.write_bytes(bytes(data))
+    with pytest.raises(InputError, match=r"z.mcap: (MCAP chunk CRC mismatch|undecodable MCAP chunk \(\w+\)) at offset "
+                                         rf"{c.offset}: the file is corrupt"):
+        _index(p)
+
+
+def test_random_bytes_and_empty(tmp_path):
+    p = tmp_path / "noise.mcap"
+    p.write_bytes(np.random.default_rng(0).integers(0, 256, 5000, dtype=np.uint8).tobytes())
+    with pytest.raises(InputError, match=r"noise.mcap: not an MCAP file \(bad magic bytes at offset 0\); give a .mcap "
+                                         r"recording, a ROS 1 .bag, a ROS 2 bag folder or a KITTI drive folder"):
+        open_log(p)
+    e = tmp_path / "empty.mcap"
+    e.write_bytes(b"")
+    with pytest.raises(InputError, match=r"empty.mcap: the file is empty \(0 bytes\); it holds no MCAP recording"):
+        open_log(e)
+    b = tmp_path / "empty.bag"
+    b.write_bytes(b"")
+    with pytest.raises(InputError, match=r"empty.bag: the file is empty \(0 bytes\); it holds no ROS 1 bag"):
+        open_log(b)
+    n = tmp_path / "noise.bag"
+    n.write_bytes(p.read_bytes())
+    with pytest.raises(InputError, match=r"noise.bag: cannot read this ROS 1 bag \(.*\); the file is corrupt or not a "
+                                         r"ROS 1 bag: re-record it, or repair it with `rosbag reindex`"):
+        open_log(n)
+
+
+def test_truncated_ros1_bag(tmp_path):
+    p = write_ros1_bag_drive(tmp_path / "cut.bag", n_frames=4)
+    p.write_bytes(p.read_bytes()[:3000])
+    with pytest.raises(InputError, match=r"cut.bag: (cannot read this ROS 1 bag|error while reading messages)"):
+        _index(p)
+
+
+def test_paths_that_are_no_log(tmp_path):
+    with pytest.raises(InputError, match=r"missing.mcap: no such file or folder; give an .mcap file, a ROS 1 .bag file"):
+        open_log(tmp_path / "missing.mcap")
+    (tmp_path / "x.txt").write_text("hi")
+    with pytest.raises(InputError, match=r"x.txt: unsupported file type .txt; give an .mcap file"):
+        open_log(tmp_path / "x.txt")
+    with pytest.raises(InputError, match=r"folder is neither a ROS 2 bag \(no metadata.yaml\) nor a KITTI drive"):
+        open_log(tmp_path)
+
+
+def test_missing_camera_lidar_pose_calibration(tmp_path):
+    with pytest.raises(InputError, match=r"nocam.mcap: no camera topic \(sensor_msgs/Image or sensor_msgs/CompressedImage\) "
+                                         r"in the log; topics: /camera/camera_info \(sensor_msgs/msg/CameraInfo\)"):
+        _index(write_mcap_drive(tmp_path / "nocam.mcap", n_frames=3, camera_topics=()))
+    with pytest.raises(InputError, match=r"nolidar.mcap: no lidar topic \(sensor_msgs/PointCloud2\) in the log"):
+        _index(write_mcap_drive(tmp_path / "nolidar.mcap", n_frames=3, lidar_topics=()))
+    with pytest.raises(InputError, match=r"nopose.mcap: no pose source: none of nav_msgs/Odometry, geometry_msgs/PoseStamped, "
+                                         r"a dynamic /tf chain above the camera, or sensor_msgs/NavSatFix; record odometry "
+                                         r"or choose a topic with --pose-topic"):
+        _index(write_mcap_drive(tmp_path / "nopose.mcap", n_frames=3, with_odom=False))
+    with pytest.raises(CalibrationError, match=r"noinfo.mcap: no sensor_msgs/CameraInfo for camera /camera/image_raw; the "
+                                               r"intrinsics K are needed: record the camera_info topic"):
+        _index(write_mcap_drive(tmp_path / "noinfo.mcap", n_frames=3, with_info=False))
+    with pytest.raises(CalibrationError, match=r"no transform between frames 'lidar' and 'camera' in /tf or /tf_static "
+                                               r"\(known frames: none\); publish the extrinsic on /tf_static"):
+        _index(write_mcap_drive(tmp_path / "notf.mcap", n_frames=3, with_tf=False))
+
+
+def test_topic_ambiguity_and_choice(tmp_path):
+    p = write_mcap_drive(tmp_path / "two.mcap", n_frames=3, camera_topics=("/cam_left/image_raw", "/cam_right/image_raw"))
+    with pytest.raises(InputError, match=r"two.mcap: several camera topics: /cam_left/image_raw, /cam_right/image_raw; "
+                                         r"choose one with --camera-topic"):
+        _index(p)
+    idx = _index(p, camera_topic="/cam_right/image_raw")
+    assert idx.camera_topic == "/cam_right/image_raw" and len(idx.camera) == 3
+    with pytest.raises(InputError, match=r"two.mcap: --camera-topic /odom has type nav_msgs/msg/Odometry, not "
+                                         r"sensor_msgs/Image or sensor_msgs/CompressedImage; camera candidates: "
+                                         r"/cam_left/image_raw, /cam_right/image_raw"):
+        _index(p, camera_topic="/odom")
+    with pytest.raises(InputError, match=r"--lidar-topic /velodyne is not in the log; lidar candidates: /lidar/points"):
+        _index(p, camera_topic="/cam_left/image_raw", lidar_topic="/velodyne")
+    p2 = write_mcap_drive(tmp_path / "twol.mcap", n_frames=3, lidar_topics=("/a/points", "/b/points"))
+    with pytest.raises(InputError, match=r"several lidar topics: /a/points, /b/points; choose one with --lidar-topic"):
+        _index(p2)
+
+
+def test_unknown_encoding_and_short_data_in_a_log(tmp_path):
+    p = write_mcap_drive(tmp_path / "yuv.mcap", n_frames=2, encoding="yuv422")
+    log = open_log(p)
+    idx = log.index(SourceConfig())
+    with pytest.raises(InputError, match=rf"/camera/image_raw at stamp {idx.camera[0].stamp_ns} ns: unsupported image "
+                                         r"encoding 'yuv422'; supported: rgb8, bgr8, rgba8, bgra8, mono8"):
+        list(log.read_images(idx.camera))
+    log.close()
+    msgs = drive_messages(n_frames=2)
+    for topic, _mt, _s, m in msgs:
+        if topic == "/camera/image_raw":
+            m.data = m.data[:100]
+    p = write_messages_mcap(tmp_path / "short.mcap", msgs)
+    log = open_log(p)
+    idx = log.index(SourceConfig())
+    with pytest.raises(InputError, match=r"/camera/image_raw at stamp \d+ ns: image data has 100 bytes, fewer than step x "
+                                         r"height = 48 x 8 = 384; the message is truncated or malformed"):
+        list(log.read_images(idx.camera[:1]))
+    log.close()
+
+
+def test_inspect_cli_prints_roles_and_errors(tmp_path, run_cli):
+    p = write_mcap_drive(tmp_path / "town0_drive1.mcap", n_frames=5)
+    code, out, err = run_cli("inspect", str(p))
+    assert code == 0, err
+    assert "drive id: town0_drive1" in out
+    assert any(ln.split() == ["/camera/image_raw", "sensor_msgs/msg/Image", "5", "10.00", "0.40"] for ln in out.splitlines())
+    assert "camera       /camera/image_raw (sensor_msgs/msg/Image), 5 frames" in out
+    assert "pose         /odom: base_link in odom, 12 samples, 5.5 m travelled" in out
+    assert "translation [+0.0000 -0.3000 -0.5000] m" in out
+    two = write_mcap_drive(tmp_path / "two.mcap", n_frames=2, camera_topics=("/a/image", "/b/image"))
+    code, out, err = run_cli("inspect", str(two))
+    assert code == 2
+    assert err.strip().splitlines()[-1] == (f"modalink: error: two.mcap: several camera topics: /a/image, /b/image; "
+                                            "choose one with --camera-topic")
+    code, out, err = run_cli("inspect", str(two), "--camera-topic", "/b/image")
+    assert code == 0 and "camera       /b/image" in out
+    assert os.path.exists(two)
