@@ -1,0 +1,138 @@
+"""The FoV transform (paper section III-A): a LiDAR scan + camera image -> cropped RGB + completed depth.
+
+Composition: project the cloud at full resolution (nearest range wins) -> FoV-overlap crop window ->
+crop + resize RGB (area) and depth (nearest-foreground, no mixing) -> complete the depth at output
+resolution (eq. 2) -> mask. Localize uses :func:`crop_camera_image` (same window rule, images only);
+training re-projects stored clouds with augmentation through :func:`reproject_depth`.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from schemas.config import FovConfig
+from schemas.errors import InputError
+from schemas.shard import MASK_EMPTY
+from stages.fov.complete import complete_depth
+from stages.fov.crop import crop_K, crop_resize_depth, crop_resize_rgb, fov_crop_window
+from stages.fov.project import check_calibration, pixel_coords, project_lidar
+
+
+@dataclass
+class FovResult:
+    """One FoV-transformed frame. ``K`` is the intrinsics of the cropped and resized images."""
+
+    rgb: np.ndarray  # (out_h, out_w, 3) uint8
+    depth_m: np.ndarray  # (out_h, out_w) float32, 0 = empty
+    mask: np.ndarray  # (out_h, out_w) uint8: MASK_EMPTY / MASK_MEASURED / MASK_INTERPOLATED
+    K: np.ndarray  # (3, 3)
+    crop_top: int
+    crop_bottom: int
+    cloud_in_frustum: np.ndarray  # (N, 3) float32, LiDAR frame: points landing in the crop window
+
+
+def _check_rgb(rgb: np.ndarray) -> np.ndarray:
+    rgb = np.asarray(rgb)
+    if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
+        raise InputError(f"camera image must be (H, W, 3) uint8 RGB, got shape {rgb.shape} dtype {rgb.dtype}")
+    return rgb
+
+
+def _finish(depth_m: np.ndarray, cfg: FovConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Complete at output resolution and drop depths beyond ``max_depth_m`` (empty in depth and mask)."""
+    depth, mask = complete_depth(depth_m, cfg.completion_search_px, cfg.completion_sigma_m)
+    far = depth > cfg.max_depth_m
+    depth[far] = 0.0
+    mask[far] = MASK_EMPTY
+    return depth, mask
+
+
+def _near_enough(points: np.ndarray, cfg: FovConfig) -> np.ndarray:
+    # Points beyond max_depth_m are dropped before projection so they neither win a pixel nor anchor
+    # an interpolation (the mask's "empty beyond max depth" then holds by construction).
+    p = np.asarray(points, dtype=np.float32)
+    if p.ndim != 2 or p.shape[1] < 3:
+        raise InputError(f"point cloud must be (N, 3), got shape {p.shape}")
+    p = p[:, :3]
+    return p[np.einsum("ij,ij->i", p, p) <= np.float32(cfg.max_depth_m) ** 2]
+
+
+def fov_transform(
+    rgb: np.ndarray, points_lidar: np.ndarray, K: np.ndarray, T_cam_lidar: np.ndarray, cfg: FovConfig
+) -> FovResult:
+    """Camera image + LiDAR scan (LiDAR frame) -> cropped, resized RGB and completed depth (section III-A)."""
+    rgb = _check_rgb(rgb)
+    K, T_cam_lidar = check_calibration(K, T_cam_lidar)
+    if T_cam_lidar is None:
+        raise InputError("fov_transform needs T_cam_lidar (LiDAR -> camera extrinsic)")
+    height, width = rgb.shape[:2]
+    window = fov_crop_window(K, width, height, T_cam_lidar, cfg.lidar_max_elevation_deg)
+    top, bottom = window
+    pts = _near_enough(points_lidar, cfg)
+    projected = project_lidar(pts, K, T_cam_lidar, width, height)
+    depth = crop_resize_depth(projected.depth_m, window, cfg.out_width, cfg.out_height)
+    depth, mask = _finish(depth, cfg)
+    in_window = projected.in_image.copy()
+    if top > 0:
+        # Rows are floor(v); recompute v only for the points that landed, to test v >= top.
+        hit = np.flatnonzero(in_window)
+        _, v, _ = pixel_coords(pts[hit], K, T_cam_lidar)
+        in_window[hit[v < top]] = False
+    return FovResult(
+        rgb=crop_resize_rgb(rgb, window, cfg.out_width, cfg.out_height),
+        depth_m=depth,
+        mask=mask,
+        K=crop_K(K, window, width, cfg.out_width, cfg.out_height),
+        crop_top=int(top),
+        crop_bottom=int(bottom),
+        cloud_in_frustum=np.ascontiguousarray(pts[in_window], dtype=np.float32),
+    )
+
+
+def crop_camera_image(
+    rgb: np.ndarray, K: np.ndarray, T_cam_lidar: np.ndarray | None, cfg: FovConfig
+) -> tuple[np.ndarray, np.ndarray, tuple[int, int]]:
+    """Crop + resize a camera image as ingest does (for localize): ``(rgb_out, K_out, (top, bottom))``.
+
+    ``T_cam_lidar=None`` (camera-only drive): the window assumes a LiDAR level with the camera.
+    """
+    rgb = _check_rgb(rgb)
+    height, width = rgb.shape[:2]
+    window = fov_crop_window(K, width, height, T_cam_lidar, cfg.lidar_max_elevation_deg)
+    rgb_out = crop_resize_rgb(rgb, window, cfg.out_width, cfg.out_height)
+    return rgb_out, crop_K(K, window, width, cfg.out_width, cfg.out_height), window
+
+
+def reproject_depth(
+    cloud_xyz: np.ndarray,
+    K_crop: np.ndarray,
+    T_cam_lidar: np.ndarray,
+    out_w: int,
+    out_h: int,
+    cfg: FovConfig,
+    R_aug: np.ndarray | None = None,
+    t_aug: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Project a stored cloud straight into the cropped image with ``K_crop``, then complete (eq. 2).
+
+    For training-time augmentation (paper: rotate the cloud +-5 deg, shift +-0.1 m): the points are
+    first moved in the LiDAR frame, ``p' = R_aug p + t_aug``, and the pixel value is ``||p'||``.
+
+    Returns:
+        ``(depth_m, mask)`` of shape (out_h, out_w).
+    """
+    p = np.asarray(cloud_xyz, dtype=np.float32)
+    if p.ndim != 2 or p.shape[1] < 3:
+        raise InputError(f"point cloud must be (N, 3), got shape {p.shape}")
+    p = p[:, :3]
+    if R_aug is not None or t_aug is not None:
+        p64 = p.astype(np.float64)
+        if R_aug is not None:
+            p64 = np.einsum("ij,kj->ik", p64, np.asarray(R_aug, dtype=np.float64))  # p R^T, no BLAS
+        if t_aug is not None:
+            p64 = p64 + np.asarray(t_aug, dtype=np.float64).reshape(1, 3)
+        p = p64.astype(np.float32)
+    pts = _near_enough(p, cfg)
+    projected = project_lidar(pts, K_crop, T_cam_lidar, int(out_w), int(out_h))
+    return _finish(projected.depth_m, cfg)
