@@ -281,3 +281,33 @@ def write_ros2_bag_drive(path: Path, n_frames: int = 10, storage: str = "sqlite3
                 conns[topic] = w.add_connection(topic, msgtype, typestore=store)
             w.write(conns[topic], stamp, _serialize(store, msg, msgtype, False))
     return path
+
+
+def pose_stamped_msg(store, ros1: bool, stamp_ns: int, T: np.ndarray, frame: str = "map"):
+    """geometry_msgs/PoseStamped of T_frame_body."""
+    g = store.types
+    q = _quat(T[:3, :3])
+    pose = g["geometry_msgs/msg/Pose"](position=g["geometry_msgs/msg/Point"](x=T[0, 3], y=T[1, 3], z=T[2, 3]),
+                                       orientation=g["geometry_msgs/msg/Quaternion"](x=q[0], y=q[1], z=q[2], w=q[3]))
+    return g["geometry_msgs/msg/PoseStamped"](header=_header(store, ros1, stamp_ns, frame), pose=pose)
+
+
+def navsatfix_msg(store, ros1: bool, stamp_ns: int, lat: float, lon: float, alt: float, frame: str = "gps",
+                  status: int = 0):
+    """sensor_msgs/NavSatFix with the given fix status (0 = fix, -1 = no fix)."""
+    g = store.types
+    return g["sensor_msgs/msg/NavSatFix"](
+        header=_header(store, ros1, stamp_ns, frame), status=g["sensor_msgs/msg/NavSatStatus"](status=status, service=1),
+        latitude=lat, longitude=lon, altitude=alt, position_covariance=np.zeros(9), position_covariance_type=0)
+
+
+def imu_msg(store, ros1: bool, stamp_ns: int, R: np.ndarray, frame: str = "gps"):
+    """sensor_msgs/Imu with orientation R (ENU) and zero rates."""
+    g = store.types
+    q = _quat(R)
+    v0 = g["geometry_msgs/msg/Vector3"](x=0.0, y=0.0, z=0.0)
+    return g["sensor_msgs/msg/Imu"](
+        header=_header(store, ros1, stamp_ns, frame),
+        orientation=g["geometry_msgs/msg/Quaternion"](x=q[0], y=q[1], z=q[2], w=q[3]), orientation_covariance=np.zeros(9),
+        angular_velocity=v0, angular_velocity_covariance=np.zeros(9), linear_acceleration=v0,
+        linear_acceleration_covariance=np.zeros(9))

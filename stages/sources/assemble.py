@@ -181,7 +181,7 @@ class IndexBuilder:
             d = np.diff(enu[:, :2], axis=0)
             yaw = np.arctan2(d[:, 1], d[:, 0])
             yaw = np.concatenate([yaw, yaw[-1:]])
-            R = Rotation.from_euler("z", yaw).as_matrix()
+            R = Rotation.from_euler("z", yaw[:, None]).as_matrix()
             source = f"{self.roles.pose} (heading from motion)"
             self.warnings.append(f"{self.roles.pose}: no orientation source (sensor_msgs/Imu); "
                                  "heading taken from the direction of motion")

@@ -101,7 +101,7 @@ def select_roles(topics: list[TopicInfo], config, log_name: str, need_lidar: boo
     pose_choice = getattr(config, "pose_topic", None)
     pose = pose_kind = None
     if pose_choice is not None:
-        kinds = {t: k for k in POSE_PRIORITY for t in by_type.get(k, [])}
+        kinds = {t: k for k in POSE_PRIORITY for t in by_type.get(k, []) if not (k == TF and "static" in t)}
         if pose_choice not in kinds:
             cands = sorted(kinds)
             raise InputError(

@@ -58,7 +58,7 @@ def test_kitti_projection_matches_devkit_and_is_plausible(kitti_drive):
     inside = (uv[:, 0] >= 0) & (uv[:, 0] < W) & (uv[:, 1] >= 0) & (uv[:, 1] < H)
     assert inside.sum() > 15_000
     # the LiDAR sees ~2 deg up to ~25 deg down: most in-image points fall in the image's lower part
-    assert (uv[inside, 1] > H / 3).mean() > 0.6
+    assert (uv[inside, 1] > H / 3).mean() > 0.9
     rng = np.linalg.norm(xyz[front][inside], axis=1)
     assert 5.0 < np.median(rng) < 40.0
     # camera 2 sits ~6 cm left of camera 0 (t = K^-1 P_rect_02[:, 3]) and ~0.27 m behind the Velodyne
