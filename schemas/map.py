@@ -1,0 +1,147 @@
+"""The descriptor-map contract: ``<workspace>/maps/<name>/vNNNN/`` holding three files, plus ``CURRENT``.
+
+    vNNNN/manifest.json        MapManifest (written last inside the version's temp folder)
+    vNNNN/descriptors.parquet  one row per keyframe (DESCRIPTORS_CONTRACT), row ``i`` = faiss id ``i``
+    vNNNN/index.faiss          the faiss index (read with ``faiss.read_index`` only)
+    CURRENT                    one line ``vNNNN``: the version readers use by default
+
+A version folder is immutable: it appears under its final name only once complete (rename of a temp
+folder), so a reader never sees a half version. The manifest names its files by bare file name only;
+:func:`check_member_name` refuses anything that could point outside the version folder.
+
+Version history:
+    modalink.map 1.0 -- first version.
+    modalink.descriptors 1.0 -- first version.
+"""
+from __future__ import annotations
+
+import re
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import pyarrow as pa
+
+from schemas.errors import InputError
+from schemas.versioning import ContractVersion
+
+MAP_CONTRACT = ContractVersion("modalink.map", 1, 0)
+DESCRIPTORS_CONTRACT = ContractVersion("modalink.descriptors", 1, 0)
+
+MANIFEST_NAME = "manifest.json"
+DESCRIPTORS_NAME = "descriptors.parquet"
+INDEX_NAME = "index.faiss"
+CURRENT_NAME = "CURRENT"
+
+VERSION_RE = re.compile(r"^v(\d{4})$")
+_MEMBER_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")
+
+
+def version_name(number: int) -> str:
+    """``3 -> 'v0003'``."""
+    return f"v{number:04d}"
+
+
+def version_number(name: str, where: str) -> int:
+    """``'v0003' -> 3``; anything else (paths, '..', other names) raises InputError."""
+    m = VERSION_RE.match(name or "")
+    if not m:
+        raise InputError(f"{where}: {name!r} is not a map version (expected vNNNN, e.g. v0001)")
+    return int(m.group(1))
+
+
+def check_member_name(name: str, where: str) -> str:
+    """A file named by a manifest must be a bare name inside the version folder (no '/', no '..')."""
+    if not isinstance(name, str) or not _MEMBER_RE.match(name) or name in (".", ".."):
+        raise InputError(f"{where}: file name {name!r} in the manifest points outside the map folder; the map is corrupt or forged, rebuild it")
+    return name
+
+
+@dataclass(frozen=True)
+class IndexSpec:
+    """What the faiss index is: 'flat' exact inner product, or 'compact' PCA-whitened + flat/IVF/PQ."""
+
+    kind: str  # 'flat' | 'compact'
+    metric: str = "inner_product"
+    input_dim: int = 0
+    dim: int = 0  # dimension searched (input_dim for flat, PCA output for compact)
+    factory: str = ""  # human-readable structure, e.g. 'PCAW256,L2norm,IVF1264,Flat'
+    nlist: int = 0  # IVF lists (0 = no IVF)
+    nprobe: int = 0
+    pq_m: int = 0  # PQ sub-quantizers (0 = no PQ)
+    pca_train_samples: int = 0
+    eigen_power: float = 0.0
+    whiten_reg: float = 0.0  # eigenvalue regularisation, relative to the mean kept eigenvalue
+
+    def request(self) -> dict[str, Any]:
+        """The part of the spec a user asks for (what the input fingerprint depends on)."""
+        return {"kind": self.kind, "dim": self.dim if self.kind == "compact" else self.input_dim}
+
+
+@dataclass
+class MapManifest:
+    """manifest.json of one map version."""
+
+    name: str
+    version: str
+    created_utc: str
+    model_name: str
+    model_checksum: str  # sha256 of the model checkpoint
+    model_config: dict[str, Any]
+    preset: str
+    descriptor_dim: int
+    index: dict[str, Any]  # asdict(IndexSpec)
+    keyframe_count: int
+    drives: list[str]
+    world_frame: str
+    fov: dict[str, Any]  # FovConfig the shards were cut with; localize applies the same crop
+    shard_sets: dict[str, Any]  # drive -> the shard-set manifest content (a copy; no outside paths)
+    shard_set_sha256: dict[str, str]  # drive -> sha256 of the shard-set manifest bytes
+    fingerprint: str  # sha256 over model checksum + shard-set hashes + index request
+    files: dict[str, str] = field(default_factory=lambda: {"descriptors": DESCRIPTORS_NAME, "index": INDEX_NAME})
+    sha256: dict[str, str] = field(default_factory=dict)  # file name -> sha256
+    schema: str = MAP_CONTRACT.name
+    schema_version: str = str(MAP_CONTRACT)
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready dict."""
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any], where: str) -> "MapManifest":
+        """Validate and build a manifest read from ``where``.
+
+        Raises:
+            InputError: not a map manifest, missing keys, or file names outside the folder.
+            SchemaVersionError: a newer major version.
+        """
+        if not isinstance(data, dict) or data.get("schema") != MAP_CONTRACT.name:
+            raise InputError(f"{where}: not a modalink map manifest; rebuild the map with `modalink build-map`")
+        MAP_CONTRACT.check(data.get("schema_version", ""), where)
+        known = {f for f in cls.__dataclass_fields__}
+        missing = [k for k in ("name", "version", "model_checksum", "descriptor_dim", "index", "keyframe_count", "files") if k not in data]
+        if missing:
+            raise InputError(f"{where}: map manifest lacks {', '.join(missing)}; rebuild the map with `modalink build-map`")
+        m = cls(**{k: v for k, v in data.items() if k in known})
+        version_number(m.version, where)
+        if not isinstance(m.files, dict):
+            raise InputError(f"{where}: 'files' must be a table of file names; rebuild the map")
+        for name in list(m.files.values()) + list(m.sha256.keys()):
+            check_member_name(name, where)
+        return m
+
+
+def descriptors_schema(dim: int) -> pa.Schema:
+    """Arrow schema of descriptors.parquet for ``dim``-D float32 descriptors (L2-normalised)."""
+    f64 = pa.float64()
+    return pa.schema(
+        [
+            pa.field("keyframe_id", pa.int64(), nullable=False),  # row = faiss id
+            pa.field("drive", pa.string(), nullable=False),
+            pa.field("keyframe_index", pa.int32(), nullable=False),
+            pa.field("stamp_ns", pa.int64(), nullable=False),
+            *[pa.field(c, f64, nullable=False) for c in ("x", "y", "z", "qx", "qy", "qz", "qw")],  # T_world_cam
+            pa.field("T_world_cam", pa.list_(f64, 16), nullable=False),
+            pa.field("descriptor", pa.list_(pa.float32(), dim), nullable=False),
+        ],
+        metadata={**DESCRIPTORS_CONTRACT.metadata(), b"modalink.descriptor_dim": str(dim).encode()},
+    )

@@ -1,0 +1,58 @@
+"""The localization-result contract: ``poses.parquet``, one row per query camera image.
+
+Estimated pose = the best map match's ``T_world_cam`` (x, y, z, qx, qy, qz, qw, world frame of the map).
+``topk_*`` lists hold the ranked matches (best first), their positions included so ``evaluate`` needs
+nothing but this file. Ground truth (``gt_*``, ``error_m``, ``gt_nearest_map_m``) is null when the
+query drive has no poses in the map's world frame.
+
+``protocol``: 'same-traversal' when the query drive is one of the map's drives (the paper's protocol),
+'revisit' otherwise.
+
+File metadata (Parquet key-value): schema name/version, ``modalink.map_name``, ``modalink.map_version``,
+``modalink.map_keyframes``, ``modalink.top_k`` (what the user asked for; lists may hold more so that
+recall@1 % can be evaluated).
+
+Version history:
+    1.0 -- first version.
+"""
+from __future__ import annotations
+
+import pyarrow as pa
+
+from schemas.versioning import ContractVersion
+
+POSES_CONTRACT = ContractVersion("modalink.poses", 1, 0)
+
+PROTOCOL_REVISIT = "revisit"
+PROTOCOL_SAME = "same-traversal"
+
+_f64 = pa.float64()
+POSE_COLS = ("x", "y", "z", "qx", "qy", "qz", "qw")
+GT_COLS = tuple(f"gt_{c}" for c in POSE_COLS)
+
+POSES_SCHEMA = pa.schema(
+    [
+        pa.field("stamp_ns", pa.int64(), nullable=False),
+        pa.field("query_index", pa.int32(), nullable=False),  # position among this drive's queries
+        pa.field("frame_index", pa.int32(), nullable=False),  # index of the camera frame in the log
+        pa.field("drive", pa.string(), nullable=False),
+        *[pa.field(c, _f64, nullable=False) for c in POSE_COLS],
+        pa.field("match_id", pa.int64(), nullable=False),
+        pa.field("match_drive", pa.string(), nullable=False),
+        pa.field("match_keyframe_index", pa.int32(), nullable=False),
+        pa.field("score", pa.float32(), nullable=False),  # inner product of normalised descriptors
+        pa.field("distance", pa.float32(), nullable=False),  # descriptor distance sqrt(2 - 2 score)
+        pa.field("topk_ids", pa.list_(pa.int64()), nullable=False),
+        pa.field("topk_scores", pa.list_(pa.float32()), nullable=False),
+        pa.field("topk_x", pa.list_(_f64), nullable=False),
+        pa.field("topk_y", pa.list_(_f64), nullable=False),
+        pa.field("topk_z", pa.list_(_f64), nullable=False),
+        pa.field("map_name", pa.string(), nullable=False),
+        pa.field("map_version", pa.string(), nullable=False),
+        pa.field("protocol", pa.string(), nullable=False),
+        *[pa.field(c, _f64, nullable=True) for c in GT_COLS],
+        pa.field("error_m", _f64, nullable=True),  # |estimated - gt| position
+        pa.field("gt_nearest_map_m", _f64, nullable=True),  # distance from gt to the nearest map keyframe
+    ],
+    metadata=POSES_CONTRACT.metadata(),
+)

@@ -1,0 +1,184 @@
+"""build-map: encode every keyframe's completed depth image and publish a new immutable map version."""
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, is_dataclass
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any, Callable, Iterator, Protocol
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from schemas.errors import InputError
+from schemas.map import DESCRIPTORS_NAME, INDEX_NAME, MANIFEST_NAME, MapManifest, descriptors_schema
+from stages.index.faiss_index import build_index, normalise, plan_index, save_index, spec_dict
+from stages.index.geometry import pose_columns
+from stages.index.store import PublishResult, fingerprint, publish_version
+from stages.io.atomic import sha256_file
+from stages.shards.codec import decode_png
+from stages.shards.reader import iter_batches, list_parts, read_meta
+
+SHARD_SET_MANIFEST = "manifest.json"
+_DEPTH_COLUMNS = ["drive_id", "keyframe_index", "stamp_ns", "T_world_cam", "world_frame", "depth_png", "depth_scale_m"]
+
+
+class DescriptorModel(Protocol):
+    """What build-map and localize need from an encoder (``stages.encoder.api.Encoder`` is one)."""
+
+    checksum: str
+    descriptor_dim: int
+    config: Any  # ModelConfig
+
+    def encode_depth(self, depth_m: np.ndarray) -> np.ndarray:
+        """(B, H, W) float32 metres (0 = empty) -> (B, D) float32, L2-normalised."""
+
+    def encode_rgb(self, rgb: np.ndarray) -> np.ndarray:
+        """(B, H, W, 3) uint8 -> (B, D) float32, L2-normalised."""
+
+
+@dataclass
+class ShardSet:
+    """One ingested drive: its shard folder and the bytes' hash and content of its manifest."""
+
+    drive: str
+    folder: Path
+    manifest: dict[str, Any]
+    sha256: str
+
+
+def open_shard_set(drive: str, folder: Path) -> ShardSet:
+    """Read ``<folder>/manifest.json`` (the drive's fingerprint is the sha256 of its bytes)."""
+    path = Path(folder) / SHARD_SET_MANIFEST
+    try:
+        data = json.loads(path.read_bytes())
+    except FileNotFoundError:
+        raise InputError(f"{path}: missing; the drive's ingest did not finish, run `modalink ingest` again") from None
+    except json.JSONDecodeError as exc:
+        raise InputError(f"{path}: not valid JSON ({exc}); re-run `modalink ingest` for drive {drive}") from None
+    if not list_parts(folder):
+        raise InputError(f"{folder}: no shard parts for drive {drive}; re-run `modalink ingest` for it")
+    return ShardSet(drive=drive, folder=Path(folder), manifest=data, sha256=sha256_file(path))
+
+
+def _config_dict(cfg: Any) -> dict[str, Any]:
+    if is_dataclass(cfg):
+        return json.loads(json.dumps(asdict(cfg)))  # tuples -> lists
+    return dict(cfg or {})
+
+
+def _shard_fov(sets: list[ShardSet], fallback: dict[str, Any]) -> dict[str, Any]:
+    """The FoV config the shards were cut with, as their manifests record it (else ``fallback``)."""
+    for s in sets:
+        for node in (s.manifest.get("config", {}), s.manifest):
+            if isinstance(node, dict) and isinstance(node.get("fov"), dict):
+                return node["fov"]
+    return fallback
+
+
+def iter_depth_batches(sets: list[ShardSet], batch_size: int) -> Iterator[tuple[dict[str, list], np.ndarray]]:
+    """Stream (metadata columns, depth_m (B,H,W) float32) batches over all drives' keyframes."""
+    meta: dict[str, list] = {k: [] for k in ("drive", "keyframe_index", "stamp_ns", "T_world_cam", "world_frame")}
+    depths: list[np.ndarray] = []
+
+    def flush():
+        out = ({k: list(v) for k, v in meta.items()}, np.stack(depths).astype(np.float32))
+        for v in meta.values():
+            v.clear()
+        depths.clear()
+        return out
+
+    for s in sets:
+        for batch in iter_batches(list_parts(s.folder), columns=_DEPTH_COLUMNS):
+            for row in batch.to_pylist():
+                meta["drive"].append(row["drive_id"])
+                meta["keyframe_index"].append(int(row["keyframe_index"]))
+                meta["stamp_ns"].append(int(row["stamp_ns"]))
+                meta["T_world_cam"].append(row["T_world_cam"])
+                meta["world_frame"].append(row["world_frame"])
+                depths.append(decode_png(row["depth_png"]).astype(np.float32) * float(row["depth_scale_m"]))
+                if len(depths) >= batch_size:
+                    yield flush()
+    if depths:
+        yield flush()
+
+
+def build_map(
+    sets: list[ShardSet],
+    encoder: DescriptorModel,
+    map_dir: Path,
+    *,
+    map_name: str,
+    model_name: str,
+    index_kind: str = "flat",
+    compact_dim: int = 256,
+    batch_size: int = 16,
+    fov: dict[str, Any] | None = None,
+    on_progress: Callable[[int], None] | None = None,
+) -> PublishResult:
+    """Encode all keyframes' depth images of ``sets`` and publish ``map_dir/vNNNN`` (or reuse one).
+
+    Args:
+        sets: the drives' shard sets (from :func:`open_shard_set`).
+        encoder: the trained model; its checksum is part of the version's input fingerprint.
+        map_dir: ``<workspace>/maps/<name>``.
+        on_progress: called with the number of keyframes encoded in each batch.
+
+    Returns:
+        The version and whether it was created (False: same inputs as an existing version).
+    """
+    sets = sorted(sets, key=lambda s: s.drive)
+    if not sets:
+        raise InputError("no drives to map; ingest drives with `modalink ingest` first")
+    counts = {s.drive: read_meta(list_parts(s.folder)).num_rows for s in sets}
+    n_total = sum(counts.values())
+    dim = int(encoder.descriptor_dim)
+    spec = plan_index(index_kind, n_total, dim, compact_dim)
+    shas = {s.drive: s.sha256 for s in sets}
+    fp = fingerprint(encoder.checksum, shas, spec.request())
+    model_cfg = _config_dict(getattr(encoder, "config", {}))
+
+    def write(tmp: Path, version: str) -> None:
+        schema = descriptors_schema(dim)
+        descriptors = np.empty((n_total, dim), dtype=np.float32)
+        frames: set[str] = set()
+        row = 0
+        with pq.ParquetWriter(tmp / DESCRIPTORS_NAME, schema, compression="zstd") as writer:
+            for meta, depth_m in iter_depth_batches(sets, batch_size):
+                d = normalise(np.asarray(encoder.encode_depth(depth_m), dtype=np.float32))
+                if d.shape != (len(depth_m), dim):
+                    raise InputError(f"encoder returned descriptors of shape {d.shape}, expected ({len(depth_m)}, {dim}); the model file is inconsistent")
+                b = len(d)
+                if row + b > n_total:
+                    raise InputError("the shards changed while the map was being built; run `modalink build-map` again")
+                descriptors[row:row + b] = d
+                T = np.asarray(meta["T_world_cam"], dtype=np.float64).reshape(-1, 4, 4)
+                cols = {"keyframe_id": np.arange(row, row + b, dtype=np.int64), "drive": meta["drive"],
+                        "keyframe_index": np.asarray(meta["keyframe_index"], np.int32),
+                        "stamp_ns": np.asarray(meta["stamp_ns"], np.int64), **pose_columns(T),
+                        "T_world_cam": pa.FixedSizeListArray.from_arrays(pa.array(T.reshape(-1)), 16),
+                        "descriptor": pa.FixedSizeListArray.from_arrays(pa.array(d.reshape(-1)), dim)}
+                writer.write_table(pa.table(cols, schema=schema))
+                frames.update(meta["world_frame"])
+                row += b
+                if on_progress is not None:
+                    on_progress(b)
+        if row != n_total:
+            raise InputError("the shards changed while the map was being built; run `modalink build-map` again")
+        if len(frames) > 1:
+            raise InputError(f"drives {', '.join(counts)} are in different world frames ({', '.join(sorted(frames))}); map them separately with --drives")
+        index = build_index(spec, descriptors)
+        save_index(index, tmp / INDEX_NAME)
+        manifest = MapManifest(
+            name=map_name, version=version, created_utc=datetime.now(timezone.utc).isoformat(timespec="seconds"),
+            model_name=model_name, model_checksum=encoder.checksum, model_config=model_cfg,
+            preset=str(model_cfg.get("preset", "")), descriptor_dim=dim, index=spec_dict(spec),
+            keyframe_count=n_total, drives=[s.drive for s in sets], world_frame=next(iter(frames)),
+            fov=_shard_fov(sets, fov or {}), shard_sets={s.drive: s.manifest for s in sets},
+            shard_set_sha256=shas, fingerprint=fp,
+            sha256={DESCRIPTORS_NAME: sha256_file(tmp / DESCRIPTORS_NAME), INDEX_NAME: sha256_file(tmp / INDEX_NAME)},
+        )
+        (tmp / MANIFEST_NAME).write_text(json.dumps(manifest.to_dict(), indent=2, sort_keys=True) + "\n")
+
+    return publish_version(Path(map_dir), fp, write)

@@ -1,0 +1,83 @@
+"""A map version opened for search: manifest, keyframe metadata (no descriptors) and the faiss index."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+
+from schemas.errors import InputError
+from schemas.map import DESCRIPTORS_CONTRACT, IndexSpec, MapManifest, check_member_name
+from schemas.versioning import read_metadata_version
+from stages.index.faiss_index import load_index, search
+from stages.index.store import read_manifest
+from stages.io.atomic import sha256_file
+
+_META = ["keyframe_id", "drive", "keyframe_index", "stamp_ns", "x", "y", "z", "qx", "qy", "qz", "qw"]
+
+
+@dataclass
+class LoadedMap:
+    """One complete, immutable map version ready for queries."""
+
+    folder: Path
+    manifest: MapManifest
+    spec: IndexSpec
+    index: object  # faiss index
+    drive: np.ndarray  # (N,) str
+    keyframe_index: np.ndarray  # (N,) int32
+    stamp_ns: np.ndarray  # (N,) int64
+    pose: np.ndarray  # (N, 7) x, y, z, qx, qy, qz, qw of T_world_cam
+
+    @property
+    def positions(self) -> np.ndarray:
+        """(N, 3) keyframe camera positions in the map's world frame."""
+        return self.pose[:, :3]
+
+    def search(self, queries: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """Top-k (scores, ids) of L2-normalised queries."""
+        return search(self.index, queries, k)
+
+
+def read_descriptors_meta(path: Path, columns: list[str] | None = None):
+    """Read descriptors.parquet (checked contract); ``columns`` None reads descriptors too."""
+    try:
+        pf = pq.ParquetFile(path)
+    except (OSError, Exception) as exc:  # pyarrow raises ArrowInvalid / OSError
+        raise InputError(f"{path}: not a readable descriptors Parquet ({type(exc).__name__}); rebuild the map") from None
+    read_metadata_version(pf.schema_arrow.metadata, DESCRIPTORS_CONTRACT, str(path))
+    return pf.read(columns=columns)
+
+
+def open_map(version_dir: Path, verify: bool = True) -> LoadedMap:
+    """Open ``<maps>/<name>/vNNNN`` (files named by the manifest, checked to stay in the folder).
+
+    Args:
+        verify: compare the files' sha256 with the manifest's (detects a corrupt or swapped file).
+    """
+    version_dir = Path(version_dir)
+    manifest = read_manifest(version_dir)
+    where = str(version_dir / "manifest.json")
+    desc_path = version_dir / check_member_name(manifest.files.get("descriptors", ""), where)
+    index_path = version_dir / check_member_name(manifest.files.get("index", ""), where)
+    if verify:
+        for p in (desc_path, index_path):
+            want = manifest.sha256.get(p.name)
+            if want and (not p.is_file() or sha256_file(p) != want):
+                raise InputError(f"{p}: content does not match the map manifest (sha256); the map is corrupt, rebuild it")
+    try:
+        spec = IndexSpec(**manifest.index)
+    except TypeError:
+        raise InputError(f"{where}: unreadable index spec {manifest.index!r}; rebuild the map") from None
+    index = load_index(index_path, spec)
+    table = read_descriptors_meta(desc_path, _META)
+    if table.num_rows != manifest.keyframe_count or index.ntotal != manifest.keyframe_count:
+        raise InputError(f"{version_dir}: {table.num_rows} descriptor rows / {index.ntotal} indexed vs {manifest.keyframe_count} in the manifest; rebuild the map")
+    cols = table.to_pydict()
+    return LoadedMap(
+        folder=version_dir, manifest=manifest, spec=spec, index=index,
+        drive=np.asarray(cols["drive"], dtype=object), keyframe_index=np.asarray(cols["keyframe_index"], np.int32),
+        stamp_ns=np.asarray(cols["stamp_ns"], np.int64),
+        pose=np.stack([np.asarray(cols[c], np.float64) for c in ("x", "y", "z", "qx", "qy", "qz", "qw")], axis=1),
+    )

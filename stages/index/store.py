@@ -1,0 +1,210 @@
+"""Versioned map store: immutable ``vNNNN`` folders and an atomically switched ``CURRENT``.
+
+Writing a version: everything goes into a temp folder ``.tmp-vNNNN.<pid>.<random>`` inside the map
+folder (each file fsynced, manifest last), the folder is fsynced and renamed to ``vNNNN`` (atomic on
+POSIX), then ``CURRENT`` is replaced atomically (``CURRENT.tmp`` written, fsynced, renamed). A writer
+killed at any point leaves either nothing visible or a complete version; the next run removes dead
+writers' temp folders and, when a complete version with the same input fingerprint exists, only
+switches ``CURRENT`` to it. Readers resolve ``CURRENT`` once and then read an immutable folder, so a
+concurrent build never shows them a half version.
+"""
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+import os
+import shutil
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable
+
+from schemas.errors import InputError, WorkspaceError
+from schemas.map import (
+    CURRENT_NAME, MANIFEST_NAME, VERSION_RE, MapManifest, check_member_name, version_name, version_number,
+)
+from stages.io.atomic import TMP_PREFIX, fsync_dir, write_bytes_atomic
+
+
+def fingerprint(model_checksum: str, shard_set_sha256: dict[str, str], index_request: dict[str, Any]) -> str:
+    """sha256 over everything a map version depends on (model, each drive's shard-set manifest, index)."""
+    doc = {"model": model_checksum, "shards": dict(sorted(shard_set_sha256.items())), "index": index_request}
+    return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()
+
+
+def list_versions(map_dir: Path) -> list[str]:
+    """Complete versions (folder ``vNNNN`` holding a manifest), oldest first."""
+    map_dir = Path(map_dir)
+    if not map_dir.is_dir():
+        return []
+    out = [p.name for p in map_dir.iterdir() if VERSION_RE.match(p.name) and (p / MANIFEST_NAME).is_file()]
+    return sorted(out, key=lambda n: version_number(n, str(map_dir)))
+
+
+def current_version(map_dir: Path) -> str | None:
+    """The version ``CURRENT`` names (validated: a bare ``vNNNN`` that exists), or None."""
+    path = Path(map_dir) / CURRENT_NAME
+    try:
+        name = path.read_text().strip()
+    except FileNotFoundError:
+        return None
+    version_number(name, str(path))
+    if not (Path(map_dir) / name / MANIFEST_NAME).is_file():
+        raise InputError(f"{path}: names {name}, which is not a complete version; run `modalink build-map` again")
+    return name
+
+
+def set_current(map_dir: Path, version: str) -> None:
+    """Atomically point ``CURRENT`` at ``version`` (CURRENT.tmp, fsync, rename)."""
+    version_number(version, str(map_dir))
+    write_bytes_atomic(Path(map_dir) / CURRENT_NAME, (version + "\n").encode())
+
+
+def parse_ref(ref: str) -> tuple[str, str | None]:
+    """``'name@v0002' -> ('name', 'v0002')``; ``'name' -> ('name', None)``."""
+    name, _, ver = ref.partition("@")
+    if ver:
+        version_number(ver, f"map reference {ref!r}")
+    return name, (ver or None)
+
+
+def read_manifest(version_dir: Path) -> MapManifest:
+    """Read and validate ``vNNNN/manifest.json``."""
+    path = Path(version_dir) / MANIFEST_NAME
+    try:
+        data = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise InputError(f"{path}: missing; the map version is incomplete, run `modalink build-map` again") from None
+    except json.JSONDecodeError as exc:
+        raise InputError(f"{path}: not valid JSON ({exc}); the map is corrupt, rebuild it") from None
+    manifest = MapManifest.from_dict(data, str(path))
+    if manifest.version != Path(version_dir).name:
+        raise InputError(f"{path}: says version {manifest.version} but lives in {Path(version_dir).name}; the map is corrupt, rebuild it")
+    return manifest
+
+
+def resolve(maps_dir: Path, ref: str | None) -> tuple[Path, MapManifest]:
+    """The version folder and manifest of ``name[@vNNNN]`` (default: the only map; version: CURRENT).
+
+    Raises:
+        WorkspaceError: no map, several maps and no name, unknown name or version.
+    """
+    maps_dir = Path(maps_dir)
+    names = sorted(p.name for p in maps_dir.iterdir() if (p / CURRENT_NAME).is_file()) if maps_dir.is_dir() else []
+    if ref is None:
+        if not names:
+            raise WorkspaceError(f"no map in {maps_dir}; build one with `modalink build-map`")
+        if len(names) > 1 and "default" not in names:
+            raise WorkspaceError(f"several maps in {maps_dir} ({', '.join(names)}); choose one with --map NAME")
+        ref = names[0] if len(names) == 1 else "default"
+    name, ver = parse_ref(ref)
+    check_member_name(name, f"map reference {ref!r}")
+    map_dir = maps_dir / name
+    if not map_dir.is_dir():
+        raise WorkspaceError(f"no map named {name!r} in {maps_dir} (have: {', '.join(names) or 'none'}); see `modalink maps list`")
+    if ver is None:
+        ver = current_version(map_dir)
+        if ver is None:
+            raise WorkspaceError(f"map {name!r} has no complete version yet; run `modalink build-map --name {name}`")
+    elif ver not in list_versions(map_dir):
+        have = ", ".join(list_versions(map_dir)) or "none"
+        raise WorkspaceError(f"map {name!r} has no version {ver} (have: {have}); see `modalink maps show {name}`")
+    return map_dir / ver, read_manifest(map_dir / ver)
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def remove_dead_temps(map_dir: Path) -> int:
+    """Delete temp folders/files of writers that are no longer running (killed builds); return how many."""
+    map_dir = Path(map_dir)
+    if not map_dir.is_dir():
+        return 0
+    n = 0
+    for p in map_dir.glob(TMP_PREFIX + "*"):
+        parts = p.name.split(".")
+        pid = int(parts[2]) if len(parts) > 2 and parts[2].isdigit() else None
+        if pid is not None and pid != os.getpid() and _pid_alive(pid):
+            continue  # another build is writing right now
+        with contextlib.suppress(OSError):
+            shutil.rmtree(p) if p.is_dir() else p.unlink()
+            n += 1
+    return n
+
+
+def find_version(map_dir: Path, fp: str) -> str | None:
+    """The newest complete version whose manifest has input fingerprint ``fp``."""
+    for ver in reversed(list_versions(map_dir)):
+        with contextlib.suppress(InputError):
+            if read_manifest(Path(map_dir) / ver).fingerprint == fp:
+                return ver
+    return None
+
+
+def fsync_tree(folder: Path) -> None:
+    """fsync every file in ``folder`` and the folder itself."""
+    for p in Path(folder).iterdir():
+        if p.is_file():
+            with open(p, "rb") as fh:
+                os.fsync(fh.fileno())
+    fsync_dir(Path(folder))
+
+
+@dataclass
+class PublishResult:
+    """What :func:`publish_version` did: ``created`` False means an existing version was reused."""
+
+    version: str
+    created: bool
+    switched: bool  # CURRENT changed
+
+
+def publish_version(map_dir: Path, fp: str, write: Callable[[Path, str], None]) -> PublishResult:
+    """Create the next version with ``write(temp_dir, version_name)`` unless inputs ``fp`` are already mapped.
+
+    ``write`` fills the temp folder (manifest.json last). Same fingerprint as CURRENT: no-op. Same as an
+    older complete version (e.g. a build killed after its rename): CURRENT is switched to it.
+    """
+    map_dir = Path(map_dir)
+    map_dir.mkdir(parents=True, exist_ok=True)
+    remove_dead_temps(map_dir)
+    current = current_version(map_dir) if (map_dir / CURRENT_NAME).exists() else None
+    existing = find_version(map_dir, fp)
+    if existing is not None:
+        if existing == current:
+            return PublishResult(existing, created=False, switched=False)
+        set_current(map_dir, existing)
+        return PublishResult(existing, created=False, switched=True)
+    have = [version_number(v, str(map_dir)) for v in list_versions(map_dir)]
+    number = (max(have) if have else 0) + 1
+    while True:
+        ver = version_name(number)
+        tmp = Path(tempfile.mkdtemp(prefix=f"{TMP_PREFIX}{ver}.{os.getpid()}.", dir=map_dir))
+        try:
+            write(tmp, ver)
+            if not (tmp / MANIFEST_NAME).is_file():
+                raise InputError(f"{map_dir}: the map writer produced no {MANIFEST_NAME}; nothing was published")
+            fsync_tree(tmp)
+            try:
+                os.rename(tmp, map_dir / ver)  # fails if another build took this number first
+            except OSError:
+                if (map_dir / ver).exists():
+                    shutil.rmtree(tmp, ignore_errors=True)
+                    number += 1
+                    continue
+                raise
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
+        break
+    fsync_dir(map_dir)
+    set_current(map_dir, ver)
+    return PublishResult(ver, created=True, switched=True)
