@@ -43,16 +43,24 @@ def check_calibration(K: np.ndarray, T_cam_lidar: np.ndarray | None = None) -> t
     return K, T_cam_lidar
 
 
+def _projection(K: np.ndarray, T_cam_lidar: np.ndarray) -> np.ndarray:
+    # (3, 4): [u*z, v*z, z] = P [p; 1]; K's last row [0, 0, 1] makes the third row camera z.
+    return K @ T_cam_lidar[:3, :]
+
+
+def _row(P: np.ndarray, k: int, x: np.ndarray, y: np.ndarray, z: np.ndarray) -> np.ndarray:
+    # Explicit per-coordinate products on contiguous columns: measured 2x faster than einsum and
+    # ~25x faster than (N, 3) @ (3, 3) through BLAS on this machine.
+    return P[k, 0] * x + P[k, 1] * y + P[k, 2] * z + P[k, 3]
+
+
 def pixel_coords(points_lidar: np.ndarray, K: np.ndarray, T_cam_lidar: np.ndarray):
     """Continuous ``(u, v, z_cam)`` of each point (float64, no filtering), ``K`` as from check_calibration."""
-    P = K @ T_cam_lidar[:3, :]  # (3, 4): [u*z, v*z, z] = P [p; 1]; K's last row [0, 0, 1] makes w = z_cam
-    # einsum, not `@`: (N, 3) @ (3, 3) through BLAS measured ~25x slower on this machine.
-    uvw = np.einsum("ij,kj->ik", np.asarray(points_lidar, dtype=np.float64), P[:, :3]) + P[:, 3]
-    z = uvw[:, 2]
+    P = _projection(K, T_cam_lidar)
+    x, y, z = np.asarray(points_lidar, dtype=np.float64)[:, :3].T.copy()
+    w = _row(P, 2, x, y, z)
     with np.errstate(divide="ignore", invalid="ignore"):
-        u = uvw[:, 0] / z
-        v = uvw[:, 1] / z
-    return u, v, z
+        return _row(P, 0, x, y, z) / w, _row(P, 1, x, y, z) / w, w
 
 
 def project_lidar(
@@ -67,17 +75,25 @@ def project_lidar(
     p = np.asarray(points_lidar)
     if p.ndim != 2 or p.shape[1] < 3:
         raise InputError(f"point cloud must be (N, 3), got shape {p.shape}")
-    p = p[:, :3]
-    u, v, z = pixel_coords(p, K, T_cam_lidar)
+    P = _projection(K, T_cam_lidar)
+    x, y, z = p[:, :3].astype(np.float64).T.copy()
     with np.errstate(invalid="ignore"):
-        ok = (z > MIN_CAM_Z_M) & (u >= 0) & (u < width) & (v >= 0) & (v < height)
+        front = np.flatnonzero(_row(P, 2, x, y, z) > MIN_CAM_Z_M)  # a spinning LiDAR: half is behind
+    x, y, z = x[front], y[front], z[front]
+    w = _row(P, 2, x, y, z)
+    u = _row(P, 0, x, y, z) / w
+    v = _row(P, 1, x, y, z) / w
+    inside = (u >= 0) & (u < width) & (v >= 0) & (v < height)  # NaN compares False: dropped
+    hit = front[inside]
+    in_image = np.zeros(len(p), dtype=bool)
+    in_image[hit] = True
     flat = np.full(height * width, np.inf, dtype=np.float32)
-    if np.any(ok):
-        pix = v[ok].astype(np.int64) * width + u[ok].astype(np.int64)  # truncation = floor, u, v >= 0
-        rng = np.linalg.norm(p[ok].astype(np.float64), axis=1).astype(np.float32)
+    if len(hit):
+        pix = v[inside].astype(np.int64) * width + u[inside].astype(np.int64)  # truncation = floor, u, v >= 0
+        xi, yi, zi = x[inside], y[inside], z[inside]
+        rng = np.sqrt(xi * xi + yi * yi + zi * zi).astype(np.float32)
         # z-buffer: the nearest range wins a pixel. np.minimum.at measured 0.6 ms for 120k points vs
         # 11 ms for sort-then-assign (and fancy assignment with repeated indices has no defined order).
         np.minimum.at(flat, pix, rng)
     flat[np.isinf(flat)] = 0.0
-    depth = flat.reshape(height, width)
-    return ProjectedDepth(depth_m=depth, in_image=ok)
+    return ProjectedDepth(depth_m=flat.reshape(height, width), in_image=in_image)

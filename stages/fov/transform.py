@@ -29,7 +29,8 @@ class FovResult:
     K: np.ndarray  # (3, 3)
     crop_top: int
     crop_bottom: int
-    cloud_in_frustum: np.ndarray  # (N, 3) float32, LiDAR frame: points landing in the crop window
+    # (N, 3) float32, LiDAR frame: the points (within max_depth_m) whose projection lands in the crop window
+    cloud_in_frustum: np.ndarray
 
 
 def _check_rgb(rgb: np.ndarray) -> np.ndarray:
