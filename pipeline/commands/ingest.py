@@ -6,8 +6,9 @@ from pathlib import Path
 import click
 
 from pipeline.config import config_from_options, config_options, with_section, workspace_option
+from pipeline.executors.cli_options import executor_options
 from pipeline.workspace import Workspace, check_name
-from schemas.errors import ConfigError
+from schemas.errors import ConfigError, InputError
 
 
 def source_options(f):
@@ -35,10 +36,11 @@ def source_overrides(camera_topic, lidar_topic, pose_topic, camera_info_topic, w
 @click.option("--drive-id", default=None, help="Drive id for a single log (default: from the file or folder name).")
 @click.option("--spacing-m", type=float, default=None, help="Keyframe spacing in metres (default 5.0, the paper).")
 @source_options
+@executor_options
 @config_options
 @click.pass_obj
 def command(ui, logs, workspace, drive_id, spacing_m, camera_topic, lidar_topic, pose_topic, camera_info_topic,
-            world_frame, preset, config_path, overrides) -> None:
+            world_frame, executor, ray_address, workers, preset, config_path, overrides) -> None:
     """Stream drive logs (MCAP, ROS 1 .bag, ROS 2 bag folder, KITTI raw folder) into 5 m keyframe shards.
 
     \b
@@ -46,8 +48,10 @@ def command(ui, logs, workspace, drive_id, spacing_m, camera_topic, lidar_topic,
       modalink ingest drive.mcap
       modalink ingest a.bag b.mcap --workspace ws
       modalink ingest ../shared/data/kitti-raw-0013/2011_09_26/2011_09_26_drive_0013_sync
+      modalink ingest logs/*.mcap --executor ray --ray-address auto
     """
-    from stages.ingest.run import ingest_log
+    from pipeline.executors import get_executor
+    from pipeline.executors.ingest_tasks import run_ingest
     from stages.sources.open import drive_id_for
 
     cfg = config_from_options(preset, config_path, overrides)
@@ -61,21 +65,46 @@ def command(ui, logs, workspace, drive_id, spacing_m, camera_topic, lidar_topic,
     if dupes:
         raise ConfigError(f"several logs map to drive id {', '.join(dupes)}; ingest them in separate calls with --drive-id")
     total_kf = 0
-    for log_path, did in zip(logs, ids):
-        with ui.progress(None, desc=f"ingest {did}", unit="kf") as update:
-            result = ingest_log(Path(log_path), ws.shard_dir(did), cfg, did,
-                                on_plan=lambda n, _u=update: _u(0, total=n), on_keyframe=lambda _u=update: _u(1))
+    log_of = dict(zip(ids, logs))
+    failed = []
+
+    def report(res) -> None:
+        nonlocal total_kf
+        log_path, did, result = log_of[res.name], res.name, res.value
+        if not res.ok:
+            failed.append(res)
+            if len(logs) > 1:
+                ui.warn(f"{log_path}: failed after {res.attempts} attempt(s): {res.error}")
+            return
         for w in result.warnings:
             ui.warn(f"{log_path}: {w}")
         if result.up_to_date:
             ui.info(f"{did}: up to date ({result.keyframes} keyframes in {result.shard_dir})")
             total_kf += result.keyframes
-            continue
+            return
         skipped = ", ".join(f"{k} {v}" for k, v in sorted(result.skipped.items())) or "none"
         mb_s = result.bytes_read / 1e6 / max(result.wall_s, 1e-9)
         ui.info(f"{did}: {result.keyframes} keyframes, {result.manifest['drive_length_m']:.1f} m, skipped: {skipped}; "
                 f"{result.bytes_read / 1e6:.1f} MB read in {result.wall_s:.1f} s ({mb_s:.1f} MB/s, "
                 f"{result.keyframes / max(result.wall_s, 1e-9):.1f} keyframes/s) -> {result.shard_dir}")
         total_kf += result.keyframes
+
+    # One log per task; a failed log is retried once, then reported by name while the others finish.
+    with get_executor(executor, ray_address, workers) as ex:
+        if ex.runs_inline(len(logs)):
+            for log_path, did in zip(logs, ids):
+                with ui.progress(None, desc=f"ingest {did}", unit="kf") as update:
+                    [res] = run_ingest([(log_path, did)], ws.shards_dir, cfg, ex,
+                                       on_plan=lambda n, _u=update: _u(0, total=n), on_keyframe=lambda _u=update: _u(1))
+                report(res)
+        else:
+            with ui.progress(len(logs), desc=f"ingest ({ex.name}, {min(ex.workers, len(logs))} workers)", unit="log") as update:
+                run_ingest(list(zip(logs, ids)), ws.shards_dir, cfg, ex, on_result=lambda r: (update(1), report(r)))
     if len(logs) > 1:
         ui.info(f"{len(logs)} logs, {total_kf} keyframes in {ws.shards_dir}")
+    if failed:
+        if len(logs) == 1 and failed[0].exc is not None:
+            raise failed[0].exc  # one log: its own error (line or --debug traceback), as without an executor
+        names = ", ".join(f"{r.name} ({log_of[r.name]})" for r in failed)
+        raise InputError(f"{len(failed)} of {len(logs)} logs failed: {names}; the other logs were ingested; "
+                         f"fix or drop the failed logs and run again")

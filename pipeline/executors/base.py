@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import abc
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Callable, Sequence
 
 from schemas.errors import ConfigError, ModalinkError
@@ -29,6 +29,8 @@ class TaskResult:
     value: Any = None
     error: str = ""
     attempts: int = 1
+    # The exception itself where it could be carried back (for re-raising a single log's error as is).
+    exc: BaseException | None = field(default=None, compare=False, repr=False)
 
 
 def error_line(exc: BaseException) -> str:

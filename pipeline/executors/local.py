@@ -64,7 +64,7 @@ class LocalExecutor(Executor):
                         if attempts[name] <= retries:
                             submit(name)
                             continue
-                        res = TaskResult(name, False, error=error_line(exc), attempts=attempts[name])
+                        res = TaskResult(name, False, error=error_line(exc), attempts=attempts[name], exc=exc)
                     results[name] = res
                     if on_result:
                         on_result(res)
@@ -77,7 +77,7 @@ class LocalExecutor(Executor):
                 res = TaskResult(name, True, fn(payload), attempts=attempt)
                 break
             except Exception as exc:  # noqa: BLE001
-                res = TaskResult(name, False, error=error_line(exc), attempts=attempt)
+                res = TaskResult(name, False, error=error_line(exc), attempts=attempt, exc=exc)
         if on_result:
             on_result(res)
         return res

@@ -92,7 +92,7 @@ class RayExecutor(Executor):
                     if attempts[name] <= retries:
                         submit(name)
                         continue
-                    res = TaskResult(name, False, error=error_line(_cause(exc)), attempts=attempts[name])
+                    res = TaskResult(name, False, error=error_line(_cause(exc)), attempts=attempts[name], exc=_cause(exc))
                 results[name] = res
                 if on_result:
                     on_result(res)

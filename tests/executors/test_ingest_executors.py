@@ -73,3 +73,20 @@ def test_uri_workspace_matches_local_path(logs, tmp_path):
     assert manifest["counts"]["keyframes"] == 4 and manifest["inputs"][0]["name"] == "a.mcap"
     again = run_ingest([(logs[0][0].as_uri(), "a")], uri, cfg, ex)
     assert again[0].value.up_to_date
+
+
+def test_cli_ingest_executor_ray_and_failed_log(logs, tmp_path, run_cli, ray_ex):
+    a, b, bad = (str(p) for p, _ in logs)
+    code, out, err = run_cli("ingest", a, b, "--preset", "tiny", "--executor", "ray", "--workspace", tmp_path / "r")
+    assert code == 0, err
+    assert "2 logs, 9 keyframes in" in out + err
+    assert "a: 4 keyframes, 19.0 m" in out + err
+    code, out, err = run_cli("ingest", a, bad, b, "--preset", "tiny", "--workers", "2", "--workspace", tmp_path / "l")
+    assert code == 2, (out, err)
+    assert f"{bad}: failed after 2 attempt(s): bad.mcap: the MCAP file is truncated" in err
+    assert f"modalink: error: 1 of 3 logs failed: bad ({bad}); the other logs were ingested" in err
+    assert Workspace(tmp_path / "l").drive_ids() == ["a", "b"]
+    code, out, err = run_cli("ingest", bad, "--workspace", tmp_path / "one")  # one log: its own error line
+    assert code == 2 and err.strip().splitlines()[-1].startswith("modalink: error: bad.mcap: the MCAP file is truncated")
+    code, out, err = run_cli("ingest", a, "--ray-address", "auto", "--workspace", tmp_path / "x")
+    assert code == 5 and "modalink: error: --ray-address needs --executor ray" in err
