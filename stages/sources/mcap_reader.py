@@ -5,7 +5,7 @@ message's log time and position. Light topics (tf, camera_info, poses) are read 
 topics (Image, CompressedImage, PointCloud2) contribute only the ~60-byte prefix that holds their header
 stamp and frame. ``read_images/read_clouds(refs)`` then seek to exactly those messages. On an
 uncompressed chunk a message is read on its own; a compressed chunk is read and decompressed whole
-(the last one is cached). Chunks read whole have their CRC checked; message records read on their own
+(the last few are cached). Chunks read whole have their CRC checked; message records read on their own
 are checked against the index (opcode, channel, log time). Without a summary the reader falls back to
 streaming passes (CRCs checked, one chunk in memory at a time).
 
@@ -36,16 +36,28 @@ _OP_FOOTER, _OP_STATISTICS = 0x02, 0x0B
 _FOOTER_LEN = 1 + 8 + 8 + 8 + 4
 _MSG_HEAD = 1 + 8 + 2 + 4 + 8 + 8  # opcode, length, channel, sequence, log_time, publish_time
 _PREFIX = 96  # bytes of a heavy message's data read in the index pass (header stamp + frame_id)
+_CHUNK_CACHE = 4  # decompressed chunks kept (last used)
 _WHOLE_CHUNK_FRACTION = 0.8  # read a whole chunk (and check its CRC) when we need at least this share of it
 
 
 class CountingFile:
     """An unbuffered binary file that counts the bytes actually read from it."""
 
-    def __init__(self, path: Path) -> None:
+    def __init__(self, path: Path, parent: "CountingFile | None" = None) -> None:
         self._f = open(path, "rb", buffering=0)
-        self.count = 0
+        self._parent = parent  # a second handle on the same file adds its bytes to the parent's count
+        self._count = 0
         self.size = os.fstat(self._f.fileno()).st_size
+
+    @property
+    def count(self) -> int:
+        return self._count
+
+    @count.setter
+    def count(self, value: int) -> None:
+        if self._parent is not None:
+            self._parent.count += value - self._count
+        self._count = value
 
     def pread(self, offset: int, n: int) -> bytes:
         """Exactly ``n`` bytes at ``offset`` (fewer only at end of file)."""
@@ -210,7 +222,7 @@ class McapDriveLog:
         self.channels: dict[int, _Channel] = {}
         self.chunks: list[_ChunkIdx] = []
         self.channel_counts: dict[int, int] = {}
-        self._chunk_cache: tuple[int, bytes] | None = None
+        self._chunk_cache: dict[int, bytes] = {}
         self._typestore = None
         self._indexed = self._read_summary()
         self._topic_stats: dict[str, tuple[int, int | None, int | None]] | None = None
@@ -318,8 +330,10 @@ class McapDriveLog:
 
     def _whole_chunk(self, ci: int) -> bytes:
         """Uncompressed records of chunk ``ci``, CRC-checked (last one cached)."""
-        if self._chunk_cache is not None and self._chunk_cache[0] == ci:
-            return self._chunk_cache[1]
+        cache = self._chunk_cache
+        if ci in cache:
+            cache[ci] = cache.pop(ci)  # most recent last
+            return cache[ci]
         c = self.chunks[ci]
         raw = self._f.pread(c.offset, c.length)
         if len(raw) != c.length or raw[0] != _OP_CHUNK:
@@ -333,7 +347,9 @@ class McapDriveLog:
             raise self._corrupt(f"undecodable MCAP chunk ({type(exc).__name__})", c.offset) from None
         if crc != 0 and zlib.crc32(data) != crc:
             raise self._corrupt("MCAP chunk CRC mismatch", c.offset)
-        self._chunk_cache = (ci, data)
+        cache[ci] = data
+        while len(cache) > _CHUNK_CACHE:  # an image pass and a cloud pass interleave: keep a few
+            cache.pop(next(iter(cache)))
         return data
 
     def _message_indexes(self, ci: int) -> dict[int, np.ndarray]:
@@ -418,8 +434,9 @@ class McapDriveLog:
         from mcap.records import Channel, Message, Schema
         from mcap.stream_reader import CRCValidationError, StreamReader
 
-        self._f.seek(0)
-        reader = StreamReader(io.BufferedReader(_RawAdapter(self._f), 1 << 20), validate_crcs=True)
+        # Each pass has its own handle, so an image pass and a cloud pass may be interleaved (zip).
+        f = CountingFile(self.path, parent=self._f)
+        reader = StreamReader(io.BufferedReader(_RawAdapter(f), 1 << 20), validate_crcs=True)
         try:
             for rec in reader.records:
                 if isinstance(rec, Schema):
@@ -439,9 +456,11 @@ class McapDriveLog:
                     else:
                         yield rec.channel_id, rec.log_time, None
         except CRCValidationError as exc:
-            raise self._corrupt(f"MCAP {type(exc.record).__name__} CRC mismatch", self._f.tell()) from None
+            raise self._corrupt(f"MCAP {type(exc.record).__name__} CRC mismatch", f.tell()) from None
         except (McapError, ValueError, struct.error, UnicodeDecodeError) as exc:
-            raise self._corrupt(f"unreadable MCAP data ({type(exc).__name__}: {exc})", self._f.tell()) from None
+            raise self._corrupt(f"unreadable MCAP data ({type(exc).__name__}: {exc})", f.tell()) from None
+        finally:
+            f.close()
 
     # ---- index ----------------------------------------------------------------------------------
 
@@ -578,7 +597,7 @@ class McapDriveLog:
 
     def close(self) -> None:
         """Close the file."""
-        self._chunk_cache = None
+        self._chunk_cache.clear()
         self._f.close()
 
 

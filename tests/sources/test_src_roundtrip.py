@@ -57,6 +57,19 @@ def test_roundtrip_exact(kind, tmp_path):
         log.close()
 
 
+@pytest.mark.parametrize("kind", sorted(WRITERS))
+def test_interleaved_image_and_cloud_reads(kind, tmp_path):
+    """Ingest zips read_images and read_clouds: the two generators must not disturb each other."""
+    log = open_log(WRITERS[kind](tmp_path))
+    idx = log.index(SourceConfig())
+    pairs = list(zip(log.read_images(idx.camera[::3]), log.read_clouds(idx.lidar[::3])))
+    assert [(a.index, b.index) for (a, _), (b, _) in pairs] == [(0, 0), (3, 3), (6, 6), (9, 9)]
+    for (a, rgb), (b, xyz) in pairs:
+        np.testing.assert_array_equal(rgb, expected_image(a.index))
+        np.testing.assert_array_equal(xyz, expected_cloud(b.index))
+    log.close()
+
+
 def test_drive_ids(tmp_path):
     assert drive_id_for(tmp_path / "town0_drive1.mcap") == "town0_drive1"
     d = tmp_path / "2011_09_26_drive_0013_sync"
