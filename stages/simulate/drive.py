@@ -1,0 +1,296 @@
+"""Compose a simulated drive: town + route + sensors -> a time-ordered stream of ROS messages in a log.
+
+Timeline (log time = header stamp): LiDAR scans at ``t0 + 50 ms + k / rate``, the camera a few ms
+later (``camera_offset_ms``), ground-truth odometry and /tf map->base_link at ``odom_rate_hz``, an
+optional noisy GPS fix at 10 Hz, /tf_static once at t0, CameraInfo with every image.
+Every frame has its own seeded RNG, so frames can be rendered in any order or in worker processes
+and the file is still byte-identical.
+"""
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Callable, Iterator
+
+import numpy as np
+
+from schemas.errors import ConfigError
+from stages.simulate import messages as M
+from stages.simulate.appearance import lighting_for_drive
+from stages.simulate.camera import CameraModel, CameraRenderer
+from stages.simulate.geometry import MeshParts
+from stages.simulate.lidar import LidarModel, LidarScanner
+from stages.simulate.route import Trajectory, drive_plan, lane_path, trajectory
+from stages.simulate.scene import Scene
+from stages.simulate.town import Town, build_town, parked_cars
+
+T0_NS = 1_700_000_000_000_000_000  # 2023-11-14; drive N starts N days later
+GPS_ORIGIN_DEG = (49.0110, 8.4160)  # lat, lon of the map origin (a plausible city, KITTI's)
+EARTH_R_M = 6378137.0
+
+# Mounting, KITTI-like: LiDAR 1.73 m up, camera 1.65 m up and 0.27 m ahead of it, pitched down 1 deg.
+R_BASE_OPTICAL = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])  # z fwd, x right, y down
+T_BASE_LIDAR = np.eye(4)
+T_BASE_LIDAR[:3, 3] = [0.80, 0.0, 1.73]
+T_BASE_CAM = np.eye(4)
+_p = np.radians(1.0)
+T_BASE_CAM[:3, :3] = np.array([[np.cos(_p), 0, np.sin(_p)], [0, 1, 0], [-np.sin(_p), 0, np.cos(_p)]]) @ R_BASE_OPTICAL
+T_BASE_CAM[:3, 3] = [1.07, 0.06, 1.65]
+
+TOPICS = {
+    "image": "/camera/image_raw", "compressed": "/camera/image_raw/compressed", "info": "/camera/camera_info",
+    "lidar": "/velodyne_points", "odom": "/odom", "tf": "/tf", "tf_static": "/tf_static", "gps": "/gps/fix",
+}
+FRAMES = {"world": "map", "base": "base_link", "lidar": "velodyne", "camera": "camera_optical", "gps": "gps"}
+
+
+@dataclass(frozen=True)
+class SimulateConfig:
+    """Everything that defines a simulated drive (same config -> same bytes)."""
+
+    town: int = 0
+    drive: int = 0
+    seconds: float | None = None  # drive duration; None: --length-m, or one lap of the route
+    length_m: float | None = None
+    speed_mps: float = 10.0
+    rate_hz: float = 10.0  # camera and LiDAR
+    odom_rate_hz: float = 100.0
+    width: int = 621
+    height: int = 188
+    azimuth_res_deg: float = 0.2
+    max_range_m: float = 120.0
+    compressed: bool = False  # jpeg CompressedImage instead of rgb8 Image
+    jpeg_quality: int = 90
+    compression: str = "zstd"  # MCAP chunk compression: none | lz4 | zstd (ROS 1 bags: none | lz4)
+    shadows: bool = True
+    gps: bool = True
+    camera_offset_ms: float = 4.0
+
+    def validate(self) -> "SimulateConfig":
+        """Raise ConfigError on values the simulator cannot honour."""
+        checks = [
+            (self.rate_hz > 0 and self.rate_hz <= 100, f"--rate {self.rate_hz}: must be in (0, 100] Hz"),
+            (self.odom_rate_hz >= self.rate_hz, f"odometry rate {self.odom_rate_hz} Hz must be >= the sensor rate"),
+            (self.speed_mps > 0 and self.speed_mps <= 30, f"--speed {self.speed_mps}: must be in (0, 30] m/s"),
+            (16 <= self.width <= 4096 and 16 <= self.height <= 4096, f"--width/--height {self.width}x{self.height}: 16..4096"),
+            (self.seconds is None or self.seconds > 0, f"--seconds {self.seconds}: must be > 0"),
+            (self.length_m is None or self.length_m > 0, f"--length-m {self.length_m}: must be > 0"),
+            (0.05 <= self.azimuth_res_deg <= 5, f"--azimuth-res {self.azimuth_res_deg}: must be in [0.05, 5] deg"),
+            (self.compression in ("none", "lz4", "zstd"), f"--compression {self.compression}: none, lz4 or zstd"),
+            (self.town >= 0 and self.drive >= 0, "--town and --drive must be >= 0"),
+        ]
+        for ok, msg in checks:
+            if not ok:
+                raise ConfigError(f"simulate: {msg}")
+        return self
+
+
+@dataclass
+class DriveWorld:
+    """The built world of one drive: town, scene, sensors, trajectory and the sensor timeline."""
+
+    config: SimulateConfig
+    town: Town
+    scene: Scene
+    camera: CameraRenderer
+    lidar: LidarScanner
+    traj: Trajectory
+    lidar_ns: np.ndarray  # (F,) int64 scan stamps
+    camera_ns: np.ndarray  # (F,) int64 image stamps
+    t0_ns: int
+    lap_m: float
+    duration_s: float
+
+    def t_s(self, stamp_ns: np.ndarray) -> np.ndarray:
+        """Seconds since the drive's start."""
+        return (np.asarray(stamp_ns, np.int64) - self.t0_ns) * 1e-9
+
+    def T_world_base(self, stamp_ns) -> np.ndarray:
+        """(N, 4, 4) poses of base_link at ``stamp_ns``."""
+        return self.traj.at(self.t_s(np.atleast_1d(stamp_ns)))
+
+    def render(self, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Frame ``k``: RGB (H, W, 3) uint8, LiDAR points (N, 3) float32 in the LiDAR frame, intensities."""
+        c = self.config
+        T_cam = self.T_world_base(self.camera_ns[k])[0] @ T_BASE_CAM
+        T_lid = self.T_world_base(self.lidar_ns[k])[0] @ T_BASE_LIDAR
+        rgb = self.camera.render(T_cam, np.random.default_rng([c.town, c.drive, k, 1]))
+        xyz, inten = self.lidar.scan(T_lid, np.random.default_rng([c.town, c.drive, k, 2]))
+        return rgb, xyz, inten
+
+
+def build_world(config: SimulateConfig, town: Town | None = None) -> DriveWorld:
+    """Build the town (unless given), this drive's scene, sensors, trajectory and timeline."""
+    c = config.validate()
+    town = town if town is not None and town.seed == c.town else build_town(c.town)
+    scene = Scene(MeshParts.concatenate([town.parts, parked_cars(town, c.drive)]))
+    light = lighting_for_drive(c.town, c.drive, town.n_groups)
+    plan = drive_plan(town, c.drive)
+    path = lane_path(town, plan)
+    if c.seconds is not None:  # the duration decides: drive far enough (lapping), then cut by time
+        traj = trajectory(path, plan, c.speed_mps, length_m=c.seconds * c.speed_mps * 1.6 + 50.0)
+        duration = min(c.seconds, traj.duration_s)
+    else:
+        traj = trajectory(path, plan, c.speed_mps, length_m=c.length_m)
+        duration = traj.duration_s
+    t0 = T0_NS + c.drive * 86_400 * 1_000_000_000 + c.town * 1_000_000_000
+    period_ns = int(round(1e9 / c.rate_hz))
+    first = 50_000_000
+    n = max(0, int((duration * 1e9 - first - c.camera_offset_ms * 1e6) // period_ns) + 1)
+    lidar_ns = t0 + first + period_ns * np.arange(n, dtype=np.int64)
+    camera_ns = lidar_ns + int(round(c.camera_offset_ms * 1e6))
+    cam = CameraRenderer(CameraModel(c.width, c.height), scene, light, shadows=c.shadows)
+    lid = LidarScanner(LidarModel(azimuth_res_deg=c.azimuth_res_deg, max_range_m=c.max_range_m), scene)
+    return DriveWorld(c, town, scene, cam, lid, traj, lidar_ns, camera_ns, t0, path.length_m, float(duration))
+
+
+# --- worker processes: each builds its own world (embree scenes are not shared across processes) -----
+_WORKER: DriveWorld | None = None
+
+
+def _worker_init(config_dict: dict) -> None:
+    global _WORKER
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    _WORKER = build_world(SimulateConfig(**config_dict))
+
+
+def _worker_render(k: int):
+    assert _WORKER is not None
+    return _WORKER.render(k)
+
+
+def iter_frames(world: DriveWorld, workers: int = 1) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """Frames 0..F-1 in order, rendered here or in ``workers`` processes (same pixels either way)."""
+    n = len(world.lidar_ns)
+    if workers <= 1 or n < 8:
+        for k in range(n):
+            yield world.render(k)
+        return
+    ctx = mp.get_context("spawn")
+    with ctx.Pool(workers, initializer=_worker_init, initargs=(asdict(world.config),)) as pool:
+        yield from pool.imap(_worker_render, range(n), chunksize=2)
+
+
+@dataclass
+class SimulateSummary:
+    """What a simulated drive contains."""
+
+    path: Path
+    frames: int
+    duration_s: float
+    length_m: float
+    lap_m: float
+    town_size_m: tuple[float, float]
+    messages: dict[str, int] = field(default_factory=dict)
+    bytes: int = 0
+    wall_s: float = 0.0
+    render_s: float = 0.0
+
+    @property
+    def frames_per_s(self) -> float:
+        """Simulated frames (image + scan) per wall second."""
+        return self.frames / self.wall_s if self.wall_s > 0 else 0.0
+
+
+def _events(world: DriveWorld) -> list[tuple[int, int, int]]:
+    """(stamp_ns, kind, index) sorted: 0 tf_static, 1 odom + tf, 2 gps, 3 lidar, 4 camera + info."""
+    c = world.config
+    end_ns = world.t0_ns + int(world.duration_s * 1e9)
+    odom_ns = world.t0_ns + np.arange(0, end_ns - world.t0_ns + 1, int(round(1e9 / c.odom_rate_hz)), dtype=np.int64)
+    ev = [(world.t0_ns, 0, 0)]
+    ev += [(int(s), 1, i) for i, s in enumerate(odom_ns)]
+    if c.gps:
+        gps_ns = world.t0_ns + 20_000_000 + np.arange(0, end_ns - world.t0_ns - 20_000_000, 100_000_000, dtype=np.int64)
+        ev += [(int(s), 2, i) for i, s in enumerate(gps_ns)]
+    ev += [(int(s), 3, k) for k, s in enumerate(world.lidar_ns)]
+    ev += [(int(s), 4, k) for k, s in enumerate(world.camera_ns)]
+    ev.sort()
+    return ev
+
+
+def write_drive(world: DriveWorld, sink, workers: int = 1,
+                on_frame: Callable[[int, np.ndarray, np.ndarray, np.ndarray], None] | None = None,
+                progress: Callable[..., None] | None = None) -> dict[str, int]:
+    """Write every message of ``world`` into ``sink`` in log-time order; returns counts per topic."""
+    c = world.config
+    b = sink.builder
+    counts: dict[str, int] = {}
+    K = world.camera.model.K
+    frames = iter_frames(world, workers)
+    current: dict[int, tuple] = {}
+    gps_rng = np.random.default_rng([c.town, c.drive, 9])
+    gps_bias = np.zeros(2)
+
+    def put(topic: str, msgtype: str, stamp: int, msg) -> None:
+        sink.write(topic, msgtype, stamp, msg)
+        counts[topic] = counts.get(topic, 0) + 1
+
+    next_k = [0]
+
+    def frame(k: int):
+        while k not in current:  # frames arrive in order; a frame is held from its scan to its image
+            j = next_k[0]
+            next_k[0] += 1
+            current[j] = next(frames)
+            if on_frame is not None:
+                on_frame(j, *current[j])
+        return current[k]
+
+    for stamp, kind, i in _events(world):
+        if kind == 0:
+            put(TOPICS["tf_static"], M.TF, stamp, b.tf([
+                b.transform(stamp, FRAMES["base"], FRAMES["lidar"], T_BASE_LIDAR),
+                b.transform(stamp, FRAMES["base"], FRAMES["camera"], T_BASE_CAM)]))
+        elif kind == 1:
+            T = world.T_world_base(stamp)[0]
+            t = world.t_s(stamp)
+            yaw_rate = float((np.interp(t + 0.005, world.traj.t_s, world.traj.yaw)
+                              - np.interp(t - 0.005, world.traj.t_s, world.traj.yaw)) / 0.01)
+            v = float(world.traj.speed_at(t))
+            put(TOPICS["odom"], M.ODOMETRY, stamp,
+                b.odometry(stamp, T, np.array([v, 0.0, 0.0]), np.array([0.0, 0.0, yaw_rate]), FRAMES["world"], FRAMES["base"]))
+            put(TOPICS["tf"], M.TF, stamp, b.tf([b.transform(stamp, FRAMES["world"], FRAMES["base"], T)]))
+        elif kind == 2:
+            T = world.T_world_base(stamp)[0]
+            gps_bias = 0.98 * gps_bias + gps_rng.normal(0.0, 0.15, 2)  # slowly wandering error, ~1 m
+            x, y = T[:2, 3] + gps_bias + gps_rng.normal(0.0, 0.5, 2)
+            lat0, lon0 = GPS_ORIGIN_DEG
+            lat = lat0 + np.degrees(y / EARTH_R_M)
+            lon = lon0 + np.degrees(x / (EARTH_R_M * np.cos(np.radians(lat0))))
+            put(TOPICS["gps"], M.NAVSATFIX, stamp, b.navsat(stamp, lat, lon, 115.0, 1.5, FRAMES["gps"]))
+        elif kind == 3:
+            _rgb, xyz, inten = frame(i)
+            put(TOPICS["lidar"], M.POINTCLOUD2, stamp, b.cloud(stamp, xyz, inten, FRAMES["lidar"]))
+        else:
+            rgb, _xyz, _inten = frame(i)
+            current.pop(i)
+            if c.compressed:
+                put(TOPICS["compressed"], M.COMPRESSED, stamp, b.compressed(stamp, rgb, FRAMES["camera"], c.jpeg_quality))
+            else:
+                put(TOPICS["image"], M.IMAGE, stamp, b.image(stamp, rgb, FRAMES["camera"]))
+            put(TOPICS["info"], M.CAMERA_INFO, stamp, b.camera_info(stamp, K, c.width, c.height, FRAMES["camera"]))
+            if progress is not None:
+                progress(1)
+    frames.close()
+    return counts
+
+
+def simulate_drive(config: SimulateConfig, out_path: Path, workers: int = 1, town: Town | None = None,
+                   on_frame: Callable[[int, np.ndarray, np.ndarray, np.ndarray], None] | None = None,
+                   progress: Callable[..., None] | None = None) -> SimulateSummary:
+    """Simulate ``config``'s drive into ``out_path`` (.mcap or .bag), atomically; returns a summary."""
+    from stages.simulate.writer import open_sink
+
+    t_start = time.perf_counter()
+    world = build_world(config, town)
+    with open_sink(Path(out_path), compression=config.compression) as sink:
+        counts = write_drive(world, sink, workers=workers, on_frame=on_frame, progress=progress)
+    wall = time.perf_counter() - t_start
+    n = len(world.lidar_ns)
+    s_end = float(np.interp(world.duration_s, world.traj.t_s, world.traj.s_m))
+    return SimulateSummary(path=Path(out_path), frames=n, duration_s=float(world.duration_s),
+                           length_m=s_end, lap_m=world.lap_m, town_size_m=world.town.size_m, messages=counts,
+                           bytes=Path(out_path).stat().st_size, wall_s=wall)

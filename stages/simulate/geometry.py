@@ -1,0 +1,149 @@
+"""Mesh assembly for the simulated town: primitives with per-face material, colour and texture frame.
+
+Every face carries what the sensors need at a hit point: a material id (LiDAR reflectivity, shading
+model), an albedo, and for facades a texture frame (wall origin, wall axis, window pattern) so window
+and door patterns are computed from the hit point's (u, v) on the wall instead of from extra geometry.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import trimesh
+
+# Material ids (per face). Values index REFLECTIVITY.
+SKY = 0
+ASPHALT = 1
+MARKING = 2
+SIDEWALK = 3
+GRASS = 4
+FACADE = 5
+ROOF = 6
+CAR = 7
+CAR_GLASS = 8
+METAL = 9
+TRUNK = 10
+FOLIAGE = 11
+FENCE = 12
+PAVING = 13
+SIGN = 14
+
+# LiDAR reflectivity in [0, 1] per material (KITTI-like: markings and signs bright, glass dark).
+REFLECTIVITY = np.array([0.0, 0.12, 0.75, 0.30, 0.35, 0.40, 0.30, 0.45, 0.05, 0.55, 0.25, 0.30, 0.35, 0.28, 0.95],
+                        dtype=np.float32)
+
+# Texture parameters per face (10 floats): wall origin x, y; wall axis x, y (unit, along the facade);
+# window period along the wall (m); floor height (m); window width fraction; window height fraction;
+# shop front on the ground floor (0/1); top of the wall (m).
+TEX_FIELDS = 10
+
+
+@dataclass
+class MeshParts:
+    """Triangles with per-face attributes, ready to be concatenated into one ray-cast mesh."""
+
+    vertices: np.ndarray  # (V, 3) float64, world metres
+    faces: np.ndarray  # (F, 3) int64
+    material: np.ndarray  # (F,) uint8
+    albedo: np.ndarray  # (F, 3) float32 linear RGB in [0, 1]
+    tex: np.ndarray  # (F, TEX_FIELDS) float32
+    group: np.ndarray  # (F,) int32: object id (a building, a car) for per-drive colour jitter
+
+    @staticmethod
+    def empty() -> "MeshParts":
+        """No triangles."""
+        return MeshParts(np.zeros((0, 3)), np.zeros((0, 3), np.int64), np.zeros(0, np.uint8),
+                         np.zeros((0, 3), np.float32), np.zeros((0, TEX_FIELDS), np.float32), np.zeros(0, np.int32))
+
+    @staticmethod
+    def concatenate(parts: list["MeshParts"]) -> "MeshParts":
+        """Concatenate parts, re-indexing faces."""
+        parts = [p for p in parts if len(p.faces)]
+        if not parts:
+            return MeshParts.empty()
+        offsets = np.cumsum([0] + [len(p.vertices) for p in parts[:-1]])
+        return MeshParts(
+            vertices=np.concatenate([p.vertices for p in parts]),
+            faces=np.concatenate([p.faces + o for p, o in zip(parts, offsets)]),
+            material=np.concatenate([p.material for p in parts]),
+            albedo=np.concatenate([p.albedo for p in parts]),
+            tex=np.concatenate([p.tex for p in parts]),
+            group=np.concatenate([p.group for p in parts]),
+        )
+
+    def to_trimesh(self) -> trimesh.Trimesh:
+        """A trimesh with faces in the same order as the attribute arrays (no processing/merging)."""
+        return trimesh.Trimesh(vertices=self.vertices, faces=self.faces, process=False, validate=False)
+
+
+class MeshBuilder:
+    """Accumulates primitives; ``build()`` returns one :class:`MeshParts`."""
+
+    def __init__(self) -> None:
+        self._parts: list[MeshParts] = []
+
+    def add(self, mesh: trimesh.Trimesh, material: int, albedo, group: int = -1, tex=None,
+            face_material: np.ndarray | None = None, face_albedo: np.ndarray | None = None) -> None:
+        """Add a trimesh with one material/albedo (or per-face arrays) and an optional texture row."""
+        n = len(mesh.faces)
+        mat = np.full(n, material, np.uint8) if face_material is None else face_material.astype(np.uint8)
+        alb = np.tile(np.asarray(albedo, np.float32), (n, 1)) if face_albedo is None else face_albedo.astype(np.float32)
+        t = np.zeros((n, TEX_FIELDS), np.float32) if tex is None else np.asarray(tex, np.float32).reshape(-1, TEX_FIELDS)
+        if len(t) == 1 and n > 1:
+            t = np.repeat(t, n, axis=0)
+        self._parts.append(MeshParts(np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces, np.int64),
+                                     mat, alb, t, np.full(n, group, np.int32)))
+
+    def add_parts(self, parts: MeshParts) -> None:
+        """Add already-built parts."""
+        self._parts.append(parts)
+
+    def build(self) -> MeshParts:
+        """All primitives concatenated."""
+        return MeshParts.concatenate(self._parts)
+
+
+def box(center_xy, size_xyz, yaw_rad: float = 0.0, z0: float = 0.0) -> trimesh.Trimesh:
+    """An axis box of ``size_xyz`` standing on ``z0``, centred at ``center_xy``, rotated by yaw."""
+    sx, sy, sz = size_xyz
+    T = trimesh.transformations.rotation_matrix(yaw_rad, [0, 0, 1])
+    T[:3, 3] = [center_xy[0], center_xy[1], z0 + sz / 2.0]
+    return trimesh.creation.box(extents=[sx, sy, sz], transform=T)
+
+
+def quad(corners: np.ndarray) -> trimesh.Trimesh:
+    """A flat quad from 4 corners (counter-clockwise seen from the normal side)."""
+    return trimesh.Trimesh(vertices=np.asarray(corners, np.float64), faces=[[0, 1, 2], [0, 2, 3]], process=False)
+
+
+def ground_rect(x0: float, y0: float, x1: float, y1: float, z: float = 0.0) -> trimesh.Trimesh:
+    """An upward-facing rectangle at height z."""
+    return quad(np.array([[x0, y0, z], [x1, y0, z], [x1, y1, z], [x0, y1, z]]))
+
+
+def cylinder(center_xy, radius: float, height: float, z0: float = 0.0, sections: int = 8) -> trimesh.Trimesh:
+    """A vertical cylinder standing on z0."""
+    T = trimesh.transformations.translation_matrix([center_xy[0], center_xy[1], z0 + height / 2.0])
+    return trimesh.creation.cylinder(radius=radius, height=height, sections=sections, transform=T)
+
+
+def blob(center_xyz, radii_xyz, rng: np.random.Generator, subdivisions: int = 1) -> trimesh.Trimesh:
+    """A lumpy ellipsoid (tree crown, bush): an icosphere with seeded radial jitter."""
+    s = trimesh.creation.icosphere(subdivisions=subdivisions)
+    v = np.asarray(s.vertices) * (1.0 + rng.uniform(-0.18, 0.18, (len(s.vertices), 1)))
+    v = v * np.asarray(radii_xyz) + np.asarray(center_xyz)
+    return trimesh.Trimesh(vertices=v, faces=s.faces, process=False)
+
+
+def rotate(v: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """``v @ R.T`` for (N, 3) rows, without BLAS: a skinny matmul through OpenBLAS's threads costs ~10x more."""
+    R = np.asarray(R, v.dtype)
+    return v[:, 0:1] * R[:, 0] + v[:, 1:2] * R[:, 1] + v[:, 2:3] * R[:, 2]
+
+
+def dot3(v: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """Row-wise dot products of (N, 3) rows with a (3,) vector or (N, 3) rows, without BLAS."""
+    w = np.asarray(w, v.dtype)
+    if w.ndim == 1:
+        return v[:, 0] * w[0] + v[:, 1] * w[1] + v[:, 2] * w[2]
+    return v[:, 0] * w[:, 0] + v[:, 1] * w[:, 1] + v[:, 2] * w[:, 2]
