@@ -1,0 +1,53 @@
+"""`modalink evaluate`: recall@N tables, metrics.json and plots from a poses.parquet."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+from schemas.errors import ConfigError
+
+
+def _pct(v) -> str:
+    return "-" if v is None else f"{100 * v:.1f}%"
+
+
+@click.command(name="evaluate")
+@click.argument("poses", type=click.Path(dir_okay=False, path_type=Path))
+@click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path), default=None,
+              help="Folder for metrics.json and plots (default: <poses>-eval beside the file).")
+@click.option("--threshold-m", type=float, default=10.0, show_default=True, help="A match is correct within this distance.")
+@click.pass_obj
+def command(ui, poses: Path, out_dir: Path | None, threshold_m: float) -> None:
+    """recall@1/5/10/1% within --threshold-m, a 5-50 m sweep, metrics.json, recall curve and trajectory PNGs."""
+    import numpy as np
+
+    from stages.evaluate.plots import plot_recall_curve, plot_trajectory
+    from stages.evaluate.run import correct_mask, evaluate_table, query_arrays
+    from stages.io.atomic import write_json_atomic
+    from stages.localize.poses_io import read_poses
+
+    if not threshold_m > 0:
+        raise ConfigError(f"--threshold-m must be > 0, got {threshold_m}")
+    table = read_poses(poses)
+    metrics = evaluate_table(table, threshold_m, where=str(poses))
+    out_dir = out_dir or poses.with_name(poses.stem + "-eval")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    ui.info(f"map {metrics['map_name']} {metrics['map_version']} ({metrics['map_keyframes']} keyframes), "
+            f"threshold {threshold_m:g} m")
+    rows = []
+    for proto, r in metrics["protocols"].items():
+        rows.append([proto, r["queries"], r["evaluable"], r["excluded_no_gt"] + r["excluded_unmapped"],
+                     _pct(r["recall@1"]), _pct(r["recall@5"]), _pct(r["recall@10"]), f"{_pct(r['recall@1%'])} (N={r['one_percent_n']})"])
+    ui.table(["protocol", "queries", "evaluable", "excluded", "R@1", "R@5", "R@10", "R@1%"], rows)
+    for proto, r in metrics["protocols"].items():
+        ui.info(f"\nsweep ({proto}): R@1 by threshold")
+        ui.table(["threshold_m", "evaluable", "R@1", "R@5", "R@1%"],
+                 [[f"{s['threshold_m']:g}", s["evaluable"], _pct(s["recall@1"]), _pct(s["recall@5"]), _pct(s["recall@1%"])] for s in r["sweep"]])
+    write_json_atomic(out_dir / "metrics.json", metrics)
+    plot_recall_curve(metrics, out_dir / "recall_at_n.png")
+    a = query_arrays(table)
+    correct, evaluable = correct_mask(table, threshold_m)
+    have = np.isfinite(a["gt"][:, 0])
+    plot_trajectory(a["gt"][have][:, :2], correct[have], evaluable[have], a["est"][:, :2], out_dir / "trajectory.png", threshold_m)
+    ui.info(f"\nwrote {out_dir / 'metrics.json'}, recall_at_n.png, trajectory.png")

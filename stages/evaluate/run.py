@@ -1,0 +1,62 @@
+"""Evaluate a poses table: metrics per protocol (revisit / same-traversal) from its own columns."""
+from __future__ import annotations
+
+import numpy as np
+import pyarrow as pa
+
+from schemas.errors import InputError
+from stages.evaluate.metrics import SWEEP_THRESHOLDS_M, evaluate_queries, match_distances, correct_at
+from stages.localize.poses_io import poses_metadata
+
+
+def _ragged(col: pa.ChunkedArray, k: int) -> np.ndarray:
+    """list<float64> column -> (Q, k) array padded with NaN."""
+    rows = col.to_pylist()
+    out = np.full((len(rows), k), np.nan)
+    for i, r in enumerate(rows):
+        n = min(k, len(r))
+        out[i, :n] = r[:n]
+    return out
+
+
+def query_arrays(table: pa.Table) -> dict[str, np.ndarray]:
+    """gt (Q,3) with NaN where missing, topk positions (Q,K,3), nearest-map distance (Q,), protocol, drive."""
+    k = max((len(r) for r in table.column("topk_ids").to_pylist()), default=0)
+    gt = np.stack([np.asarray(table.column(c).to_pylist(), dtype=np.float64) if table.num_rows else np.zeros(0)
+                   for c in ("gt_x", "gt_y", "gt_z")], axis=1) if table.num_rows else np.zeros((0, 3))
+    topk = np.stack([_ragged(table.column(c), k) for c in ("topk_x", "topk_y", "topk_z")], axis=2) if table.num_rows else np.zeros((0, k, 3))
+    nearest = np.asarray(table.column("gt_nearest_map_m").to_pylist(), dtype=np.float64)
+    est = np.stack([np.asarray(table.column(c).to_numpy(), dtype=np.float64) for c in ("x", "y", "z")], axis=1) if table.num_rows else np.zeros((0, 3))
+    return {"gt": gt, "topk": topk, "nearest": nearest, "est": est,
+            "protocol": np.asarray(table.column("protocol").to_pylist(), dtype=object),
+            "drive": np.asarray(table.column("drive").to_pylist(), dtype=object)}
+
+
+def evaluate_table(table: pa.Table, threshold_m: float = 10.0, thresholds_m=SWEEP_THRESHOLDS_M, where: str = "poses") -> dict:
+    """metrics.json content: per protocol and overall, at ``threshold_m`` plus the sweep and curve."""
+    meta = poses_metadata(table)
+    try:
+        map_n = int(meta["map_keyframes"])
+    except (KeyError, ValueError):
+        raise InputError(f"{where}: no map keyframe count in the file metadata; re-run `modalink localize`") from None
+    a = query_arrays(table)
+    if not np.isfinite(a["nearest"]).any():
+        raise InputError(f"{where}: no query has ground truth in the map's world frame; nothing to evaluate "
+                         "(the query drive needs poses in the map's frame)")
+    out = {"map_name": meta.get("map_name"), "map_version": meta.get("map_version"), "map_keyframes": map_n,
+           "threshold_m": float(threshold_m), "protocols": {}}
+    for proto in sorted(set(a["protocol"])):
+        sel = a["protocol"] == proto
+        res = evaluate_queries(a["gt"][sel], a["topk"][sel], a["nearest"][sel], map_n, threshold_m, thresholds_m)
+        res["drives"] = sorted(set(a["drive"][sel]))
+        out["protocols"][proto] = res
+    return out
+
+
+def correct_mask(table: pa.Table, threshold_m: float = 10.0) -> tuple[np.ndarray, np.ndarray]:
+    """(correct@1, evaluable) per row, for the trajectory plot."""
+    from stages.evaluate.metrics import evaluable
+
+    a = query_arrays(table)
+    dist = match_distances(a["gt"], a["topk"])
+    return correct_at(dist, 1, threshold_m), evaluable(a["nearest"], threshold_m)

@@ -1,0 +1,46 @@
+"""Read and write poses.parquet (schemas/poses.py), atomically and with the contract in its metadata."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from schemas.errors import InputError
+from schemas.poses import POSES_CONTRACT, POSES_SCHEMA
+from schemas.versioning import read_metadata_version
+from stages.io.atomic import atomic_path
+
+
+def poses_table(columns: dict, metadata: dict[str, str]) -> pa.Table:
+    """Build a poses table from column lists, with ``modalink.*`` file metadata added."""
+    meta = {**POSES_SCHEMA.metadata, **{f"modalink.{k}".encode(): str(v).encode() for k, v in metadata.items()}}
+    return pa.table(columns, schema=POSES_SCHEMA.with_metadata(meta))
+
+
+def write_poses(table: pa.Table, path: Path) -> None:
+    """Write poses.parquet atomically (temp file, fsync, rename)."""
+    with atomic_path(Path(path)) as tmp:
+        pq.write_table(table, tmp, compression="zstd")
+
+
+def read_poses(path: Path) -> pa.Table:
+    """Read poses.parquet, refusing files that are not (or newer than) the poses contract."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{path}: not found; write it with `modalink localize LOG --out {path.name}`")
+    try:
+        table = pq.read_table(path)
+    except (pa.ArrowInvalid, OSError) as exc:
+        raise InputError(f"{path}: not a readable Parquet file ({str(exc)[:100]}); re-run `modalink localize`") from None
+    read_metadata_version(table.schema.metadata, POSES_CONTRACT, str(path))
+    missing = [f.name for f in POSES_SCHEMA if f.name not in table.column_names]
+    if missing:
+        raise InputError(f"{path}: poses file lacks columns {', '.join(missing)}; re-run `modalink localize`")
+    return table
+
+
+def poses_metadata(table: pa.Table) -> dict[str, str]:
+    """The ``modalink.*`` file metadata of a poses table, keys without the prefix."""
+    meta = table.schema.metadata or {}
+    return {k.decode()[len("modalink."):]: v.decode() for k, v in meta.items() if k.startswith(b"modalink.")}

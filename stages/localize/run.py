@@ -1,0 +1,229 @@
+"""Localize a new drive's camera images against a map: crop like the shards, encode, search.
+
+Only camera images are read (``need_lidar=False``). The FoV crop is the one ingest applied to the
+map's keyframes, taken from the map's manifest (its shards' FovConfig), computed from the query
+drive's *own* CameraInfo: the crop window follows the query camera's intrinsics. When the query log
+also carries a LiDAR->camera extrinsic (``T_cam_lidar``), it is passed to the crop so the window is
+cut exactly as ingest cut it from that rig; a camera-only log gets the window from intrinsics and
+the FoV config alone (the LiDAR's elevation limit), which is what a camera-only car can know.
+
+Ground truth: when the query drive has poses whose world frame is the map's, each query gets its
+interpolated ``T_world_cam`` and the error of the estimate; otherwise those columns are null.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from schemas.config import FovConfig, SourceConfig
+from schemas.errors import CalibrationError, ConfigError, InputError
+from schemas.poses import GT_COLS, POSE_COLS, PROTOCOL_REVISIT, PROTOCOL_SAME
+from stages.evaluate.metrics import one_percent_n
+from stages.index.geometry import pose_columns
+from stages.index.loaded import LoadedMap
+from stages.localize.poses_io import poses_table
+
+PROGRESS_EVERY = 1
+
+
+@dataclass
+class QueryPlan:
+    """Which camera frames of a drive are queries, and their ground truth where known."""
+
+    drive: str
+    cam_idx: np.ndarray  # indices into DriveIndex.camera
+    stamps_ns: np.ndarray
+    T_world_cam_gt: np.ndarray | None  # (Q, 4, 4) or None; rows of NaN where the trajectory does not cover
+    warnings: list[str] = field(default_factory=list)
+
+
+def check_compatible(lmap: LoadedMap, encoder: Any, preset: str | None = None) -> None:
+    """Refuse an encoder or preset the map was not built with.
+
+    Raises:
+        ConfigError: the model checksum, descriptor dimension, model config or preset differ.
+    """
+    m = lmap.manifest
+    ref = f"map {m.name} {m.version}"
+    if encoder.checksum != m.model_checksum:
+        raise ConfigError(
+            f"{ref} was built with model {m.model_name!r} (sha256 {m.model_checksum[:12]}), but the given model is "
+            f"sha256 {encoder.checksum[:12]}; pass that model with --model or rebuild the map with `modalink build-map`")
+    if int(encoder.descriptor_dim) != int(m.descriptor_dim):
+        raise ConfigError(f"{ref} holds {m.descriptor_dim}-D descriptors, the model makes {encoder.descriptor_dim}-D; rebuild the map")
+    if preset is not None and m.preset and preset != m.preset:
+        raise ConfigError(f"{ref} was built with the {m.preset!r} preset, not {preset!r}; drop --preset or rebuild the map")
+
+
+def fov_config_of(lmap: LoadedMap, fallback: FovConfig) -> FovConfig:
+    """The FovConfig recorded in the map (unknown keys ignored), else ``fallback``."""
+    rec = lmap.manifest.fov or {}
+    known = {f.name for f in fields(FovConfig)}
+    try:
+        return FovConfig(**{k: v for k, v in rec.items() if k in known}) if rec else fallback
+    except TypeError:
+        return fallback
+
+
+def plan_queries(index, lmap: LoadedMap, every: int = 1, keyframes_m: float = 0.0) -> QueryPlan:
+    """Pick query frames (every Nth, or one per ``keyframes_m`` of travel) and attach ground truth."""
+    from stages.poses.keyframes import select_keyframes
+    from stages.poses.trajectory import Trajectory, travelled_m
+
+    where = str(index.log_path)
+    if not index.camera:
+        raise InputError(f"{where}: no camera images on {index.camera_topic or 'any topic'}; check `modalink inspect {where}`")
+    if every < 1:
+        raise ConfigError(f"--every must be >= 1, got {every}")
+    stamps = np.asarray([r.stamp_ns for r in index.camera], dtype=np.int64)
+    warnings: list[str] = []
+    T_gt = None
+    covered = np.ones(len(stamps), bool)
+    if index.poses is not None:
+        traj = Trajectory(index.poses.stamps_ns, index.poses.T_world_body, source=index.poses.source)
+        covered = traj.covers(stamps)
+        T_body_cam = index.T_body_cam if index.T_body_cam is not None else np.eye(4)
+        T_all = np.full((len(stamps), 4, 4), np.nan)
+        if covered.any():
+            T_all[covered] = traj.interpolate(stamps[covered]) @ T_body_cam
+        T_gt = T_all
+    if keyframes_m > 0:
+        if T_gt is None:
+            raise InputError(f"{where}: --keyframes {keyframes_m:g}m needs the drive's poses, and it has none; use --every N")
+        idx_cov = np.flatnonzero(covered)
+        sel = idx_cov[select_keyframes(travelled_m(T_gt[idx_cov]), keyframes_m)]
+    else:
+        sel = np.arange(0, len(stamps), every)
+    if T_gt is not None and index.poses.world_frame != lmap.manifest.world_frame:
+        warnings.append(f"{where}: poses are in frame {index.poses.world_frame!r}, the map in {lmap.manifest.world_frame!r}; "
+                        "no ground truth, errors left empty")
+        T_gt = None
+    return QueryPlan(drive=index.drive_id, cam_idx=sel, stamps_ns=stamps[sel],
+                     T_world_cam_gt=None if T_gt is None else T_gt[sel], warnings=warnings)
+
+
+def stored_k(top_k: int, map_keyframes: int) -> int:
+    """How many matches a row keeps: the asked top-k, at least 10 and recall@1 %'s N, at most the map."""
+    return int(min(map_keyframes, max(top_k, 10, one_percent_n(map_keyframes))))
+
+
+def localize_log(
+    log_path: Path,
+    lmap: LoadedMap,
+    encoder: Any,
+    *,
+    source: SourceConfig | None = None,
+    fov: FovConfig | None = None,
+    every: int = 1,
+    keyframes_m: float = 0.0,
+    top_k: int = 10,
+    batch_size: int = 16,
+    on_total: Callable[[int], None] | None = None,
+    on_progress: Callable[[int], None] | None = None,
+) -> tuple[dict[str, list], list[str]]:
+    """Localize one drive log's camera images; returns poses columns (see schemas/poses.py) and warnings."""
+    from stages.fov.transform import crop_camera_image
+    from stages.sources.open import open_log
+
+    fov = fov_config_of(lmap, fov or FovConfig())
+    log = open_log(Path(log_path))
+    try:
+        index = log.index(source or SourceConfig(), need_lidar=False)
+        if index.camera_calibration is None:
+            raise CalibrationError(f"{log_path}: no camera intrinsics (CameraInfo or KITTI calib_cam_to_cam.txt); "
+                                   "localize needs them for the FoV crop")
+        plan = plan_queries(index, lmap, every, keyframes_m)
+        if on_total is not None:
+            on_total(len(plan.cam_idx))
+        K = np.asarray(index.camera_calibration.K, dtype=np.float64)
+        k = stored_k(top_k, lmap.manifest.keyframe_count)
+        refs = [index.camera[i] for i in plan.cam_idx]
+        scores_all, ids_all = [], []
+        batch: list[np.ndarray] = []
+
+        def flush():
+            d = np.asarray(encoder.encode_rgb(np.stack(batch)), dtype=np.float32)
+            s, i = lmap.search(d, k)
+            scores_all.append(s)
+            ids_all.append(i)
+            if on_progress is not None:
+                on_progress(len(batch))
+            batch.clear()
+
+        for _ref, rgb in log.read_images(refs):
+            out, _K_out, _window = crop_camera_image(rgb, K, index.T_cam_lidar, fov)
+            batch.append(out)
+            if len(batch) >= batch_size:
+                flush()
+        if batch:
+            flush()
+    finally:
+        log.close()
+    scores = np.concatenate(scores_all) if scores_all else np.zeros((0, k), np.float32)
+    ids = np.concatenate(ids_all) if ids_all else np.zeros((0, k), np.int64)
+    if len(ids) != len(plan.cam_idx):
+        raise InputError(f"{log_path}: read {len(ids)} of {len(plan.cam_idx)} query images; the log is truncated")
+    return result_columns(plan, lmap, scores, ids), plan.warnings
+
+
+def result_columns(plan: QueryPlan, lmap: LoadedMap, scores: np.ndarray, ids: np.ndarray) -> dict[str, list]:
+    """Poses columns from search results (pure: arrays in, columns out)."""
+    q = len(ids)
+    best = ids[:, 0] if q else np.zeros(0, np.int64)
+    est = lmap.pose[best] if q else np.zeros((0, 7))
+    protocol = PROTOCOL_SAME if plan.drive in set(lmap.manifest.drives) else PROTOCOL_REVISIT
+    cols: dict[str, Any] = {
+        "stamp_ns": plan.stamps_ns.astype(np.int64), "query_index": np.arange(q, dtype=np.int32),
+        "frame_index": plan.cam_idx.astype(np.int32), "drive": [plan.drive] * q,
+        **{c: est[:, j] for j, c in enumerate(POSE_COLS)},
+        "match_id": best.astype(np.int64), "match_drive": [str(v) for v in lmap.drive[best]],
+        "match_keyframe_index": lmap.keyframe_index[best].astype(np.int32),
+        "score": scores[:, 0].astype(np.float32) if q else np.zeros(0, np.float32),
+        "distance": np.sqrt(np.maximum(0.0, 2.0 - 2.0 * scores[:, 0])).astype(np.float32) if q else np.zeros(0, np.float32),
+        "topk_ids": [list(map(int, r)) for r in ids], "topk_scores": [list(map(float, r)) for r in scores],
+        "topk_x": [list(lmap.pose[r, 0]) for r in ids], "topk_y": [list(lmap.pose[r, 1]) for r in ids],
+        "topk_z": [list(lmap.pose[r, 2]) for r in ids],
+        "map_name": [lmap.manifest.name] * q, "map_version": [lmap.manifest.version] * q, "protocol": [protocol] * q,
+    }
+    if plan.T_world_cam_gt is not None and q:
+        T = plan.T_world_cam_gt
+        ok = np.isfinite(T).all(axis=(1, 2))
+        gt = np.full((q, 7), np.nan)
+        if ok.any():
+            g = pose_columns(T[ok])
+            gt[ok] = np.stack([g[c] for c in POSE_COLS], axis=1)
+        err = np.linalg.norm(est[:, :3] - gt[:, :3], axis=1)
+        nearest, _ = cKDTree(lmap.positions).query(np.where(ok[:, None], gt[:, :3], 0.0))
+        nearest = np.where(ok, nearest, np.nan)
+        for j, c in enumerate(GT_COLS):
+            cols[c] = _nullable(gt[:, j])
+        cols["error_m"] = _nullable(err)
+        cols["gt_nearest_map_m"] = _nullable(nearest)
+    else:
+        for c in (*GT_COLS, "error_m", "gt_nearest_map_m"):
+            cols[c] = [None] * q
+    return cols
+
+
+def _nullable(a: np.ndarray) -> list:
+    return [None if not np.isfinite(v) else float(v) for v in a]
+
+
+def concat_columns(parts: list[dict[str, list]]) -> dict[str, list]:
+    """Concatenate several drives' columns (for `localize LOG...`)."""
+    out: dict[str, list] = {}
+    for p in parts:
+        for k, v in p.items():
+            out.setdefault(k, []).extend(list(v))
+    return out
+
+
+def build_poses_table(columns: dict[str, list], lmap: LoadedMap, top_k: int):
+    """The poses table with file metadata (map name, version, keyframes, asked top-k)."""
+    m = lmap.manifest
+    return poses_table(columns, {"map_name": m.name, "map_version": m.version,
+                                 "map_keyframes": m.keyframe_count, "top_k": top_k})
