@@ -36,3 +36,16 @@ json_option = click.option("--json", "json_path", type=click.Path(dir_okay=False
 @click.group(name="bench")
 def command() -> None:
     """Performance figures for each stage (not tests)."""
+
+
+@command.command(name="ingest")
+@click.option("--size-gb", type=float, default=1.0, show_default=True, help="Size of the MCAP the bench writes.")
+@click.option("--work-dir", type=click.Path(file_okay=False, path_type=Path), default=Path("bench-out"), show_default=True)
+@click.option("--repeats", type=int, default=1, show_default=True)
+@click.option("--keep", is_flag=True, help="Keep the written MCAP.")
+@json_option
+def ingest_bench(size_gb: float, work_dir: Path, repeats: int, keep: bool, json_path: Path | None) -> None:
+    """Ingest of a >= 1 GB uncompressed MCAP vs `cat`, bytes read, keyframes/s, peak RSS, completion ms."""
+    from stages.bench.ingest import bench_ingest
+
+    emit(bench_ingest(work_dir, size_gb, repeats, keep), json_path)

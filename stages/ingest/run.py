@@ -13,8 +13,12 @@ the manifest exists), so a finished rerun changes no byte.
 """
 from __future__ import annotations
 
+import contextlib
 import json
+import os
 import time
+from collections import deque
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
@@ -30,7 +34,7 @@ from stages.io.atomic import remove_stale_temps, sha256_file, write_json_atomic
 from stages.poses.keyframes import select_keyframes
 from stages.poses.sync import pair_nearest
 from stages.poses.trajectory import Trajectory, travelled_m
-from stages.shards.writer import ShardSink, part_name
+from stages.shards.writer import ShardSink, part_name, record_to_row
 from stages.sources.open import open_log
 from stages.sources.records import DriveIndex
 
@@ -161,32 +165,50 @@ def ingest_log(
         calib = index.camera_calibration
         images = log.read_images(cam_refs)
         clouds = log.read_clouds(lidar_refs)
-        for k, ((cam_ref, rgb), (lidar_ref, xyz)) in enumerate(zip(images, clouds), start=start):
-            if on_keyframe:
-                on_keyframe()
-            if xyz.shape[0] == 0:
-                # An empty or all-NaN scan cannot make a depth image: skip the keyframe, count it.
-                empty_clouds += 1
-                continue
-            fov = fov_transform(rgb, xyz, calib.K, index.T_cam_lidar, cfg.fov)
-            T_world_cam = plan.T_world_cam[k]
-            sink.add(KeyframeRecord(
-                drive_id=drive_id, keyframe_index=n_written, frame_index=int(cam_ref.index),
-                stamp_ns=int(cam_ref.stamp_ns), lidar_stamp_ns=int(lidar_ref.stamp_ns),
-                travelled_m=float(plan.travelled_m[k]), T_world_cam=T_world_cam,
-                T_world_lidar=T_world_cam @ index.T_cam_lidar, T_cam_lidar=index.T_cam_lidar,
-                K=fov.K, rgb=fov.rgb, depth_m=fov.depth_m, mask=fov.mask, cloud_xyz=fov.cloud_in_frustum,
-                crop_top=fov.crop_top, crop_bottom=fov.crop_bottom,
-                source_width=int(rgb.shape[1]), source_height=int(rgb.shape[0]), K_source=calib.K,
-                world_frame=index.poses.world_frame, source=log_path.name,
-                camera_topic=index.camera_topic, lidar_topic=index.lidar_topic or "",
-                depth_scale_m=cfg.fov.depth_scale_m,
-            ))
-            n_written += 1
-            if len(sink.rows) >= rows_per_part:
-                sink.flush()
-                progress["parts"].append({"plan_end": k + 1, "empty_clouds": empty_clouds})
-                write_json_atomic(shard_dir / PROGRESS, progress)
+        # Reading stays on this thread (in log order); the FoV transform and PNG encoding of each keyframe
+        # run on a small thread pool (numpy and cv2 release the GIL), at most 2 per worker in flight so
+        # memory stays bounded. Rows are consumed in order, so the output bytes do not depend on timing.
+        in_flight: deque = deque()
+        with ThreadPoolExecutor(max_workers=_workers()) as pool:
+            def drain(limit: int) -> None:
+                nonlocal n_written
+                while len(in_flight) > limit:
+                    k_done, fut = in_flight.popleft()
+                    sink.add_row(fut.result())
+                    n_written += 1
+                    if len(sink.rows) >= rows_per_part:
+                        sink.flush()
+                        progress["parts"].append({"plan_end": k_done + 1, "empty_clouds": empty_clouds})
+                        write_json_atomic(shard_dir / PROGRESS, progress)
+
+            try:
+                for k, ((cam_ref, rgb), (lidar_ref, xyz)) in enumerate(zip(images, clouds), start=start):
+                    if on_keyframe:
+                        on_keyframe()
+                    if xyz.shape[0] == 0:
+                        # An empty or all-NaN scan cannot make a depth image: skip the keyframe, count it.
+                        drain(0)  # earlier keyframes first, so the skip count recorded per part stays exact
+                        empty_clouds += 1
+                        continue
+                    meta = dict(
+                        drive_id=drive_id, keyframe_index=n_written + len(in_flight), frame_index=int(cam_ref.index),
+                        stamp_ns=int(cam_ref.stamp_ns), lidar_stamp_ns=int(lidar_ref.stamp_ns),
+                        travelled_m=float(plan.travelled_m[k]), T_world_cam=plan.T_world_cam[k],
+                        T_world_lidar=plan.T_world_cam[k] @ index.T_cam_lidar, T_cam_lidar=index.T_cam_lidar,
+                        source_width=int(rgb.shape[1]), source_height=int(rgb.shape[0]), K_source=calib.K,
+                        world_frame=index.poses.world_frame, source=log_path.name,
+                        camera_topic=index.camera_topic, lidar_topic=index.lidar_topic or "",
+                        depth_scale_m=cfg.fov.depth_scale_m,
+                    )
+                    in_flight.append((k, pool.submit(_keyframe_row, rgb, xyz, calib.K, index.T_cam_lidar, cfg, meta)))
+                    drain(2 * _workers())
+            except BaseException:
+                # Interrupted (Ctrl-C, a bad frame): keep the keyframes already transformed so a rerun
+                # resumes after the last full part, then re-raise.
+                with contextlib.suppress(Exception):
+                    drain(0)
+                raise
+            drain(0)
         sink.close()
         if empty_clouds:
             skipped["empty_cloud"] = skipped.get("empty_cloud", 0) + empty_clouds
@@ -215,6 +237,19 @@ def ingest_log(
     (shard_dir / PROGRESS).unlink(missing_ok=True)
     return IngestResult(drive_id, shard_dir, n_written, manifest["skipped"], bytes_read,
                         time.perf_counter() - t0, warnings=warnings, manifest=manifest)
+
+
+def _workers() -> int:
+    return max(1, min(4, os.cpu_count() or 1))
+
+
+def _keyframe_row(rgb: np.ndarray, xyz: np.ndarray, K: np.ndarray, T_cam_lidar: np.ndarray,
+                  cfg: ModalinkConfig, meta: dict) -> dict:
+    """FoV transform of one keyframe and its encoded shard row (runs on the ingest thread pool)."""
+    fov = fov_transform(rgb, xyz, K, T_cam_lidar, cfg.fov)
+    return record_to_row(KeyframeRecord(
+        K=fov.K, rgb=fov.rgb, depth_m=fov.depth_m, mask=fov.mask, cloud_xyz=fov.cloud_in_frustum,
+        crop_top=fov.crop_top, crop_bottom=fov.crop_bottom, **meta))
 
 
 def _resumable_parts(shard_dir: Path, key: dict, rows_per_part: int) -> list[dict]:

@@ -11,7 +11,9 @@ def encode_png(image: np.ndarray) -> bytes:
     """PNG bytes of an (H,W) uint8/uint16 or (H,W,3) uint8 RGB image (stored as RGB, not BGR)."""
     if image.ndim == 3:
         image = cv2.cvtColor(image, cv2.COLOR_RGB2BGR)  # cv2 writes BGR; PNG then holds RGB
-    ok, buf = cv2.imencode(".png", np.ascontiguousarray(image), [cv2.IMWRITE_PNG_COMPRESSION, 1])
+    # Level 0 (stored): 3-4x faster than deflate, and the Parquet column's zstd then compresses the cell
+    # smaller than deflate level 1 would (measured on KITTI crops).
+    ok, buf = cv2.imencode(".png", np.ascontiguousarray(image), [cv2.IMWRITE_PNG_COMPRESSION, 0])
     if not ok:  # pragma: no cover - cv2 failing on a valid array
         raise InputError("could not PNG-encode an image for the shard")
     return buf.tobytes()

@@ -76,7 +76,11 @@ class ShardSink:
 
     def add(self, rec: KeyframeRecord) -> None:
         """Add one keyframe; flushes a part when full."""
-        self.rows.append(record_to_row(rec))
+        self.add_row(record_to_row(rec))
+
+    def add_row(self, row: dict) -> None:
+        """Add one already encoded row (see :func:`record_to_row`); flushes a part when full."""
+        self.rows.append(row)
         if len(self.rows) >= self.rows_per_part:
             self.flush()
 

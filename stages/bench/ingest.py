@@ -1,0 +1,130 @@
+"""Ingest bench: writes an uncompressed MCAP of about ``size_gb`` (10 Hz, 1242x375 rgb8, ~120k-point
+clouds, 10 m/s so one frame in five is a 5 m keyframe), then measures in one run: file size, bytes the
+ingest read, ingest wall and keyframes/s, ``cat FILE > /dev/null`` wall for reference, peak RSS of the
+ingest process, and the completion time per 800x128 crop. Returns figures; prints nothing.
+"""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from stages.bench.completion import K_KITTI, KITTI_H, KITTI_W, synthetic_scan, time_completion
+
+R_BASE_CAM = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+
+
+def write_bench_mcap(path: Path, size_gb: float, speed_mps: float = 10.0, rate_hz: float = 10.0,
+                     n_points: int = 120_000) -> dict:
+    """Write the bench drive; returns {frames, size_bytes, write_s}."""
+    from stages.simulate.writer import McapSink
+    from stages.io.atomic import atomic_path
+
+    t0 = time.perf_counter()
+    rng = np.random.default_rng(0)
+    scan = synthetic_scan(n_azimuth=max(1, n_points // 64))[:n_points]
+    intensity = rng.random(len(scan)).astype(np.float32)
+    per_frame = KITTI_W * KITTI_H * 3 + len(scan) * 16 + 2000
+    n_frames = int(np.ceil(size_gb * 1e9 / per_frame))
+    base = rng.integers(0, 256, (KITTI_H, KITTI_W, 3), dtype=np.uint8)
+    T_base_cam = np.eye(4)
+    T_base_cam[:3, :3] = R_BASE_CAM
+    T_base_cam[:3, 3] = [0.3, 0.0, 1.6]
+    T_base_lidar = np.eye(4)
+    T_base_lidar[:3, 3] = [0.0, 0.0, 1.7]
+    t_start = 1_700_000_000_000_000_000
+    dt = int(1e9 / rate_hz)
+    with atomic_path(path) as tmp, open(tmp, "wb") as fh:
+        sink = McapSink(fh, compression="none", chunk_size=4 << 20)
+        b = sink.builder
+        sink.write("/tf_static", "tf2_msgs/msg/TFMessage", t_start, b.tf([
+            b.transform(t_start, "base_link", "camera", T_base_cam),
+            b.transform(t_start, "base_link", "velodyne", T_base_lidar)]))
+        sink.write("/camera/camera_info", "sensor_msgs/msg/CameraInfo", t_start,
+                   b.camera_info(t_start, K_KITTI, KITTI_W, KITTI_H, "camera"))
+        odo_per_frame = 5  # 50 Hz odometry
+        for k in range(n_frames):
+            s = t_start + k * dt
+            for j in range(odo_per_frame):
+                so = s + j * dt // odo_per_frame
+                T = np.eye(4)
+                T[0, 3] = speed_mps * (so - t_start) * 1e-9
+                sink.write("/odom", "nav_msgs/msg/Odometry", so,
+                           b.odometry(so, T, np.array([speed_mps, 0, 0]), np.zeros(3), "map", "base_link"))
+            img = np.roll(base, k * 7, axis=1)
+            sink.write("/camera/image_raw", "sensor_msgs/msg/Image", s + 3_000_000, b.image(s + 3_000_000, img, "camera"))
+            sink.write("/velodyne_points", "sensor_msgs/msg/PointCloud2", s, b.cloud(s, scan, intensity, "velodyne"))
+        sink.finish()
+    return {"frames": n_frames, "size_bytes": path.stat().st_size, "write_s": time.perf_counter() - t0}
+
+
+_CHILD = r"""
+import json, resource, sys, time
+from pathlib import Path
+from pipeline.config import build_config
+from stages.ingest.run import ingest_log
+log, out = Path(sys.argv[1]), Path(sys.argv[2])
+t0 = time.perf_counter()
+res = ingest_log(log, out, build_config("paper"), "bench")
+wall = time.perf_counter() - t0
+print(json.dumps({"keyframes": res.keyframes, "bytes_read": res.bytes_read, "wall_s": wall,
+                  "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
+"""
+
+
+def _drop_caches() -> bool:
+    try:
+        subprocess.run(["sync"], check=False)
+        Path("/proc/sys/vm/drop_caches").write_text("3\n")
+        return True
+    except OSError:
+        return False
+
+
+def bench_ingest(work_dir: Path, size_gb: float = 1.0, repeats: int = 1, keep: bool = False) -> dict:
+    """Write the bench MCAP under ``work_dir`` and measure ingest against ``cat``; see module docstring."""
+    work_dir = Path(work_dir)
+    work_dir.mkdir(parents=True, exist_ok=True)
+    log = work_dir / "bench_ingest.mcap"
+    written = write_bench_mcap(log, size_gb)
+    cats, runs = [], []
+    cold = False
+    for r in range(repeats):
+        cold = _drop_caches()
+        t0 = time.perf_counter()
+        subprocess.run(f"cat '{log}' > /dev/null", shell=True, check=True)
+        cats.append(time.perf_counter() - t0)
+        cold = _drop_caches() and cold
+        out = work_dir / f"shards-{r}"
+        proc = subprocess.run([sys.executable, "-c", _CHILD, str(log), str(out)], capture_output=True, text=True, check=True)
+        runs.append(json.loads(proc.stdout.strip().splitlines()[-1]))
+        import shutil
+
+        shutil.rmtree(out, ignore_errors=True)
+    wall = float(np.median([r["wall_s"] for r in runs]))
+    size = written["size_bytes"]
+    figures = {
+        "file_size_bytes": size,
+        "frames": written["frames"],
+        "keyframes": runs[0]["keyframes"],
+        "bytes_read": runs[0]["bytes_read"],
+        "bytes_read_ratio": runs[0]["bytes_read"] / size,
+        "ingest_wall_s": wall,
+        "keyframes_per_s": runs[0]["keyframes"] / wall,
+        "cat_wall_s": float(np.median(cats)),
+        "ingest_over_cat": wall / float(np.median(cats)),
+        "peak_rss_mb": max(r["peak_rss_mb"] for r in runs),
+        "page_cache_dropped": cold,
+        "write_s": written["write_s"],
+        "repeats": repeats,
+    }
+    comp = time_completion(repeats=50)
+    figures["completion_ms_per_800x128_crop"] = comp["completion_ms_median"]
+    figures["fov_transform_ms_median"] = comp["fov_transform_ms_median"]
+    if not keep:
+        log.unlink(missing_ok=True)
+    return figures
