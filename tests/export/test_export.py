@@ -1,0 +1,65 @@
+"""Exports read back: TUM text parsed (and by evo when installed), MCAP by mcap's reader + ROS 2 decoder."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from stages.export.tum import read_tum, tum_text
+from stages.localize.poses_io import write_poses
+from tests.evaluate.poses_fixtures import HAND_MADE, make_table
+
+
+@pytest.fixture
+def poses_file(tmp_path):
+    path = tmp_path / "poses.parquet"
+    write_poses(make_table(HAND_MADE, map_keyframes=150), path)
+    return path
+
+
+def test_tum_exact_stamps_and_nan_rows_skipped():
+    text = tum_text(np.array([1_317_000_000_123_456_789, 5]), np.array([[1, 2, 3, 0, 0, 0, 1.0], [np.nan] * 7]))
+    assert text == "1317000000.123456789 1 2 3 0 0 0 1\n"
+
+
+def test_cli_tum_and_mcap_read_back(poses_file, tmp_path, run_cli):
+    est, gt, mc = tmp_path / "est.txt", tmp_path / "gt.txt", tmp_path / "out.mcap"
+    code, out, err = run_cli("export", str(poses_file), "--tum", str(est), "--gt-tum", str(gt), "--mcap", str(mc))
+    assert code == 0, err
+    t, p = read_tum(est)
+    assert len(t) == 5
+    np.testing.assert_allclose(t, 1e9 + 0.5 * np.arange(5))
+    np.testing.assert_allclose(p[:, 0], [5.0, 130.0, 300.0, 420.0, 0.0])
+    np.testing.assert_allclose(p[:, 3:], [[0, 0, 0, 1.0]] * 5)
+    tg, pg = read_tum(gt)
+    assert len(tg) == 4  # the query without ground truth is left out
+    np.testing.assert_allclose(pg[:, 0], [0.0, 100.0, 200.0, 400.0])
+    try:
+        from evo.tools import file_interface
+    except ImportError:
+        pass  # evo is optional; the TUM format is checked above
+    else:
+        traj = file_interface.read_tum_trajectory_file(str(est))
+        assert traj.num_poses == 5
+
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+
+    with open(mc, "rb") as fh:
+        reader = make_reader(fh, decoder_factories=[DecoderFactory()])
+        msgs = list(reader.iter_decoded_messages())
+    poses = [(c.topic, s.name, m, d) for s, c, m, d in msgs if c.topic == "/modalink/pose"]
+    marks = [(c.topic, s.name, m, d) for s, c, m, d in msgs if c.topic == "/modalink/matches"]
+    assert len(poses) == 5 and len(marks) == 5
+    assert poses[0][1] == "geometry_msgs/PoseStamped" and marks[0][1] == "visualization_msgs/MarkerArray"
+    assert [d.pose.position.x for *_, d in poses] == [5.0, 130.0, 300.0, 420.0, 0.0]
+    assert poses[1][3].header.stamp.sec == 10**9 and poses[1][3].header.stamp.nanosec == 500_000_000
+    assert poses[1][2].log_time == 10**18 + 500_000_000
+    m0, m1, m4 = marks[0][3].markers, marks[1][3].markers, marks[4][3].markers
+    assert len(m0) == 2 and len(m4) == 1  # sphere + truth line; no line without ground truth
+    assert m0[0].color.g > 0.5 and m1[0].color.r > 0.5  # q0 within 10 m (green), q1 30 m off (red)
+    assert [(p.x, p.y) for p in m1[1].points] == [(100.0, 0.0), (130.0, 0.0)]
+
+
+def test_nothing_to_export_is_a_clear_error(poses_file, run_cli):
+    code, out, err = run_cli("export", str(poses_file))
+    assert code == 5 and "nothing to export: give --tum FILE, --gt-tum FILE and/or --mcap FILE" in err
