@@ -35,10 +35,13 @@ def _kind(path: Path) -> str:
 @click.option("--camera-info-topic", default=None, help="CameraInfo topic when several fit.")
 @click.option("--lidar-topic", default=None, help="LiDAR topic when several fit (PointCloud2).")
 @click.option("--pose-topic", default=None, help="Pose topic (Odometry, PoseStamped, /tf or NavSatFix).")
+@click.option("--preview", "preview_path", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="Also write a PNG of a few keyframes as ingest would make them (RGB, depth over RGB, depth, mask).")
+@click.option("--preview-frames", type=int, default=3, show_default=True, help="Keyframes in the preview.")
 @config_options
 @click.pass_obj
-def command(ui, log_path: Path, camera_topic, camera_info_topic, lidar_topic, pose_topic,
-            preset, config_path, overrides) -> None:
+def command(ui, log_path: Path, camera_topic, camera_info_topic, lidar_topic, pose_topic, preview_path,
+            preview_frames, preset, config_path, overrides) -> None:
     """Print LOG's topics, rates, the roles modalink would use and the calibration it found."""
     from stages.sources.open import drive_id_for, open_log
 
@@ -85,5 +88,16 @@ def command(ui, log_path: Path, camera_topic, camera_info_topic, lidar_topic, po
             ui.info(f"  skipped {k}: {v}")
         for w in idx.warnings:
             ui.warn(w)
+        if preview_path is not None:
+            import cv2
+
+            from stages.ingest.preview import preview_from_log
+            from stages.io.atomic import atomic_path
+
+            sheet = preview_from_log(log, idx, cfg, preview_frames)
+            with atomic_path(preview_path) as tmp:
+                ok, buf = cv2.imencode(".png", sheet[..., ::-1])
+                tmp.write_bytes(buf.tobytes())
+            ui.info(f"preview of {preview_frames} keyframes -> {preview_path}")
     finally:
         log.close()

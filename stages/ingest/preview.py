@@ -40,3 +40,24 @@ def preview_sheet(records: Sequence[KeyframeRecord], max_width: int = 1600) -> n
         scale = max_width / sheet.shape[1]
         sheet = cv2.resize(sheet, (max_width, int(sheet.shape[0] * scale)), interpolation=cv2.INTER_AREA)
     return sheet
+
+
+def preview_from_log(log, index, cfg, n_frames: int = 3) -> np.ndarray:
+    """Run the ingest plan and FoV transform on ``n_frames`` keyframes spread over the drive; sheet RGB."""
+    from stages.fov.transform import fov_transform
+    from stages.ingest.run import plan_keyframes
+
+    plan = plan_keyframes(index, cfg)
+    picks = np.unique(np.linspace(0, len(plan.cam_idx) - 1, num=min(n_frames, len(plan.cam_idx))).round().astype(int))
+    cam_refs = [index.camera[plan.cam_idx[i]] for i in picks]
+    lidar_refs = [index.lidar[plan.lidar_idx[i]] for i in picks]
+    records = []
+    for (cam_ref, rgb), (_, xyz) in zip(log.read_images(cam_refs), log.read_clouds(lidar_refs)):
+        fov = fov_transform(rgb, xyz, index.camera_calibration.K, index.T_cam_lidar, cfg.fov)
+        records.append(KeyframeRecord(
+            drive_id="", keyframe_index=0, frame_index=cam_ref.index, stamp_ns=cam_ref.stamp_ns, lidar_stamp_ns=0,
+            travelled_m=0.0, T_world_cam=np.eye(4), T_world_lidar=np.eye(4), T_cam_lidar=index.T_cam_lidar,
+            K=fov.K, rgb=fov.rgb, depth_m=fov.depth_m, mask=fov.mask, cloud_xyz=fov.cloud_in_frustum,
+            crop_top=fov.crop_top, crop_bottom=fov.crop_bottom, source_width=rgb.shape[1], source_height=rgb.shape[0],
+            K_source=index.camera_calibration.K, world_frame="", source="", camera_topic="", lidar_topic=""))
+    return preview_sheet(records)
