@@ -235,13 +235,10 @@ def write_messages_mcap(path: Path, messages, compression: str = "none", chunk_s
 def _strip_summary(path: Path) -> None:
     """Rewrite an MCAP's footer to summary_start = 0 (a file without a summary, like a live recording)."""
     import struct
-    import zlib
 
     data = bytearray(path.read_bytes())
     foot = len(data) - 8 - 29
-    struct.pack_into("<QQ", data, foot + 9, 0, 0)
-    struct.pack_into("<I", data, foot + 25, 0)
-    _ = zlib  # no summary CRC without a summary
+    struct.pack_into("<QQI", data, foot + 9, 0, 0, 0)  # no summary, no summary CRC
     path.write_bytes(bytes(data))
 
 

@@ -14,7 +14,7 @@ from scipy.spatial.transform import Rotation, Slerp
 from schemas.errors import CalibrationError, InputError
 from stages.sources import decode as dec
 from stages.sources import topics as tp
-from stages.sources.records import CameraCalibration, DriveIndex, PoseSamples, SensorRef
+from stages.sources.records import DriveIndex, PoseSamples, SensorRef
 from stages.sources.tf_tree import TfBuffer
 
 
@@ -208,6 +208,12 @@ class IndexBuilder:
         return PoseSamples(stamps_ns=st[keep], T_world_body=T[keep], world_frame=world, body_frame=body,
                            source=source)
 
+    def _lookup(self, target: str, source: str, stamp_ns: int) -> np.ndarray:
+        try:
+            return self.tf.lookup(target, source, stamp_ns)
+        except CalibrationError as exc:
+            raise CalibrationError(f"{self.log_name}: {exc}") from None
+
     def finish(self, log_path: Path, drive_id: str, config, need_lidar: bool = True) -> DriveIndex:
         """Resolve everything and return the DriveIndex (raises on what cannot be resolved)."""
         r = self.roles
@@ -240,7 +246,7 @@ class IndexBuilder:
                 raise CalibrationError(
                     f"{self.log_name}: cannot resolve the LiDAR->camera extrinsic: camera frame "
                     f"{cam_frame or '(empty)'}, lidar frame {lidar_frame or '(empty)'}; set header.frame_id")
-            T_cam_lidar = self.tf.lookup(cam_frame, lidar_frame, first)
+            T_cam_lidar = self._lookup(cam_frame, lidar_frame, first)
             calib_source = "/tf_static" if self.tf.chain_is_static(cam_frame, lidar_frame) else "/tf"
 
         poses = self._pose_samples(cam_frame, first)
@@ -253,13 +259,18 @@ class IndexBuilder:
             poses = None
         T_body_cam = None
         if poses is not None:
+            if r.pose_kind == tp.NAVSATFIX and not self.tf.can_transform(poses.body_frame, cam_frame):
+                guess = self._guess_body(cam_frame)
+                self.warnings.append(f"{r.pose}: GPS frame {poses.body_frame!r} is not in TF; assuming the "
+                                     f"antenna is at {guess!r}")
+                poses.body_frame = guess
             if poses.body_frame == cam_frame:
                 T_body_cam = np.eye(4)
             else:
-                T_body_cam = self.tf.lookup(poses.body_frame, cam_frame, first)
+                T_body_cam = self._lookup(poses.body_frame, cam_frame, first)
             wf = getattr(config, "world_frame", None)
             if wf and wf != poses.world_frame:
-                T_w = self.tf.lookup(wf, poses.world_frame, first)
+                T_w = self._lookup(wf, poses.world_frame, first)
                 poses.T_world_body = T_w[None] @ poses.T_world_body
                 poses.world_frame = wf
         return DriveIndex(
@@ -269,4 +280,4 @@ class IndexBuilder:
             warnings=list(self.warnings), calibration_source=calib_source)
 
 
-__all__ = ["IndexBuilder", "CameraCalibration"]
+__all__ = ["IndexBuilder"]

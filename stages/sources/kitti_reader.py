@@ -137,10 +137,18 @@ class KittiDriveLog:
             return None
         files = sorted((d / "data").glob(f"*.{ext}"))
         ts_path = d / "timestamps.txt"
-        if not ts_path.is_file():
+        start, end = d / "timestamps_start.txt", d / "timestamps_end.txt"
+        if ts_path.is_file():
+            stamps = parse_timestamps(ts_path)
+            self._bytes += ts_path.stat().st_size
+        elif start.is_file() and end.is_file():
+            # a scan's stamp is the middle of its sweep
+            a, b = parse_timestamps(start), parse_timestamps(end)
+            if a.shape != b.shape:
+                raise InputError(f"{d}: timestamps_start.txt and timestamps_end.txt have {a.size} and {b.size} lines")
+            stamps = a + (b - a) // 2
+        else:
             raise InputError(f"{d}: timestamps.txt missing; KITTI raw needs one stamp line per data file")
-        stamps = parse_timestamps(ts_path)
-        self._bytes += ts_path.stat().st_size
         if len(files) != len(stamps):
             raise InputError(f"{d}: {len(files)} data file(s) but {len(stamps)} timestamp line(s); "
                              "line k of timestamps.txt must belong to the k-th data file")

@@ -288,16 +288,23 @@ class McapDriveLog:
 
     def _store(self):
         if self._typestore is None:
-            from rosbags.typesys import Stores, get_typestore, get_types_from_msg
+            from rosbags.typesys import Stores, get_typestore, get_types_from_idl, get_types_from_msg
 
             store = get_typestore(Stores.ROS2_HUMBLE)
             for s in self.schemas.values():
                 name = dec.normalize_msgtype(s.name)
-                if s.encoding == "ros2msg" and name not in store.fielddefs:
-                    try:
-                        store.register(get_types_from_msg(s.data.decode("utf-8"), name))
-                    except Exception:  # noqa: BLE001 - an exotic schema only matters if its topic is used
-                        pass
+                if name in store.fielddefs:
+                    continue
+                try:
+                    text = s.data.decode("utf-8")
+                    if s.encoding in ("ros2msg", "ros1msg"):
+                        store.register(get_types_from_msg(text, name))
+                    elif s.encoding == "ros2idl":
+                        sep = "=" * 80 + "\n"
+                        for part in (text.split(sep)[1:] if text.startswith(sep + "IDL: ") else [text]):
+                            store.register(get_types_from_idl(part.split("\n", 1)[1] if part.startswith("IDL: ") else part))
+                except Exception:  # noqa: BLE001 - an exotic schema only matters if its topic is used
+                    pass
             self._typestore = store
         return self._typestore
 

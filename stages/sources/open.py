@@ -55,5 +55,9 @@ def open_log(path: Path) -> DriveLog:
         from stages.sources.kitti_reader import KittiDriveLog
 
         return KittiDriveLog(p)
+    drives = sorted(c.name for c in p.iterdir() if c.is_dir() and is_kitti_drive(c))
+    if drives:
+        raise InputError(f"{p}: this folder holds KITTI drive folders ({', '.join(drives[:5])}"
+                         f"{', ...' if len(drives) > 5 else ''}); give one drive folder")
     raise InputError(f"{p}: folder is neither a ROS 2 bag (no metadata.yaml) nor a KITTI drive "
                      f"(no image_02/, velodyne_points/, oxts/); give {SUPPORTED}")

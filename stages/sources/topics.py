@@ -21,6 +21,8 @@ POSE_STAMPED = "geometry_msgs/msg/PoseStamped"
 NAVSATFIX = "sensor_msgs/msg/NavSatFix"
 IMU = "sensor_msgs/msg/Imu"
 
+# old ROS 1 bags publish tf/tfMessage, field-for-field the same as tf2_msgs/TFMessage
+ALIASES = {"tf/msg/tfMessage": TF}
 CAMERA_TYPES = (IMAGE, COMPRESSED_IMAGE)
 HEAVY_TYPES = (IMAGE, COMPRESSED_IMAGE, POINTCLOUD2)
 POSE_PRIORITY = (ODOMETRY, POSE_STAMPED, TF, NAVSATFIX)  # best first
@@ -72,7 +74,8 @@ def select_roles(topics: list[TopicInfo], config, log_name: str, need_lidar: boo
     by_type: dict[str, list[str]] = {}
     for t in topics:
         if t.count > 0:
-            by_type.setdefault(normalize_msgtype(t.msgtype), []).append(t.topic)
+            mt = normalize_msgtype(t.msgtype)
+            by_type.setdefault(ALIASES.get(mt, mt), []).append(t.topic)
     for v in by_type.values():
         v.sort()
 

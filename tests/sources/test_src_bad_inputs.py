@@ -114,7 +114,7 @@ def test_missing_camera_lidar_pose_calibration(tmp_path):
     with pytest.raises(CalibrationError, match=r"noinfo.mcap: no sensor_msgs/CameraInfo for camera /camera/image_raw; the "
                                                r"intrinsics K are needed: record the camera_info topic"):
         _index(write_mcap_drive(tmp_path / "noinfo.mcap", n_frames=3, with_info=False))
-    with pytest.raises(CalibrationError, match=r"no transform between frames 'lidar' and 'camera' in /tf or /tf_static "
+    with pytest.raises(CalibrationError, match=r"notf.mcap: no transform between frames 'lidar' and 'camera' in /tf or /tf_static "
                                                r"\(known frames: none\); publish the extrinsic on /tf_static"):
         _index(write_mcap_drive(tmp_path / "notf.mcap", n_frames=3, with_tf=False))
 
@@ -170,8 +170,37 @@ def test_inspect_cli_prints_roles_and_errors(tmp_path, run_cli):
     two = write_mcap_drive(tmp_path / "two.mcap", n_frames=2, camera_topics=("/a/image", "/b/image"))
     code, out, err = run_cli("inspect", str(two))
     assert code == 2
-    assert err.strip().splitlines()[-1] == (f"modalink: error: two.mcap: several camera topics: /a/image, /b/image; "
+    assert err.strip().splitlines()[-1] == ("modalink: error: two.mcap: several camera topics: /a/image, /b/image; "
                                             "choose one with --camera-topic")
     code, out, err = run_cli("inspect", str(two), "--camera-topic", "/b/image")
     assert code == 0 and "camera       /b/image" in out
     assert os.path.exists(two)
+
+
+def test_out_of_order_header_stamps_are_sorted_with_a_warning(tmp_path):
+    msgs = drive_messages(n_frames=5)
+    imgs = [m for t, _mt, _s, m in msgs if t == "/camera/image_raw"]
+    imgs[2].header.stamp, imgs[3].header.stamp = imgs[3].header.stamp, imgs[2].header.stamp
+    log = open_log(write_messages_mcap(tmp_path / "ooo.mcap", msgs))
+    idx = log.index(SourceConfig())
+    assert [r.index for r in idx.camera] == [0, 1, 3, 2, 4]
+    assert idx.warnings == ["/camera/image_raw: 1 message(s) out of stamp order, sorted"] and idx.skipped == {}
+    got = [r.index for r, _ in log.read_images(idx.camera[2:4])]
+    assert sorted(got) == [2, 3]
+    log.close()
+
+
+def test_kitti_date_folder_and_missing_calibration(tmp_path, kitti_drive):
+    with pytest.raises(InputError, match=r"2011_09_26: this folder holds KITTI drive folders \(2011_09_26_drive_0013_sync\); "
+                                         r"give one drive folder"):
+        open_log(kitti_drive.parent)
+    fake = tmp_path / "2011_01_01_drive_0001_sync"
+    for sub, ext in (("image_02", "png"), ("velodyne_points", "bin"), ("oxts", "txt")):
+        (fake / sub / "data").mkdir(parents=True)
+        (fake / sub / "timestamps.txt").write_text("2011-01-01 00:00:00.000000000\n")
+        (fake / sub / "data" / f"0000000000.{ext}").write_bytes(b"")
+    (fake / "oxts" / "data" / "0000000000.txt").write_text(" ".join(["0.5"] * 30))
+    with pytest.raises(CalibrationError, match=r"KITTI calibration file\(s\) missing: calib_cam_to_cam.txt, "
+                                               r"calib_velo_to_cam.txt, calib_imu_to_velo.txt; put the date folder's "
+                                               r"calib_\*.txt next to the drive folder"):
+        open_log(fake).index(None)
