@@ -64,12 +64,21 @@ def pixel_coords(points_lidar: np.ndarray, K: np.ndarray, T_cam_lidar: np.ndarra
 
 
 def project_lidar(
-    points_lidar: np.ndarray, K: np.ndarray, T_cam_lidar: np.ndarray, width: int, height: int
+    points_lidar: np.ndarray,
+    K: np.ndarray,
+    T_cam_lidar: np.ndarray,
+    width: int,
+    height: int,
+    *,
+    max_range_m: float | None = None,
+    min_row: int = 0,
 ) -> ProjectedDepth:
     """Project LiDAR points into a ``height`` x ``width`` image; pixel = range ||p|| in the LiDAR frame.
 
     The nearest point wins a pixel (z-buffer). Points with camera z <= 1 mm (behind the camera) and
     points outside the image are dropped (``in_image`` False). Non-finite points are dropped too.
+    Optionally also points farther than ``max_range_m`` and points landing above row ``min_row``
+    (rows a crop will cut), so ``in_image`` is exactly the points kept.
     """
     K, T_cam_lidar = check_calibration(K, T_cam_lidar)
     p = np.asarray(points_lidar)
@@ -83,15 +92,17 @@ def project_lidar(
     w = _row(P, 2, x, y, z)
     u = _row(P, 0, x, y, z) / w
     v = _row(P, 1, x, y, z) / w
-    inside = (u >= 0) & (u < width) & (v >= 0) & (v < height)  # NaN compares False: dropped
+    rng = np.sqrt(x * x + y * y + z * z)
+    inside = (u >= 0) & (u < width) & (v >= max(0, int(min_row))) & (v < height)  # NaN compares False
+    if max_range_m is not None:
+        inside &= rng <= max_range_m
     hit = front[inside]
     in_image = np.zeros(len(p), dtype=bool)
     in_image[hit] = True
     flat = np.full(height * width, np.inf, dtype=np.float32)
     if len(hit):
         pix = v[inside].astype(np.int64) * width + u[inside].astype(np.int64)  # truncation = floor, u, v >= 0
-        xi, yi, zi = x[inside], y[inside], z[inside]
-        rng = np.sqrt(xi * xi + yi * yi + zi * zi).astype(np.float32)
+        rng = rng[inside].astype(np.float32)
         # z-buffer: the nearest range wins a pixel. np.minimum.at measured 0.6 ms for 120k points vs
         # 11 ms for sort-then-assign (and fancy assignment with repeated indices has no defined order).
         np.minimum.at(flat, pix, rng)

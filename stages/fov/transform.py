@@ -16,7 +16,7 @@ from schemas.errors import InputError
 from schemas.shard import MASK_EMPTY
 from stages.fov.complete import complete_depth
 from stages.fov.crop import crop_K, crop_resize_depth, crop_resize_rgb, fov_crop_window
-from stages.fov.project import check_calibration, pixel_coords, project_lidar
+from stages.fov.project import check_calibration, project_lidar
 
 
 @dataclass
@@ -49,14 +49,11 @@ def _finish(depth_m: np.ndarray, cfg: FovConfig) -> tuple[np.ndarray, np.ndarray
     return depth, mask
 
 
-def _near_enough(points: np.ndarray, cfg: FovConfig) -> np.ndarray:
-    # Points beyond max_depth_m are dropped before projection so they neither win a pixel nor anchor
-    # an interpolation (the mask's "empty beyond max depth" then holds by construction).
-    p = np.asarray(points, dtype=np.float32)
+def _cloud(points: np.ndarray) -> np.ndarray:
+    p = np.asarray(points)
     if p.ndim != 2 or p.shape[1] < 3:
         raise InputError(f"point cloud must be (N, 3), got shape {p.shape}")
-    p = p[:, :3]
-    return p[np.einsum("ij,ij->i", p, p) <= np.float32(cfg.max_depth_m) ** 2]
+    return p[:, :3]
 
 
 def fov_transform(
@@ -70,16 +67,13 @@ def fov_transform(
     height, width = rgb.shape[:2]
     window = fov_crop_window(K, width, height, T_cam_lidar, cfg.lidar_max_elevation_deg)
     top, bottom = window
-    pts = _near_enough(points_lidar, cfg)
-    projected = project_lidar(pts, K, T_cam_lidar, width, height)
+    pts = _cloud(points_lidar)
+    # Points beyond max_depth_m are dropped before projection so they neither win a pixel nor anchor
+    # an interpolation (the mask's "empty beyond max depth" then holds by construction); points above
+    # the window are dropped too, so `in_image` is exactly the cloud in the cropped frustum.
+    projected = project_lidar(pts, K, T_cam_lidar, width, height, max_range_m=cfg.max_depth_m, min_row=top)
     depth = crop_resize_depth(projected.depth_m, window, cfg.out_width, cfg.out_height)
     depth, mask = _finish(depth, cfg)
-    in_window = projected.in_image.copy()
-    if top > 0:
-        # Rows are floor(v); recompute v only for the points that landed, to test v >= top.
-        hit = np.flatnonzero(in_window)
-        _, v, _ = pixel_coords(pts[hit], K, T_cam_lidar)
-        in_window[hit[v < top]] = False
     return FovResult(
         rgb=crop_resize_rgb(rgb, window, cfg.out_width, cfg.out_height),
         depth_m=depth,
@@ -87,7 +81,7 @@ def fov_transform(
         K=crop_K(K, window, width, cfg.out_width, cfg.out_height),
         crop_top=int(top),
         crop_bottom=int(bottom),
-        cloud_in_frustum=np.ascontiguousarray(pts[in_window], dtype=np.float32),
+        cloud_in_frustum=np.ascontiguousarray(pts[projected.in_image], dtype=np.float32),
     )
 
 
@@ -123,10 +117,7 @@ def reproject_depth(
     Returns:
         ``(depth_m, mask)`` of shape (out_h, out_w).
     """
-    p = np.asarray(cloud_xyz, dtype=np.float32)
-    if p.ndim != 2 or p.shape[1] < 3:
-        raise InputError(f"point cloud must be (N, 3), got shape {p.shape}")
-    p = p[:, :3]
+    p = _cloud(cloud_xyz)
     if R_aug is not None or t_aug is not None:
         p64 = p.astype(np.float64)
         if R_aug is not None:
@@ -134,6 +125,5 @@ def reproject_depth(
         if t_aug is not None:
             p64 = p64 + np.asarray(t_aug, dtype=np.float64).reshape(1, 3)
         p = p64.astype(np.float32)
-    pts = _near_enough(p, cfg)
-    projected = project_lidar(pts, K_crop, T_cam_lidar, int(out_w), int(out_h))
+    projected = project_lidar(p, K_crop, T_cam_lidar, int(out_w), int(out_h), max_range_m=cfg.max_depth_m)
     return _finish(projected.depth_m, cfg)

@@ -73,3 +73,13 @@ def test_empty_cloud_and_bad_inputs():
         project_lidar(np.zeros((1, 3)), np.diag([-1.0, 1, 1]), _T(), W, H)
     with pytest.raises(CalibrationError, match=r"T_cam_lidar must be a finite 4x4 matrix, got shape \(3, 3\)"):
         project_lidar(np.zeros((1, 3)), K, np.eye(3), W, H)
+
+
+def test_optional_range_and_row_limits():
+    pts = np.array([[10, 0, 0], [90, 0, 0], [10, 0, 3]], dtype=np.float32)  # rows 40, 40, 12
+    p = project_lidar(pts, K, _T(), W, H, max_range_m=80.0, min_row=13)
+    np.testing.assert_array_equal(p.in_image, [True, False, False])
+    assert p.depth_m[40, 50] == 10.0 and np.count_nonzero(p.depth_m) == 1
+    p = project_lidar(pts, K, _T(), W, H, min_row=12)
+    np.testing.assert_array_equal(p.in_image, [True, True, True])  # landed; the far one loses pixel (40, 50)
+    assert p.depth_m[12, 50] == np.float32(np.hypot(10, 3))
