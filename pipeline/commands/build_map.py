@@ -1,0 +1,67 @@
+"""`modalink build-map`: encode the workspace's keyframe depth images into a new versioned map."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+from pipeline.config import config_from_options, config_options, workspace_option
+from pipeline.workspace import Workspace, check_name
+from schemas.errors import WorkspaceError
+
+
+def resolve_model(ws: Workspace, given: str | None) -> tuple[Path, str]:
+    """(checkpoint path, model name) of ``--model NAME|FILE`` (default: the workspace's newest model)."""
+    if given:
+        p = Path(given).expanduser()
+        if p.is_file():
+            return p.resolve(), (p.parent.name if p.name == "model.pt" else p.stem)
+        path = ws.model_dir(check_name(given, "model")) / "model.pt"
+        if not path.is_file():
+            have = ", ".join(ws.model_names()) or "none"
+            raise WorkspaceError(f"no model {given!r} in {ws.models_dir} (have: {have}) and no such file; train one with `modalink train`")
+        return path, given
+    names = ws.model_names()
+    if not names:
+        raise WorkspaceError(f"no trained model in {ws.models_dir}; run `modalink train` first or pass --model FILE")
+    return ws.model_dir(names[0]) / "model.pt", names[0]
+
+
+@click.command(name="build-map")
+@workspace_option
+@click.option("--drives", "drives", multiple=True, metavar="ID", help="Drives to map (repeatable; default: all ingested).")
+@click.option("--model", "model", default=None, metavar="NAME|FILE", help="Model name in the workspace or a model.pt (default: newest).")
+@click.option("--name", "map_name", default="default", show_default=True, help="Map name.")
+@click.option("--index", "index_kind", type=click.Choice(["flat", "compact"]), default=None,
+              help="flat: exact inner product; compact: PCA-whitened + IVF/PQ as size demands (default: config map.index).")
+@config_options
+@click.pass_obj
+def command(ui, workspace, drives, model, map_name, index_kind, preset, config_path, overrides) -> None:
+    """Encode the depth images of all keyframes and publish maps/NAME/vNNNN (a no-op for the same inputs)."""
+    from stages.encoder.api import load_encoder
+    from stages.index.build import build_map, open_shard_set
+
+    cfg = config_from_options(preset, config_path, overrides)
+    ws = Workspace.resolve(workspace)
+    check_name(map_name, "map")
+    wanted = [d for item in drives for d in item.split(",") if d]
+    sets = [open_shard_set(d, ws.shard_dir(d)) for d in ws.require_drives(wanted)]
+    model_path, model_name = resolve_model(ws, model)
+    encoder = load_encoder(model_path)
+    from stages.shards.reader import list_parts, read_meta
+
+    total = sum(read_meta(list_parts(s.folder)).num_rows for s in sets)
+    kind = index_kind or cfg.map.index
+    from dataclasses import asdict
+
+    with ui.progress(total, f"encode {total} keyframes", unit="kf") as update:
+        result = build_map(sets, encoder, ws.map_dir(map_name), map_name=map_name, model_name=model_name,
+                           index_kind=kind, compact_dim=cfg.map.compact_dim, batch_size=cfg.map.batch_size,
+                           fov=asdict(cfg.fov), on_progress=update)
+    if not result.created and not result.switched:
+        ui.info(f"map {map_name} {result.version} is up to date")
+    elif not result.created:
+        ui.info(f"map {map_name}: CURRENT switched to {result.version} (same inputs)")
+    else:
+        ui.info(f"map {map_name} {result.version}: {total} keyframes from {len(sets)} drive(s), "
+                f"{kind} index, model {model_name} -> {ws.map_dir(map_name) / result.version}")

@@ -1,0 +1,86 @@
+"""`modalink localize`: camera images of new drives -> poses.parquet against a versioned map."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+from pipeline.config import config_from_options, config_options, workspace_option
+from pipeline.workspace import Workspace
+from schemas.errors import ConfigError, WorkspaceError
+
+
+def parse_metres(value: str | None) -> float | None:
+    """'5m' / '5' / '2.5 m' -> metres."""
+    if value is None:
+        return None
+    s = value.strip().lower().removesuffix("m").strip()
+    try:
+        v = float(s)
+    except ValueError:
+        raise ConfigError(f"--keyframes {value!r}: expected a distance like 5m") from None
+    if not v > 0:
+        raise ConfigError(f"--keyframes {value!r}: the spacing must be > 0 m")
+    return v
+
+
+@click.command(name="localize")
+@click.argument("logs", nargs=-1, required=True, type=click.Path(exists=True, path_type=Path))
+@workspace_option
+@click.option("--map", "map_ref", default=None, metavar="NAME[@vNNNN]", help="Map (default: the only map, or 'default'; version: CURRENT).")
+@click.option("--out", "out", required=True, type=click.Path(dir_okay=False, path_type=Path), help="poses.parquet to write.")
+@click.option("--every", type=int, default=None, help="Query every Nth camera frame (default 1).")
+@click.option("--keyframes", "keyframes", default=None, metavar="DIST", help="Query one frame per DIST of travel, e.g. 5m (needs the drive's poses).")
+@click.option("--top-k", "top_k", type=int, default=None, help="Matches kept per query (default: config localize.top_k).")
+@click.option("--model", "model", default=None, metavar="NAME|FILE", help="Model (default: the one the map was built with).")
+@click.option("--camera-topic", default=None, help="Camera topic (default: found by message type).")
+@config_options
+@click.pass_obj
+def command(ui, logs, workspace, map_ref, out, every, keyframes, top_k, model, camera_topic, preset, config_path, overrides) -> None:
+    """Localize each LOG's camera images (no LiDAR needed) and write poses.parquet."""
+    from dataclasses import replace
+
+    from pipeline.commands.build_map import resolve_model
+    from stages.encoder.api import load_encoder
+    from stages.index.loaded import open_map
+    from stages.index.store import resolve
+    from stages.localize.poses_io import write_poses
+    from stages.localize.run import build_poses_table, check_compatible, concat_columns, localize_log
+
+    if every is not None and keyframes is not None:
+        raise ConfigError("--every and --keyframes exclude each other; give one")
+    cfg = config_from_options(preset, config_path, overrides)
+    every = every if every is not None else cfg.localize.every
+    spacing = parse_metres(keyframes) if keyframes is not None else (cfg.localize.keyframes_m if every == 1 else 0.0)
+    top_k = top_k if top_k is not None else cfg.localize.top_k
+    if top_k < 1:
+        raise ConfigError(f"--top-k must be >= 1, got {top_k}")
+    ws = Workspace.resolve(workspace)
+    folder, _ = resolve(ws.maps_dir, map_ref)  # CURRENT read once: later switches do not affect this run
+    lmap = open_map(folder)
+    m = lmap.manifest
+    if model is None:
+        if not (ws.model_dir(m.model_name) / "model.pt").is_file():
+            raise WorkspaceError(f"map {m.name} {m.version} was built with model {m.model_name!r}, not in {ws.models_dir}; pass it with --model FILE")
+        model = m.model_name
+    model_path, _ = resolve_model(ws, model)
+    encoder = load_encoder(model_path)
+    check_compatible(lmap, encoder, preset)
+    source = replace(cfg.source, camera_topic=camera_topic) if camera_topic else cfg.source
+    ui.info(f"localizing {len(logs)} log(s) against map {m.name} {m.version} ({m.keyframe_count} keyframes)")
+    parts = []
+    for log in logs:
+        state = {}
+        with ui.progress(None, f"localize {log.name}", unit="img") as update:
+            cols, warnings = localize_log(log, lmap, encoder, source=source, fov=cfg.fov, every=every,
+                                          keyframes_m=spacing, top_k=top_k, batch_size=cfg.localize.batch_size,
+                                          on_total=lambda n: state.setdefault("n", n), on_progress=update)
+        for w in warnings:
+            ui.warn(w)
+        errs = [e for e in cols["error_m"] if e is not None]
+        med = f", median error {sorted(errs)[len(errs) // 2]:.1f} m" if errs else ""
+        ui.info(f"  {log.name}: {len(cols['stamp_ns'])} queries ({cols['protocol'][0] if cols['protocol'] else '-'}){med}")
+        parts.append(cols)
+    table = build_poses_table(concat_columns(parts), lmap, top_k)
+    write_poses(table, out)
+    ui.info(f"wrote {out} ({table.num_rows} rows)")

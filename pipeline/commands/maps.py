@@ -1,0 +1,60 @@
+"""`modalink maps list|show`: the workspace's versioned maps."""
+from __future__ import annotations
+
+import json
+
+import click
+
+from pipeline.config import workspace_option
+from pipeline.workspace import Workspace
+
+
+@click.group(name="maps")
+def command() -> None:
+    """List and show versioned maps."""
+
+
+@command.command(name="list")
+@workspace_option
+@click.pass_obj
+def list_cmd(ui, workspace) -> None:
+    """One row per map version (CURRENT marked with *)."""
+    from stages.index.store import current_version, list_versions, read_manifest
+
+    ws = Workspace.resolve(workspace)
+    rows = []
+    for name in ws.map_names():
+        d = ws.map_dir(name)
+        cur = current_version(d)
+        for ver in list_versions(d):
+            m = read_manifest(d / ver)
+            rows.append([name, ver + (" *" if ver == cur else ""), m.keyframe_count, m.descriptor_dim,
+                         m.index.get("factory", m.index.get("kind", "")), m.model_name, ",".join(m.drives), m.created_utc])
+    if not rows:
+        ui.info(f"no maps in {ws.maps_dir}; build one with `modalink build-map`")
+        return
+    ui.table(["map", "version", "keyframes", "dim", "index", "model", "drives", "created"], rows)
+
+
+@command.command(name="show")
+@workspace_option
+@click.argument("ref", metavar="NAME[@vNNNN]")
+@click.option("--json", "as_json", is_flag=True, help="Print the whole manifest as JSON.")
+@click.pass_obj
+def show_cmd(ui, workspace, ref: str, as_json: bool) -> None:
+    """A map version's manifest (default version: CURRENT)."""
+    from stages.index.store import resolve
+
+    ws = Workspace.resolve(workspace)
+    folder, m = resolve(ws.maps_dir, ref)
+    if as_json:
+        click.echo(json.dumps(m.to_dict(), indent=2, sort_keys=True))
+        return
+    rows = [
+        ["map", f"{m.name} {m.version}"], ["folder", str(folder)], ["created", m.created_utc],
+        ["keyframes", m.keyframe_count], ["drives", ", ".join(m.drives)], ["world frame", m.world_frame],
+        ["model", f"{m.model_name} (sha256 {m.model_checksum[:16]}, preset {m.preset or '?'})"],
+        ["descriptor dim", m.descriptor_dim], ["index", m.index.get("factory", m.index.get("kind"))],
+        ["fingerprint", m.fingerprint[:16]],
+    ]
+    ui.table(["field", "value"], rows)

@@ -1,0 +1,94 @@
+"""localize end to end through the CLI: build-map from real shards, a camera-only MCAP query drive,
+poses.parquet with asserted recall and errors, both protocols, and the refusals."""
+from __future__ import annotations
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+
+from stages.localize.poses_io import poses_metadata, read_poses
+from tests.index.map_fixtures import tiny_model, write_drive
+from tests.localize.query_log import write_query_mcap
+
+# Rows of the map crop equal to the whole 320 x 64 image: the query drive's CameraInfo then yields the
+# same window, so RGB and depth of one place are pixel-aligned as after a real ingest.
+FOV = {"out_width": 320, "out_height": 64, "lidar_max_elevation_deg": 60.0}
+
+
+@pytest.fixture(scope="module")
+def env(tmp_path_factory):
+    root = tmp_path_factory.mktemp("loc")
+    ws = root / "ws"
+    write_drive(ws / "shards", "d0", list(range(12)), world_frame="odom", fov=FOV)
+    write_drive(ws / "shards", "q1", list(range(12)), world_frame="odom", fov=FOV)  # same id as the query log
+    tiny_model(ws / "models" / "m0" / "model.pt", seed=0)
+    tiny_model(ws / "models" / "m1" / "model.pt", seed=1)
+    log = write_query_mcap(root / "q1.mcap", list(range(12)))
+    return root, ws, log
+
+
+def test_build_map_cli_then_localize_revisit(env, run_cli):
+    root, ws, log = env
+    code, out, err = run_cli("build-map", "--workspace", str(ws), "--drives", "d0", "--model", "m0")
+    assert code == 0, err
+    assert "map default v0001: 12 keyframes from 1 drive(s), flat index, model m0" in out
+    code, out, err = run_cli("build-map", "--workspace", str(ws), "--drives", "d0", "--model", "m0")
+    assert code == 0 and "map default v0001 is up to date" in out
+    code, out, err = run_cli("maps", "list", "--workspace", str(ws))
+    assert code == 0 and "v0001 *" in out and "FlatIP" in out
+    code, out, err = run_cli("maps", "show", "default@v0001", "--workspace", str(ws))
+    assert code == 0 and "1280" in out and "odom" in out
+
+    poses = root / "poses.parquet"
+    code, out, err = run_cli("localize", str(log), "--workspace", str(ws), "--out", str(poses), "--top-k", "3")
+    assert code == 0, err
+    t = read_poses(poses)
+    assert t.num_rows == 12
+    assert t.column("match_keyframe_index").to_pylist() == list(range(12))  # recall@1 = 12/12
+    assert set(t.column("protocol").to_pylist()) == {"revisit"}
+    assert len(t.column("topk_ids")[0].as_py()) == 10  # at least 10 kept so recall@10 can be evaluated
+    # camera 0.5 m ahead of and 1.5 m above base_link; map keyframes at x = 5 k, z = 0
+    np.testing.assert_allclose(t.column("gt_x").to_pylist(), 5.0 * np.arange(12) + 0.5, atol=1e-6)
+    np.testing.assert_allclose(t.column("error_m").to_pylist(), np.hypot(0.5, 1.5), atol=1e-6)
+    assert np.all(np.asarray(t.column("score").to_pylist()) > 0.99)
+    meta = poses_metadata(t)
+    assert (meta["map_name"], meta["map_version"], meta["map_keyframes"], meta["top_k"]) == ("default", "v0001", "12", "3")
+    assert pq.ParquetFile(poses).schema_arrow.metadata[b"modalink.schema_version"] == b"1.0"
+
+    code, out, err = run_cli("evaluate", str(poses), "--out", str(root / "ev"))
+    assert code == 0, err
+    assert "revisit" in out and "100.0%" in out and "12" in out
+
+
+def test_localize_every_keyframes_and_same_traversal(env, run_cli):
+    root, ws, log = env
+    code, out, err = run_cli("build-map", "--workspace", str(ws), "--drives", "q1", "--model", "m0", "--name", "self")
+    assert code == 0, err
+    p = root / "self.parquet"
+    code, out, err = run_cli("localize", str(log), "--workspace", str(ws), "--map", "self@v0001", "--out", str(p), "--every", "3")
+    assert code == 0, err
+    t = read_poses(p)
+    assert t.column("frame_index").to_pylist() == [0, 3, 6, 9]
+    assert t.column("match_keyframe_index").to_pylist() == [0, 3, 6, 9]
+    assert set(t.column("protocol").to_pylist()) == {"same-traversal"}
+    code, out, err = run_cli("localize", str(log), "--workspace", str(ws), "--map", "self", "--out", str(p), "--keyframes", "10m")
+    assert code == 0, err
+    assert read_poses(p).column("frame_index").to_pylist() == [0, 2, 4, 6, 8, 10]
+
+
+def test_refusals(env, run_cli):
+    root, ws, log = env
+    out_p = root / "x.parquet"
+    run_cli("build-map", "--workspace", str(ws), "--drives", "d0", "--model", "m0")
+    code, out, err = run_cli("localize", str(log), "--workspace", str(ws), "--map", "default", "--model", "m1", "--out", str(out_p))
+    assert code == 5
+    assert "map default v0001 was built with model 'm0' (sha256" in err and "pass that model with --model or rebuild the map" in err
+    code, out, err = run_cli("localize", str(log), "--workspace", str(ws), "--map", "default", "--preset", "paper", "--out", str(out_p))
+    assert code == 5 and "was built with the 'tiny' preset, not 'paper'" in err
+    code, out, err = run_cli("localize", str(log), "--workspace", str(ws), "--out", str(out_p), "--every", "2", "--keyframes", "5m")
+    assert code == 5 and "--every and --keyframes exclude each other" in err
+    code, out, err = run_cli("localize", str(log), "--workspace", str(ws), "--map", "nope", "--out", str(out_p))
+    assert code == 6 and "no map named 'nope'" in err
+    code, out, err = run_cli("build-map", "--workspace", str(root / "empty"))
+    assert code == 6 and "no ingested drives" in err
+    assert not out_p.exists()
