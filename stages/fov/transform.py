@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from schemas.config import FovConfig
-from schemas.errors import InputError
+from schemas.errors import CalibrationError, InputError
 from schemas.shard import MASK_EMPTY
 from stages.fov.complete import complete_depth
 from stages.fov.crop import crop_K, crop_resize_depth, crop_resize_rgb, fov_crop_window
@@ -63,7 +63,10 @@ def fov_transform(
     rgb = _check_rgb(rgb)
     K, T_cam_lidar = check_calibration(K, T_cam_lidar)
     if T_cam_lidar is None:
-        raise InputError("fov_transform needs T_cam_lidar (LiDAR -> camera extrinsic)")
+        raise CalibrationError(
+            "no LiDAR->camera extrinsic (T_cam_lidar) for the FoV transform; "
+            "record /tf_static with both frames or give KITTI calib_velo_to_cam.txt"
+        )
     height, width = rgb.shape[:2]
     window = fov_crop_window(K, width, height, T_cam_lidar, cfg.lidar_max_elevation_deg)
     top, bottom = window

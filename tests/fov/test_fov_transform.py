@@ -79,3 +79,14 @@ def test_reproject_depth_with_augmentation():
     # Shift 0.1 m forward: range 10.1 m, same pixel.
     depth, _ = reproject_depth(pts, Kc, T, 80, 29, CFG, t_aug=np.array([0.1, 0, 0]))
     assert depth[4, 40] == np.float32(10.1)
+
+
+def test_bad_inputs_are_refused_with_one_line():
+    from schemas.errors import CalibrationError
+
+    with pytest.raises(CalibrationError, match=r"no LiDAR->camera extrinsic \(T_cam_lidar\) for the FoV transform; record /tf_static"):
+        fov_transform(_rgb(), _wall(), K, None, CFG)
+    with pytest.raises(InputError, match=r"point cloud must be \(N, 3\), got shape \(4, 2\)"):
+        fov_transform(_rgb(), np.zeros((4, 2), np.float32), K, T, CFG)
+    r = fov_transform(_rgb(), np.zeros((0, 3), np.float32), K, T, CFG)  # empty cloud: empty depth, still a frame
+    assert not r.depth_m.any() and (r.mask == MASK_EMPTY).all() and r.cloud_in_frustum.shape == (0, 3)
