@@ -227,6 +227,7 @@ class McapDriveLog:
         self._indexed = self._read_summary()
         self._topic_stats: dict[str, tuple[int, int | None, int | None]] | None = None
         self._entries: list[tuple[int, dict[int, np.ndarray]]] | None = None
+        self._scan: tuple[dict, list] | None = None
 
     # ---- errors --------------------------------------------------------------------------------
 
@@ -408,11 +409,7 @@ class McapDriveLog:
                     s[1] = lo if s[1] is None else min(s[1], lo)
                     s[2] = hi if s[2] is None else max(s[2], hi)
         else:
-            for cid, lt, _data in self._stream_messages(set(), want_data=False):
-                s = stats.setdefault(cid, [0, None, None])
-                s[0] += 1
-                s[1] = lt if s[1] is None else min(s[1], lt)
-                s[2] = lt if s[2] is None else max(s[2], lt)
+            stats.update({cid: list(v) for cid, v in self._stream_scan()[0].items()})
         out = []
         for cid, (n, lo, hi) in stats.items():
             ch = self.channels[cid]
@@ -431,11 +428,10 @@ class McapDriveLog:
 
     # ---- streaming fallback ---------------------------------------------------------------------
 
-    def _stream_messages(self, data_topics: set[str], want_data: bool = True,
-                         prefix_topics: set[str] = frozenset()) -> Iterator[tuple[int, int, bytes | None]]:
+    def _stream_messages(self, want) -> Iterator[tuple[int, int, bytes | None]]:
         """(channel_id, log_time, data) for every message in file order, one chunk in memory at a time.
 
-        ``data`` is the full payload for ``data_topics``, the first bytes for ``prefix_topics``, else None.
+        ``want(channel)`` says per channel: 'data' (full payload), 'prefix' (first bytes) or None.
         """
         from mcap.exceptions import McapError
         from mcap.records import Channel, Message, Schema
@@ -454,11 +450,10 @@ class McapDriveLog:
                     ch = self.channels.get(rec.channel_id)
                     if ch is None:
                         raise ValueError(f"message on unknown channel {rec.channel_id}")
-                    if not want_data:
-                        yield rec.channel_id, rec.log_time, None
-                    elif ch.topic in data_topics:
+                    mode = want(ch)
+                    if mode == "data":
                         yield rec.channel_id, rec.log_time, rec.data
-                    elif ch.topic in prefix_topics:
+                    elif mode == "prefix":
                         yield rec.channel_id, rec.log_time, rec.data[:_PREFIX]
                     else:
                         yield rec.channel_id, rec.log_time, None
@@ -468,6 +463,30 @@ class McapDriveLog:
             raise self._corrupt(f"unreadable MCAP data ({type(exc).__name__}: {exc})", f.tell()) from None
         finally:
             f.close()
+
+    def _stream_scan(self) -> tuple[dict[int, tuple[int, int, int]], list[tuple[int, int, int, bytes]]]:
+        """One streaming pass for a file without a summary, kept for ``topics()`` and ``index()``.
+
+        Returns per-channel (count, first, last) and (file position, channel, log time, bytes) of every
+        light-type message (full payload) and heavy-type message (header prefix only). Memory grows with
+        the light topics only (poses, tf, camera_info), never with images or clouds.
+        """
+        if self._scan is None:
+            def want(ch):
+                s = self.schemas.get(ch.schema_id)
+                mt = tp.ALIASES.get(dec.normalize_msgtype(s.name), dec.normalize_msgtype(s.name)) if s else ""
+                return "data" if mt in tp.LIGHT_TYPES else "prefix" if mt in tp.HEAVY_TYPES else None
+
+            stats: dict[int, list] = {}
+            kept = []
+            for seq, (cid, lt, data) in enumerate(self._stream_messages(want)):
+                st = stats.setdefault(cid, [0, lt, lt])
+                st[0] += 1
+                st[1], st[2] = min(st[1], lt), max(st[2], lt)
+                if data is not None:
+                    kept.append((seq, cid, lt, data))
+            self._scan = ({k: tuple(v) for k, v in stats.items()}, kept)
+        return self._scan
 
     # ---- index ----------------------------------------------------------------------------------
 
@@ -487,14 +506,12 @@ class McapDriveLog:
             b.add_heavy(topic, k, stamp, handle, hdr[1] if hdr else None)
 
         if not self._indexed:
-            seq = 0
-            for cid, lt, data in self._stream_messages(light, prefix_topics=heavy):
+            for seq, cid, lt, data in self._stream_scan()[1]:
                 topic = self.channels[cid].topic
                 if topic in light:
                     b.add_light(topic, lt, self._deserialize(cid, data, lt))
                 elif topic in heavy:
                     on_heavy(cid, lt, data, ("stream", seq))
-                seq += 1
             return b.finish(self.path, self.drive_id, config, need_lidar)
 
         light_ids = {cid for cid, ch in self.channels.items() if ch.topic in light}
@@ -555,11 +572,13 @@ class McapDriveLog:
         if refs[0].handle[0] == "stream":
             want = {r.handle[1]: r for r in refs}
             topics = {r.topic for r in refs}
-            seq = -1
-            for cid, lt, data in self._stream_messages(topics):
-                seq += 1
+            left = len(want)
+            for seq, (cid, lt, data) in enumerate(self._stream_messages(lambda ch: "data" if ch.topic in topics else None)):
                 if seq in want:
                     yield want[seq], cid, data
+                    left -= 1
+                    if left == 0:  # stop reading once the last wanted message is out
+                        return
             return
         by_chunk: dict[int, list[SensorRef]] = {}
         for r in refs:
