@@ -48,6 +48,13 @@ def open_log(path: Path) -> DriveLog:
             return RosbagDriveLog(p.parent)
         raise InputError(f"{p}: unsupported file type {p.suffix or '(no suffix)'}; give {SUPPORTED}")
     if (p / "metadata.yaml").is_file():
+        single = _single_mcap_of_bag(p)
+        if single is not None:
+            # An uncompressed one-file mcap-storage bag is a plain MCAP: the indexed reader skips the heavy
+            # messages of non-keyframes, which rosbags' reader cannot.
+            from stages.sources.mcap_reader import McapDriveLog
+
+            return McapDriveLog(single, drive_id=drive_id_for(p))
         from stages.sources.rosbag_reader import RosbagDriveLog
 
         return RosbagDriveLog(p)
@@ -61,3 +68,14 @@ def open_log(path: Path) -> DriveLog:
                          f"{', ...' if len(drives) > 5 else ''}); give one drive folder")
     raise InputError(f"{p}: folder is neither a ROS 2 bag (no metadata.yaml) nor a KITTI drive "
                      f"(no image_02/, velodyne_points/, oxts/); give {SUPPORTED}")
+
+
+def _single_mcap_of_bag(bag_dir: Path) -> Path | None:
+    """The bag's only data file when the ROS 2 bag uses uncompressed mcap storage, else None."""
+    text = (bag_dir / "metadata.yaml").read_text(errors="replace")
+    if not re.search(r"^\s*storage_identifier:\s*mcap\s*$", text, re.M):
+        return None
+    if re.search(r"^\s*compression_mode:\s*['\"]?(FILE|MESSAGE)", text, re.M | re.I):
+        return None
+    files = sorted(bag_dir.glob("*.mcap"))
+    return files[0] if len(files) == 1 else None

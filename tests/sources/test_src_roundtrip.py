@@ -119,3 +119,13 @@ def test_mcap_bytes_read_far_below_file_when_one_in_five(tmp_path):
     np.testing.assert_array_equal(imgs[3][1], expected_image(15, 160, 120))
     assert log.bytes_read() <= 0.25 * size, (log.bytes_read(), size)
     log.close()
+
+
+def test_ros2_mcap_bag_uses_the_indexed_mcap_reader(tmp_path):
+    bag = write_ros2_bag_drive(tmp_path / "r2_drive", n_frames=3, storage="mcap")
+    log = open_log(bag)
+    assert isinstance(log, McapDriveLog) and log.drive_id == "r2_drive"
+    sq = open_log(write_ros2_bag_drive(tmp_path / "r2_sql", n_frames=3, storage="sqlite3"))
+    assert type(sq).__name__ == "RosbagDriveLog" and sq.drive_id == "r2_sql"
+    log.close()
+    sq.close()
