@@ -51,11 +51,38 @@ class CameraRenderer:
         self.shadows = shadows
         self._dirs_cam = model.ray_dirs_cam().astype(np.float32)
         self._vignette = self._vignetting()
+        bank = np.random.default_rng(int(lighting.noise_sigma * 1e6))
+        self._noise = bank.standard_normal(2 * model.width * model.height * 3, np.float32) * np.float32(lighting.noise_sigma)
 
     def _vignetting(self) -> np.ndarray:
         d = self._dirs_cam
         cos4 = (d[:, 2] ** 4).astype(np.float32)  # natural cos^4 fall-off, softened
         return (0.55 + 0.45 * cos4 / cos4.max())[:, None]
+
+    def _sun_visible(self, h, p, n, dist, tri, facing, sun) -> np.ndarray:
+        """1 where the sun is visible from a hit, else 0 (shadow rays).
+
+        Shadow rays are cast for one pixel in each 2x2 block; its three neighbours reuse the result when
+        they hit the same triangle at about the same distance, and cast their own ray otherwise (edges),
+        so shadow boundaries stay pixel-exact where it matters at a quarter of the rays.
+        """
+        W = self.model.width
+        vis = np.ones(len(h), np.float32)
+        row, col = np.divmod(h, W)
+        anchor_pix = (row & ~1) * W + (col & ~1)
+        slot = np.full(self.model.width * self.model.height, -1, np.int64)
+        slot[h] = np.arange(len(h))
+        a = slot[anchor_pix]  # the anchor's index among hits, -1 when the anchor sees sky
+        is_anchor = anchor_pix == h
+        reuse = ~is_anchor & (a >= 0)
+        reuse[reuse] = (tri[a[reuse]] == tri[reuse]) & (np.abs(dist[a[reuse]] - dist[reuse]) < 0.03 * dist[reuse])
+        reuse &= facing[np.maximum(a, 0)] | ~facing  # an anchor facing away never cast its ray
+        own = np.flatnonzero(facing & ~reuse)
+        sh = self.scene.cast(p[own] + n[own] * 0.02, np.broadcast_to(sun, (len(own), 3)))
+        vis[own[sh.hit]] = 0.0
+        r = np.flatnonzero(reuse & facing)
+        vis[r] = vis[a[r]]
+        return vis
 
     def cast(self, T_world_cam: np.ndarray):
         """Ray-cast every pixel; returns (world dirs (N, 3) float32, hits)."""
@@ -91,15 +118,14 @@ class CameraRenderer:
             dh = dirs[h]
             p = T_world_cam[:3, 3].astype(np.float32) + dh * dist[:, None]
             n = self.scene.face_normals32[tri]
-            n = np.where((dot3(n, dh) > 0)[:, None], -n, n)  # two-sided: face the camera
+            n[dot3(n, dh) > 0] *= -1.0  # two-sided: face the camera
             albedo, glass = surface(parts, tri, p)
             grp = parts.group[tri]
-            albedo = np.where((grp >= 0)[:, None], albedo * L.group_gain[np.maximum(grp, 0)], albedo)
+            obj = np.flatnonzero(grp >= 0)
+            albedo[obj] *= L.group_gain[grp[obj]]  # per-drive repaint / dirt of buildings and cars
             ndl = np.clip(dot3(n, sun), 0.0, 1.0)
             if self.shadows:
-                lit = np.flatnonzero(ndl > 0)
-                sh = self.scene.cast(p[lit] + n[lit] * 0.02, np.broadcast_to(sun, (len(lit), 3)))
-                ndl[lit[sh.hit]] = 0.0
+                ndl *= self._sun_visible(h, p, n, dist, tri, ndl > 0, sun)
             sky_vis = 0.55 + 0.45 * n[:, 2]  # upward faces see more sky
             light = ndl[:, None] * L.sun_rgb.astype(np.float32) + sky_vis[:, None] * L.ambient_rgb.astype(np.float32)
             col = albedo * light
@@ -111,5 +137,9 @@ class CameraRenderer:
         np.clip(rgb, 0.0, 1.0, out=rgb)
         img = (np.sqrt(rgb) * 255.0).reshape(self.model.height, self.model.width, 3)  # gamma ~ 1/2
         img = cv2.GaussianBlur(img, (3, 3), 0.6)  # lens blur: one ray per pixel would alias
-        img += rng.standard_normal(img.shape, np.float32) * np.float32(L.noise_sigma)
-        return np.clip(img + 0.5, 0, 255).astype(np.uint8)
+        # sensor noise: a window into a per-drive noise bank at a random offset (drawing 350k normals per
+        # frame would cost as much as shading)
+        start = int(rng.integers(0, self._noise.size - img.size))
+        img += self._noise[start:start + img.size].reshape(img.shape)
+        img += 0.5
+        return np.clip(img, 0, 255, out=img).astype(np.uint8)

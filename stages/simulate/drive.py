@@ -294,3 +294,42 @@ def simulate_drive(config: SimulateConfig, out_path: Path, workers: int = 1, tow
     return SimulateSummary(path=Path(out_path), frames=n, duration_s=float(world.duration_s),
                            length_m=s_end, lap_m=world.lap_m, town_size_m=world.town.size_m, messages=counts,
                            bytes=Path(out_path).stat().st_size, wall_s=wall)
+
+
+class PreviewCollector:
+    """An ``on_frame`` callback that keeps a few evenly spaced frames for a contact sheet."""
+
+    def __init__(self, world: DriveWorld, n_frames: int = 6):
+        n = len(world.lidar_ns)
+        self.world = world
+        self.indices = set(np.unique(np.linspace(0, max(n - 1, 0), min(n_frames, n)).round().astype(int)).tolist())
+        self.tiles: list[tuple[np.ndarray, np.ndarray, str]] = []
+
+    def T_cam_lidar(self, k: int) -> np.ndarray:
+        """LiDAR frame at the scan's stamp -> camera frame at the image's stamp (includes the motion between)."""
+        w = self.world
+        T_wc = w.T_world_base(w.camera_ns[k])[0] @ T_BASE_CAM
+        T_wl = w.T_world_base(w.lidar_ns[k])[0] @ T_BASE_LIDAR
+        return np.linalg.inv(T_wc) @ T_wl
+
+    def __call__(self, k: int, rgb: np.ndarray, xyz: np.ndarray, _intensity: np.ndarray) -> None:
+        if k not in self.indices:
+            return
+        from stages.simulate.preview import overlay, project_lidar
+
+        w = self.world
+        m = w.camera.model
+        u, v, _z, r = project_lidar(xyz, self.T_cam_lidar(k), m.K, m.width, m.height)
+        t = float(w.t_s(w.camera_ns[k]))
+        s = float(np.interp(t, w.traj.t_s, w.traj.s_m))
+        cap = (f"town {w.config.town} drive {w.config.drive}  frame {k}  t={t:.1f} s  travelled {s:.0f} m  "
+               f"{len(xyz)} points, {len(u)} in view")
+        self.tiles.append((rgb, overlay(rgb, u, v, r), cap))
+
+    def png(self) -> bytes:
+        """The contact sheet as PNG bytes."""
+        from stages.simulate.preview import contact_sheet, encode_png
+
+        if not self.tiles:
+            raise ConfigError("simulate --preview: the drive has no frames to show; make it longer")
+        return encode_png(contact_sheet(self.tiles))

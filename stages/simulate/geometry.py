@@ -116,9 +116,24 @@ def quad(corners: np.ndarray) -> trimesh.Trimesh:
     return trimesh.Trimesh(vertices=np.asarray(corners, np.float64), faces=[[0, 1, 2], [0, 2, 3]], process=False)
 
 
-def ground_rect(x0: float, y0: float, x1: float, y1: float, z: float = 0.0) -> trimesh.Trimesh:
-    """An upward-facing rectangle at height z."""
-    return quad(np.array([[x0, y0, z], [x1, y0, z], [x1, y1, z], [x0, y1, z]]))
+def ground_rect(x0: float, y0: float, x1: float, y1: float, z: float = 0.0, tile_m: float = 0.0) -> trimesh.Trimesh:
+    """An upward-facing rectangle at height z, split into tiles of at most ``tile_m`` (0: one quad).
+
+    Tiling long road strips and the ground keeps embree's BVH tight: a ray near the ground then tests a
+    few small triangles instead of every huge one whose bounding box it crosses.
+    """
+    if tile_m <= 0:
+        return quad(np.array([[x0, y0, z], [x1, y0, z], [x1, y1, z], [x0, y1, z]]))
+    nx = max(1, int(np.ceil((x1 - x0) / tile_m)))
+    ny = max(1, int(np.ceil((y1 - y0) / tile_m)))
+    xs, ys = np.linspace(x0, x1, nx + 1), np.linspace(y0, y1, ny + 1)
+    X, Y = np.meshgrid(xs, ys, indexing="ij")
+    v = np.stack([X.ravel(), Y.ravel(), np.full(X.size, z)], axis=1)
+    i, j = np.meshgrid(np.arange(nx), np.arange(ny), indexing="ij")
+    a = (i * (ny + 1) + j).ravel()
+    b, c, d = a + (ny + 1), a + (ny + 1) + 1, a + 1
+    faces = np.concatenate([np.stack([a, b, c], 1), np.stack([a, c, d], 1)])
+    return trimesh.Trimesh(vertices=v, faces=faces, process=False)
 
 
 def cylinder(center_xy, radius: float, height: float, z0: float = 0.0, sections: int = 8) -> trimesh.Trimesh:

@@ -24,7 +24,8 @@ PARK_W_M = 2.3
 ROAD_HALF_M = LANE_W_M + PARK_W_M  # kerb line from the street centre
 SIDEWALK_W_M = 3.2
 KERB_H_M = 0.12
-OUTER_MARGIN_M = 48.0  # blocks outside the outermost streets, so they have buildings on both sides
+OUTER_MARGIN_M = 48.0
+TILE_M = 0.0  # ground / road tile size (BVH quality)  # blocks outside the outermost streets, so they have buildings on both sides
 
 FACADE_PALETTE = np.array([
     [0.62, 0.30, 0.22], [0.72, 0.62, 0.48], [0.85, 0.83, 0.78], [0.55, 0.55, 0.56], [0.80, 0.70, 0.45],
@@ -114,12 +115,12 @@ def _jit(rng: np.random.Generator, rgb, amount: float) -> np.ndarray:
 def _ground_and_roads(b: MeshBuilder, rng, x_lines, y_lines, extent) -> None:
     xmin, ymin, xmax, ymax = extent
     pad = 350.0
-    b.add(g.ground_rect(xmin - pad, ymin - pad, xmax + pad, ymax + pad, z=-0.03), g.GRASS, [0.30, 0.36, 0.20])
+    b.add(g.ground_rect(xmin - pad, ymin - pad, xmax + pad, ymax + pad, z=-0.03, tile_m=TILE_M), g.GRASS, [0.30, 0.36, 0.20])
     asphalt = [0.20, 0.20, 0.21]
     for x in x_lines:
-        b.add(g.ground_rect(x - ROAD_HALF_M, ymin, x + ROAD_HALF_M, ymax), g.ASPHALT, asphalt)
+        b.add(g.ground_rect(x - ROAD_HALF_M, ymin, x + ROAD_HALF_M, ymax, tile_m=TILE_M), g.ASPHALT, asphalt)
     for y in y_lines:
-        b.add(g.ground_rect(xmin, y - ROAD_HALF_M, xmax, y + ROAD_HALF_M), g.ASPHALT, asphalt)
+        b.add(g.ground_rect(xmin, y - ROAD_HALF_M, xmax, y + ROAD_HALF_M, tile_m=TILE_M), g.ASPHALT, asphalt)
     white = [0.92, 0.92, 0.90]
     clear = ROAD_HALF_M + 2.0  # keep markings out of the crossings
     for axis, lines, others, lo, hi in ((0, x_lines, y_lines, ymin, ymax), (1, y_lines, x_lines, xmin, xmax)):
