@@ -29,7 +29,7 @@ def synthetic_scan(n_beams: int = 64, n_azimuth: int = 1875, seed: int = 0) -> n
     return xyz.reshape(-1, 3).astype(np.float32)
 
 
-def _median_ms(fn, repeats: int) -> tuple[float, float]:
+def _median_ms(fn, repeats: int) -> tuple[float, float, float]:
     fn()  # warm-up (caches, allocator)
     times = []
     for _ in range(repeats):
@@ -37,13 +37,14 @@ def _median_ms(fn, repeats: int) -> tuple[float, float]:
         fn()
         times.append(time.perf_counter() - t)
     ms = np.asarray(times) * 1e3
-    return float(np.median(ms)), float(np.percentile(ms, 90))
+    # The minimum is the figure least disturbed by other processes on a shared machine.
+    return float(np.median(ms)), float(np.percentile(ms, 90)), float(ms.min())
 
 
 def time_completion(
     width: int = 800, height: int = 128, repeats: int = 50, density: float = 0.165, seed: int = 0
 ) -> dict:
-    """Median / p90 ms of eq. 2 completion on a ``height`` x ``width`` sparse crop (``density`` = measured
+    """Median / p90 / min ms of eq. 2 completion on a ``height`` x ``width`` sparse crop (``density`` = measured
     share; 0.165 is what KITTI drive 0013 frame 0 gives at 800x128), of projecting a 120k-point scan into
     a KITTI-size image, and of the whole FoV transform of that scan.
     """
@@ -51,15 +52,15 @@ def time_completion(
     rng = np.random.default_rng(seed)
     sparse = np.where(rng.random((height, width)) < density, rng.uniform(1.0, 80.0, (height, width)), 0.0)
     sparse = sparse.astype(np.float32)
-    comp_med, comp_p90 = _median_ms(
+    comp_med, comp_p90, comp_min = _median_ms(
         lambda: complete_depth(sparse, cfg.completion_search_px, cfg.completion_sigma_m), repeats
     )
     cloud = synthetic_scan(seed=seed)
     T_cam_lidar = np.eye(4)
     T_cam_lidar[:3, :3] = R_CAM_LIDAR_LEVEL
-    proj_med, proj_p90 = _median_ms(lambda: project_lidar(cloud, K_KITTI, T_cam_lidar, KITTI_W, KITTI_H), repeats)
+    proj_med, proj_p90, proj_min = _median_ms(lambda: project_lidar(cloud, K_KITTI, T_cam_lidar, KITTI_W, KITTI_H), repeats)
     rgb = rng.integers(0, 256, (KITTI_H, KITTI_W, 3), dtype=np.uint8)
-    fov_med, fov_p90 = _median_ms(lambda: fov_transform(rgb, cloud, K_KITTI, T_cam_lidar, cfg), max(5, repeats // 5))
+    fov_med, fov_p90, fov_min = _median_ms(lambda: fov_transform(rgb, cloud, K_KITTI, T_cam_lidar, cfg), max(5, repeats // 5))
     _, mask = complete_depth(sparse, cfg.completion_search_px, cfg.completion_sigma_m)
     return {
         "completion_size": f"{width}x{height}",
@@ -67,11 +68,14 @@ def time_completion(
         "completion_valid_after": float((mask > 0).mean()),
         "completion_ms_median": comp_med,
         "completion_ms_p90": comp_p90,
+        "completion_ms_min": comp_min,
         "projection_points": int(len(cloud)),
         "projection_size": f"{KITTI_W}x{KITTI_H}",
         "projection_ms_median": proj_med,
         "projection_ms_p90": proj_p90,
+        "projection_ms_min": proj_min,
         "fov_transform_ms_median": fov_med,
         "fov_transform_ms_p90": fov_p90,
+        "fov_transform_ms_min": fov_min,
         "repeats": int(repeats),
     }
