@@ -6,6 +6,7 @@ from pathlib import Path
 import click
 
 from pipeline.config import config_from_options, config_options, workspace_option
+from pipeline.executors.cli_options import executor_options
 from pipeline.workspace import Workspace, check_name
 from schemas.errors import WorkspaceError
 
@@ -34,11 +35,12 @@ def resolve_model(ws: Workspace, given: str | None) -> tuple[Path, str]:
 @click.option("--name", "map_name", default="default", show_default=True, help="Map name.")
 @click.option("--index", "index_kind", type=click.Choice(["flat", "compact"]), default=None,
               help="flat: exact inner product; compact: PCA-whitened + IVF/PQ as size demands (default: config map.index).")
+@executor_options
 @config_options
 @click.pass_obj
-def command(ui, workspace, drives, model, map_name, index_kind, preset, config_path, overrides) -> None:
+def command(ui, workspace, drives, model, map_name, index_kind, executor, ray_address, workers, preset, config_path, overrides) -> None:
     """Encode the depth images of all keyframes and publish maps/NAME/vNNNN (a no-op for the same inputs)."""
-    from stages.encoder.api import load_encoder
+    from pipeline.executors.encode_tasks import executor_encoder
     from stages.index.build import build_map, open_shard_set
 
     cfg = config_from_options(preset, config_path, overrides)
@@ -47,7 +49,8 @@ def command(ui, workspace, drives, model, map_name, index_kind, preset, config_p
     wanted = [d for item in drives for d in item.split(",") if d]
     sets = [open_shard_set(d, ws.shard_dir(d)) for d in ws.require_drives(wanted)]
     model_path, model_name = resolve_model(ws, model)
-    encoder = load_encoder(model_path)
+    # --executor: each batch is split across a process pool or Ray actors (same batches: same bytes).
+    encoder, _ = click.get_current_context().with_resource(executor_encoder(model_path, executor, ray_address, workers))
     from stages.shards.reader import list_parts, read_meta
 
     total = sum(read_meta(list_parts(s.folder)).num_rows for s in sets)

@@ -6,6 +6,7 @@ from pathlib import Path
 import click
 
 from pipeline.config import config_from_options, config_options, workspace_option
+from pipeline.executors.cli_options import executor_options
 from pipeline.workspace import Workspace
 from schemas.errors import ConfigError, WorkspaceError
 
@@ -34,14 +35,16 @@ def parse_metres(value: str | None) -> float | None:
 @click.option("--top-k", "top_k", type=int, default=None, help="Matches kept per query (default: config localize.top_k).")
 @click.option("--model", "model", default=None, metavar="NAME|FILE", help="Model (default: the one the map was built with).")
 @click.option("--camera-topic", default=None, help="Camera topic (default: found by message type).")
+@executor_options
 @config_options
 @click.pass_obj
-def command(ui, logs, workspace, map_ref, out, every, keyframes, top_k, model, camera_topic, preset, config_path, overrides) -> None:
+def command(ui, logs, workspace, map_ref, out, every, keyframes, top_k, model, camera_topic, executor, ray_address, workers,
+            preset, config_path, overrides) -> None:
     """Localize each LOG's camera images (no LiDAR needed) and write poses.parquet."""
     from dataclasses import replace
 
     from pipeline.commands.build_map import resolve_model
-    from stages.encoder.api import load_encoder
+    from pipeline.executors.encode_tasks import executor_encoder
     from stages.index.loaded import open_map
     from stages.index.store import resolve
     from stages.localize.poses_io import write_poses
@@ -64,7 +67,8 @@ def command(ui, logs, workspace, map_ref, out, every, keyframes, top_k, model, c
             raise WorkspaceError(f"map {m.name} {m.version} was built with model {m.model_name!r}, not in {ws.models_dir}; pass it with --model FILE")
         model = m.model_name
     model_path, _ = resolve_model(ws, model)
-    encoder = load_encoder(model_path)
+    # --executor: each batch is split across a process pool or Ray actors (same batches: same bytes).
+    encoder, _ = click.get_current_context().with_resource(executor_encoder(model_path, executor, ray_address, workers))
     check_compatible(lmap, encoder, preset)
     source = replace(cfg.source, camera_topic=camera_topic) if camera_topic else cfg.source
     ui.info(f"localizing {len(logs)} log(s) against map {m.name} {m.version} ({m.keyframe_count} keyframes)")

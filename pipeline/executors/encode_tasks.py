@@ -14,6 +14,7 @@ GPUs. A call is split into contiguous chunks (one per worker) and put back toget
 """
 from __future__ import annotations
 
+import contextlib
 import multiprocessing
 import os
 from collections import deque
@@ -86,9 +87,13 @@ def _check(modality: str) -> None:
 class PooledEncoder:
     """An encoder whose forward passes run on the executor's workers (see module docstring)."""
 
-    def __init__(self, executor, model_path: str, device: str = "auto", workers: int | None = None):
+    def __init__(self, executor, model_path: str, device: str = "auto", workers: int | None = None,
+                 split: bool = False):
+        """Args: split -- spread each call's batch over the workers (faster for one synchronous caller,
+        but smaller forward batches give descriptors that differ from in-process ones in the last bits)."""
         from stages.encoder.api import load_encoder
 
+        self.split = split
         model_path = str(model_path)
         # The driver keeps its own copy for the metadata the stages check (checksum, config, dim).
         self._local = EncodeWorker(model_path, "cpu").encoder
@@ -133,10 +138,12 @@ class PooledEncoder:
     def _encode_split(self, modality: str, x: np.ndarray) -> np.ndarray:
         if x.ndim == (2 if modality == "depth" else 3):
             x = x[None]
-        if self.workers == 1 or len(x) <= 1:
-            return np.concatenate(list(self.map(modality, [x])))
-        chunks = [c for c in np.array_split(x, min(self.workers, len(x))) if len(c)]
-        return np.concatenate(list(self.map(modality, chunks)))
+        if self.split and self.workers > 1 and len(x) > 1:
+            chunks = [c for c in np.array_split(x, min(self.workers, len(x))) if len(c)]
+            return np.concatenate(list(self.map(modality, chunks)))
+        # Whole batch to one worker: the forward pass sees the same batch as in-process encoding, and
+        # oneDNN's kernels (so the float bits) depend on the batch size.
+        return next(iter(self.map(modality, [x])))
 
     def map(self, modality: str, batches: Iterable[np.ndarray]) -> Iterator[np.ndarray]:
         """Encode many batches, at most two in flight per worker; yields (B, D) arrays in order."""
@@ -179,3 +186,25 @@ class PooledEncoder:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+@contextlib.contextmanager
+def executor_encoder(model_path, executor: str = "local", ray_address: str | None = None,
+                     workers: int | None = None) -> Iterator[tuple[object, int]]:
+    """The encoder build-map / localize use, and how many workers share each call.
+
+    ``--executor local`` without ``--workers``: the plain in-process encoder (torch uses every core).
+    Otherwise a :class:`PooledEncoder` on the process pool or Ray's actors; callers multiply their batch
+    size by the worker count so each worker gets a full batch per call.
+
+        with executor_encoder(model_path, executor, ray_address, workers) as (encoder, n):
+            build_map(..., encoder=encoder, batch_size=cfg.map.batch_size * n)
+    """
+    from pipeline.executors.base import get_executor
+    from stages.encoder.api import load_encoder
+
+    if executor == "local" and not ray_address and (workers or 1) == 1:
+        yield load_encoder(model_path), 1
+        return
+    with get_executor(executor, ray_address, workers) as ex, PooledEncoder(ex, str(model_path), workers=workers) as enc:
+        yield enc, enc.workers

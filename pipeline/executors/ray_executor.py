@@ -99,15 +99,26 @@ class RayExecutor(Executor):
         return [results[name] for name, _ in items]
 
     def encoder_actors(self, model_path: str, device: str = "auto", actors: int | None = None) -> list:
-        """Start encoder actors that each load the model once: one GPU each when the cluster has GPUs
-        (``num_gpus=1``), else one CPU each. ``actors`` defaults to the GPU count, else the CPU count."""
+        """Start encoder actors that each load the model once.
+
+        With GPUs in the cluster: one GPU per actor (``num_gpus=1``), ``actors`` defaulting to the GPU count.
+        On CPUs: each actor runs torch with this process's thread count, so its float results match
+        in-process encoding bit for bit; ``actors`` defaults to the cluster's CPUs / that thread count.
+        """
+        import torch
+
         from pipeline.executors.encode_tasks import EncodeWorker
 
-        gpus = self.gpus
-        n = actors or (gpus if gpus else self.workers)
-        opts = {"num_gpus": 1, "num_cpus": 1} if gpus else {"num_cpus": 1}
+        gpus, cpus = self.gpus, self.workers
+        threads = torch.get_num_threads()
+        if gpus:
+            n = actors or gpus
+            opts = {"num_gpus": 1, "num_cpus": 1}
+            threads = 0
+        else:
+            n = actors or max(1, cpus // threads)
+            opts = {"num_cpus": max(1, cpus // n)}
         dev = ("cuda" if gpus else "cpu") if device == "auto" else device
-        threads = 0 if gpus else max(1, self.workers // n)
         actor_cls = self._ray.remote(**opts)(EncodeWorker)
         return [actor_cls.remote(str(model_path), dev, threads) for _ in range(n)]
 

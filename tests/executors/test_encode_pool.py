@@ -37,14 +37,16 @@ def _batches():
 def test_ray_actor_pool_matches_local_encoder(tiny_model, ray_ex):
     depth, rgb = _batches()
     ref = load_encoder(tiny_model)
-    want_d, want_r = ref.encode_depth(depth), ref.encode_rgb(rgb)
-    with PooledEncoder(ray_ex, str(tiny_model)) as enc:
+    with PooledEncoder(ray_ex, str(tiny_model), workers=2) as enc:
         assert enc.workers == 2 and enc.checksum == ref.checksum and enc.descriptor_dim == ref.descriptor_dim
-        got_d = enc.encode_depth(depth)  # split 3 + 2 across the two actors
-        got_r = np.concatenate(list(enc.map("rgb", [rgb[:2], rgb[2:4], rgb[4:]])))
-    assert got_d.shape == (5, ref.descriptor_dim) and got_r.shape == (5, ref.descriptor_dim)
-    np.testing.assert_allclose(got_d, want_d, atol=1e-5)
-    np.testing.assert_allclose(got_r, want_r, atol=1e-5)
+        # Whole batches (the default): one call, one actor, the same forward batch -> the same bits.
+        assert np.array_equal(enc.encode_depth(depth), ref.encode_depth(depth))
+        got = list(enc.map("rgb", [rgb[:3], rgb[3:]]))  # pipelined over both actors
+        assert np.array_equal(np.concatenate(got), np.concatenate([ref.encode_rgb(rgb[:3]), ref.encode_rgb(rgb[3:])]))
+        enc.split = True  # one call spread 3 + 2 over the actors: equal up to float rounding
+        got_d = enc.encode_depth(depth)
+    assert got_d.shape == (5, ref.descriptor_dim)
+    np.testing.assert_allclose(got_d, ref.encode_depth(depth), atol=1e-5)
     np.testing.assert_allclose(np.linalg.norm(got_d, axis=1), 1.0, atol=1e-5)
 
 
@@ -52,7 +54,7 @@ def test_local_pool_matches_inline(tiny_model):
     depth, _ = _batches()
     with PooledEncoder(get_executor("local", workers=1), str(tiny_model)) as inline:
         want = inline.encode_depth(depth)
-    with PooledEncoder(get_executor("local", workers=2), str(tiny_model)) as pooled:
+    with PooledEncoder(get_executor("local", workers=2), str(tiny_model), split=True) as pooled:
         got = pooled.encode_depth(depth)
         with pytest.raises(ConfigError, match="unknown modality 'lidar'; choose one of: depth, rgb"):
             list(pooled.map("lidar", [depth]))

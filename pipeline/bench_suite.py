@@ -1,0 +1,218 @@
+"""`modalink bench all`: every stage's figure function in one run, one JSON report.
+
+Each entry names a ``stages.bench.<module>`` and the function names it may have (the areas land at
+different times); the first that exists is called with the keyword arguments it accepts out of the
+entry's quick or full set. A module or function that does not exist is recorded as
+``{"status": "not available", "reason": ...}``, one that raises as ``{"status": "failed", "error": ...}``;
+neither stops the run. The report carries the machine (CPU count, torch threads, GPU) and the versions,
+so two reports can be compared run against run.
+"""
+from __future__ import annotations
+
+import importlib
+import inspect
+import os
+import platform
+import time
+import traceback
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+REPORT_SCHEMA = "modalink.bench-report"
+REPORT_VERSION = "1.0"
+
+
+@dataclass
+class Entry:
+    """One figure in the report: where its function lives and the arguments for --quick / full runs."""
+
+    key: str
+    module: str
+    functions: tuple[str, ...]
+    quick: dict[str, Any] = field(default_factory=dict)
+    full: dict[str, Any] = field(default_factory=dict)
+    what: str = ""
+
+
+def entries(work_dir: Path, workspace: Path | None) -> list[Entry]:
+    """The figures `bench all` collects, in report order."""
+    w = str(work_dir)
+    ws = {"workspace": str(workspace)} if workspace else {}
+    return [
+        Entry("ingest_vs_cat", "stages.bench.ingest", ("bench_ingest",),
+              {"work_dir": Path(w) / "ingest", "size_gb": 0.1}, {"work_dir": Path(w) / "ingest", "size_gb": 1.0},
+              "ingest of an uncompressed MCAP vs cat: MB/s, bytes read, keyframes/s, peak RSS"),
+        Entry("completion_per_crop", "stages.bench.completion", ("time_completion",),
+              {"repeats": 10}, {"repeats": 50}, "eq. 2 depth completion ms per 800x128 crop, projection, FoV transform"),
+        Entry("simulate_fps", "stages.bench.simulate", ("bench_simulate", "simulate_figures", "time_simulate"),
+              {"work_dir": Path(w) / "simulate", "quick": True}, {"work_dir": Path(w) / "simulate"},
+              "simulator frames/s"),
+        Entry("encode", "stages.bench.encode", ("bench_encode", "encode_figures", "time_encode"),
+              {"quick": True}, {}, "encoder images/s, eager vs optimised, paper and tiny presets"),
+        Entry("search", "stages.bench.search", ("bench_search", "search_figures", "time_search"),
+              {"quick": True, **ws}, {**ws}, "map search latency / RAM, flat vs compact"),
+        Entry("localize", "stages.bench.localize", ("bench_localize", "localize_figures", "time_localize"),
+              {"quick": True, "work_dir": Path(w) / "localize", **ws}, {"work_dir": Path(w) / "localize", **ws},
+              "end-to-end localize images/s"),
+        Entry("ray_scaling", "pipeline.bench_suite", ("ray_scaling",),
+              {"work_dir": Path(w) / "ray", "n_logs": 2, "seconds": 2.0}, {"work_dir": Path(w) / "ray", "n_logs": 4, "seconds": 4.0},
+              "ingest of simulated logs on Ray and the local pool, 1 vs 2 workers"),
+        Entry("large_map", "pipeline.bench_suite", ("large_map",),
+              {"n_keyframes": 100_000, **ws}, {"n_keyframes": 1_000_000, **ws},
+              "compact index at 1M keyframes: memory, latency, ANN recall; recall loss on a real map"),
+    ]
+
+
+def _call(fn: Callable, kwargs: dict[str, Any]) -> Any:
+    params = inspect.signature(fn).parameters
+    if any(p.kind is p.VAR_KEYWORD for p in params.values()):
+        return fn(**kwargs)
+    return fn(**{k: v for k, v in kwargs.items() if k in params})
+
+
+def run_entry(entry: Entry, quick: bool) -> dict[str, Any]:
+    """Run one figure function; never raises (missing -> not available, error -> failed)."""
+    try:
+        mod = importlib.import_module(entry.module)
+    except ImportError as exc:
+        return {"status": "not available", "reason": f"{entry.module}: {exc}"}
+    fn = next((getattr(mod, n) for n in entry.functions if callable(getattr(mod, n, None))), None)
+    if fn is None:
+        return {"status": "not available", "reason": f"{entry.module} has none of {', '.join(entry.functions)}"}
+    t = time.perf_counter()
+    try:
+        figures = _call(fn, entry.quick if quick else entry.full)
+    except Exception as exc:  # noqa: BLE001 -- one stage's failure is recorded, the report goes on
+        last = traceback.extract_tb(exc.__traceback__)[-1]
+        return {"status": "failed", "error": f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}",
+                "where": f"{Path(last.filename).name}:{last.lineno}", "bench_s": time.perf_counter() - t}
+    return {"status": "ok", "bench_s": time.perf_counter() - t, "function": f"{entry.module}.{fn.__name__}",
+            "figures": figures}
+
+
+def machine() -> dict[str, Any]:
+    """What the figures were measured on (so reports from different machines are not mixed up)."""
+    info: dict[str, Any] = {"cpus": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version()}
+    try:
+        import torch
+
+        info.update(torch=torch.__version__, torch_threads=torch.get_num_threads(),
+                    gpu=torch.cuda.get_device_name(0) if torch.cuda.is_available() else None)
+    except ImportError:
+        pass
+    try:
+        import faiss
+
+        info["faiss"] = faiss.__version__
+    except ImportError:
+        pass
+    return info
+
+
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("modalink")
+    except PackageNotFoundError:
+        return "unknown"
+
+
+def _git_head() -> str | None:
+    """The commit the code came from, when run from a checkout (what a report compares against)."""
+    import subprocess
+
+    try:
+        out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=Path(__file__).resolve().parents[1],
+                             capture_output=True, text=True, timeout=5)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return out.stdout.strip() or None
+
+
+def run_all(work_dir: Path, quick: bool, only: tuple[str, ...] = (), workspace: Path | None = None,
+            on_entry: Callable[[str, dict], None] | None = None) -> dict[str, Any]:
+    """All entries (or ``only`` those keys) -> the report dict."""
+    from pipeline.versions import schema_versions
+
+    t0 = time.perf_counter()
+    report: dict[str, Any] = {"schema": REPORT_SCHEMA, "schema_version": REPORT_VERSION,
+                              "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+                              "size": "quick" if quick else "full", "machine": machine(), "versions": {"modalink": _version(), "git": _git_head(), **schema_versions()},
+                              "figures": {}}
+    for e in entries(Path(work_dir), workspace):
+        if only and e.key not in only:
+            continue
+        res = {"what": e.what, **run_entry(e, quick)}
+        report["figures"][e.key] = res
+        if on_entry:
+            on_entry(e.key, res)
+    report["total_s"] = time.perf_counter() - t0
+    return report
+
+
+# --- the two figure sets that compose pipeline/ executors or workspace lookups -------------------------
+
+
+def ray_scaling(work_dir: Path, n_logs: int = 4, seconds: float = 4.0, executors: tuple[str, ...] = ("ray", "local")) -> dict:
+    """Ingest ``n_logs`` simulated ``seconds``-long drives on Ray and the local pool, 1 vs 2 workers."""
+    from pipeline.config import preset
+    from pipeline.executors import get_executor
+    from stages.bench.ray_scaling import scaling_figures, simulated_logs
+
+    logs = simulated_logs(Path(work_dir) / "logs", n_logs, seconds)
+    return scaling_figures(lambda name, n: get_executor(name, workers=n), logs, preset("paper"),
+                           Path(work_dir) / "shards", executors=executors)
+
+
+def large_map(n_keyframes: int = 1_000_000, workspace: str | None = None, map_ref: str | None = None,
+              distractors: int | None = None) -> dict:
+    """Large-map figures; the descriptor distribution comes from the workspace's map when it has one."""
+    from stages.bench import large_map as lm
+
+    out: dict[str, Any] = {}
+    real = _real_map(workspace, map_ref)
+    cosine = 0.8
+    if isinstance(real, str):
+        mixture, input_dim = lm.clustered_synthetic(), lm.PAPER_DIM
+        out["real_map"] = {"status": "not available", "reason": real}
+    else:
+        dim = min(256, len(real.map_desc) - 1)
+        _, z = lm.whiten(real.map_desc, dim)
+        mixture = lm.fit_mixture(z, source=f"diagonal GMM fitted to the whitened descriptors of map {real.name} "
+                                           f"({len(real.map_desc)} keyframes, {real.map_desc.shape[1]}-D model)")
+        input_dim = real.map_desc.shape[1]
+        out["real_map"] = lm.real_map_recall(real, mixture, distractors=n_keyframes if distractors is None else distractors)
+        # The 1M queries sit as far from their keyframe as the real map's camera queries do.
+        cosine = float(min(0.99, max(0.3, lm.true_match_cosine(real, dim))))
+        out["real_map"]["query_to_true_keyframe_cosine"] = cosine
+    out["at_scale"] = lm.large_map_figures(n_keyframes, mixture, input_dim=input_dim, query_cosine=cosine)
+    if input_dim != lm.PAPER_DIM:
+        out["at_scale"]["paper_dim_pca_front_end_mb"] = 4 * lm.PAPER_DIM * out["at_scale"]["searched_dim"] / 1e6
+    return out
+
+
+def _real_map(workspace: str | None, map_ref: str | None):
+    """A RealMap from the workspace's map (queries: drives not in the map, else its own), or why not."""
+    from pipeline.workspace import Workspace
+    from schemas.errors import ModalinkError
+
+    ws = Workspace.resolve(workspace)
+    try:
+        from stages.bench.large_map import load_real_map
+        from stages.index.store import resolve
+    except ImportError as exc:
+        return f"map store not available ({exc})"
+    if not ws.map_names():
+        return f"no map in workspace {ws.root}; run `modalink demo` or build-map first"
+    try:
+        version_dir, manifest = resolve(ws.maps_dir, map_ref)
+    except ModalinkError as exc:
+        return str(exc)
+    model_path = ws.model_dir(manifest.model_name) / "model.pt"
+    if not model_path.is_file():
+        return f"model {manifest.model_name} of map {manifest.name} not in {ws.models_dir}"
+    others = [d for d in ws.drive_ids() if d not in manifest.drives]
+    query_dirs = [ws.shard_dir(d) for d in (others or manifest.drives)]
+    return load_real_map(version_dir, query_dirs, model_path)
