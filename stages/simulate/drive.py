@@ -147,14 +147,17 @@ def build_world(config: SimulateConfig, town: Town | None = None) -> DriveWorld:
     return DriveWorld(c, town, scene, cam, lid, traj, lidar_ns, camera_ns, t0, path.length_m, float(duration))
 
 
-# --- worker processes: each builds its own world (embree scenes are not shared across processes) -----
+# --- worker processes ----------------------------------------------------------------------------------
+# Workers are forked from a process that already holds the built world (town, embree BVH, sensors), so
+# they start at once and share its memory copy-on-write; ray queries on a committed embree scene need no
+# thread pool, so the fork is safe. Where fork is unavailable each spawned worker builds its own world.
 _WORKER: DriveWorld | None = None
 
 
-def _worker_init(config_dict: dict) -> None:
+def _worker_init(config_dict: dict | None) -> None:
     global _WORKER
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
-    _WORKER = build_world(SimulateConfig(**config_dict))
+    if config_dict is not None:
+        _WORKER = build_world(SimulateConfig(**config_dict))
 
 
 def _worker_render(k: int):
@@ -164,14 +167,22 @@ def _worker_render(k: int):
 
 def iter_frames(world: DriveWorld, workers: int = 1) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray]]:
     """Frames 0..F-1 in order, rendered here or in ``workers`` processes (same pixels either way)."""
+    global _WORKER
     n = len(world.lidar_ns)
     if workers <= 1 or n < 8:
         for k in range(n):
             yield world.render(k)
         return
-    ctx = mp.get_context("spawn")
-    with ctx.Pool(workers, initializer=_worker_init, initargs=(asdict(world.config),)) as pool:
-        yield from pool.imap(_worker_render, range(n), chunksize=2)
+    if "fork" in mp.get_all_start_methods():
+        ctx, init = mp.get_context("fork"), None
+        _WORKER = world
+    else:  # pragma: no cover - non-POSIX
+        ctx, init = mp.get_context("spawn"), asdict(world.config)
+    try:
+        with ctx.Pool(workers, initializer=_worker_init, initargs=(init,)) as pool:
+            yield from pool.imap(_worker_render, range(n), chunksize=2)
+    finally:
+        _WORKER = None
 
 
 @dataclass

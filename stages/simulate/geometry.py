@@ -6,6 +6,7 @@ and door patterns are computed from the hit point's (u, v) on the wall instead o
 """
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -82,7 +83,7 @@ class MeshBuilder:
     def __init__(self) -> None:
         self._parts: list[MeshParts] = []
 
-    def add(self, mesh: trimesh.Trimesh, material: int, albedo, group: int = -1, tex=None,
+    def add(self, mesh, material: int, albedo, group: int = -1, tex=None,
             face_material: np.ndarray | None = None, face_albedo: np.ndarray | None = None) -> None:
         """Add a trimesh with one material/albedo (or per-face arrays) and an optional texture row."""
         n = len(mesh.faces)
@@ -103,25 +104,59 @@ class MeshBuilder:
         return MeshParts.concatenate(self._parts)
 
 
-def box(center_xy, size_xyz, yaw_rad: float = 0.0, z0: float = 0.0) -> trimesh.Trimesh:
+@dataclass
+class Prim:
+    """A small triangle mesh (a box, a cylinder, a crown): vertices and faces, nothing else."""
+
+    vertices: np.ndarray  # (V, 3)
+    faces: np.ndarray  # (F, 3)
+
+    @property
+    def triangles_center(self) -> np.ndarray:
+        """(F, 3) centroids."""
+        return self.vertices[self.faces].mean(axis=1)
+
+    @property
+    def face_normals(self) -> np.ndarray:
+        """(F, 3) unit normals (right-hand winding)."""
+        t = self.vertices[self.faces]
+        n = np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0])
+        return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+
+
+@functools.lru_cache(maxsize=None)
+def _template(kind: str, n: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    # trimesh builds (and validates) every primitive; ~1 ms each is most of a town's build time, so each
+    # shape is made once as a unit template and then only scaled and moved
+    if kind == "box":
+        m = trimesh.creation.box(extents=[1.0, 1.0, 1.0])
+    elif kind == "cylinder":
+        m = trimesh.creation.cylinder(radius=1.0, height=1.0, sections=n)
+    else:
+        m = trimesh.creation.icosphere(subdivisions=n)
+    v, f = np.asarray(m.vertices, np.float64), np.asarray(m.faces, np.int64)
+    v.setflags(write=False)
+    f.setflags(write=False)
+    return v, f
+
+
+def box(center_xy, size_xyz, yaw_rad: float = 0.0, z0: float = 0.0) -> Prim:
     """An axis box of ``size_xyz`` standing on ``z0``, centred at ``center_xy``, rotated by yaw."""
-    sx, sy, sz = size_xyz
-    T = trimesh.transformations.rotation_matrix(yaw_rad, [0, 0, 1])
-    T[:3, 3] = [center_xy[0], center_xy[1], z0 + sz / 2.0]
-    return trimesh.creation.box(extents=[sx, sy, sz], transform=T)
+    v, f = _template("box")
+    v = v * np.asarray(size_xyz, np.float64)
+    c, s_ = np.cos(yaw_rad), np.sin(yaw_rad)
+    x = v[:, 0] * c - v[:, 1] * s_ + center_xy[0]
+    y = v[:, 0] * s_ + v[:, 1] * c + center_xy[1]
+    return Prim(np.stack([x, y, v[:, 2] + z0 + size_xyz[2] / 2.0], axis=1), f)
 
 
-def quad(corners: np.ndarray) -> trimesh.Trimesh:
+def quad(corners: np.ndarray) -> Prim:
     """A flat quad from 4 corners (counter-clockwise seen from the normal side)."""
-    return trimesh.Trimesh(vertices=np.asarray(corners, np.float64), faces=[[0, 1, 2], [0, 2, 3]], process=False)
+    return Prim(np.asarray(corners, np.float64), np.array([[0, 1, 2], [0, 2, 3]], np.int64))
 
 
-def ground_rect(x0: float, y0: float, x1: float, y1: float, z: float = 0.0, tile_m: float = 0.0) -> trimesh.Trimesh:
-    """An upward-facing rectangle at height z, split into tiles of at most ``tile_m`` (0: one quad).
-
-    Tiling long road strips and the ground keeps embree's BVH tight: a ray near the ground then tests a
-    few small triangles instead of every huge one whose bounding box it crosses.
-    """
+def ground_rect(x0: float, y0: float, x1: float, y1: float, z: float = 0.0, tile_m: float = 0.0) -> Prim:
+    """An upward-facing rectangle at height z, split into tiles of at most ``tile_m`` (0: one quad)."""
     if tile_m <= 0:
         return quad(np.array([[x0, y0, z], [x1, y0, z], [x1, y1, z], [x0, y1, z]]))
     nx = max(1, int(np.ceil((x1 - x0) / tile_m)))
@@ -132,22 +167,21 @@ def ground_rect(x0: float, y0: float, x1: float, y1: float, z: float = 0.0, tile
     i, j = np.meshgrid(np.arange(nx), np.arange(ny), indexing="ij")
     a = (i * (ny + 1) + j).ravel()
     b, c, d = a + (ny + 1), a + (ny + 1) + 1, a + 1
-    faces = np.concatenate([np.stack([a, b, c], 1), np.stack([a, c, d], 1)])
-    return trimesh.Trimesh(vertices=v, faces=faces, process=False)
+    return Prim(v, np.concatenate([np.stack([a, b, c], 1), np.stack([a, c, d], 1)]))
 
 
-def cylinder(center_xy, radius: float, height: float, z0: float = 0.0, sections: int = 8) -> trimesh.Trimesh:
+def cylinder(center_xy, radius: float, height: float, z0: float = 0.0, sections: int = 8) -> Prim:
     """A vertical cylinder standing on z0."""
-    T = trimesh.transformations.translation_matrix([center_xy[0], center_xy[1], z0 + height / 2.0])
-    return trimesh.creation.cylinder(radius=radius, height=height, sections=sections, transform=T)
+    v, f = _template("cylinder", sections)
+    v = v * np.array([radius, radius, height]) + np.array([center_xy[0], center_xy[1], z0 + height / 2.0])
+    return Prim(v, f)
 
 
-def blob(center_xyz, radii_xyz, rng: np.random.Generator, subdivisions: int = 1) -> trimesh.Trimesh:
+def blob(center_xyz, radii_xyz, rng: np.random.Generator, subdivisions: int = 1) -> Prim:
     """A lumpy ellipsoid (tree crown, bush): an icosphere with seeded radial jitter."""
-    s = trimesh.creation.icosphere(subdivisions=subdivisions)
-    v = np.asarray(s.vertices) * (1.0 + rng.uniform(-0.18, 0.18, (len(s.vertices), 1)))
-    v = v * np.asarray(radii_xyz) + np.asarray(center_xyz)
-    return trimesh.Trimesh(vertices=v, faces=s.faces, process=False)
+    v, f = _template("ico", subdivisions)
+    v = v * (1.0 + rng.uniform(-0.18, 0.18, (len(v), 1)))
+    return Prim(v * np.asarray(radii_xyz) + np.asarray(center_xyz), f)
 
 
 def rotate(v: np.ndarray, R: np.ndarray) -> np.ndarray:

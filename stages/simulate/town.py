@@ -201,8 +201,8 @@ def _frontage(b: MeshBuilder, rng, kind: str, rect, street, state, only_back: bo
         s = rng.uniform(0.0, 4.0)
         while s < length - 5.0:
             if kind == "terrace":
-                w, d, h = rng.uniform(8, 22), rng.uniform(10, 16), rng.uniform(9, 20)
-                setback, gap = rng.uniform(0, 1.0), (rng.uniform(4, 14) if rng.random() < 0.15 else 0.0)
+                w, d, h = rng.uniform(7, 22), rng.uniform(10, 16), rng.uniform(9, 20)
+                setback, gap = rng.uniform(0, 2.5), (rng.uniform(3, 14) if rng.random() < 0.3 else 0.0)
             elif kind == "detached":
                 w, d, h = rng.uniform(8, 14), rng.uniform(8, 12), rng.uniform(5, 10)
                 setback, gap = rng.uniform(3, 7), rng.uniform(4, 12)
@@ -219,6 +219,7 @@ def _frontage(b: MeshBuilder, rng, kind: str, rect, street, state, only_back: bo
             c = np.array([ox, oy]) + along * (s + w / 2) + inward * (setback + d / 2)
             yaw = float(np.arctan2(along[1], along[0]))
             _building(b, rng, c, w, d, h, yaw, kind, state)
+            _front(b, rng, np.array([ox, oy]) + along * s, along, inward, w, setback, yaw)
             if gap > 0 and rng.random() < 0.6:
                 gc = np.array([ox, oy]) + along * (s + w + gap / 2) + inward * rng.uniform(2, 5)
                 _tree(b, rng, gc, big=gap > 7)
@@ -261,6 +262,57 @@ def _building(b: MeshBuilder, rng, c, w: float, d: float, h: float, yaw: float, 
         z0 = th
 
 
+def _front(b: MeshBuilder, rng, start, along, inward, w: float, setback: float, yaw: float) -> None:
+    """What stands in front of a facade at LiDAR height: a hedge or low wall, an awning, steps, bollards.
+
+    The LiDAR sees only up to +2 deg, i.e. the lower few metres of the street: these features (and the
+    setbacks and gaps) are what make places distinct in depth images, not the building heights.
+    """
+    r = rng.random()
+    mid = start + along * (w / 2)
+    if setback > 2.0 and r < 0.5:  # front garden: hedge or low wall with a gate gap
+        gate = rng.uniform(0.25, 0.75) * w
+        h = rng.uniform(0.6, 1.6)
+        hedge = rng.random() < 0.6
+        for a0, a1 in ((0.0, gate - 0.6), (gate + 0.6, w)):
+            if a1 - a0 > 0.5:
+                c = start + along * ((a0 + a1) / 2) + inward * 0.3
+                b.add(g.box(c, (a1 - a0, 0.5 if hedge else 0.25, h), yaw, KERB_H_M),
+                      g.FOLIAGE if hedge else g.FENCE,
+                      _jit(rng, [0.16, 0.30, 0.10] if hedge else [0.55, 0.50, 0.45], 0.15))
+    elif setback < 1.5 and r < 0.35:  # shop awning over the sidewalk
+        depth = rng.uniform(1.2, 2.2)
+        c = mid + inward * (setback - depth / 2)
+        b.add(g.box(c, (w * rng.uniform(0.5, 0.9), depth, 0.15), yaw, rng.uniform(2.4, 3.0)), g.SIGN,
+              _jit(rng, [[0.6, 0.1, 0.1], [0.1, 0.35, 0.2], [0.2, 0.2, 0.5], [0.8, 0.6, 0.2]][int(rng.integers(4))], 0.1))
+    elif r < 0.55:  # steps to the door
+        c = mid + inward * (setback - 0.6)
+        b.add(g.box(c, (rng.uniform(1.5, 3.0), 1.2, rng.uniform(0.3, 0.7)), yaw, 0.0), g.PAVING, [0.6, 0.6, 0.58])
+    elif r < 0.7:  # a row of bollards
+        for k in range(int(rng.integers(3, 7))):
+            c = start + along * (w * (k + 0.5) / 6) - inward * rng.uniform(0.0, 0.4)
+            b.add(g.cylinder(c, 0.1, 0.9, KERB_H_M, 6), g.METAL, [0.25, 0.25, 0.27])
+
+
+def _clutter(b: MeshBuilder, rng, p, along, inward, yaw: float) -> None:
+    """One piece of sidewalk furniture: a bench, a bin, a kiosk, a bus shelter, a hydrant, a bike rack."""
+    k = int(rng.integers(6))
+    if k == 0:
+        b.add(g.box(p + inward * 1.0, (1.8, 0.6, 0.45), yaw, KERB_H_M), g.FENCE, [0.45, 0.30, 0.18])
+    elif k == 1:
+        b.add(g.cylinder(p + inward * 0.5, 0.3, 1.0, KERB_H_M, 8), g.METAL, _jit(rng, [0.2, 0.35, 0.2], 0.3))
+    elif k == 2:
+        b.add(g.box(p + inward * 1.6, (2.5, 2.0, 2.6), yaw, KERB_H_M), g.CAR, _jit(rng, [0.5, 0.45, 0.3], 0.3))
+    elif k == 3:  # bus shelter: roof and a back wall
+        b.add(g.box(p + inward * 1.9, (4.0, 0.1, 2.3), yaw, KERB_H_M), g.CAR_GLASS, [0.3, 0.35, 0.38])
+        b.add(g.box(p + inward * 1.3, (4.2, 1.4, 0.12), yaw, KERB_H_M + 2.3), g.METAL, [0.5, 0.5, 0.52])
+    elif k == 4:
+        b.add(g.cylinder(p + inward * 0.4, 0.15, 0.7, KERB_H_M, 8), g.SIGN, [0.8, 0.1, 0.1])
+    else:
+        for j in range(4):
+            b.add(g.box(p + inward * 1.0 + along * (j * 0.7), (0.05, 0.6, 0.8), yaw, KERB_H_M), g.METAL, [0.6, 0.6, 0.6])
+
+
 def _tree(b: MeshBuilder, rng, c, big: bool = False) -> None:
     trunk_h = rng.uniform(2.0, 3.5) if not big else rng.uniform(2.5, 4.5)
     r = rng.uniform(1.4, 2.6) if not big else rng.uniform(2.2, 4.0)
@@ -296,6 +348,10 @@ def _sidewalk_furniture(b: MeshBuilder, rng, rect, street, kind: str) -> None:
             p = o + along * s + inward * 0.6
             _lamp(b, rng, p, -inward)
             s += spacing * rng.uniform(0.8, 1.2)
+        s = rng.uniform(5, 30)
+        while s < length - 5:  # street furniture, irregularly spaced
+            _clutter(b, rng, o + along * s, along, inward, float(np.arctan2(along[1], along[0])))
+            s += rng.uniform(12, 45)
         if rng.random() < (0.8 if kind != "park" else 0.3):  # an avenue of trees on this side
             s = rng.uniform(4, 10)
             step = rng.uniform(8, 16)
