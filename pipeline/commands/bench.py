@@ -49,3 +49,23 @@ def ingest_bench(size_gb: float, work_dir: Path, repeats: int, keep: bool, json_
     from stages.bench.ingest import bench_ingest
 
     emit(bench_ingest(work_dir, size_gb, repeats, keep), json_path)
+
+
+@command.command(name="simulate")
+@click.option("--seconds", type=float, default=20.0, show_default=True,
+              help="Length of the frames/s drive (10 Hz, default resolution).")
+@click.option("--workers", type=int, default=2, show_default=True, help="Render processes (also timed with 1).")
+@click.option("--length-m", type=float, default=2000.0, show_default=True, help="Length of the timed long drive.")
+@click.option("--rate-2km", "rate_2km_hz", type=float, default=2.0, show_default=True,
+              help="Camera/LiDAR rate of the long drive (the demo's 2 Hz: a frame per 5 m at 10 m/s).")
+@click.option("--skip-2km", is_flag=True, help="Only the frames/s figures.")
+@click.option("--work-dir", type=click.Path(file_okay=False, path_type=Path), default=Path("bench-out"), show_default=True)
+@click.option("--keep", is_flag=True, help="Keep the written logs.")
+@json_option
+def simulate_bench(seconds: float, workers: int, length_m: float, rate_2km_hz: float, skip_2km: bool,
+                   work_dir: Path, keep: bool, json_path: Path | None) -> None:
+    """Simulated frames/s (camera + LiDAR) at the default resolution, CPU ms per frame, 2 km drive write time."""
+    from stages.bench.simulate import bench_simulate
+
+    emit(bench_simulate(work_dir, seconds=seconds, workers=workers, length_m=length_m, rate_2km_hz=rate_2km_hz,
+                        keep=keep, skip_2km=skip_2km), json_path)
