@@ -210,15 +210,18 @@ def large_map_figures(n_keyframes: int = 1_000_000, mixture: Mixture | None = No
     src_exact = float((best_id == source_id).mean())
     lat1 = _latency_ms(inner, queries, threads=1)
     latn = _latency_ms(inner, queries, threads=None)
-    # The whitening front end: one (1, input_dim) x (input_dim, d) product per query.
-    proj = rng.standard_normal((input_dim, d), dtype=np.float32)
+    # The whitening front end: a faiss LinearTransform (the kernel PCAMatrix.apply runs) of input_dim -> d.
+    lt = faiss.LinearTransform(input_dim, d, False)
+    faiss.copy_array_to_vector((rng.standard_normal(input_dim * d) / np.sqrt(input_dim)).astype(np.float32), lt.A)
+    lt.is_trained = True
     qin = rng.standard_normal((50, input_dim), dtype=np.float32)
+    lt.apply(qin[:2])
     t = time.perf_counter()
     for q in qin:
-        q[None] @ proj
+        lt.apply(q[None])
     pca_ms = (time.perf_counter() - t) * 1e3 / len(qin)
     t = time.perf_counter()
-    qin @ proj
+    lt.apply(qin)
     pca_batched_ms = (time.perf_counter() - t) * 1e3 / len(qin)
     return {
         "keyframes": n_keyframes, "distribution": mixture.source, "index": spec.factory,
