@@ -51,6 +51,63 @@ def ingest_bench(size_gb: float, work_dir: Path, repeats: int, keep: bool, json_
     emit(bench_ingest(work_dir, size_gb, repeats, keep), json_path)
 
 
+@command.command(name="all")
+@click.option("--quick", is_flag=True, help="Small sizes (minutes on 2 cores) instead of the full figures.")
+@click.option("--only", multiple=True, metavar="KEY", help="Run only these figures (repeatable), e.g. --only large_map.")
+@click.option("--work-dir", type=click.Path(file_okay=False, path_type=Path), default=Path("bench-out"), show_default=True)
+@click.option("--workspace", type=click.Path(file_okay=False, path_type=Path), default=None,
+              help="Workspace whose map/model the map figures use (default: $MODALINK_WORKSPACE or none).")
+@click.option("--json", "json_path", type=click.Path(dir_okay=False, path_type=Path), default=Path("bench-report.json"),
+              show_default=True, help="The JSON report to write.")
+def all_bench(quick: bool, only: tuple[str, ...], work_dir: Path, workspace: Path | None, json_path: Path) -> None:
+    """Every stage's figures in one run -> one JSON report (missing stages: "not available")."""
+    import os
+
+    from pipeline.bench_suite import run_all
+    from stages.io.atomic import write_json_atomic
+
+    ws = workspace or (Path(os.environ["MODALINK_WORKSPACE"]) if os.environ.get("MODALINK_WORKSPACE") else None)
+
+    def show(key: str, res: dict) -> None:
+        status = res["status"] + (f" ({res.get('bench_s', 0):.1f} s)" if res["status"] != "not available" else "")
+        click.echo(f"== {key}: {status}")
+        if res["status"] == "ok":
+            emit(res["figures"], None)
+        else:
+            click.echo(f"   {res.get('reason') or res.get('error')}")
+
+    report = run_all(work_dir, quick, only, ws, on_entry=show)
+    write_json_atomic(json_path, report)
+    click.echo(f"wrote {json_path} ({report['total_s']:.0f} s)")
+
+
+@command.command(name="ray")
+@click.option("--logs", "n_logs", type=int, default=4, show_default=True, help="Simulated logs to ingest.")
+@click.option("--seconds", type=float, default=4.0, show_default=True, help="Length of each simulated drive.")
+@click.option("--work-dir", type=click.Path(file_okay=False, path_type=Path), default=Path("bench-out") / "ray", show_default=True)
+@json_option
+def ray_bench(n_logs: int, seconds: float, work_dir: Path, json_path: Path | None) -> None:
+    """Ray scaling: ingest of simulated logs on Ray and the local pool, 1 vs 2 workers."""
+    from pipeline.bench_suite import ray_scaling
+
+    emit(ray_scaling(work_dir, n_logs, seconds), json_path)
+
+
+@command.command(name="large-map")
+@click.option("--keyframes", "n_keyframes", type=int, default=1_000_000, show_default=True)
+@click.option("--workspace", type=click.Path(file_okay=False, path_type=Path), default=None,
+              help="Workspace with a map + model to fit the descriptor distribution to (default: synthetic).")
+@click.option("--map", "map_ref", default=None, metavar="NAME[@vNNNN]")
+@click.option("--distractors", type=int, default=None, help="Synthetic keyframes added around the real map (default: --keyframes).")
+@json_option
+def large_map_bench(n_keyframes: int, workspace: Path | None, map_ref: str | None, distractors: int | None,
+                    json_path: Path | None) -> None:
+    """Compact index at 1M keyframes (memory, latency, ANN recall) and its recall@1 loss on a real map."""
+    from pipeline.bench_suite import large_map
+
+    emit(large_map(n_keyframes, str(workspace) if workspace else None, map_ref, distractors), json_path)
+
+
 @command.command(name="simulate")
 @click.option("--seconds", type=float, default=20.0, show_default=True,
               help="Length of the frames/s drive (10 Hz, default resolution).")
