@@ -1,0 +1,142 @@
+"""Public encoder API: load a trained checkpoint and encode camera images / depth images to descriptors.
+
+    enc = load_encoder(Path("ws/models/tiny/model.pt"))
+    d_img = enc.encode_rgb(rgb_uint8_bhw3)      # (B, D) float32, unit L2 norm
+    d_map = enc.encode_depth(depth_m_bhw)       # (B, D) float32, 0 = empty pixel
+
+Inputs of any HxW are resized to the model's input size here (RGB INTER_AREA, depth min-of-valid).
+"""
+from __future__ import annotations
+
+import json
+import zipfile
+import pickle
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from schemas.config import ModelConfig
+from schemas.errors import InputError
+from schemas.model import MANIFEST_FILE, MODEL_CONTRACT, REQUIRED_KEYS
+from stages.encoder.model import DEPTH, RGB, ModaLinkNet, model_config_from_dict
+from stages.encoder.preprocess import depth_to_input, rgb_to_input
+from stages.io.atomic import atomic_path, sha256_file
+
+
+def read_checkpoint(path: Path) -> dict[str, Any]:
+    """Load a checkpoint dict with ``weights_only=True`` and check its format and contract version.
+
+    Raises:
+        InputError: missing, unreadable or not a modalink model file.
+        SchemaVersionError: written by a newer major version of the model contract.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"model checkpoint {path} not found; train one with `modalink train`")
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except (RuntimeError, EOFError, OSError, zipfile.BadZipFile, pickle.UnpicklingError, ValueError) as exc:
+        raise InputError(f"{path}: not a readable model checkpoint ({type(exc).__name__}); retrain or copy it again") from None
+    if not isinstance(ckpt, dict) or ckpt.get("format") != MODEL_CONTRACT.name:
+        raise InputError(f"{path}: not a modalink model checkpoint (no format {MODEL_CONTRACT.name!r})")
+    MODEL_CONTRACT.check(ckpt.get("version", ""), str(path))
+    missing = [k for k in REQUIRED_KEYS if k not in ckpt]
+    if missing:
+        raise InputError(f"{path}: model checkpoint lacks {', '.join(missing)}; it is incomplete, retrain")
+    return ckpt
+
+
+def save_checkpoint(path: Path, ckpt: dict[str, Any]) -> str:
+    """Atomically ``torch.save`` a checkpoint dict; returns the file's sha256."""
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        torch.save(ckpt, tmp)
+    return sha256_file(path)
+
+
+def pick_device(device: str) -> str:
+    """'auto' -> 'cuda' when available, else 'cpu'."""
+    if device == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    return device
+
+
+class Encoder:
+    """A loaded encoder. Attributes: ``config``, ``descriptor_dim``, ``checksum`` (sha256), ``manifest``."""
+
+    def __init__(self, net: ModaLinkNet, config: ModelConfig, checksum: str, manifest: dict,
+                 device: str = "cpu", batch_size: int = 16):
+        self.net = net.to(device).eval()
+        self.config = config
+        self.descriptor_dim = int(net.descriptor_dim)
+        self.checksum = checksum
+        self.manifest = manifest
+        self.device = device
+        self.batch_size = batch_size
+
+    def _encode(self, x: np.ndarray, modality: str) -> np.ndarray:
+        out = np.empty((len(x), self.descriptor_dim), np.float32)
+        with torch.inference_mode():
+            for i in range(0, len(x), self.batch_size):
+                t = torch.from_numpy(x[i:i + self.batch_size]).to(self.device)
+                out[i:i + len(t)] = self.net(t, modality).float().cpu().numpy()
+        return out
+
+    def encode_rgb(self, rgb: np.ndarray) -> np.ndarray:
+        """(B, H, W, 3) uint8 RGB -> (B, D) float32 unit descriptors."""
+        rgb = np.asarray(rgb)
+        if rgb.ndim == 3:
+            rgb = rgb[None]
+        if rgb.dtype != np.uint8:
+            raise InputError(f"encode_rgb expects uint8 RGB images, got {rgb.dtype}")
+        if len(rgb) == 0:
+            return np.zeros((0, self.descriptor_dim), np.float32)
+        return self._encode(rgb_to_input(rgb, self.config), RGB)
+
+    def encode_depth(self, depth_m: np.ndarray) -> np.ndarray:
+        """(B, H, W) float32 depth in metres (0 = empty) -> (B, D) float32 unit descriptors."""
+        depth_m = np.asarray(depth_m, dtype=np.float32)
+        if depth_m.ndim == 2:
+            depth_m = depth_m[None]
+        if len(depth_m) == 0:
+            return np.zeros((0, self.descriptor_dim), np.float32)
+        return self._encode(depth_to_input(depth_m, self.config), DEPTH)
+
+
+def net_from_checkpoint(ckpt: dict[str, Any]) -> tuple[ModaLinkNet, ModelConfig]:
+    """Build the network of a checkpoint dict and load its weights."""
+    cfg = model_config_from_dict(ckpt["model_config"])
+    net = ModaLinkNet(cfg)
+    net.load_state_dict(ckpt["state_dict"], strict=True)
+    return net, cfg
+
+
+def load_encoder(path: Path, device: str = "cpu") -> Encoder:
+    """Load ``model.pt`` (``weights_only=True``) into an :class:`Encoder` on ``device``.
+
+    Raises:
+        InputError: the file is missing, corrupt or not a modalink model.
+        SchemaVersionError: the file was written by a newer model contract.
+    """
+    path = Path(path)
+    ckpt = read_checkpoint(path)
+    try:
+        net, cfg = net_from_checkpoint(ckpt)
+    except (RuntimeError, TypeError, KeyError) as exc:
+        raise InputError(f"{path}: model weights do not match its config ({str(exc).splitlines()[0]}); retrain") from None
+    checksum = sha256_file(path)
+    manifest_path = path.parent / MANIFEST_FILE
+    manifest: dict
+    if manifest_path.is_file():
+        try:
+            manifest = json.loads(manifest_path.read_text())
+        except (OSError, json.JSONDecodeError):
+            manifest = {}
+    else:
+        manifest = {}
+    if not manifest:
+        manifest = {k: ckpt.get(k) for k in ("format", "version", "model_config", "train_config", "epoch", "metrics", "shard_sets")}
+    manifest = dict(manifest, checksum=checksum)
+    return Encoder(net, cfg, checksum, manifest, device=pick_device(device))

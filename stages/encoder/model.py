@@ -1,0 +1,99 @@
+"""The ModaLink encoder: shared ResNet trunk (to layer3) -> NMF(K) -> two NetVLADs, concatenated.
+
+One network encodes both modalities with shared weights (paper section III-B): a camera image and the
+depth image of the same place should land close in descriptor space. The descriptor is
+``[NetVLAD(features) ; NetVLAD(P)]`` L2-normalised, of length ``C*clusters + K*clusters``
+(256*64 + 16*64 = 17408 for the paper preset).
+"""
+from __future__ import annotations
+
+from dataclasses import asdict
+from typing import Any
+
+import torch
+from torch import nn
+
+from schemas.config import ModelConfig
+from schemas.errors import ConfigError
+from stages.encoder.netvlad import NetVLAD
+from stages.encoder.nmf import NMF
+from stages.encoder.resnet import ResNetTrunk
+
+RGB = "rgb"
+DEPTH = "depth"
+DEPTH_INPUTS = ("replicate3", "stem1")
+
+
+class ModaLinkNet(nn.Module):
+    """Shared-weight cross-modal encoder. ``forward(x, modality)`` -> (B, descriptor_dim) unit vectors."""
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        if cfg.depth_input not in DEPTH_INPUTS:
+            raise ConfigError(f"model.depth_input {cfg.depth_input!r}: choose one of {', '.join(DEPTH_INPUTS)}")
+        self.cfg = cfg
+        self.backbone = ResNetTrunk(cfg.width, cfg.blocks, in_channels=3)
+        # 'stem1': depth gets its own 1-channel first conv; everything after it is shared.
+        self.depth_conv1 = nn.Conv2d(1, cfg.width, 7, 2, 3, bias=False) if cfg.depth_input == "stem1" else None
+        if self.depth_conv1 is not None:
+            with torch.no_grad():
+                self.depth_conv1.weight.copy_(self.backbone.conv1.weight.sum(dim=1, keepdim=True))
+        C = self.backbone.out_channels
+        self.nmf = NMF(C, cfg.nmf_components, cfg.nmf_iterations)
+        self.vlad_features = NetVLAD(C, cfg.netvlad_clusters)
+        self.vlad_nmf = NetVLAD(cfg.nmf_components, cfg.netvlad_clusters)
+
+    @property
+    def descriptor_dim(self) -> int:
+        return self.vlad_features.out_dim + self.vlad_nmf.out_dim
+
+    def features(self, x: torch.Tensor, modality: str) -> torch.Tensor:
+        """Trunk feature map (B, C, H/16, W/16), non-negative."""
+        bb = self.backbone
+        if modality == DEPTH and self.depth_conv1 is not None:
+            x = bb.maxpool(bb.relu(bb.bn1(self.depth_conv1(x))))
+        else:
+            x = bb.stem(x)
+        return bb.body(x)
+
+    def head(self, feats: torch.Tensor) -> torch.Tensor:
+        """NMF + both NetVLADs on a feature map (always fp32) -> unit descriptor."""
+        feats = feats.float()
+        P = self.nmf(feats)
+        d = torch.cat([self.vlad_features(feats), self.vlad_nmf(P)], dim=1)
+        return nn.functional.normalize(d, dim=1)
+
+    def forward_pair(self, rgb: torch.Tensor, depth: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Encode camera and depth images in one pass through the shared body (one set of BatchNorm
+        statistics over both modalities, the mix the running statistics then hold)."""
+        bb = self.backbone
+        if self.depth_conv1 is None:
+            stem = bb.stem(torch.cat([rgb, depth]))
+        else:
+            stem = torch.cat([bb.stem(rgb), bb.maxpool(bb.relu(bb.bn1(self.depth_conv1(depth))))])
+        d = self.head(bb.body(stem))
+        return d[: len(rgb)], d[len(rgb):]
+
+    def forward(self, x: torch.Tensor, modality: str = RGB) -> torch.Tensor:
+        return self.head(self.features(x, modality))
+
+
+def config_to_dict(cfg: Any) -> dict:
+    """A dataclass config as a plain dict (tuples -> lists) for checkpoints and manifests."""
+    def plain(v: Any) -> Any:
+        if isinstance(v, (list, tuple)):
+            return [plain(x) for x in v]
+        if isinstance(v, dict):
+            return {k: plain(x) for k, x in v.items()}
+        return v
+
+    return plain(asdict(cfg))
+
+
+def model_config_from_dict(d: dict) -> ModelConfig:
+    """Rebuild a ModelConfig from a checkpoint dict (unknown keys from newer minors are ignored)."""
+    known = {f for f in ModelConfig.__dataclass_fields__}
+    vals = {k: v for k, v in d.items() if k in known}
+    if "blocks" in vals:
+        vals["blocks"] = tuple(int(b) for b in vals["blocks"])
+    return ModelConfig(**vals)
