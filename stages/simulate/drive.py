@@ -140,6 +140,9 @@ def build_world(config: SimulateConfig, town: Town | None = None) -> DriveWorld:
     period_ns = int(round(1e9 / c.rate_hz))
     first = 50_000_000
     n = max(0, int((duration * 1e9 - first - c.camera_offset_ms * 1e6) // period_ns) + 1)
+    if n == 0:
+        raise ConfigError(f"simulate: a {duration:.3f} s drive holds no camera/LiDAR frame (the first comes at "
+                          f"{(first + c.camera_offset_ms * 1e6) * 1e-9:.3f} s); make --seconds or --length-m larger")
     lidar_ns = t0 + first + period_ns * np.arange(n, dtype=np.int64)
     camera_ns = lidar_ns + int(round(c.camera_offset_ms * 1e6))
     cam = CameraRenderer(CameraModel(c.width, c.height), scene, light, shadows=c.shadows)

@@ -121,6 +121,9 @@ def test_cli_simulate_writes_log_and_contact_sheet(tmp_path, run_cli):
     (["--out", "x.txt"], r"x\.txt: unknown log format '\.txt'; use a \.mcap \(ROS 2 CDR\) or \.bag \(ROS 1\) name"),
     (["--out", "x.mcap", "--rate", "0"], r"simulate: --rate 0.0: must be in \(0, 100\] Hz"),
     (["--out", "x.mcap", "--speed", "50"], r"simulate: --speed 50.0: must be in \(0, 30\] m/s"),
+    (["--out", "x.mcap", "--seconds", "0.01"],
+     r"simulate: a 0.010 s drive holds no camera/LiDAR frame \(the first comes at 0.054 s\); make --seconds or "
+     r"--length-m larger"),
 ])
 def test_cli_simulate_errors(tmp_path, run_cli, args, message):
     import re
