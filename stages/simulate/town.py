@@ -96,7 +96,7 @@ def build_town(seed: int) -> Town:
 def parked_cars(town: Town, drive: int) -> MeshParts:
     """The parked cars present during ``drive``: permanent ones always, the others come and go."""
     rng = np.random.default_rng([town.seed, 7002, drive])
-    present = (town.parking[:, 3] > 0) | (rng.random(len(town.parking)) < 0.45)
+    present = (town.parking[:, 3] > 0) | (rng.random(len(town.parking)) < 0.4)
     b = MeshBuilder()
     base_group = town.n_groups - len(town.parking)
     for k in np.flatnonzero(present):
@@ -352,12 +352,13 @@ def _sidewalk_furniture(b: MeshBuilder, rng, rect, street, kind: str) -> None:
         while s < length - 5:  # street furniture, irregularly spaced
             _clutter(b, rng, o + along * s, along, inward, float(np.arctan2(along[1], along[0])))
             s += rng.uniform(12, 45)
-        if rng.random() < (0.8 if kind != "park" else 0.3):  # an avenue of trees on this side
+        if rng.random() < (0.55 if kind != "park" else 0.3):  # trees along this side, with irregular gaps
             s = rng.uniform(4, 10)
             step = rng.uniform(8, 16)
             while s < length - 4:
-                _tree(b, rng, o + along * s + inward * 1.6)
-                s += step * rng.uniform(0.85, 1.15)
+                if rng.random() < 0.8:
+                    _tree(b, rng, o + along * s + inward * 1.6)
+                s += step * rng.uniform(0.7, 1.4)
         for end in (2.0, length - 2.0):  # signs near crossings, on some corners
             if rng.random() < 0.35:
                 p = o + along * end + inward * 0.5
@@ -400,7 +401,7 @@ def _parking_spots(rng, x_lines, y_lines) -> np.ndarray:
                     s = a + clear + rng.uniform(0, 4)
                     while s < z - clear:
                         length = rng.uniform(3.9, 4.9)
-                        perm = float(rng.random() < 0.35)
+                        perm = float(rng.random() < 0.5)
                         col = float(rng.integers(len(CAR_PALETTE)))
                         if axis == 0:
                             spots.append((c + side * off, s + length / 2, np.pi / 2, perm, col, length))
