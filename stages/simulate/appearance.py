@@ -21,6 +21,17 @@ def _hash2(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return ((h ^ (h >> 16)) & 0xFFFF).astype(np.float32) / 65536.0
 
 
+# per-material ground texture: which materials, cell size (m), brightness noise, slab joints
+_GROUND = np.zeros(len(g.REFLECTIVITY), bool)
+_GROUND[[g.ASPHALT, g.SIDEWALK, g.PAVING, g.GRASS]] = True
+_INV_CELL = np.ones(len(g.REFLECTIVITY), np.float32)
+_INV_CELL[[g.ASPHALT, g.SIDEWALK, g.PAVING, g.GRASS]] = [1 / 1.5, 1 / 0.6, 1 / 0.4, 1 / 1.5]
+_AMP = np.zeros(len(g.REFLECTIVITY), np.float32)
+_AMP[[g.ASPHALT, g.SIDEWALK, g.PAVING, g.GRASS]] = [0.12, 0.18, 0.18, 0.35]
+_JOINTS = np.zeros(len(g.REFLECTIVITY), bool)
+_JOINTS[[g.SIDEWALK, g.PAVING]] = True
+
+
 def facade_pattern(tex: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Window / door / floor-line / lit-window masks at facade hit ``points`` with texture rows ``tex``."""
     p = points
@@ -39,16 +50,6 @@ def facade_pattern(tex: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.
     return win | shopwin, door, band, lit
 
 
-def glass_mask(parts: g.MeshParts, tri: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """Hits on glass (facade windows, car windows): weak LiDAR returns."""
-    mat = parts.material[tri]
-    glass = mat == g.CAR_GLASS
-    fac = np.flatnonzero(mat == g.FACADE)
-    if len(fac):
-        glass[fac] = facade_pattern(parts.tex[tri[fac]], points[fac])[0]
-    return glass
-
-
 def surface(parts: g.MeshParts, tri: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Albedo (N, 3) float32 and glass mask (N,) at hit ``points`` of triangles ``tri`` (all hits)."""
     mat = parts.material[tri]
@@ -64,19 +65,17 @@ def surface(parts: g.MeshParts, tri: np.ndarray, points: np.ndarray) -> tuple[np
         a[door] = [0.25, 0.16, 0.10]
         albedo[fac] = a
         glass[fac] = win
-    ground = np.flatnonzero((mat == g.ASPHALT) | (mat == g.SIDEWALK) | (mat == g.PAVING) | (mat == g.GRASS))
+    ground = np.flatnonzero(_GROUND[mat])
     if len(ground):
         p = points[ground]
         m = mat[ground]
-        cell = np.where(m == g.SIDEWALK, 0.6, np.where(m == g.PAVING, 0.4, 1.5)).astype(np.float32)
-        n = _hash2(np.floor(p[:, 0] / cell), np.floor(p[:, 1] / cell))
-        amp = np.where(m == g.GRASS, 0.35, np.where(m == g.ASPHALT, 0.12, 0.18)).astype(np.float32)
-        shade = 1.0 + amp * (n - 0.5)
+        inv_cell = _INV_CELL[m]
+        cx, cy = p[:, 0] * inv_cell, p[:, 1] * inv_cell
+        fx, fy = np.floor(cx), np.floor(cy)
+        shade = 1.0 + _AMP[m] * (_hash2(fx, fy) - 0.5)
         # joints between sidewalk slabs / paving stones
-        fx = np.mod(p[:, 0] / cell, 1.0)
-        fy = np.mod(p[:, 1] / cell, 1.0)
-        joint = (m != g.ASPHALT) & (m != g.GRASS) & ((fx < 0.05) | (fy < 0.05))
-        shade = np.where(joint, shade * 0.7, shade)
+        joint = _JOINTS[m] & (((cx - fx) < 0.05) | ((cy - fy) < 0.05))
+        shade[joint] *= 0.7
         albedo[ground] *= shade[:, None]
     return albedo, glass
 

@@ -129,7 +129,7 @@ class CameraRenderer:
             sky_vis = 0.55 + 0.45 * n[:, 2]  # upward faces see more sky
             light = ndl[:, None] * L.sun_rgb.astype(np.float32) + sky_vis[:, None] * L.ambient_rgb.astype(np.float32)
             col = albedo * light
-            col[glass] = col[glass] * 0.6 + 0.35 * horizon  # glass reflects the sky a little
+            col[glass] = col[glass] * 0.8 + 0.14 * horizon  # glass reflects the sky a little
             haze = (1.0 - np.exp(-dist / L.haze_m))[:, None]
             rgb[h] = col + (horizon - col) * haze
         rgb *= (L.exposure * L.white_balance).astype(np.float32) * self._vignette

@@ -11,7 +11,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from stages.simulate.appearance import glass_mask
+from stages.simulate.appearance import facade_pattern
+from stages.simulate.geometry import CAR_GLASS, FACADE
 from stages.simulate.geometry import dot3, rotate
 from stages.simulate.scene import Scene
 
@@ -60,16 +61,22 @@ class LidarScanner:
         idx = np.flatnonzero(keep)
         tri = hits.tri[idx]
         r = r[idx]
-        p_world = T_world_lidar[:3, 3] + dirs_w[idx] * r[:, None]
-        glass = glass_mask(self.scene.parts, tri, p_world)
-        refl = np.where(glass, 0.05, self.scene.reflectivity[tri])
+        parts = self.scene.parts
+        mat = parts.material[tri]
+        glass = mat == CAR_GLASS
+        fac = np.flatnonzero(mat == FACADE)  # windows: only facade hits need their world point
+        if len(fac):
+            p_fac = T_world_lidar[:3, 3].astype(np.float32) + dirs_w[idx[fac]] * r[fac, None]
+            glass[fac] = facade_pattern(parts.tex[tri[fac]], p_fac)[0]
+        refl = np.where(glass, np.float32(0.05), self.scene.reflectivity[tri])
         cos_inc = np.abs(dot3(self.scene.face_normals32[tri], dirs_w[idx]))
         echo = refl * cos_inc
-        ok = echo / np.maximum(r / 10.0, 1.0) ** 2 >= m.min_echo
+        ok = echo / np.maximum(r * np.float32(0.1), np.float32(1.0)) ** 2 >= m.min_echo
         if noise:
-            ok &= rng.random(len(r)) >= m.dropout
-            r = r + rng.normal(0.0, m.range_noise_m, len(r))
-            intensity = np.clip(echo + rng.normal(0.0, 0.02, len(r)), 0.0, 1.0)
+            n = len(r)
+            ok &= rng.random(n, dtype=np.float32) >= m.dropout
+            r = r + rng.standard_normal(n, dtype=np.float32) * np.float32(m.range_noise_m)
+            intensity = np.clip(echo + rng.standard_normal(n, dtype=np.float32) * np.float32(0.02), 0.0, 1.0)
         else:
             intensity = echo
         pts = self._dirs[idx[ok]] * r[ok, None]

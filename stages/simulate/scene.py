@@ -20,8 +20,8 @@ from stages.simulate.geometry import MeshParts
 class Hits:
     """First hits of a ray batch: triangle index (-1 = miss) and distance along the unit ray (inf = miss)."""
 
-    tri: np.ndarray  # (N,) int64
-    dist_m: np.ndarray  # (N,) float64
+    tri: np.ndarray  # (N,) int32 (int64 from the public-API fallback)
+    dist_m: np.ndarray  # (N,) float32 metres (embree's precision: ~0.1 mm at 100 m)
 
     @property
     def hit(self) -> np.ndarray:
@@ -52,9 +52,10 @@ class Scene:
         o = np.broadcast_to(((np.asarray(origins, np.float64) - wrap.origin) * wrap.scale).astype(np.float32),
                             dirs.shape)
         res = wrap.scene.run(np.ascontiguousarray(o), dirs, output=1)
-        tri = np.asarray(res["primID"], np.int64)
+        tri = np.asarray(res["primID"], np.int32)
         tri[np.asarray(res["geomID"]) < 0] = -1
-        dist = np.where(tri >= 0, np.asarray(res["tfar"], np.float64) / wrap.scale, np.inf)
+        dist = np.asarray(res["tfar"], np.float32) * np.float32(1.0 / wrap.scale)
+        dist[tri < 0] = np.inf
         return Hits(tri, dist)
 
     @property
