@@ -59,31 +59,6 @@ class CameraRenderer:
         cos4 = (d[:, 2] ** 4).astype(np.float32)  # natural cos^4 fall-off, softened
         return (0.55 + 0.45 * cos4 / cos4.max())[:, None]
 
-    def _sun_visible(self, h, p, n, dist, tri, facing, sun) -> np.ndarray:
-        """1 where the sun is visible from a hit, else 0 (shadow rays).
-
-        Shadow rays are cast for one pixel in each 2x2 block; its three neighbours reuse the result when
-        they hit the same triangle at about the same distance, and cast their own ray otherwise (edges),
-        so shadow boundaries stay pixel-exact where it matters at a quarter of the rays.
-        """
-        W = self.model.width
-        vis = np.ones(len(h), np.float32)
-        row, col = np.divmod(h, W)
-        anchor_pix = (row & ~1) * W + (col & ~1)
-        slot = np.full(self.model.width * self.model.height, -1, np.int64)
-        slot[h] = np.arange(len(h))
-        a = slot[anchor_pix]  # the anchor's index among hits, -1 when the anchor sees sky
-        is_anchor = anchor_pix == h
-        reuse = ~is_anchor & (a >= 0)
-        reuse[reuse] = (tri[a[reuse]] == tri[reuse]) & (np.abs(dist[a[reuse]] - dist[reuse]) < 0.03 * dist[reuse])
-        reuse &= facing[np.maximum(a, 0)] | ~facing  # an anchor facing away never cast its ray
-        own = np.flatnonzero(facing & ~reuse)
-        sh = self.scene.cast(p[own] + n[own] * 0.02, np.broadcast_to(sun, (len(own), 3)))
-        vis[own[sh.hit]] = 0.0
-        r = np.flatnonzero(reuse & facing)
-        vis[r] = vis[a[r]]
-        return vis
-
     def cast(self, T_world_cam: np.ndarray):
         """Ray-cast every pixel; returns (world dirs (N, 3) float32, hits)."""
         dirs = rotate(self._dirs_cam, T_world_cam[:3, :3])
@@ -124,8 +99,9 @@ class CameraRenderer:
             obj = np.flatnonzero(grp >= 0)
             albedo[obj] *= L.group_gain[grp[obj]]  # per-drive repaint / dirt of buildings and cars
             ndl = np.clip(dot3(n, sun), 0.0, 1.0)
-            if self.shadows:
-                ndl *= self._sun_visible(h, p, n, dist, tri, ndl > 0, sun)
+            if self.shadows:  # shadow rays towards the sun from every sunlit hit
+                lit = np.flatnonzero(ndl > 0)
+                ndl[lit[self.scene.occluded(p[lit] + n[lit] * 0.02, np.broadcast_to(sun, (len(lit), 3)))]] = 0.0
             sky_vis = 0.55 + 0.45 * n[:, 2]  # upward faces see more sky
             light = ndl[:, None] * L.sun_rgb.astype(np.float32) + sky_vis[:, None] * L.ambient_rgb.astype(np.float32)
             col = albedo * light

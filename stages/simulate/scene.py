@@ -58,6 +58,16 @@ class Scene:
         dist[tri < 0] = np.inf
         return Hits(tri, dist)
 
+    def occluded(self, origins: np.ndarray, dirs: np.ndarray) -> np.ndarray:
+        """True where a ray hits anything (shadow rays: embree's any-hit query, ~4x cheaper than first hit)."""
+        dirs = np.ascontiguousarray(dirs, np.float32)
+        wrap = self._embree
+        if wrap is None:
+            return self._cast_public(origins, dirs).hit
+        o = np.broadcast_to(((np.asarray(origins, np.float64) - wrap.origin) * wrap.scale).astype(np.float32),
+                            dirs.shape)
+        return np.asarray(wrap.scene.run(np.ascontiguousarray(o), dirs, query="OCCLUDED")) == 0
+
     @property
     def _embree(self):
         # trimesh's RayMeshIntersector keeps its embreex scene (scaled to a ~100 m box for float32

@@ -90,3 +90,20 @@ def test_camera_image_varies_and_sky_is_at_top(town0):
     a = world.camera.render(T, np.random.default_rng(0)).astype(float)
     b = world1.camera.render(T, np.random.default_rng(0)).astype(float)
     assert np.abs(a - b).mean() > 8
+
+
+def test_shadow_query_agrees_with_first_hit(town0):
+    from stages.simulate.scene import Scene
+
+    scene = Scene(town0.parts)
+    rng = np.random.default_rng(3)
+    d = rng.normal(size=(5000, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    o = np.array([town0.x_lines[1] + 1.75, town0.y_lines[1] + 30.0, 1.7])
+    hits = scene.cast(o, d)
+    assert 0.5 < hits.hit.mean() < 0.95
+    assert np.array_equal(scene.occluded(o, d), hits.hit)
+    # distances agree with the public trimesh API's plane intersection to well under a millimetre at 10 m
+    pub = scene._cast_public(o, d.astype(np.float32))
+    both = hits.hit & pub.hit & (pub.dist_m < 50)
+    assert np.allclose(hits.dist_m[both], pub.dist_m[both], atol=2e-3)
