@@ -19,12 +19,16 @@ def _expected_keyframes(world, spacing_m: float = 5.0) -> list[int]:
     return keep
 
 
-def test_ingest_of_simulated_drive_gives_keyframes_every_5m(tmp_path, town0):
+import pytest
+
+
+@pytest.mark.parametrize("suffix", [".mcap", ".bag"])
+def test_ingest_of_simulated_drive_gives_keyframes_every_5m(tmp_path, town0, suffix):
     from pipeline.config import preset
     from stages.ingest.run import ingest_log
 
     cfg = SimulateConfig(town=0, drive=1, seconds=6.0, width=160, height=48, azimuth_res_deg=1.0)
-    log = tmp_path / "sim.mcap"
+    log = tmp_path / f"sim{suffix}"
     s = simulate_drive(cfg, log, town=town0)
     world = build_world(cfg, town=town0)
     expected = _expected_keyframes(world)
