@@ -126,3 +126,22 @@ def simulate_bench(seconds: float, workers: int, length_m: float, rate_2km_hz: f
 
     emit(bench_simulate(work_dir, seconds=seconds, workers=workers, length_m=length_m, rate_2km_hz=rate_2km_hz,
                         keep=keep, skip_2km=skip_2km), json_path)
+
+
+@command.command(name="search")
+@click.option("--keyframes", "n_keyframes", type=int, multiple=True, default=(10_000, 100_000), show_default=True,
+              help="Map sizes (repeatable).")
+@click.option("--dim", type=int, default=17408, show_default=True, help="Descriptor dimension (paper preset: 17408).")
+@click.option("--compact-dim", type=int, default=256, show_default=True)
+@click.option("--queries", "n_queries", type=int, default=200, show_default=True)
+@click.option("--threads", type=int, default=0, help="faiss threads (default: one per core).")
+@click.option("--no-flat", is_flag=True, help="Skip the flat index (it needs keyframes x dim x 4 bytes of RAM).")
+@click.option("--quick", is_flag=True, help="One 10k map, 100 queries.")
+@json_option
+def search_bench(n_keyframes, dim, compact_dim, n_queries, threads, no_flat, quick, json_path) -> None:
+    """Map search: per-query latency, map RAM and recall@1 of flat vs compact (synthetic descriptors)."""
+    from stages.bench.search import bench_search
+
+    emit(bench_search(tuple(n_keyframes), dim=dim, compact_dim=compact_dim, n_queries=n_queries, threads=threads,
+                      flat=not no_flat, quick=quick, on_progress=lambda m: click.echo(m, err=True) if m.endswith("done") else None),
+         json_path)

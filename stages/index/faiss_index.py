@@ -1,8 +1,8 @@
 """faiss indexes over L2-normalised descriptors: exact 'flat' and PCA-whitened 'compact'.
 
 flat:    ``IndexFlatIP`` -- exact inner product (= cosine on normalised descriptors).
-compact: ``IndexPreTransform(PCAMatrix(eigen_power=-0.5) -> L2 normalisation -> inner index)``. The PCA
-         whitening is learned from the map's own descriptors (a subsample, so training stays seconds
+compact: ``IndexPreTransform(LinearTransform -> L2 normalisation -> inner index)``; the linear map is a
+         PCA whitening (eigen power -0.5, regularised: see WHITEN_REG) learned from the map's own descriptors (a subsample, so training stays seconds
          even at 17408-D); the inner index grows with the map: flat below ``IVF_MIN_KEYFRAMES``,
          IVF-Flat beyond, IVF-PQ beyond ``PQ_MIN_KEYFRAMES`` (where a flat IVF would exceed the memory
          budget of ~256 MB per 100k keyframes).
@@ -77,54 +77,100 @@ def build_index(spec: IndexSpec, descriptors: np.ndarray | None = None, *, train
 
     Args:
         spec: from :func:`plan_index`.
-        descriptors: (N, input_dim) L2-normalised float32; may be added later in chunks with ``index.add``.
-        train_sample: descriptors to learn PCA/IVF from (default: a random subsample of ``descriptors``).
+        descriptors: (N, input_dim) L2-normalised float32.
+        train_sample: descriptors to learn the PCA from (default: a random subsample of ``descriptors``).
     """
     faiss = _faiss()
     if spec.kind == "flat":
         index = faiss.IndexFlatIP(spec.input_dim)
+        if descriptors is not None:
+            index.add(normalise(descriptors))
+        return index
+    sample = train_sample if train_sample is not None else descriptors
+    if sample is None:
+        raise InputError("a compact index needs descriptors to learn its PCA whitening from")
+    return build_compact(spec, sample, [descriptors] if descriptors is not None else [], seed=seed)
+
+
+def pca_whitening(sample: np.ndarray, dim: int, reg: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Regularised PCA whitening learned from ``sample`` (n, D): ``(A (dim, D), b (dim,), eigenvalues)``.
+
+    ``y = A x + b`` projects on the top ``dim`` principal axes and scales axis i by
+    ``(lambda_i + eps)^-1/2`` with ``eps = reg * mean(lambda_1..dim)``. When n < D the axes come from the
+    n x n Gram matrix (one sgemm + a partial eigh), seconds at 4096 x 17408 where faiss' PCAMatrix took
+    minutes and kept all n eigenvectors (285 MB) in the index file.
+    """
+    from scipy.linalg import eigh
+
+    x = np.asarray(sample, dtype=np.float32)
+    n, d_in = x.shape
+    mean = x.mean(axis=0, dtype=np.float64).astype(np.float32)
+    xc = x - mean
+    if n < d_in:
+        gram = (xc @ xc.T).astype(np.float64) / n
+        lam, u = eigh(gram, subset_by_index=[n - dim, n - 1])
+        lam, u = lam[::-1], u[:, ::-1]
+        axes = (xc.T @ u.astype(np.float32)) / np.sqrt(np.maximum(lam * n, 1e-30)).astype(np.float32)  # (D, dim)
     else:
-        sample = train_sample if train_sample is not None else descriptors
-        if sample is None:
-            raise InputError("a compact index needs descriptors to learn its PCA whitening from")
-        sample = normalise(sample)
+        cov = (xc.T @ xc).astype(np.float64) / n
+        lam, axes = eigh(cov, subset_by_index=[d_in - dim, d_in - 1])
+        lam, axes = lam[::-1], axes[:, ::-1].astype(np.float32)
+    lam = np.maximum(lam, 0.0)
+    eps = max(reg * float(lam.mean()), 1e-12)
+    A = (axes.T / np.sqrt(lam + eps)[:, None].astype(np.float32)).astype(np.float32)
+    b = (-(A @ mean)).astype(np.float32)
+    return np.ascontiguousarray(A), b, lam
+
+
+def train_pca(spec: IndexSpec, sample: np.ndarray, seed: int = 0):
+    """The whitening of ``spec`` as a faiss ``LinearTransform`` learned from ``sample`` (subsampled)."""
+    faiss = _faiss()
+    sample = normalise(sample)
+    if len(sample) > spec.pca_train_samples:
         rng = np.random.default_rng(seed)
-        if len(sample) > spec.pca_train_samples:
-            sample = sample[np.sort(rng.choice(len(sample), spec.pca_train_samples, replace=False))]
-        pca = faiss.PCAMatrix(spec.input_dim, spec.dim, spec.eigen_power, False)
-        pca.train(sample)
-        eig = faiss.vector_to_array(pca.eigenvalues)[: spec.dim]
-        pca.epsilon = float(max(spec.whiten_reg * float(eig.mean()), 1e-12))
-        pca.prepare_Ab()  # recompute the whitening matrix with the regularised eigenvalues
-        norm = faiss.NormalizationTransform(spec.dim, 2.0)
-        if spec.nlist:
-            quantizer = faiss.IndexFlatIP(spec.dim)
-            if spec.pq_m:
-                inner = faiss.IndexIVFPQ(quantizer, spec.dim, spec.nlist, spec.pq_m, 8, faiss.METRIC_INNER_PRODUCT)
-            else:
-                inner = faiss.IndexIVFFlat(quantizer, spec.dim, spec.nlist, faiss.METRIC_INNER_PRODUCT)
-            inner.own_fields = True
-            quantizer.this.disown()
-            inner.nprobe = spec.nprobe
+        sample = sample[np.sort(rng.choice(len(sample), spec.pca_train_samples, replace=False))]
+    A, b, _lam = pca_whitening(sample, spec.dim, spec.whiten_reg)
+    lt = faiss.LinearTransform(spec.input_dim, spec.dim, True)
+    faiss.copy_array_to_vector(A.reshape(-1), lt.A)
+    faiss.copy_array_to_vector(b, lt.b)
+    lt.is_trained = True
+    return lt
+
+
+def build_compact(spec: IndexSpec, sample: np.ndarray, chunks, seed: int = 0):
+    """Compact index from a PCA training sample and an iterable of descriptor chunks (bounded memory:
+    only the reduced ``spec.dim`` vectors of all chunks are held, e.g. 100 MB for 100k x 256)."""
+    faiss = _faiss()
+    pca = train_pca(spec, sample, seed)
+    reduced = [normalise(pca.apply(normalise(c))) for c in chunks if c is not None and len(c)]
+    reduced = np.concatenate(reduced) if reduced else np.zeros((0, spec.dim), np.float32)
+    if spec.nlist:
+        quantizer = faiss.IndexFlatIP(spec.dim)
+        if spec.pq_m:
+            inner = faiss.IndexIVFPQ(quantizer, spec.dim, spec.nlist, spec.pq_m, 8, faiss.METRIC_INNER_PRODUCT)
         else:
-            inner = faiss.IndexFlatIP(spec.dim)
-        index = faiss.IndexPreTransform(inner)
-        index.prepend_transform(norm)
-        index.prepend_transform(pca)
-        index.own_fields = True
-        inner.this.disown()
-        pca.this.disown()
-        norm.this.disown()
-        if spec.nlist:
-            # IVF centroids: train on the whole map when it is not huge (k-means needs ~39 points/list).
-            train = descriptors if descriptors is not None and len(descriptors) <= 50 * spec.nlist else None
-            if train is None:
-                src = descriptors if descriptors is not None else train_sample
-                take = min(len(src), 50 * spec.nlist)
-                train = src[np.sort(rng.choice(len(src), take, replace=False))]
-            index.train(normalise(train))
-    if descriptors is not None:
-        index.add(normalise(descriptors))
+            inner = faiss.IndexIVFFlat(quantizer, spec.dim, spec.nlist, faiss.METRIC_INNER_PRODUCT)
+        inner.own_fields = True
+        quantizer.this.disown()
+        inner.nprobe = spec.nprobe
+        if len(reduced) < spec.nlist:
+            raise InputError(f"an IVF index with {spec.nlist} lists needs at least that many descriptors, got {len(reduced)}")
+        rng = np.random.default_rng(seed)
+        take = min(len(reduced), 50 * spec.nlist)  # k-means wants ~39+ points per list; more adds little
+        inner.train(reduced[np.sort(rng.choice(len(reduced), take, replace=False))])
+    else:
+        inner = faiss.IndexFlatIP(spec.dim)
+    if len(reduced):
+        inner.add(reduced)
+    norm = faiss.NormalizationTransform(spec.dim, 2.0)
+    index = faiss.IndexPreTransform(inner)
+    index.prepend_transform(norm)
+    index.prepend_transform(pca)
+    index.own_fields = True
+    for obj in (inner, pca, norm):
+        obj.this.disown()
+    index.ntotal = inner.ntotal  # vectors were added to the inner index already transformed
+    index.is_trained = True
     return index
 
 
@@ -167,7 +213,8 @@ def load_index(path: Path, spec: IndexSpec | None = None):
 
 
 def index_bytes(index) -> int:
-    """Serialized size of the index in bytes (what it takes in RAM, to within a few KB)."""
+    """Serialized size of the index in bytes (its RAM footprint to within a few KB). Copies the index:
+    for huge flat indexes use ``ntotal * d * 4`` instead."""
     faiss = _faiss()
     return int(faiss.serialize_index(index).nbytes)
 

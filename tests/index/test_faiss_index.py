@@ -85,3 +85,17 @@ def test_errors_are_clear(tmp_path):
         load_index(bad)
     with pytest.raises(InputError, match="map index file missing"):
         load_index(tmp_path / "nope.faiss")
+
+
+def test_whitening_gives_the_regularised_identity_covariance():
+    from stages.index.faiss_index import pca_whitening
+
+    for n, d in ((300, 100), (80, 200)):  # covariance path and Gram path
+        x, _ = _structured(n, d, 40, seed=4)
+        A, b, lam = pca_whitening(x, 20, reg=1.0)
+        y = x @ A.T + b
+        np.testing.assert_allclose(y.mean(0), 0.0, atol=1e-5)
+        cov = (y.T @ y) / n
+        eps = lam.mean()
+        np.testing.assert_allclose(cov, np.diag(lam / (lam + eps)), atol=2e-4)
+        assert np.all(np.diff(lam) <= 1e-9)  # eigenvalues sorted, largest first
