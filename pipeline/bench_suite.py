@@ -51,7 +51,7 @@ def entries(work_dir: Path, workspace: Path | None) -> list[Entry]:
         Entry("encode", "stages.bench.encode", ("bench_encode", "encode_figures", "time_encode"),
               {"quick": True}, {}, "encoder images/s, eager vs optimised, paper and tiny presets"),
         Entry("search", "stages.bench.search", ("bench_search", "search_figures", "time_search"),
-              {"quick": True, **ws}, {**ws}, "map search latency / RAM, flat vs compact"),
+              {"quick": True, "n_keyframes": (10_000,), **ws}, {**ws}, "map search latency / RAM, flat vs compact"),
         Entry("localize", "stages.bench.localize", ("bench_localize", "localize_figures", "time_localize"),
               {"quick": True, "work_dir": Path(w) / "localize", **ws}, {"work_dir": Path(w) / "localize", **ws},
               "end-to-end localize images/s"),
@@ -167,34 +167,44 @@ def ray_scaling(work_dir: Path, n_logs: int = 4, seconds: float = 4.0, executors
 
 
 def large_map(n_keyframes: int = 1_000_000, workspace: str | None = None, map_ref: str | None = None,
-              distractors: int | None = None) -> dict:
-    """Large-map figures; the descriptor distribution comes from the workspace's map when it has one."""
+              distractors: int | None = None, paper_dims: bool = True) -> dict:
+    """Large-map figures; the descriptor distribution comes from the workspace's map when it has one.
+
+    ``real_map``: recall@1 flat vs compact on the map, queried with its own drives' camera images
+    (same-traversal) and with other ingested drives (revisit) when there are any. ``at_scale``: the
+    index at ``n_keyframes`` drawn from the map's fitted mixture (else clustered synthetic);
+    ``at_scale_paper_dims``: the same at the paper's 17408 -> 256-D (clustered synthetic), when the
+    map's model or size gives a different searched dimension.
+    """
     from stages.bench import large_map as lm
 
     out: dict[str, Any] = {}
-    real = _real_map(workspace, map_ref)
-    cosine = 0.8
-    if isinstance(real, str):
+    reals = _real_maps(workspace, map_ref)
+    if isinstance(reals, str):
         mixture, input_dim = lm.clustered_synthetic(), lm.PAPER_DIM
-        out["real_map"] = {"status": "not available", "reason": real}
+        out["real_map"] = {"status": "not available", "reason": reals}
     else:
-        dim = min(256, len(real.map_desc) - 1)
-        _, z = lm.whiten(real.map_desc, dim)
-        mixture = lm.fit_mixture(z, source=f"diagonal GMM fitted to the whitened descriptors of map {real.name} "
-                                           f"({len(real.map_desc)} keyframes, {real.map_desc.shape[1]}-D model)")
-        input_dim = real.map_desc.shape[1]
-        out["real_map"] = lm.real_map_recall(real, mixture, distractors=n_keyframes if distractors is None else distractors)
-        # The 1M queries sit as far from their keyframe as the real map's camera queries do.
-        cosine = float(min(0.99, max(0.3, lm.true_match_cosine(real, dim))))
-        out["real_map"]["query_to_true_keyframe_cosine"] = cosine
-    out["at_scale"] = lm.large_map_figures(n_keyframes, mixture, input_dim=input_dim, query_cosine=cosine)
-    if input_dim != lm.PAPER_DIM:
-        out["at_scale"]["paper_dim_pca_front_end_mb"] = 4 * lm.PAPER_DIM * out["at_scale"]["searched_dim"] / 1e6
+        base = reals[0]
+        dim = min(256, len(base.map_desc) - 1)
+        _, z = lm.whiten(base.map_desc, dim)
+        mixture = lm.fit_mixture(z, source=f"diagonal GMM fitted to the whitened descriptors of map {base.name} "
+                                           f"({len(base.map_desc)} keyframes, {base.map_desc.shape[1]}-D model)")
+        input_dim = base.map_desc.shape[1]
+        out["real_map"] = {}
+        for i, real in enumerate(reals):
+            # Distractors (the slow part) once, with the first protocol's queries.
+            n_distract = (n_keyframes if distractors is None else distractors) if i == 0 else 0
+            r = lm.real_map_recall(real, mixture, big_spec_n=n_keyframes, distractors=n_distract)
+            r["query_to_true_keyframe_cosine"] = lm.true_match_cosine(real, dim)
+            out["real_map"][real.protocol] = r
+    out["at_scale"] = lm.large_map_figures(n_keyframes, mixture, input_dim=input_dim)
+    if paper_dims and (input_dim != lm.PAPER_DIM or out["at_scale"]["searched_dim"] != 256):
+        out["at_scale_paper_dims"] = lm.large_map_figures(n_keyframes, lm.clustered_synthetic(), input_dim=lm.PAPER_DIM)
     return out
 
 
-def _real_map(workspace: str | None, map_ref: str | None):
-    """A RealMap from the workspace's map (queries: drives not in the map, else its own), or why not."""
+def _real_maps(workspace: str | None, map_ref: str | None):
+    """RealMaps of the workspace's map: same-traversal, and revisit when other drives exist; or why not."""
     from pipeline.workspace import Workspace
     from schemas.errors import ModalinkError
 
@@ -213,6 +223,8 @@ def _real_map(workspace: str | None, map_ref: str | None):
     model_path = ws.model_dir(manifest.model_name) / "model.pt"
     if not model_path.is_file():
         return f"model {manifest.model_name} of map {manifest.name} not in {ws.models_dir}"
+    out = [load_real_map(version_dir, [ws.shard_dir(d) for d in manifest.drives], model_path)]
     others = [d for d in ws.drive_ids() if d not in manifest.drives]
-    query_dirs = [ws.shard_dir(d) for d in (others or manifest.drives)]
-    return load_real_map(version_dir, query_dirs, model_path)
+    if others:
+        out.append(load_real_map(version_dir, [ws.shard_dir(d) for d in others], model_path))
+    return out

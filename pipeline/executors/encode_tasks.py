@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import contextlib
 import multiprocessing
-import os
 from collections import deque
 from concurrent.futures import ProcessPoolExecutor
 from typing import Iterable, Iterator
@@ -121,7 +120,10 @@ class PooledEncoder:
             n = workers or getattr(executor, "_workers", None) or 1
             self.workers = n
             if n > 1:
-                threads = max(1, (os.cpu_count() or 1) // n)
+                import torch
+
+                # This process's thread count, as on Ray's CPU actors: the same float bits as in-process.
+                threads = torch.get_num_threads()
                 self._pool = ProcessPoolExecutor(n, mp_context=multiprocessing.get_context("spawn"),
                                                  initializer=_init_worker, initargs=(model_path, "cpu", threads))
             elif device not in ("auto", "cpu"):
