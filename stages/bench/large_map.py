@@ -84,13 +84,14 @@ def clustered_synthetic(dim: int = 256, clusters: int = 256, seed: int = 0) -> M
 
 
 def whiten(descriptors: np.ndarray, dim: int):
-    """Learn the compact index's PCA whitening (faiss PCAMatrix, eigen power -0.5) and apply it."""
-    faiss = _faiss()
+    """The compact index's own whitening (``stages.index.faiss_index.train_pca``) learned from
+    ``descriptors``; returns (the faiss LinearTransform, the whitened unit descriptors)."""
+    from stages.index.faiss_index import train_pca
+
     x = normalise(descriptors)
-    pca = faiss.PCAMatrix(x.shape[1], dim, -0.5, False)
-    pca.epsilon = 1e-6
-    pca.train(x)
-    return pca, normalise(pca.apply(x))
+    spec = plan_index("compact", len(x), x.shape[1], compact_dim=dim)
+    lt = train_pca(spec, x)
+    return lt, normalise(lt.apply(x))
 
 
 def _inner_index(spec, train: np.ndarray, niter: int, seed: int):
