@@ -79,6 +79,11 @@ def run_entry(entry: Entry, quick: bool) -> dict[str, Any]:
         return {"status": "not available", "reason": f"{entry.module}: {exc}"}
     fn = next((getattr(mod, n) for n in entry.functions if callable(getattr(mod, n, None))), None)
     if fn is None:
+        # An area that named its function otherwise: its one public ``bench_*`` function, if it has one.
+        own = [v for k, v in vars(mod).items() if k.startswith("bench_") and inspect.isfunction(v)
+               and v.__module__ == mod.__name__]
+        fn = own[0] if len(own) == 1 else None
+    if fn is None:
         return {"status": "not available", "reason": f"{entry.module} has none of {', '.join(entry.functions)}"}
     t = time.perf_counter()
     try:
