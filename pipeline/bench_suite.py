@@ -228,6 +228,11 @@ def _real_maps(workspace: str | None, map_ref: str | None):
     model_path = ws.model_dir(manifest.model_name) / "model.pt"
     if not model_path.is_file():
         return f"model {manifest.model_name} of map {manifest.name} not in {ws.models_dir}"
+    from stages.io.atomic import sha256_file
+
+    if sha256_file(model_path) != manifest.model_checksum:
+        return (f"map {manifest.name} {manifest.version} was built with another version of model {manifest.model_name}; "
+                f"rebuild it with `modalink build-map --name {manifest.name}`")
     out = [load_real_map(version_dir, [ws.shard_dir(d) for d in manifest.drives], model_path)]
     others = [d for d in ws.drive_ids() if d not in manifest.drives]
     if others:
