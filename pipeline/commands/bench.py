@@ -145,3 +145,17 @@ def search_bench(n_keyframes, dim, compact_dim, n_queries, threads, no_flat, qui
     emit(bench_search(tuple(n_keyframes), dim=dim, compact_dim=compact_dim, n_queries=n_queries, threads=threads,
                       flat=not no_flat, quick=quick, on_progress=lambda m: click.echo(m, err=True) if m.endswith("done") else None),
          json_path)
+
+
+@command.command(name="localize")
+@click.option("--work-dir", type=click.Path(file_okay=False, path_type=Path), default=Path("bench-out") / "localize", show_default=True)
+@click.option("--workspace", type=click.Path(file_okay=False), default=None, help="Use this workspace's map and model (default: untrained presets, random map).")
+@click.option("--map", "map_ref", default=None, metavar="NAME[@vNNNN]")
+@click.option("--seconds", type=float, default=8.0, show_default=True, help="Length of the simulated query drive.")
+@click.option("--quick", is_flag=True, help="Tiny preset only, 4 s drive.")
+@json_option
+def localize_bench(work_dir: Path, workspace, map_ref, seconds: float, quick: bool, json_path: Path | None) -> None:
+    """End-to-end localize images/s (read, FoV crop, encode, search) on a simulated drive."""
+    from stages.bench.localize import bench_localize
+
+    emit(bench_localize(work_dir, quick=quick, workspace=workspace, map_ref=map_ref, seconds=seconds), json_path)

@@ -175,8 +175,11 @@ def bench_search(
         r_c = float(gen.correct(compact.search(q, 1)[1][:, 0], ids, 2).mean())
         lat_c, bat_c = _latency_ms(compact, q, 10)
         comp_bytes = int(faiss.serialize_index(compact).nbytes)
+        transform_bytes = 4 * (spec.dim * dim + spec.dim)  # the whitening matrix: fixed, whatever the map size
+        per_kf = (comp_bytes - transform_bytes) / n
         res["compact"] = {"structure": spec.factory, "recall_at_1": r_c, "latency_ms": lat_c, "batched_ms_per_query": bat_c,
-                          "map_MB": comp_bytes / 1e6, "MB_per_100k": comp_bytes / 1e6 * 100_000 / n, "build_s": build_s}
+                          "map_MB": comp_bytes / 1e6, "transform_MB": transform_bytes / 1e6,
+                          "MB_per_100k": (transform_bytes + per_kf * 100_000) / 1e6, "build_s": build_s}
         if flat_index is not None:
             r_f = float(gen.correct(flat_index.search(q, 1)[1][:, 0], ids, 2).mean())
             lat_f, bat_f = _latency_ms(flat_index, q[: min(len(q), 50)], 10, repeats=1)

@@ -7,7 +7,6 @@ import signal
 import subprocess
 import sys
 import textwrap
-import time
 from pathlib import Path
 
 import numpy as np
@@ -108,12 +107,14 @@ _KILL_SCRIPT = textwrap.dedent("""
 """)
 
 
-def _run_until_hold_and_kill(root: Path, phase: str) -> None:
+def _run_until_hold_and_kill(root: Path, phase: str, while_held=None) -> None:
     code = _KILL_SCRIPT.format(repo=str(REPO), root=str(root), phase=phase)
     proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True, cwd=REPO)
     try:
         line = proc.stdout.readline()
         assert line.strip() == "HOLD", line
+        if while_held is not None:
+            while_held()  # a reader running while the build is mid-write
     finally:
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait(timeout=30)
@@ -128,13 +129,18 @@ def test_kill_mid_build_leaves_no_half_version_and_rerun_completes(ws):
     build_map(_sets(ws), enc0, maps, map_name="k", model_name="m0")  # v0001 = CURRENT
     assert current_version(maps) == "v0001"
 
-    _run_until_hold_and_kill(ws, "encode")  # killed while descriptors are half written
+    def reader_sees_only_v0001():
+        folder, m = resolve(ws / "maps", "k")
+        assert (folder.name, m.keyframe_count) == ("v0001", 12)
+        assert open_map(folder).index.ntotal == 12
+
+    _run_until_hold_and_kill(ws, "encode", reader_sees_only_v0001)  # killed while descriptors are half written
     assert sorted(p.name for p in maps.iterdir() if p.name.startswith("v")) == ["v0001"]
     assert current_version(maps) == "v0001"
     assert any(p.name.startswith(".tmp-v0002.") for p in maps.iterdir())  # the dead writer's temp, invisible
     assert resolve(ws / "maps", "k")[0].name == "v0001"  # readers still get the complete version
 
-    _run_until_hold_and_kill(ws, "switch")  # killed after the rename, before CURRENT moved
+    _run_until_hold_and_kill(ws, "switch", reader_sees_only_v0001)  # killed after the rename, before CURRENT moved
     assert list_versions(maps) == ["v0001", "v0002"] and current_version(maps) == "v0001"
     assert not any(p.name.startswith(".tmp-v0002.") for p in maps.iterdir())  # dead temp cleared by the rerun
 
