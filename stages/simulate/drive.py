@@ -9,7 +9,6 @@ and the file is still byte-identical.
 from __future__ import annotations
 
 import multiprocessing as mp
-import os
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -201,7 +200,6 @@ class SimulateSummary:
     messages: dict[str, int] = field(default_factory=dict)
     bytes: int = 0
     wall_s: float = 0.0
-    render_s: float = 0.0
 
     @property
     def frames_per_s(self) -> float:

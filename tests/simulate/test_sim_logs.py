@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from stages.simulate.drive import T_BASE_CAM, T_BASE_LIDAR, SimulateConfig, simulate_drive
+from stages.simulate.drive import T_BASE_CAM, SimulateConfig, simulate_drive
 
 SMALL = dict(seconds=0.5, width=96, height=32, azimuth_res_deg=2.0)
 
