@@ -1,0 +1,42 @@
+"""Simulated drive -> real ingest -> build-map -> localize the same log (same-traversal): the ground truth
+localize computes from the log's own poses must land on the keyframe poses ingest stored (frames and
+camera-to-body conventions agree end to end). Recall needs a trained model: the demo asserts it."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+pytest.importorskip("stages.simulate.drive")
+pytest.importorskip("stages.ingest.run")
+
+from stages.index.loaded import open_map  # noqa: E402
+from stages.index.store import resolve  # noqa: E402
+from stages.localize.poses_io import read_poses  # noqa: E402
+from tests.index.map_fixtures import tiny_model  # noqa: E402
+
+
+def test_simulated_same_traversal_ground_truth_hits_the_keyframes(tmp_path, run_cli):
+    log, ws = tmp_path / "sim0.mcap", tmp_path / "ws"
+    code, out, err = run_cli("simulate", "--town", "0", "--drive", "0", "--seconds", "6", "--rate", "2",
+                             "--width", "320", "--height", "100", "--no-shadows", "--out", str(log))
+    assert code == 0, err
+    code, out, err = run_cli("ingest", str(log), "--workspace", str(ws), "--preset", "tiny")
+    assert code == 0, err
+    tiny_model(ws / "models" / "m0" / "model.pt")
+    code, out, err = run_cli("build-map", "--workspace", str(ws), "--model", "m0")
+    assert code == 0, err
+    poses = tmp_path / "p.parquet"
+    code, out, err = run_cli("localize", str(log), "--workspace", str(ws), "--out", str(poses))
+    assert code == 0, err
+    t = read_poses(poses)
+    lmap = open_map(resolve(ws / "maps", None)[0])
+    assert lmap.manifest.drives == ["sim0"] and set(t.column("protocol").to_pylist()) == {"same-traversal"}
+    assert t.num_rows == 12  # 6 s at 2 Hz, every camera frame a query
+    by_stamp = {int(s): i for i, s in enumerate(lmap.stamp_ns)}
+    stamps = t.column("stamp_ns").to_pylist()
+    hit = [j for j, s in enumerate(stamps) if s in by_stamp]
+    assert len(hit) == lmap.manifest.keyframe_count >= 5  # every keyframe is one of the query frames
+    gt = np.stack([np.asarray(t.column(c).to_pylist(), float) for c in ("gt_x", "gt_y", "gt_z")], 1)
+    kf = lmap.positions[[by_stamp[stamps[j]] for j in hit]]
+    np.testing.assert_allclose(gt[hit], kf, atol=0.01)
+    assert np.nanmax(np.asarray(t.column("gt_nearest_map_m").to_pylist(), float)) <= 5.0 + 0.01
