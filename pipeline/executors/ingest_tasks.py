@@ -55,9 +55,13 @@ def run_ingest(logs_and_ids: Sequence[tuple[str | Path, str]], shards_root: str 
         One TaskResult per log, named by drive id, in input order.
     """
     inline = executor.runs_inline(len(logs_and_ids))
+    if not storage.is_uri(shards_root):
+        shards_root = Path(shards_root).resolve()
     items = []
     for log, drive_id in logs_and_ids:
-        payload: dict[str, Any] = {"log": str(log), "drive_id": drive_id,
+        # Absolute paths: a worker process or Ray node need not share this process's working directory.
+        log = str(log) if storage.is_uri(log) else str(Path(log).resolve())
+        payload: dict[str, Any] = {"log": log, "drive_id": drive_id,
                                    "shard_dir": storage.join(str(shards_root), drive_id), "cfg": cfg}
         if inline:
             payload.update(on_plan=on_plan, on_keyframe=on_keyframe)

@@ -75,9 +75,10 @@ def test_uri_workspace_matches_local_path(logs, tmp_path):
     assert again[0].value.up_to_date
 
 
-def test_cli_ingest_executor_ray_and_failed_log(logs, tmp_path, run_cli, ray_ex):
+def test_cli_ingest_executor_ray_and_failed_log(logs, tmp_path, run_cli, ray_ex, monkeypatch):
     a, b, bad = (str(p) for p, _ in logs)
-    code, out, err = run_cli("ingest", a, b, "--preset", "tiny", "--executor", "ray", "--workspace", tmp_path / "r")
+    monkeypatch.chdir(logs[0][0].parent)  # relative log paths reach the Ray workers as absolute ones
+    code, out, err = run_cli("ingest", "a.mcap", "b.mcap", "--preset", "tiny", "--executor", "ray", "--workspace", tmp_path / "r")
     assert code == 0, err
     assert "2 logs, 9 keyframes in" in out + err
     assert "a: 4 keyframes, 19.0 m" in out + err
