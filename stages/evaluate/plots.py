@@ -43,7 +43,7 @@ def plot_trajectory(gt_xy: np.ndarray, correct: np.ndarray, evaluable: np.ndarra
     plt = _plt()
     fig, ax = plt.subplots(figsize=(6, 6), dpi=100)
     if map_xy is not None and len(map_xy):
-        ax.plot(map_xy[:, 0], map_xy[:, 1], ".", color="0.75", ms=2, label="map keyframes (matched)")
+        ax.plot(map_xy[:, 0], map_xy[:, 1], ".", color="0.75", ms=2, label="matched keyframes")
     ok = evaluable & correct
     bad = evaluable & ~correct
     ax.scatter(gt_xy[~evaluable, 0], gt_xy[~evaluable, 1], s=6, c="0.5", label="not evaluable")

@@ -27,7 +27,6 @@ from stages.index.geometry import pose_columns
 from stages.index.loaded import LoadedMap
 from stages.localize.poses_io import poses_table
 
-PROGRESS_EVERY = 1
 
 
 @dataclass
