@@ -13,7 +13,7 @@ import pyarrow.parquet as pq
 
 from schemas.errors import InputError
 from schemas.map import DESCRIPTORS_NAME, INDEX_NAME, MANIFEST_NAME, MapManifest, descriptors_schema
-from stages.index.faiss_index import build_index, normalise, plan_index, save_index, spec_dict
+from stages.index.faiss_index import build_compact, build_index, normalise, plan_index, save_index, spec_dict
 from stages.index.geometry import pose_columns
 from stages.index.store import PublishResult, fingerprint, publish_version
 from stages.io.atomic import sha256_file
@@ -104,6 +104,36 @@ def iter_depth_batches(sets: list[ShardSet], batch_size: int) -> Iterator[tuple[
         yield flush()
 
 
+class _Reservoir:
+    """A uniform random sample of ``size`` rows out of a stream (Algorithm R, fixed seed: reproducible)."""
+
+    def __init__(self, size: int, dim: int, seed: int = 0):
+        self.rows = np.empty((size, dim), np.float32)
+        self.seen = 0
+        self.rng = np.random.default_rng(seed)
+
+    def add(self, x: np.ndarray) -> None:
+        for v in x:
+            if self.seen < len(self.rows):
+                self.rows[self.seen] = v
+            else:
+                j = int(self.rng.integers(0, self.seen + 1))
+                if j < len(self.rows):
+                    self.rows[j] = v
+            self.seen += 1
+
+    def sample(self) -> np.ndarray:
+        return self.rows[: min(self.seen, len(self.rows))]
+
+
+def _read_descriptor_chunks(path: Path, dim: int) -> Iterator[np.ndarray]:
+    """Descriptors of a descriptors.parquet, row group by row group, in row (= faiss id) order."""
+    pf = pq.ParquetFile(path)
+    for i in range(pf.num_row_groups):
+        col = pf.read_row_group(i, columns=["descriptor"]).column("descriptor").combine_chunks()
+        yield np.asarray(col.values.to_numpy(zero_copy_only=False), dtype=np.float32).reshape(-1, dim)
+
+
 def build_map(
     sets: list[ShardSet],
     encoder: DescriptorModel,
@@ -141,7 +171,10 @@ def build_map(
 
     def write(tmp: Path, version: str) -> None:
         schema = descriptors_schema(dim)
-        descriptors = np.empty((n_total, dim), dtype=np.float32)
+        # Bounded memory: a flat index is the descriptors' only copy; a compact one keeps a uniform
+        # reservoir sample (PCA training) and re-reads the written Parquet for its reduced vectors.
+        flat_index = build_index(spec) if spec.kind == "flat" else None
+        reservoir = _Reservoir(spec.pca_train_samples, dim) if flat_index is None else None
         frames: set[str] = set()
         row = 0
         with pq.ParquetWriter(tmp / DESCRIPTORS_NAME, schema, compression="zstd") as writer:
@@ -152,7 +185,10 @@ def build_map(
                 b = len(d)
                 if row + b > n_total:
                     raise InputError("the shards changed while the map was being built; run `modalink build-map` again")
-                descriptors[row:row + b] = d
+                if flat_index is not None:
+                    flat_index.add(d)
+                else:
+                    reservoir.add(d)
                 T = np.asarray(meta["T_world_cam"], dtype=np.float64).reshape(-1, 4, 4)
                 cols = {"keyframe_id": np.arange(row, row + b, dtype=np.int64), "drive": meta["drive"],
                         "keyframe_index": np.asarray(meta["keyframe_index"], np.int32),
@@ -168,7 +204,10 @@ def build_map(
             raise InputError("the shards changed while the map was being built; run `modalink build-map` again")
         if len(frames) > 1:
             raise InputError(f"drives {', '.join(counts)} are in different world frames ({', '.join(sorted(frames))}); map them separately with --drives")
-        index = build_index(spec, descriptors)
+        if flat_index is not None:
+            index = flat_index
+        else:
+            index = build_compact(spec, reservoir.sample(), _read_descriptor_chunks(tmp / DESCRIPTORS_NAME, dim))
         save_index(index, tmp / INDEX_NAME)
         manifest = MapManifest(
             name=map_name, version=version, created_utc=datetime.now(timezone.utc).isoformat(timespec="seconds"),
