@@ -49,7 +49,7 @@ def command(ui, workspace, drives, model, map_name, index_kind, executor, ray_ad
     wanted = [d for item in drives for d in item.split(",") if d]
     sets = [open_shard_set(d, ws.shard_dir(d)) for d in ws.require_drives(wanted)]
     model_path, model_name = resolve_model(ws, model)
-    # --executor: each batch is split across a process pool or Ray actors (same batches: same bytes).
+    # --executor: each batch runs whole on one pool worker or Ray actor (same batches: same bytes).
     encoder, _ = click.get_current_context().with_resource(executor_encoder(model_path, executor, ray_address, workers))
     from stages.shards.reader import list_parts, read_meta
 

@@ -67,7 +67,7 @@ def command(ui, logs, workspace, map_ref, out, every, keyframes, top_k, model, c
             raise WorkspaceError(f"map {m.name} {m.version} was built with model {m.model_name!r}, not in {ws.models_dir}; pass it with --model FILE")
         model = m.model_name
     model_path, _ = resolve_model(ws, model)
-    # --executor: each batch is split across a process pool or Ray actors (same batches: same bytes).
+    # --executor: each batch runs whole on one pool worker or Ray actor (same batches: same bytes).
     encoder, _ = click.get_current_context().with_resource(executor_encoder(model_path, executor, ray_address, workers))
     check_compatible(lmap, encoder, preset)
     source = replace(cfg.source, camera_topic=camera_topic) if camera_topic else cfg.source
