@@ -58,6 +58,9 @@ class ModelConfig:
     nmf_iterations: int = 10
     netvlad_clusters: int = 64
     depth_input: str = "replicate3"  # 'replicate3' (same 3-channel stem) or 'stem1' (own 1-channel stem)
+    # Separate BatchNorm statistics/affine per modality (conv weights shared): closes the camera/depth
+    # feature-statistics gap an untrained trunk starts with. Off = the paper (fully shared).
+    modality_bn: bool = False
     depth_min_m: float = 0.0
     # Depth clipped to [min, max] and mapped linearly, inverted, to [1, 0] (near = 1, max range = 0);
     # empty pixels (no return: sky, beyond range) take depth_empty_value, i.e. "as far as it sees".

@@ -32,7 +32,7 @@ class ModaLinkNet(nn.Module):
         if cfg.depth_input not in DEPTH_INPUTS:
             raise ConfigError(f"model.depth_input {cfg.depth_input!r}: choose one of {', '.join(DEPTH_INPUTS)}")
         self.cfg = cfg
-        self.backbone = ResNetTrunk(cfg.width, cfg.blocks, in_channels=3)
+        self.backbone = ResNetTrunk(cfg.width, cfg.blocks, in_channels=3, modality_bn=cfg.modality_bn)
         # 'stem1': depth gets its own 1-channel first conv; everything after it is shared.
         self.depth_conv1 = nn.Conv2d(1, cfg.width, 7, 2, 3, bias=False) if cfg.depth_input == "stem1" else None
         if self.depth_conv1 is not None:
@@ -50,6 +50,8 @@ class ModaLinkNet(nn.Module):
     def features(self, x: torch.Tensor, modality: str) -> torch.Tensor:
         """Trunk feature map (B, C, H/16, W/16), non-negative."""
         bb = self.backbone
+        if self.cfg.modality_bn:
+            bb.set_split(0 if modality == DEPTH else None)
         if modality == DEPTH and self.depth_conv1 is not None:
             x = bb.maxpool(bb.relu(bb.bn1(self.depth_conv1(x))))
         else:
@@ -68,9 +70,19 @@ class ModaLinkNet(nn.Module):
         statistics over both modalities, the mix the running statistics then hold)."""
         bb = self.backbone
         if self.depth_conv1 is None:
+            if self.cfg.modality_bn:
+                bb.set_split(len(rgb))
             stem = bb.stem(torch.cat([rgb, depth]))
         else:
-            stem = torch.cat([bb.stem(rgb), bb.maxpool(bb.relu(bb.bn1(self.depth_conv1(depth))))])
+            if self.cfg.modality_bn:
+                bb.set_split(None)
+                s_rgb = bb.stem(rgb)
+                bb.set_split(0)
+                s_depth = bb.maxpool(bb.relu(bb.bn1(self.depth_conv1(depth))))
+                bb.set_split(len(rgb))
+            else:
+                s_rgb, s_depth = bb.stem(rgb), bb.maxpool(bb.relu(bb.bn1(self.depth_conv1(depth))))
+            stem = torch.cat([s_rgb, s_depth])
         d = self.head(bb.body(stem))
         return d[: len(rgb)], d[len(rgb):]
 

@@ -16,19 +16,40 @@ from torch import nn
 from schemas.errors import InputError
 
 
+class ModalBatchNorm2d(nn.BatchNorm2d):
+    """BatchNorm with a second set of statistics/affine for depth images (``.depth``); conv weights stay shared.
+
+    ``split`` says which rows of the batch are camera images: None = all, n = the first n (the rest depth).
+    The camera set keeps torchvision's key names, so ImageNet weights still load into it.
+    """
+
+    def __init__(self, channels: int):
+        super().__init__(channels)
+        self.depth = nn.BatchNorm2d(channels)
+        self.split: int | None = None
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        n = x.shape[0] if self.split is None else self.split
+        if n >= x.shape[0]:
+            return super().forward(x)
+        if n <= 0:
+            return self.depth(x)
+        return torch.cat([super().forward(x[:n]), self.depth(x[n:])])
+
+
 class BasicBlock(nn.Module):
     """Two 3x3 convs with a residual (torchvision's BasicBlock layout)."""
 
-    def __init__(self, in_ch: int, out_ch: int, stride: int = 1):
+    def __init__(self, in_ch: int, out_ch: int, stride: int = 1, norm=nn.BatchNorm2d):
         super().__init__()
         self.conv1 = nn.Conv2d(in_ch, out_ch, 3, stride, 1, bias=False)
-        self.bn1 = nn.BatchNorm2d(out_ch)
+        self.bn1 = norm(out_ch)
         self.relu = nn.ReLU(inplace=True)
         self.conv2 = nn.Conv2d(out_ch, out_ch, 3, 1, 1, bias=False)
-        self.bn2 = nn.BatchNorm2d(out_ch)
+        self.bn2 = norm(out_ch)
         self.downsample = None
         if stride != 1 or in_ch != out_ch:
-            self.downsample = nn.Sequential(nn.Conv2d(in_ch, out_ch, 1, stride, bias=False), nn.BatchNorm2d(out_ch))
+            self.downsample = nn.Sequential(nn.Conv2d(in_ch, out_ch, 1, stride, bias=False), norm(out_ch))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         identity = x if self.downsample is None else self.downsample(x)
@@ -43,17 +64,19 @@ class ResNetTrunk(nn.Module):
     The output ends in a ReLU, so the feature map is non-negative (what NMF needs).
     """
 
-    def __init__(self, width: int = 64, blocks: Sequence[int] = (3, 4, 6), in_channels: int = 3):
+    def __init__(self, width: int = 64, blocks: Sequence[int] = (3, 4, 6), in_channels: int = 3,
+                 modality_bn: bool = False):
         super().__init__()
+        norm = ModalBatchNorm2d if modality_bn else nn.BatchNorm2d
         self.conv1 = nn.Conv2d(in_channels, width, 7, 2, 3, bias=False)
-        self.bn1 = nn.BatchNorm2d(width)
+        self.bn1 = norm(width)
         self.relu = nn.ReLU(inplace=True)
         self.maxpool = nn.MaxPool2d(3, 2, 1)
         chans = [width, width * 2, width * 4]
         in_ch = width
         for i, (n, ch) in enumerate(zip(blocks, chans)):
             stride = 1 if i == 0 else 2
-            layer = [BasicBlock(in_ch, ch, stride)] + [BasicBlock(ch, ch) for _ in range(n - 1)]
+            layer = [BasicBlock(in_ch, ch, stride, norm)] + [BasicBlock(ch, ch, 1, norm) for _ in range(n - 1)]
             setattr(self, f"layer{i + 1}", nn.Sequential(*layer))
             in_ch = ch
         self.out_channels = in_ch
@@ -64,6 +87,14 @@ class ResNetTrunk(nn.Module):
         for m in self.modules():
             if isinstance(m, BasicBlock):
                 nn.init.zeros_(m.bn2.weight)
+                if isinstance(m.bn2, ModalBatchNorm2d):
+                    nn.init.zeros_(m.bn2.depth.weight)
+
+    def set_split(self, n_rgb: int | None) -> None:
+        """Route the next batch's rows through the camera (first ``n_rgb``) or depth BatchNorm sets."""
+        for m in self.modules():
+            if isinstance(m, ModalBatchNorm2d):
+                m.split = n_rgb
 
     def stem(self, x: torch.Tensor) -> torch.Tensor:
         """conv1 -> bn1 -> relu -> maxpool (stride 4)."""
@@ -100,7 +131,8 @@ def load_backbone_weights(trunk: ResNetTrunk, path: Path) -> list[str]:
     if not isinstance(state, dict):
         raise InputError(f"{path}: expected a state_dict (a dict of tensors), got {type(state).__name__}")
     kept = kept_keys(state)
-    own = trunk.state_dict()
+    # With modality BatchNorm the depth sets ('.depth.') start as copies of the camera sets.
+    own = {k: v for k, v in trunk.state_dict().items() if ".depth." not in k}
     missing = sorted(set(own) - set(kept))
     unexpected = sorted(set(kept) - set(own))
     bad = sorted(k for k in set(own) & set(kept) if tuple(own[k].shape) != tuple(kept[k].shape))
@@ -110,5 +142,7 @@ def load_backbone_weights(trunk: ResNetTrunk, path: Path) -> list[str]:
             f"{path}: weights do not fit this backbone ({len(missing)} missing, {len(unexpected)} unexpected, "
             f"{len(bad)} wrong-shape keys, e.g. {first!r}); use a torchvision resnet34 file with the paper preset"
         )
+    if len(own) != len(trunk.state_dict()):
+        kept = dict(kept, **{k: kept[k.replace(".depth.", ".")] for k in trunk.state_dict() if ".depth." in k})
     trunk.load_state_dict(kept, strict=True)
     return sorted(set(state) - set(kept))

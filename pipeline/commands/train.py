@@ -1,0 +1,86 @@
+"""`modalink train`: train the ModaLink encoder on the workspace's keyframe shards."""
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+
+import click
+
+from pipeline.config import config_from_options, config_options, workspace_option
+from pipeline.workspace import Workspace, check_name
+from schemas.errors import ConfigError, WorkspaceError
+
+
+def _shard_sets(ws: Workspace, drives: list[str]) -> tuple[list[Path], list[dict]]:
+    from stages.io.atomic import sha256_file
+    from stages.shards.reader import list_parts
+
+    parts, sets = [], []
+    for d in drives:
+        folder = ws.shard_dir(d)
+        p = list_parts(folder)
+        if not p:
+            raise WorkspaceError(f"drive {d}: no shard parts in {folder}; re-run `modalink ingest` for it")
+        parts.extend(p)
+        sets.append({"drive_id": d, "parts": len(p), "manifest_sha256": sha256_file(folder / "manifest.json")})
+    return parts, sets
+
+
+@click.command(name="train")
+@workspace_option
+@click.option("--drives", "drives", multiple=True, metavar="ID", help="Drives to train on (repeatable or comma-separated; default: all).")
+@click.option("--name", "name", default=None, help="Model name: written to <workspace>/models/NAME/ (default: the preset name).")
+@click.option("--out", "out_path", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="Write the checkpoint to this file instead (manifest.json beside it).")
+@click.option("--epochs", type=int, default=None, help="Total epochs (default: config train.epochs).")
+@click.option("--resume", is_flag=True, help="Continue from the checkpoint at the output path.")
+@click.option("--backbone-weights", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="torchvision resnet34 ImageNet state_dict file for the trunk (paper preset; layer4/fc ignored).")
+@click.option("--max-minutes", type=float, default=None, help="Stop after this much training time (default: config train.max_minutes).")
+@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default=None, help="Default: config train.device (auto).")
+@config_options
+@click.pass_obj
+def command(ui, workspace, drives, name, out_path, epochs, resume, backbone_weights, max_minutes, device,
+            preset, config_path, overrides) -> None:
+    """Train the encoder (lazy triplet loss, hard-negative mining); checkpoint + validation every epoch."""
+    cfg = config_from_options(preset, config_path, overrides)
+    given = {k: v for k, v in {"epochs": epochs, "max_minutes": max_minutes, "device": device}.items() if v is not None}
+    if given:
+        cfg = replace(cfg, train=replace(cfg.train, **given))
+    if name and out_path:
+        raise ConfigError("give either --name or --out, not both")
+    ws = Workspace.resolve(workspace)
+    wanted = [d for item in drives for d in item.split(",") if d]
+    drive_ids = ws.require_drives(wanted)
+    if out_path is None:
+        out_path = ws.model_dir(check_name(name or cfg.preset, "model")) / "model.pt"
+    out_path = Path(out_path).expanduser().resolve()
+    if out_path.exists() and not resume:
+        raise WorkspaceError(f"{out_path} exists; pass --resume to continue training it, or --name/--out for a new model")
+    parts, sets = _shard_sets(ws, drive_ids)
+
+    from stages.training.loop import Trainer
+
+    trainer = Trainer(parts, cfg, out_path, resume=resume, backbone_weights=backbone_weights, shard_sets=sets)
+    total_epochs = cfg.train.epochs
+    if trainer.epoch >= total_epochs:
+        ui.info(f"{out_path}: already trained for {trainer.epoch} epochs (asked {total_epochs}); nothing to do")
+        return
+    ui.info(f"training {cfg.preset} on {len(drive_ids)} drive(s): {len(trainer.train_idx)} train / "
+            f"{len(trainer.val_idx)} validation keyframes, device {trainer.device}"
+            + (f", resuming at epoch {trainer.epoch}" if trainer.resumed else ""))
+    steps = (total_epochs - trainer.epoch) * trainer.steps_per_epoch
+    last = {"recall": float("nan")}
+    with ui.progress(steps, "train", unit="step") as update:
+        def on_step(s: dict) -> None:
+            update(1, epoch=s["epoch"] + 1, loss=s["loss"], recall=last["recall"], img_s=s["images_per_s"])
+
+        def on_epoch(e: dict) -> None:
+            last["recall"] = e["recall_at_1"]
+            ui.detail(f"epoch {e['epoch']}/{total_epochs}: loss {e['loss']:.4f}, recall@1 {e['recall_at_1']:.3f}, "
+                      f"{e['images_per_s']:.1f} images/s")
+
+        result = trainer.run(on_step=on_step, on_epoch=on_epoch)
+    h = result["history"][-1]
+    ui.info(f"epoch {h['epoch']}: loss {h['loss']:.4f}, validation recall@1 ({cfg.train.val_threshold_m:g} m) "
+            f"{h['recall_at_1']:.3f}, {h['images_per_s']:.1f} images/s -> {out_path}")

@@ -1,0 +1,291 @@
+"""The training loop: lazy triplet loss (paper eq. 4) with cached hard-negative mining, per-epoch
+validation recall@1 and atomic checkpoints. Reports through callbacks; never prints.
+
+Reproducibility: every epoch reseeds numpy and torch from ``(seed, epoch)`` and refreshes the mining cache
+at its start, so a run resumed from an epoch checkpoint continues exactly as an uninterrupted run.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import replace
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+import numpy as np
+import torch
+
+from schemas.config import ModalinkConfig, TrainConfig
+from schemas.errors import ConfigError, InputError, WorkspaceError
+from schemas.model import MANIFEST_FILE, MODEL_CONTRACT
+from stages.encoder.api import pick_device, read_checkpoint, save_checkpoint
+from stages.encoder.model import DEPTH, RGB, ModaLinkNet, config_to_dict, model_config_from_dict
+from stages.encoder.preprocess import depth_to_input, rgb_to_input
+from stages.encoder.resnet import load_backbone_weights
+from stages.io.atomic import write_json_atomic
+from stages.training.augment import augmented_depth
+from stages.training.dataset import KeyframeStore
+from stages.training.kmeans import init_clusters
+from stages.training.loss import lazy_triplet_loss
+from stages.training.mining import best_positive, negative_candidates, pick_negatives, place_neighbours
+
+Callback = Callable[[dict], None]
+
+
+def split_validation(store: KeyframeStore, fraction: float, block: int) -> tuple[np.ndarray, np.ndarray]:
+    """(train, val) indices: per drive, runs of ``block`` consecutive keyframes, every ~1/fraction-th run held out."""
+    if fraction <= 0:
+        return np.arange(len(store)), np.zeros(0, np.int64)
+    every = max(2, int(round(1.0 / fraction)))
+    val = []
+    for drive in np.unique(store.drive_ids):
+        idx = np.flatnonzero(store.drive_ids == drive)
+        idx = idx[np.argsort(store.keyframe_index[idx], kind="stable")]
+        runs = np.arange(len(idx)) // max(1, block)
+        if len(idx) == 0 or runs[-1] < 1:
+            continue  # a drive of one run keeps all its keyframes for training
+        # Offset so the held-out runs sit inside the drive, not always at its start.
+        val.extend(idx[(runs % every) == min(every // 2, runs[-1])].tolist())
+    val = np.asarray(sorted(val), np.int64)
+    train = np.setdiff1d(np.arange(len(store)), val)
+    return train, val
+
+
+def recall_at_1(query_desc: np.ndarray, query_pos: np.ndarray, db_desc: np.ndarray, db_pos: np.ndarray, threshold_m: float) -> float:
+    """Share of queries whose nearest database descriptor (L2) lies within ``threshold_m`` of the query."""
+    if len(query_desc) == 0:
+        return float("nan")
+    sims = query_desc @ db_desc.T  # unit vectors: max inner product = min L2
+    top = np.argmax(sims, axis=1)
+    err = np.linalg.norm(db_pos[top] - query_pos, axis=1)
+    return float(np.mean(err <= threshold_m))
+
+
+class Trainer:
+    """State of one training run (model, optimiser, data, mining cache)."""
+
+    def __init__(self, parts: Sequence[Path], cfg: ModalinkConfig, out_path: Path, resume: bool = False,
+                 backbone_weights: Path | None = None, shard_sets: list[dict] | None = None):
+        self.cfg = cfg
+        self.tc: TrainConfig = cfg.train
+        self.mc = cfg.model
+        self.out_path = Path(out_path)
+        self.shard_sets = shard_sets or []
+        if self.tc.positive_choice not in ("descriptor", "nearest"):
+            raise ConfigError(f"train.positive_choice {self.tc.positive_choice!r}: choose 'descriptor' or 'nearest'")
+        if self.tc.num_threads > 0:
+            torch.set_num_threads(self.tc.num_threads)
+        self.device = pick_device(self.tc.device)
+        self.store = KeyframeStore(parts, self.mc, cache_rows=self.tc.cache_rows)
+        self.train_idx, self.val_idx = split_validation(self.store, self.tc.val_fraction, self.tc.val_block)
+        if len(self.train_idx) < 2:
+            raise WorkspaceError(f"only {len(self.train_idx)} training keyframes; ingest more or longer drives to train")
+        pos = self.store.positions_m[self.train_idx]
+        self.positives, self.near = place_neighbours(pos, self.tc.positive_radius_m, self.tc.negative_radius_m)
+        self.neg_candidates = [negative_candidates(len(pos), n) for n in self.near]
+        if all(len(c) == 0 for c in self.neg_candidates):
+            raise WorkspaceError(f"no keyframe lies beyond {self.tc.negative_radius_m} m of another: drives too short to mine negatives")
+        self.epoch = 0
+        self.step = 0
+        self.history: list[dict] = []
+        torch.manual_seed(self.tc.seed)
+        self.net = ModaLinkNet(self.mc)
+        resumed = resume and self.out_path.is_file()
+        if resumed:
+            ckpt = read_checkpoint(self.out_path)
+            if model_config_from_dict(ckpt["model_config"]) != self.mc:
+                raise ConfigError(f"{self.out_path}: --resume with a different model config; use the same preset/overrides or a new --name")
+            self.net.load_state_dict(ckpt["state_dict"])
+        elif backbone_weights is not None:
+            load_backbone_weights(self.net.backbone, backbone_weights)
+            if self.net.depth_conv1 is not None:
+                with torch.no_grad():
+                    self.net.depth_conv1.weight.copy_(self.net.backbone.conv1.weight.sum(dim=1, keepdim=True))
+        self.net.to(self.device)
+        self.opt = torch.optim.Adam(self.net.parameters(), lr=self.tc.lr, weight_decay=self.tc.weight_decay)
+        self.sched = torch.optim.lr_scheduler.StepLR(self.opt, step_size=max(1, self.tc.lr_step_epochs), gamma=self.tc.lr_gamma)
+        self.init_info: dict = {}
+        if resumed:
+            self.opt.load_state_dict(ckpt["optimizer"])
+            self.sched.load_state_dict(ckpt["scheduler"])
+            self.epoch = int(ckpt["epoch"])
+            self.step = int(ckpt.get("step", 0))
+            self.history = list(ckpt.get("metrics", {}).get("history", []))
+        else:
+            self._init_clusters()
+        self.resumed = resumed
+        self.cache_rgb: np.ndarray | None = None
+        self.cache_depth: np.ndarray | None = None
+
+    @property
+    def steps_per_epoch(self) -> int:
+        """Optimiser steps in one epoch (every training keyframe is a query once)."""
+        return math.ceil(len(self.train_idx) / max(1, min(self.tc.batch_size, len(self.train_idx))))
+
+    # --- data ---------------------------------------------------------------------------------------
+    def _rgb_batch(self, ids: Sequence[int]) -> torch.Tensor:
+        return torch.from_numpy(rgb_to_input(np.stack([self.store.get(i).rgb for i in ids]), self.mc)).to(self.device)
+
+    def _depth_batch(self, ids: Sequence[int], rng: np.random.Generator | None = None) -> torch.Tensor:
+        depths = []
+        for i in ids:
+            kf = self.store.get(i)
+            d = None
+            if rng is not None and self.tc.augment_prob > 0 and rng.random() < self.tc.augment_prob:
+                d = augmented_depth(kf.cloud_xyz, kf.T_cam_lidar, kf.K, self.mc.input_width, self.mc.input_height, rng,
+                                    self.tc.augment_rotation_deg, self.tc.augment_shift_m, self.cfg.fov, kf.scale)
+            depths.append(kf.depth_m if d is None else d)
+        return torch.from_numpy(depth_to_input(np.stack(depths), self.mc)).to(self.device)
+
+    @torch.no_grad()
+    def _init_clusters(self) -> None:
+        rng = np.random.default_rng([self.tc.seed, 7])
+        ids = rng.choice(self.train_idx, size=min(self.tc.init_samples, len(self.train_idx)), replace=False)
+        self.init_info = init_clusters(self.net, self._rgb_batch(ids).cpu(), self._depth_batch(ids).cpu(), seed=self.tc.seed)
+
+    @torch.no_grad()
+    def encode(self, ids: Sequence[int], modality: str, batch: int = 32) -> np.ndarray:
+        """Descriptors of keyframes ``ids`` (eval mode, no augmentation)."""
+        self.net.eval()
+        out = []
+        for s in range(0, len(ids), batch):
+            chunk = ids[s:s + batch]
+            x = self._rgb_batch(chunk) if modality == RGB else self._depth_batch(chunk)
+            out.append(self.net(x, modality).float().cpu().numpy())
+        return np.concatenate(out) if out else np.zeros((0, self.net.descriptor_dim), np.float32)
+
+    def refresh_cache(self) -> None:
+        """Re-encode all training keyframes (both modalities) for mining."""
+        self.cache_rgb = self.encode(self.train_idx, RGB)
+        self.cache_depth = self.encode(self.train_idx, DEPTH)
+
+    def validate(self) -> float:
+        """recall@1 within ``val_threshold_m``: held-out camera images against the depth of all keyframes."""
+        if len(self.val_idx) == 0:
+            return float("nan")
+        all_idx = np.arange(len(self.store))
+        q = self.encode(self.val_idx, RGB)
+        db = self.encode(all_idx, DEPTH)
+        return recall_at_1(q, self.store.positions_m[self.val_idx], db, self.store.positions_m, self.tc.val_threshold_m)
+
+    # --- one step -----------------------------------------------------------------------------------
+    def train_step(self, local_q: np.ndarray, rng: np.random.Generator) -> float:
+        """One optimiser step on the queries ``local_q`` (indices into train_idx)."""
+        tc = self.tc
+        pos_ids, neg_ids = [], []
+        for q in local_q:
+            if tc.positive_choice == "descriptor" and self.cache_rgb is not None:
+                p = best_positive(self.cache_rgb[q], self.cache_depth, self.positives[q])
+            else:
+                p = int(q)  # nearest in space: the keyframe's own depth image (0 m)
+            pos_ids.append(p)
+            neg_ids.append(pick_negatives(rng, None if self.cache_rgb is None else self.cache_rgb[q], self.cache_depth,
+                                          self.neg_candidates[q], tc.negatives, tc.hard_fraction))
+        g = self.train_idx
+        rgb = self._rgb_batch(g[local_q])
+        depth = self._depth_batch(g[np.concatenate([np.asarray(pos_ids)] + neg_ids)], rng)
+        self.net.train()
+        d_rgb, d_depth = self.net.forward_pair(rgb, depth)
+        B = len(local_q)
+        loss = lazy_triplet_loss(d_rgb, d_depth[:B], d_depth[B:].reshape(B, tc.negatives, -1), tc.margin)
+        self.opt.zero_grad(set_to_none=True)
+        loss.backward()
+        self.opt.step()
+        self.step += 1
+        return float(loss.item())
+
+    # --- checkpoint ---------------------------------------------------------------------------------
+    def checkpoint(self) -> dict[str, Any]:
+        """The checkpoint dict (schemas/model.py) of the current state."""
+        return {
+            "format": MODEL_CONTRACT.name,
+            "version": str(MODEL_CONTRACT),
+            "model_config": config_to_dict(self.mc),
+            "train_config": config_to_dict(self.tc),
+            "state_dict": {k: v.detach().cpu() for k, v in self.net.state_dict().items()},
+            "epoch": self.epoch,
+            "step": self.step,
+            "optimizer": self.opt.state_dict(),
+            "scheduler": self.sched.state_dict(),
+            "metrics": {"history": self.history, "init": self.init_info,
+                        "recall_at_1": self.history[-1]["recall_at_1"] if self.history else None},
+            "shard_sets": self.shard_sets,
+            "rng": {"seed": self.tc.seed},
+        }
+
+    def save(self) -> str:
+        """Write model.pt and manifest.json (both atomic); returns the checkpoint sha256."""
+        ckpt = self.checkpoint()
+        checksum = save_checkpoint(self.out_path, ckpt)
+        manifest = {k: ckpt[k] for k in ("format", "version", "model_config", "train_config", "epoch", "step", "metrics", "shard_sets")}
+        manifest.update(checksum=checksum, file=self.out_path.name, descriptor_dim=int(self.net.descriptor_dim),
+                        keyframes={"train": int(len(self.train_idx)), "val": int(len(self.val_idx))})
+        write_json_atomic(self.out_path.parent / MANIFEST_FILE, _json_safe(manifest))
+        return checksum
+
+    # --- the run ------------------------------------------------------------------------------------
+    def run(self, epochs: int | None = None, on_step: Callback | None = None, on_epoch: Callback | None = None) -> dict:
+        """Train until ``epochs`` epochs are done in total (or the time budget ends); returns a summary."""
+        tc = self.tc
+        total_epochs = tc.epochs if epochs is None else epochs
+        B = max(1, min(tc.batch_size, len(self.train_idx)))
+        steps_per_epoch = self.steps_per_epoch
+        t_start = time.perf_counter()
+        stop = False
+        while self.epoch < total_epochs and not stop:
+            rng = np.random.default_rng([tc.seed, self.epoch])
+            torch.manual_seed(tc.seed * 100003 + self.epoch)
+            order = rng.permutation(len(self.train_idx))
+            losses, images, t_epoch = [], 0, time.perf_counter()
+            for s in range(steps_per_epoch):
+                if tc.cache_refresh_steps > 0 and s % tc.cache_refresh_steps == 0 and (tc.hard_fraction > 0 or tc.positive_choice == "descriptor"):
+                    self.refresh_cache()
+                local_q = order[s * B:(s + 1) * B]
+                if len(local_q) == 0:
+                    break
+                t0 = time.perf_counter()
+                loss = self.train_step(local_q, rng)
+                n_img = len(local_q) * (2 + tc.negatives)
+                images += n_img
+                losses.append(loss)
+                if on_step:
+                    on_step({"epoch": self.epoch, "step": self.step, "loss": loss,
+                             "images_per_s": n_img / max(time.perf_counter() - t0, 1e-9),
+                             "steps_per_epoch": steps_per_epoch})
+                if tc.max_minutes > 0 and time.perf_counter() - t_start > tc.max_minutes * 60:
+                    stop = True
+                    break
+            train_s = time.perf_counter() - t_epoch
+            self.sched.step()
+            self.epoch += 1
+            recall = self.validate()
+            record = {"epoch": self.epoch, "loss": float(np.mean(losses)) if losses else float("nan"),
+                      "recall_at_1": recall, "images_per_s": images / max(train_s, 1e-9),
+                      "train_s": train_s, "lr": float(self.opt.param_groups[0]["lr"]), "stopped_early": stop}
+            self.history.append(record)
+            checksum = self.save()
+            if on_epoch:
+                on_epoch(dict(record, checksum=checksum, path=str(self.out_path)))
+        return {"epochs": self.epoch, "history": self.history, "path": str(self.out_path),
+                "train_keyframes": int(len(self.train_idx)), "val_keyframes": int(len(self.val_idx)),
+                "resumed": self.resumed, "seconds": time.perf_counter() - t_start}
+
+
+def _json_safe(obj: Any) -> Any:
+    if isinstance(obj, dict):
+        return {str(k): _json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_json_safe(v) for v in obj]
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    return obj
+
+
+def train_encoder(parts: Sequence[Path], cfg: ModalinkConfig, out_path: Path, *, resume: bool = False,
+                  backbone_weights: Path | None = None, shard_sets: list[dict] | None = None,
+                  on_step: Callback | None = None, on_epoch: Callback | None = None) -> dict:
+    """Train (or resume) an encoder on shard ``parts``; writes ``out_path`` + manifest.json every epoch."""
+    if not parts:
+        raise InputError("no shard parts to train on; run `modalink ingest` first")
+    trainer = Trainer(parts, cfg, out_path, resume=resume, backbone_weights=backbone_weights, shard_sets=shard_sets)
+    return trainer.run(on_step=on_step, on_epoch=on_epoch)

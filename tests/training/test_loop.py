@@ -1,0 +1,86 @@
+"""Training loop on synthetic shards: loss falls and recall rises; checkpoints resume exactly."""
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+
+from pipeline.config import preset
+from schemas.errors import ConfigError
+from stages.encoder.api import load_encoder, read_checkpoint
+from stages.encoder.model import DEPTH, RGB
+from stages.training.loop import Trainer, recall_at_1, split_validation
+from synthetic import write_drives
+
+
+def _cfg(epochs: int, **train):
+    cfg = preset("tiny")
+    return replace(cfg, model=replace(cfg.model, input_width=160, input_height=32),
+                   train=replace(cfg.train, **{**dict(epochs=epochs, batch_size=8, negatives=4, negative_radius_m=10.0,
+                                                    augment_prob=0.0, lr=1e-3, val_fraction=0.0, num_threads=2), **train}))
+
+
+@pytest.fixture(scope="module")
+def parts(tmp_path_factory):
+    root = tmp_path_factory.mktemp("shards")
+    # two drives through the same street, 2.5 m apart; facade colours vary little so the camera image's
+    # brightness (fog) follows depth: a task a few hundred steps can learn
+    p = write_drives(root, {"a": 0.0, "b": 2.5}, count=20, width=160, height=32, colour_spread=10.0)
+    return p["a"] + p["b"]
+
+
+def _recall(tr: Trainer) -> float:
+    ids = np.arange(len(tr.store))
+    P = tr.store.positions_m
+    return recall_at_1(tr.encode(ids, RGB), P, tr.encode(ids, DEPTH), P, 5.0)
+
+
+def test_short_training_lowers_loss_and_raises_recall(parts, tmp_path):
+    torch.manual_seed(0)
+    tr = Trainer(parts, _cfg(20), tmp_path / "m" / "model.pt")
+    assert len(tr.train_idx) == 40 and tr.steps_per_epoch == 5
+    before = _recall(tr)
+    res = tr.run()
+    after = _recall(tr)
+    losses = [h["loss"] for h in res["history"]]
+    # measured (2 threads): recall 0.175 -> 0.575, loss 0.345 -> 0.302
+    assert before < 0.25
+    assert after >= before + 0.25
+    assert np.mean(losses[-3:]) < np.mean(losses[:3]) - 0.02
+    enc = load_encoder(tmp_path / "m" / "model.pt")
+    assert enc.manifest["epoch"] == 20 and len(enc.manifest["metrics"]["history"]) == 20
+
+
+def test_resume_continues_epochs_and_optimizer_state(parts, tmp_path):
+    cfg = _cfg(2, cache_refresh_steps=3)
+    full = Trainer(parts, cfg, tmp_path / "full" / "model.pt")
+    full.run()
+    half = Trainer(parts, cfg, tmp_path / "half" / "model.pt")
+    half.run(epochs=1)
+    ck1 = read_checkpoint(tmp_path / "half" / "model.pt")
+    assert ck1["epoch"] == 1 and ck1["step"] == 5
+    assert ck1["optimizer"]["state"][0]["step"].item() == 5
+    resumed = Trainer(parts, cfg, tmp_path / "half" / "model.pt", resume=True)
+    assert resumed.resumed and resumed.epoch == 1 and resumed.step == 5
+    resumed.run()
+    ck2 = read_checkpoint(tmp_path / "half" / "model.pt")
+    ref = read_checkpoint(tmp_path / "full" / "model.pt")
+    assert ck2["epoch"] == 2 and ck2["optimizer"]["state"][0]["step"].item() == 10
+    assert ck2["scheduler"]["last_epoch"] == 2
+    assert [h["epoch"] for h in ck2["metrics"]["history"]] == [1, 2]
+    # an interrupted-and-resumed run ends where the uninterrupted one does
+    for k, v in ref["state_dict"].items():
+        assert torch.allclose(v.float(), ck2["state_dict"][k].float(), atol=1e-5), k
+    with pytest.raises(ConfigError, match=r"--resume with a different model config"):
+        other = replace(cfg, model=replace(cfg.model, netvlad_clusters=8))
+        Trainer(parts, other, tmp_path / "half" / "model.pt", resume=True)
+
+
+def test_validation_holds_out_runs_of_keyframes(parts):
+    tr = Trainer(parts, _cfg(1, val_fraction=0.25, val_block=4), "/nonexistent/never-written.pt")
+    train, val = split_validation(tr.store, 0.25, 4)
+    # per drive of 20: runs of 4, every 4th run (offset 2) held out -> keyframes 8..11 of each drive
+    assert sorted(tr.store.keyframe_index[val].tolist()) == [8, 8, 9, 9, 10, 10, 11, 11]
+    assert len(train) == 32 and not set(train) & set(val)

@@ -1,0 +1,73 @@
+"""Lazy triplet loss values, positives/negatives by position, hard-negative mining, shard streaming bound."""
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+
+from pipeline.config import preset
+from stages.training.dataset import KeyframeStore
+from stages.training.loss import lazy_triplet_loss
+from stages.training.mining import (best_positive, hardest_negatives, negative_candidates, pick_negatives,
+                                    place_neighbours)
+from synthetic import write_drives
+
+
+def test_lazy_triplet_loss_on_hand_made_descriptors():
+    q = torch.tensor([[1.0, 0.0], [0.0, 1.0]])
+    p = torch.tensor([[0.6, 0.8], [0.0, 1.0]])
+    n = torch.tensor([[[0.0, 1.0], [1.0, 0.0]], [[1.0, 0.0], [-1.0, 0.0]]])
+    # query 0: d(q,p) = sqrt(0.8); worst negative is q itself (d = 0): 0.3 + 0.894427 - 0 = 1.194427
+    # query 1: d(q,p) = 0; both negatives at sqrt(2): [0.3 - 1.414]_+ = 0
+    loss = lazy_triplet_loss(q, p, n, margin=0.3)
+    assert loss.item() == pytest.approx((0.3 + np.sqrt(0.8)) / 2, abs=1e-6)  # 0.597214
+    # only the hardest negative counts ("lazy"): dropping the easy one leaves the value unchanged
+    assert lazy_triplet_loss(q[:1], p[:1], n[:1, 1:], 0.3).item() == pytest.approx(1.194427, abs=1e-6)
+    assert lazy_triplet_loss(q[:1], p[:1], n[:1, :1], 0.3).item() == 0.0  # 0.3 + 0.894 - 1.414 < 0
+
+
+def test_positives_and_negatives_by_position():
+    pos_m = np.array([[0, 0, 0], [4, 0, 0], [8, 0, 0], [30, 0, 0]], float)
+    pos, near = place_neighbours(pos_m, 5.0, 10.0)
+    assert [p.tolist() for p in pos] == [[0, 1], [0, 1, 2], [1, 2], [3]]
+    assert negative_candidates(4, near[0]).tolist() == [3]
+    assert negative_candidates(4, near[3]).tolist() == [0, 1, 2]
+
+
+def test_mining_picks_the_hardest_negative_and_best_positive():
+    db = np.array([[1, 0, 0], [0.9, 0.436, 0], [0, 1, 0], [0.8, 0, 0.6], [0, 0, 1]], np.float32)
+    q = np.array([1, 0, 0], np.float32)
+    # candidates exclude 0 (same place); 1 is closest (d=0.447), then 3 (d=0.632)
+    assert hardest_negatives(q, db, np.array([1, 2, 3, 4]), 2).tolist() == [1, 3]
+    assert best_positive(q, db, np.array([2, 3])) == 3
+    rng = np.random.default_rng(0)
+    negs = pick_negatives(rng, q, db, np.array([1, 2, 3, 4]), count=3, hard_fraction=0.34)
+    assert negs[0] == 1 and len(set(negs.tolist())) == 3 and 0 not in negs
+    # without a cache all are random but still only candidates
+    negs = pick_negatives(rng, None, None, np.array([2, 4]), count=4, hard_fraction=0.5)
+    assert set(negs.tolist()) <= {2, 4} and len(negs) == 4
+
+
+def test_store_streams_with_a_bounded_cache(tmp_path):
+    parts = write_drives(tmp_path, {"a": 0.0}, count=12, width=64, height=16)["a"]
+    cfg = replace(preset("tiny").model, input_width=32, input_height=16)
+    from stages.shards.writer import write_records
+    from stages.shards.reader import iter_records
+
+    # rewrite into 3 parts of 4 rows so row groups are small
+    recs = list(iter_records(parts))
+    for p in parts:
+        p.unlink()
+    parts = write_records(tmp_path / "a", recs, rows_per_part=4)
+    store = KeyframeStore(parts, cfg, cache_rows=5)
+    assert len(store) == 12 and store.positions_m[7, 0] == 35.0
+    for i in range(12):
+        kf = store.get(i)
+        assert kf.rgb.shape == (16, 32, 3) and kf.depth_m.shape == (16, 32)
+        assert len(store._lru) <= 5
+    assert store.decoded_groups == 3
+    store.get(0)
+    assert store.decoded_groups == 4  # evicted, decoded again
+    assert kf.K[0, 0] == pytest.approx(recs[11].K[0, 0] * 0.5)

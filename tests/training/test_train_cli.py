@@ -1,0 +1,58 @@
+"""`modalink train` on a workspace of synthetic shards: outputs, resume, refusals."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from stages.encoder.api import load_encoder
+from stages.training.augment import augmented_depth
+from pipeline.config import preset
+from synthetic import drive_records, make_street, write_drives
+
+SMALL = ["--preset", "tiny", "--set", "model.input_width=64", "--set", "model.input_height=32",
+         "--set", "train.batch_size=8", "--set", "train.negatives=2", "--set", "train.negative_radius_m=10"]
+
+
+def test_train_command_writes_model_and_resumes(run_cli, tmp_path):
+    code, out, err = run_cli("train", *SMALL)
+    assert code == 6 and "no ingested drives in" in err
+    write_drives(tmp_path / "ws" / "shards", {"a": 0.0, "b": 2.5}, count=12, width=64, height=32)
+    code, out, err = run_cli("train", *SMALL, "--epochs", "1", "--drives", "a,b")
+    assert code == 0, err
+    assert "training tiny on 2 drive(s): 16 train / 8 validation keyframes, device cpu" in out
+    model = tmp_path / "ws" / "models" / "tiny" / "model.pt"
+    manifest = json.loads((model.parent / "manifest.json").read_text())
+    assert manifest["epoch"] == 1 and manifest["descriptor_dim"] == 1280
+    assert [s["drive_id"] for s in manifest["shard_sets"]] == ["a", "b"]
+    assert load_encoder(model).checksum == manifest["checksum"]
+    code, out, err = run_cli("train", *SMALL, "--epochs", "1")
+    assert code == 6 and "model.pt exists; pass --resume to continue training it" in err
+    code, out, err = run_cli("train", *SMALL, "--epochs", "1", "--resume")
+    assert code == 0 and "already trained for 1 epochs (asked 1); nothing to do" in out
+    code, out, err = run_cli("train", *SMALL, "--epochs", "2", "--resume")
+    assert code == 0 and "resuming at epoch 1" in out and "epoch 2:" in out
+    assert json.loads((model.parent / "manifest.json").read_text())["epoch"] == 2
+    code, out, err = run_cli("train", *SMALL, "--drives", "zz")
+    assert code == 6 and "drive(s) zz not in" in err
+    code, out, err = run_cli("train", *SMALL, "--name", "x", "--out", str(tmp_path / "m.pt"))
+    assert code == 5 and "give either --name or --out, not both" in err
+
+
+def test_augmentation_reprojects_the_cloud():
+    street = make_street(3, 60)
+    rec = drive_records(street, "a", 0.0, 1, 160, 32, seed=0)[0]
+    fov = preset("tiny").fov
+    rng = np.random.default_rng(0)
+    same = augmented_depth(rec.cloud_xyz, rec.T_cam_lidar, rec.K, 160, 32, rng, 0.0, 0.0, fov)
+    # the synthetic cloud is the stored depth back-projected at every 2nd pixel: an unperturbed
+    # re-projection lands only on valid stored pixels (every 2nd column, completed down the column) and
+    # near the optical axis its range equals the stored z depth
+    assert ((same > 0) <= (rec.depth_m > 0)).all()
+    assert (same > 0).mean() == pytest.approx(0.375, abs=0.02)
+    centre = (same[:, 78:82] > 0)
+    assert np.median(np.abs(same[:, 78:82][centre] - rec.depth_m[:, 78:82][centre])) < 0.1
+    moved = augmented_depth(rec.cloud_xyz, rec.T_cam_lidar, rec.K, 160, 32, rng, 5.0, 0.1, fov)
+    assert moved.shape == (32, 160) and not np.allclose(moved, same)
+    assert augmented_depth(np.zeros((0, 3), np.float32), rec.T_cam_lidar, rec.K, 160, 32, rng, 5.0, 0.1, fov) is None
