@@ -159,3 +159,26 @@ def localize_bench(work_dir: Path, workspace, map_ref, seconds: float, quick: bo
     from stages.bench.localize import bench_localize
 
     emit(bench_localize(work_dir, quick=quick, workspace=workspace, map_ref=map_ref, seconds=seconds), json_path)
+
+
+@command.command(name="encode")
+@click.option("--preset", "preset_name", type=click.Choice(["paper", "tiny"]), default="paper", show_default=True,
+              help="Preset whose encode speed is measured (training images/s is measured for both).")
+@click.option("--batch", type=int, default=8, show_default=True, help="Images per encode batch.")
+@click.option("--repeats", type=int, default=5, show_default=True, help="Timed repeats (median reported).")
+@click.option("--threads", type=int, default=None, help="torch threads (default: torch's choice).")
+@click.option("--no-train", is_flag=True, help="Skip the training images/s figures.")
+@click.option("--quick", is_flag=True, help="Fewer repeats and steps.")
+@json_option
+def encode_bench(preset_name: str, batch: int, repeats: int, threads: int | None, no_train: bool, quick: bool,
+                 json_path: Path | None) -> None:
+    """Encoder images/s: eager fp32 vs channels_last / bf16 (same run), and training images/s per preset."""
+    import torch
+
+    from pipeline.config import preset
+    from stages.bench.encode import bench_encode
+
+    if threads:
+        torch.set_num_threads(threads)
+    configs = {name: preset(name) for name in ("paper", "tiny")}
+    emit(bench_encode(preset_name, batch=batch, repeats=repeats, quick=quick, configs=configs, train=not no_train), json_path)
