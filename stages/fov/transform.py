@@ -1,8 +1,14 @@
 """The FoV transform (paper section III-A): a LiDAR scan + camera image -> cropped RGB + completed depth.
 
-Composition: project the cloud at full resolution (nearest range wins) -> FoV-overlap crop window ->
-crop + resize RGB (area) and depth (nearest-foreground, no mixing) -> complete the depth at output
-resolution (eq. 2) -> mask. Localize uses :func:`crop_camera_image` (same window rule, images only);
+Composition: FoV-overlap crop window -> K of the cropped + resized image -> project the cloud straight
+into the output image with it (nearest range wins a pixel, so valid and empty depths never mix) ->
+complete the depth at output resolution (eq. 2) -> mask; RGB is cropped and area-resized.
+
+Projecting with the output K instead of min-pooling a full-resolution projection matters when the
+output is narrower than the source: a min-pool cell that covers a single source column stays empty
+wherever the LiDAR's azimuth step skipped that column, leaving periodic empty columns that the
+column-wise completion cannot fill; the points themselves land on every output column. It also makes
+ingest and training-time re-projection (:func:`reproject_depth`) one and the same projection. Localize uses :func:`crop_camera_image` (same window rule, images only);
 training re-projects stored clouds with augmentation through :func:`reproject_depth`.
 """
 from __future__ import annotations
@@ -15,7 +21,7 @@ from schemas.config import FovConfig
 from schemas.errors import CalibrationError, InputError
 from schemas.shard import MASK_EMPTY
 from stages.fov.complete import complete_depth
-from stages.fov.crop import crop_K, crop_resize_depth, crop_resize_rgb, fov_crop_window
+from stages.fov.crop import crop_K, crop_resize_rgb, fov_crop_window
 from stages.fov.project import check_calibration, project_lidar
 
 
@@ -74,14 +80,14 @@ def fov_transform(
     # Points beyond max_depth_m are dropped before projection so they neither win a pixel nor anchor
     # an interpolation (the mask's "empty beyond max depth" then holds by construction); points above
     # the window are dropped too, so `in_image` is exactly the cloud in the cropped frustum.
-    projected = project_lidar(pts, K, T_cam_lidar, width, height, max_range_m=cfg.max_depth_m, min_row=top)
-    depth = crop_resize_depth(projected.depth_m, window, cfg.out_width, cfg.out_height)
-    depth, mask = _finish(depth, cfg)
+    K_out = crop_K(K, window, width, cfg.out_width, cfg.out_height)
+    projected = project_lidar(pts, K_out, T_cam_lidar, cfg.out_width, cfg.out_height, max_range_m=cfg.max_depth_m)
+    depth, mask = _finish(projected.depth_m, cfg)
     return FovResult(
         rgb=crop_resize_rgb(rgb, window, cfg.out_width, cfg.out_height),
         depth_m=depth,
         mask=mask,
-        K=crop_K(K, window, width, cfg.out_width, cfg.out_height),
+        K=K_out,
         crop_top=int(top),
         crop_bottom=int(bottom),
         cloud_in_frustum=np.ascontiguousarray(pts[projected.in_image], dtype=np.float32),
