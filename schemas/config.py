@@ -99,7 +99,7 @@ class TrainConfig:
     augment_rotation_deg: float = 5.0  # paper: cloud rotated +-5 deg before projection
     augment_shift_m: float = 0.1  # paper: cloud shifted +-0.1 m
     seed: int = 0
-    num_threads: int = 0  # 0 = torch default
+    num_threads: int = 0  # 0 = auto: the cores not already busy (load average), at least 1
     device: str = "auto"  # 'auto' | 'cpu' | 'cuda'
     max_minutes: float = 0.0  # 0 = no time budget
     positive_choice: str = "descriptor"  # 'descriptor': closest cached descriptor among positives | 'nearest': nearest in space

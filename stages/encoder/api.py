@@ -18,7 +18,7 @@ import numpy as np
 import torch
 
 from schemas.config import ModelConfig
-from schemas.errors import InputError
+from schemas.errors import ConfigError, InputError
 from schemas.model import MANIFEST_FILE, MODEL_CONTRACT, REQUIRED_KEYS
 from stages.encoder.model import DEPTH, RGB, ModaLinkNet, model_config_from_dict
 from stages.encoder.preprocess import depth_to_input, rgb_to_input
@@ -56,6 +56,16 @@ def save_checkpoint(path: Path, ckpt: dict[str, Any]) -> str:
     return sha256_file(path)
 
 
+PRECISIONS = ("fp32", "bf16", "auto")
+
+
+def _cpu_bf16() -> bool:
+    try:
+        return bool(torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    except (AttributeError, RuntimeError):
+        return False
+
+
 def pick_device(device: str) -> str:
     """'auto' -> 'cuda' when available, else 'cpu'."""
     if device == "auto":
@@ -67,8 +77,15 @@ class Encoder:
     """A loaded encoder. Attributes: ``config``, ``descriptor_dim``, ``checksum`` (sha256), ``manifest``."""
 
     def __init__(self, net: ModaLinkNet, config: ModelConfig, checksum: str, manifest: dict,
-                 device: str = "cpu", batch_size: int = 16):
+                 device: str = "cpu", batch_size: int = 16, precision: str = "fp32"):
+        if precision not in PRECISIONS:
+            raise ConfigError(f"encoder precision {precision!r}: choose one of {', '.join(PRECISIONS)}")
+        if precision == "auto":
+            precision = "bf16" if device == "cpu" and _cpu_bf16() else "fp32"
+        self.precision = precision
         self.net = net.to(device).eval()
+        if precision == "bf16":
+            self.net = self.net.to(memory_format=torch.channels_last)
         self.config = config
         self.descriptor_dim = int(net.descriptor_dim)
         self.checksum = checksum
@@ -81,7 +98,14 @@ class Encoder:
         with torch.inference_mode():
             for i in range(0, len(x), self.batch_size):
                 t = torch.from_numpy(x[i:i + self.batch_size]).to(self.device)
-                out[i:i + len(t)] = self.net(t, modality).float().cpu().numpy()
+                if self.precision == "bf16":
+                    # bf16 trunk (AMX/AVX512-BF16 convolutions, channels_last), NMF + NetVLAD in fp32
+                    with torch.autocast(t.device.type, dtype=torch.bfloat16):
+                        feats = self.net.features(t.contiguous(memory_format=torch.channels_last), modality)
+                    d = self.net.head(feats.float())
+                else:
+                    d = self.net(t, modality)
+                out[i:i + len(t)] = d.float().cpu().numpy()
         return out
 
     def encode_rgb(self, rgb: np.ndarray) -> np.ndarray:
@@ -113,8 +137,12 @@ def net_from_checkpoint(ckpt: dict[str, Any]) -> tuple[ModaLinkNet, ModelConfig]
     return net, cfg
 
 
-def load_encoder(path: Path, device: str = "cpu") -> Encoder:
+def load_encoder(path: Path, device: str = "cpu", precision: str = "fp32") -> Encoder:
     """Load ``model.pt`` (``weights_only=True``) into an :class:`Encoder` on ``device``.
+
+    ``precision``: 'fp32' (default; bit-identical across batch splits), 'bf16' (the trunk in bfloat16,
+    about 3x faster on CPUs with AMX/AVX512-BF16; descriptors differ from fp32 by ~1e-4) or 'auto'
+    (bf16 where the CPU has it).
 
     Raises:
         InputError: the file is missing, corrupt or not a modalink model.
@@ -139,4 +167,4 @@ def load_encoder(path: Path, device: str = "cpu") -> Encoder:
     if not manifest:
         manifest = {k: ckpt.get(k) for k in ("format", "version", "model_config", "train_config", "epoch", "metrics", "shard_sets")}
     manifest = dict(manifest, checksum=checksum)
-    return Encoder(net, cfg, checksum, manifest, device=pick_device(device))
+    return Encoder(net, cfg, checksum, manifest, device=pick_device(device), precision=precision)

@@ -7,6 +7,7 @@ at its start, so a run resumed from an epoch checkpoint continues exactly as an 
 from __future__ import annotations
 
 import math
+import os
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -61,6 +62,23 @@ def recall_at_1(query_desc: np.ndarray, query_pos: np.ndarray, db_desc: np.ndarr
     return float(np.mean(err <= threshold_m))
 
 
+def auto_threads(requested: int) -> int:
+    """torch threads for training: ``requested`` if > 0, else the cores not already busy.
+
+    Why: on a small shared machine, two OpenMP threads on a CPU that other processes also load spin at
+    every barrier; measured on 2 busy cores, 1 thread encoded 571 images/s and 2 threads 39. On an idle
+    machine all cores are used.
+    """
+    if requested > 0:
+        return requested
+    cores = os.cpu_count() or 1
+    try:
+        busy = int(os.getloadavg()[0] + 0.5)
+    except OSError:  # pragma: no cover - no load average on this platform
+        busy = 0
+    return max(1, min(cores, cores - busy))
+
+
 class Trainer:
     """State of one training run (model, optimiser, data, mining cache)."""
 
@@ -73,8 +91,8 @@ class Trainer:
         self.shard_sets = shard_sets or []
         if self.tc.positive_choice not in ("descriptor", "nearest"):
             raise ConfigError(f"train.positive_choice {self.tc.positive_choice!r}: choose 'descriptor' or 'nearest'")
-        if self.tc.num_threads > 0:
-            torch.set_num_threads(self.tc.num_threads)
+        self.threads = auto_threads(self.tc.num_threads)
+        torch.set_num_threads(self.threads)
         self.device = pick_device(self.tc.device)
         self.store = KeyframeStore(parts, self.mc, cache_rows=self.tc.cache_rows)
         self.train_idx, self.val_idx = split_validation(self.store, self.tc.val_fraction, self.tc.val_block)

@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from pipeline.config import preset
-from schemas.errors import InputError, SchemaVersionError
+from schemas.errors import ConfigError, InputError, SchemaVersionError
 from schemas.model import MODEL_CONTRACT
 from stages.encoder.api import load_encoder, save_checkpoint
 from stages.encoder.model import DEPTH, RGB, ModaLinkNet, config_to_dict
@@ -52,6 +52,12 @@ def test_checkpoint_round_trip_gives_the_same_descriptors(tmp_path):
     # any input size is resized to the model's: a 2x image gives a close descriptor
     big = np.repeat(np.repeat(rgb, 2, axis=1), 2, axis=2)
     np.testing.assert_allclose(enc.encode_rgb(big), got_rgb, atol=1e-5)
+    # the bf16 trunk stays close to fp32 on unit descriptors
+    fast = load_encoder(path, precision="bf16")
+    assert fast.precision == "bf16"
+    assert np.abs(fast.encode_rgb(rgb) - got_rgb).max() < 0.05
+    with pytest.raises(ConfigError, match=r"encoder precision 'fp16': choose one of fp32, bf16, auto"):
+        load_encoder(path, precision="fp16")
 
 
 def test_load_encoder_refusals(tmp_path):
