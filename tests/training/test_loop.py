@@ -19,7 +19,7 @@ def _cfg(epochs: int, **train):
     cfg = preset("tiny")
     return replace(cfg, model=replace(cfg.model, input_width=160, input_height=32),
                    train=replace(cfg.train, **{**dict(epochs=epochs, batch_size=8, negatives=4, negative_radius_m=10.0,
-                                                    augment_prob=0.0, lr=1e-3, val_fraction=0.0, num_threads=2), **train}))
+                                                    augment_prob=0.0, lr=1e-3, val_fraction=0.0, num_threads=1), **train}))
 
 
 @pytest.fixture(scope="module")
@@ -39,18 +39,20 @@ def _recall(tr: Trainer) -> float:
 
 def test_short_training_lowers_loss_and_raises_recall(parts, tmp_path):
     torch.manual_seed(0)
-    tr = Trainer(parts, _cfg(20), tmp_path / "m" / "model.pt")
+    cfg = _cfg(30)
+    cfg = replace(cfg, model=replace(cfg.model, modality_bn=True))
+    tr = Trainer(parts, cfg, tmp_path / "m" / "model.pt")
     assert len(tr.train_idx) == 40 and tr.steps_per_epoch == 5
     before = _recall(tr)
     res = tr.run()
     after = _recall(tr)
     losses = [h["loss"] for h in res["history"]]
-    # measured (2 threads): recall 0.175 -> 0.575, loss 0.345 -> 0.302
+    # measured (1 thread): recall@1 (5 m) 0.175 -> 0.675, epoch loss 0.346 -> 0.265
     assert before < 0.25
-    assert after >= before + 0.25
+    assert after >= 0.5
     assert np.mean(losses[-3:]) < np.mean(losses[:3]) - 0.02
     enc = load_encoder(tmp_path / "m" / "model.pt")
-    assert enc.manifest["epoch"] == 20 and len(enc.manifest["metrics"]["history"]) == 20
+    assert enc.manifest["epoch"] == 30 and len(enc.manifest["metrics"]["history"]) == 30
 
 
 def test_resume_continues_epochs_and_optimizer_state(parts, tmp_path):
