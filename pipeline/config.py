@@ -33,8 +33,14 @@ def _tiny() -> ModalinkConfig:
         model=ModelConfig(
             preset="tiny", width=16, blocks=(1, 1, 1), input_width=320, input_height=64,
             nmf_components=16, nmf_iterations=8, netvlad_clusters=16,
+            # From scratch (no ImageNet weights) per-modality BatchNorm closes the camera/depth gap faster:
+            # synthetic shards, 150 steps: recall@1 0.175 -> 0.675 with it, -> 0.325 without.
+            modality_bn=True,
         ),
-        train=TrainConfig(epochs=12, batch_size=8, negatives=8, lr=1e-3, lr_step_epochs=8, cache_refresh_steps=50),
+        # More queries per image budget (16 x (2 + 4) images a step); negatives beyond the 10 m recall
+        # threshold, so near-identical views 5-10 m apart are not pushed apart.
+        train=TrainConfig(epochs=12, batch_size=16, negatives=4, negative_radius_m=10.0, lr=1e-3, lr_step_epochs=8,
+                          cache_refresh_steps=50),
     )
 
 

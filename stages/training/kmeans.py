@@ -39,7 +39,9 @@ def init_clusters(net: ModaLinkNet, rgb_inputs: torch.Tensor, depth_inputs: torc
     """
     was_training = net.training
     net.eval()
-    feats = torch.cat([_locations(net.features(rgb_inputs, RGB)), _locations(net.features(depth_inputs, DEPTH))]).float()
+    dev = next(net.parameters()).device
+    feats = torch.cat([_locations(net.features(rgb_inputs.to(dev), RGB)),
+                       _locations(net.features(depth_inputs.to(dev), DEPTH))]).float().cpu()
     g = torch.Generator().manual_seed(seed)
     if len(feats) > max_points:
         feats = feats[torch.randperm(len(feats), generator=g)[:max_points]]
@@ -55,7 +57,7 @@ def init_clusters(net: ModaLinkNet, rgb_inputs: torch.Tensor, depth_inputs: torc
     net.vlad_features.init_from_centroids(c_feat, a_feat)
     from stages.encoder.nmf import solve_p
 
-    P = solve_p(alive[None], net.nmf.basis.float(), net.nmf.iterations)[0]
+    P = solve_p(alive[None], net.nmf.basis.detach().float().cpu(), net.nmf.iterations)[0]
     P_unit = F.normalize(P + 1e-9, dim=1)
     c_p = F.normalize(torch.from_numpy(_kmeans(P_unit.numpy(), net.vlad_nmf.clusters, seed + 2)), dim=1)
     a_p = alpha_from_features(P_unit, c_p)

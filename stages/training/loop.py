@@ -159,7 +159,7 @@ class Trainer:
     def _init_clusters(self) -> None:
         rng = np.random.default_rng([self.tc.seed, 7])
         ids = rng.choice(self.train_idx, size=min(self.tc.init_samples, len(self.train_idx)), replace=False)
-        self.init_info = init_clusters(self.net, self._rgb_batch(ids).cpu(), self._depth_batch(ids).cpu(), seed=self.tc.seed)
+        self.init_info = init_clusters(self.net, self._rgb_batch(ids), self._depth_batch(ids), seed=self.tc.seed)
 
     @torch.no_grad()
     def encode(self, ids: Sequence[int], modality: str, batch: int = 32) -> np.ndarray:
