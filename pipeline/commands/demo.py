@@ -36,8 +36,12 @@ def _stage(ui, title: str, argv: list[str]) -> float:
               help="Camera/LiDAR rate of the simulated drives (Hz); 2 Hz at 10 m/s is one frame per 5 m keyframe.")
 @click.option("--train-minutes", type=float, default=5.0, show_default=True, help="Training time budget.")
 @click.option("--epochs", type=int, default=None, help="Training epochs (default: the tiny preset's).")
+@click.option("--query-drive", type=int, default=1, show_default=True,
+              help="Drive to localize: 1 (another traversal, the revisit protocol) or 0 (the mapped drive's own "
+                   "camera images, the paper's same-traversal protocol).")
 @click.pass_obj
-def command(ui, out_dir: Path, town: int, seconds: float | None, rate: float, train_minutes: float, epochs: int | None) -> None:
+def command(ui, out_dir: Path, town: int, seconds: float | None, rate: float, train_minutes: float, epochs: int | None,
+            query_drive: int) -> None:
     """Simulate a town, ingest, train the tiny preset, build the map, localize a new drive, evaluate.
 
     Finishes in about 10 minutes on 2 CPU cores; rerunning resumes (finished stages are no-ops).
@@ -48,7 +52,7 @@ def command(ui, out_dir: Path, town: int, seconds: float | None, rate: float, tr
     logs.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()
     walls: dict[str, float] = {}
-    drives = {0: logs / f"town{town}_drive0.mcap", 1: logs / f"town{town}_drive1.mcap"}
+    drives = {d: logs / f"town{town}_drive{d}.mcap" for d in sorted({0, query_drive})}
     for drive, path in drives.items():
         if path.is_file():
             ui.info(f"\n== simulate drive {drive}: {path.name} exists, kept")
@@ -57,11 +61,12 @@ def command(ui, out_dir: Path, town: int, seconds: float | None, rate: float, tr
         if seconds:
             argv += ["--seconds", str(seconds)]
         walls[f"simulate drive {drive}"] = _stage(ui, f"simulate drive {drive} (town {town})", argv)
-    walls["ingest"] = _stage(ui, "ingest both drives", ["ingest", str(drives[0]), str(drives[1]), "--workspace", str(ws),
-                                                        "--preset", "tiny"])
+    walls["ingest"] = _stage(ui, "ingest", ["ingest", *map(str, drives.values()), "--workspace", str(ws), "--preset", "tiny"])
     map_drive = f"town{town}_drive0"
-    query_drive = f"town{town}_drive1"
-    train = ["train", "--workspace", str(ws), "--drives", map_drive, "--preset", "tiny", "--name", "demo",
+    query_log = drives[query_drive]
+    query_name = f"town{town}_drive{query_drive}"
+    # --resume: a rerun continues (or, when every epoch is done, keeps) the demo model instead of refusing.
+    train = ["train", "--workspace", str(ws), "--drives", map_drive, "--preset", "tiny", "--name", "demo", "--resume",
              "--set", f"train.max_minutes={train_minutes}"]
     if epochs:
         train += ["--epochs", str(epochs)]
@@ -69,8 +74,8 @@ def command(ui, out_dir: Path, town: int, seconds: float | None, rate: float, tr
     walls["build-map"] = _stage(ui, f"build the map from {map_drive}",
                                 ["build-map", "--workspace", str(ws), "--drives", map_drive, "--model", "demo", "--name", "demo"])
     poses = out_dir / "poses.parquet"
-    walls["localize"] = _stage(ui, f"localize {query_drive} (camera images only)",
-                               ["localize", str(drives[1]), "--workspace", str(ws), "--map", "demo", "--out", str(poses)])
+    walls["localize"] = _stage(ui, f"localize {query_name} (camera images only)",
+                               ["localize", str(query_log), "--workspace", str(ws), "--map", "demo", "--out", str(poses)])
     walls["evaluate"] = _stage(ui, "evaluate", ["evaluate", str(poses), "--out", str(out_dir / "eval")])
     total = time.perf_counter() - t_start
     ui.info("\n== demo finished in {:.1f} s ({})".format(total, ", ".join(f"{k} {v:.0f} s" for k, v in walls.items())))

@@ -1,0 +1,55 @@
+"""`modalink demo` at a reduced size: every stage runs through the real CLI and leaves its artefacts, and
+the recall it prints is the one recomputed here from poses.parquet.
+
+A 24 s drive 1 starts elsewhere on the loop than drive 0 and would not overlap a 24 s drive 0, so the
+reduced demo localizes drive 0's own camera images (the paper's same-traversal protocol); the full-size
+revisit demo is run by hand (see the closing notes)."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+
+
+ARGS = ("demo", "--seconds", "24", "--rate", "2", "--epochs", "1", "--train-minutes", "1", "--query-drive", "0")
+
+
+@pytest.mark.slow
+def test_demo_reduced_size_end_to_end(run_cli, tmp_path):
+    out = tmp_path / "demo"
+    code, stdout, err = run_cli(*ARGS, "--out", out)
+    assert code == 0, err
+    for stage in ("simulate drive 0", "== ingest", "train the tiny preset",
+                  "build the map", "localize town0_drive0", "evaluate", "demo finished in"):
+        assert stage in stdout
+    ws = out / "workspace"
+    manifests = {d: json.loads((ws / "shards" / d / "manifest.json").read_text()) for d in ("town0_drive0",)}
+    # 24 s at ~10 m/s is ~200+ m: dozens of 5 m keyframes per drive.
+    for m in manifests.values():
+        assert 20 <= m["counts"]["keyframes"] <= 60
+    assert (ws / "models" / "demo" / "model.pt").is_file()
+    assert (ws / "maps" / "demo" / "CURRENT").read_text().strip() == "v0001"
+    poses = pq.read_table(out / "poses.parquet").to_pydict()
+    n = len(poses["stamp_ns"])
+    assert n >= 40  # every camera frame of the drive (2 Hz x 24 s)
+    assert set(poses["protocol"]) == {"same-traversal"}
+    metrics = json.loads((out / "eval" / "metrics.json").read_text())
+    revisit = metrics["protocols"]["same-traversal"]
+    # Recompute recall@1 within 10 m by its definition: the top-1 match lies within 10 m of the truth,
+    # over the queries that have a map keyframe within 10 m.
+    gt = np.stack([np.array(poses[c], float) for c in ("gt_x", "gt_y", "gt_z")], axis=1)
+    top1 = np.stack([np.array([r[0] for r in poses[c]], float) for c in ("topk_x", "topk_y", "topk_z")], axis=1)
+    near = np.array(poses["gt_nearest_map_m"], float)
+    counted = near <= 10.0
+    r1 = float(np.mean(np.linalg.norm(top1 - gt, axis=1)[counted] <= 10.0))
+    assert revisit["evaluable"] == int(counted.sum()) and revisit["evaluable"] >= 0.5 * n
+    assert revisit["recall@1"] == pytest.approx(r1, abs=1e-12)
+    assert f"{100 * r1:.1f}" in stdout  # the table the demo printed carries the same number
+    assert (out / "eval" / "recall_at_n.png").is_file() and (out / "eval" / "trajectory.png").is_file()
+    # A rerun resumes: every finished stage is a no-op.
+    code, stdout, err = run_cli(*ARGS, "--out", out)
+    assert code == 0, err
+    assert "up to date" in stdout
+
