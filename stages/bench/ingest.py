@@ -65,14 +65,14 @@ def write_bench_mcap(path: Path, size_gb: float, speed_mps: float = 10.0, rate_h
 _CHILD = r"""
 import json, resource, sys, time
 from pathlib import Path
-from pipeline.config import build_config
+from schemas.config import ModalinkConfig
 from stages.ingest.run import ingest_log
 log, out = Path(sys.argv[1]), Path(sys.argv[2])
 t0 = time.perf_counter()
-res = ingest_log(log, out, build_config("paper"), "bench")
+res = ingest_log(log, out, ModalinkConfig(), "bench")  # the defaults are the paper preset
 wall = time.perf_counter() - t0
-print(json.dumps({"keyframes": res.keyframes, "bytes_read": res.bytes_read, "wall_s": wall,
-                  "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
+sys.stdout.write(json.dumps({"keyframes": res.keyframes, "bytes_read": res.bytes_read, "wall_s": wall,
+                             "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}) + "\n")
 """
 
 
