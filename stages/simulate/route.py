@@ -16,6 +16,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from stages.simulate.town import LANE_W_M, NX, NY, Town
 
@@ -156,18 +157,8 @@ class Trajectory:
         yaw = np.interp(t, self.t_s, self.yaw)
         pitch = np.interp(t, self.t_s, self.pitch)
         roll = np.interp(t, self.t_s, self.roll)
-        cy, sy, cp, sp, cr, sr = np.cos(yaw), np.sin(yaw), np.cos(pitch), np.sin(pitch), np.cos(roll), np.sin(roll)
         T = np.zeros((len(t), 4, 4))
-        # R = Rz(yaw) Ry(pitch) Rx(roll)
-        T[:, 0, 0] = cy * cp
-        T[:, 0, 1] = cy * sp * sr - sy * cr
-        T[:, 0, 2] = cy * sp * cr + sy * sr
-        T[:, 1, 0] = sy * cp
-        T[:, 1, 1] = sy * sp * sr + cy * cr
-        T[:, 1, 2] = sy * sp * cr - cy * sr
-        T[:, 2, 0] = -sp
-        T[:, 2, 1] = cp * sr
-        T[:, 2, 2] = cp * cr
+        T[:, :3, :3] = Rotation.from_euler("ZYX", np.stack([yaw, pitch, roll], axis=1)).as_matrix()  # Rz Ry Rx
         T[:, 0, 3], T[:, 1, 3] = x, y
         T[:, 3, 3] = 1.0
         return T

@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Iterator
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from schemas.errors import CalibrationError, InputError
 from stages.sources.records import CameraCalibration, DriveIndex, PoseSamples, SensorRef, TopicInfo
@@ -64,19 +65,9 @@ def oxts_to_poses(oxts: np.ndarray) -> np.ndarray:
     scale = math.cos(math.radians(lat[0]))
     tx = scale * lon * math.pi * EARTH_RADIUS_M / 180.0
     ty = scale * EARTH_RADIUS_M * np.log(np.tan((90.0 + lat) * math.pi / 360.0))
-    cr, sr, cp, sp, cy, sy = np.cos(roll), np.sin(roll), np.cos(pitch), np.sin(pitch), np.cos(yaw), np.sin(yaw)
     n = lat.shape[0]
-    R = np.empty((n, 3, 3))
-    # R = Rz(yaw) · Ry(pitch) · Rx(roll)
-    R[:, 0, 0] = cy * cp
-    R[:, 0, 1] = cy * sp * sr - sy * cr
-    R[:, 0, 2] = cy * sp * cr + sy * sr
-    R[:, 1, 0] = sy * cp
-    R[:, 1, 1] = sy * sp * sr + cy * cr
-    R[:, 1, 2] = sy * sp * cr - cy * sr
-    R[:, 2, 0] = -sp
-    R[:, 2, 1] = cp * sr
-    R[:, 2, 2] = cp * cr
+    # R = Rz(yaw) . Ry(pitch) . Rx(roll), the devkit's convention.
+    R = Rotation.from_euler("ZYX", np.stack([yaw, pitch, roll], axis=1)).as_matrix()
     T = np.repeat(np.eye(4)[None], n, axis=0)
     T[:, :3, :3] = R
     T[:, :3, 3] = np.stack([tx, ty, alt], axis=1)
