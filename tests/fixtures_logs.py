@@ -308,3 +308,15 @@ def imu_msg(store, ros1: bool, stamp_ns: int, R: np.ndarray, frame: str = "gps")
         orientation=g["geometry_msgs/msg/Quaternion"](x=q[0], y=q[1], z=q[2], w=q[3]), orientation_covariance=np.zeros(9),
         angular_velocity=v0, angular_velocity_covariance=np.zeros(9), linear_acceleration=v0,
         linear_acceleration_covariance=np.zeros(9))
+
+
+def index_log(path: Path, **source_cfg):
+    """Open ``path`` with the real reader and return its DriveIndex (``source_cfg`` -> SourceConfig)."""
+    from schemas.config import SourceConfig
+    from stages.sources.open import open_log
+
+    log = open_log(path)
+    try:
+        return log.index(SourceConfig(**source_cfg))
+    finally:
+        log.close()

@@ -6,19 +6,14 @@ import os
 import numpy as np
 import pytest
 
-from fixtures_logs import drive_messages, write_mcap_drive, write_messages_mcap, write_ros1_bag_drive
+from fixtures_logs import index_log, drive_messages, write_mcap_drive, write_messages_mcap, write_ros1_bag_drive
 from schemas.config import SourceConfig
 from schemas.errors import CalibrationError, InputError
 from stages.sources.mcap_reader import McapDriveLog
 from stages.sources.open import open_log
 
 
-def _index(path, **cfg):
-    log = open_log(path)
-    try:
-        return log.index(SourceConfig(**cfg))
-    finally:
-        log.close()
+_index = index_log
 
 
 def test_truncated_mcap(tmp_path):

@@ -5,21 +5,14 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from fixtures_logs import (T0_NS, T_BASE_CAM, body_pose, drive_messages, imu_msg, navsatfix_msg, pose_stamped_msg,
+from fixtures_logs import (index_log, T0_NS, T_BASE_CAM, body_pose, drive_messages, imu_msg, navsatfix_msg, pose_stamped_msg,
                            store_for, tf_msg, transform_stamped, write_messages_mcap)
-from schemas.config import SourceConfig
 from schemas.errors import InputError
-from stages.sources.open import open_log
 
 STORE = store_for(False)
 
 
-def _index(path, **cfg):
-    log = open_log(path)
-    try:
-        return log.index(SourceConfig(**cfg))
-    finally:
-        log.close()
+_index = index_log
 
 
 def test_poses_from_dynamic_tf_chain(tmp_path):
