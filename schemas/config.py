@@ -126,6 +126,10 @@ class LocalizeConfig:
     every: int = 1  # take every Nth camera frame (ignored when keyframes_m > 0)
     keyframes_m: float = 0.0  # > 0: queries every so many metres (needs the drive's poses)
     batch_size: int = 16
+    # Sequence filter (stages/localize/sequence.py): look-back in query frames; 0 = each image alone.
+    sequence_window: int = 0
+    sequence_jump: float = 1.0  # cost of leaving the mapped drive's chain, in units of one query's evidence
+    sequence_max_speed_mps: float = 30.0  # bounds how many map keyframes the car passes between two queries
 
 
 @dataclass(frozen=True)

@@ -5,6 +5,10 @@ Estimated pose = the best map match's ``T_world_cam`` (x, y, z, qx, qy, qz, qw, 
 nothing but this file. Ground truth (``gt_*``, ``error_m``, ``gt_nearest_map_m``) is null when the
 query drive has no poses in the map's world frame.
 
+Sequence filter (``localize --sequence N``): the estimate and ``topk_*`` are the filter's, and the
+``image_*`` columns keep each image's own best match and ranking so both can be evaluated; without the
+filter the ``image_*`` columns are null (the estimate *is* the image's).
+
 ``protocol``: 'same-traversal' when the query drive is one of the map's drives (the paper's protocol),
 'revisit' otherwise.
 
@@ -14,6 +18,8 @@ recall@1 % can be evaluated).
 
 Version history:
     1.0 -- first version.
+    1.1 -- adds the nullable ``image_*`` columns (per-image match under the sequence filter) and the
+           ``modalink.sequence_window`` metadata; 1.0 files still read (the columns are then absent).
 """
 from __future__ import annotations
 
@@ -21,7 +27,7 @@ import pyarrow as pa
 
 from schemas.versioning import ContractVersion
 
-POSES_CONTRACT = ContractVersion("modalink.poses", 1, 0)
+POSES_CONTRACT = ContractVersion("modalink.poses", 1, 1)
 
 PROTOCOL_REVISIT = "revisit"
 PROTOCOL_SAME = "same-traversal"
@@ -53,6 +59,19 @@ POSES_SCHEMA = pa.schema(
         *[pa.field(c, _f64, nullable=True) for c in GT_COLS],
         pa.field("error_m", _f64, nullable=True),  # |estimated - gt| position
         pa.field("gt_nearest_map_m", _f64, nullable=True),  # distance from gt to the nearest map keyframe
+        # 1.1: the image's own match when the sequence filter chose the estimate (null otherwise)
+        pa.field("image_match_id", pa.int64(), nullable=True),
+        pa.field("image_score", pa.float32(), nullable=True),
+        pa.field("image_topk_ids", pa.list_(pa.int64()), nullable=True),
+        pa.field("image_topk_x", pa.list_(_f64), nullable=True),
+        pa.field("image_topk_y", pa.list_(_f64), nullable=True),
+        pa.field("image_topk_z", pa.list_(_f64), nullable=True),
+        pa.field("image_error_m", _f64, nullable=True),
     ],
     metadata=POSES_CONTRACT.metadata(),
 )
+
+IMAGE_COLS = ("image_match_id", "image_score", "image_topk_ids", "image_topk_x", "image_topk_y", "image_topk_z",
+              "image_error_m")
+#: columns every readable poses file has (1.0); the 1.1 ``image_*`` columns may be absent
+REQUIRED_COLS = tuple(f.name for f in POSES_SCHEMA if f.name not in IMAGE_COLS)

@@ -36,7 +36,10 @@ def command(ui, poses: Path, out_dir: Path | None, threshold_m: float) -> None:
     ui.info(f"map {metrics['map_name']} {metrics['map_version']} ({metrics['map_keyframes']} keyframes), "
             f"threshold {threshold_m:g} m")
     rows = []
-    for proto, r in metrics["protocols"].items():
+    seq = metrics.get("sequence_window", 0)
+    ranked = [(f"{p} (sequence ~{seq} frames)" if seq else p, r) for p, r in metrics["protocols"].items()]
+    ranked += [(f"{p} (each image alone)", r) for p, r in metrics.get("image_only", {}).items()]
+    for proto, r in ranked:
         rows.append([proto, r["queries"], r["evaluable"], r["excluded_no_gt"] + r["excluded_unmapped"],
                      _pct(r["recall@1"]), _pct(r["recall@5"]), _pct(r["recall@10"]), f"{_pct(r['recall@1%'])} (N={r['one_percent_n']})"])
     ui.table(["protocol", "queries", "evaluable", "excluded", "R@1", "R@5", "R@10", "R@1%"], rows)

@@ -33,12 +33,15 @@ def parse_metres(value: str | None) -> float | None:
 @click.option("--every", type=int, default=None, help="Query every Nth camera frame (default 1).")
 @click.option("--keyframes", "keyframes", default=None, metavar="DIST", help="Query one frame per DIST of travel, e.g. 5m (needs the drive's poses).")
 @click.option("--top-k", "top_k", type=int, default=None, help="Matches kept per query (default: config localize.top_k).")
+@click.option("--sequence", "sequence", type=int, default=None, metavar="N",
+              help="Filter matches over the last ~N camera frames along the map's drives (0: each image alone; "
+                   "default: config localize.sequence_window). The image's own match stays in image_* columns.")
 @click.option("--model", "model", default=None, metavar="NAME|FILE", help="Model (default: the one the map was built with).")
 @click.option("--camera-topic", default=None, help="Camera topic (default: found by message type).")
 @executor_options
 @config_options
 @click.pass_obj
-def command(ui, logs, workspace, map_ref, out, every, keyframes, top_k, model, camera_topic, executor, ray_address, workers,
+def command(ui, logs, workspace, map_ref, out, every, keyframes, top_k, sequence, model, camera_topic, executor, ray_address, workers,
             preset, config_path, overrides) -> None:
     """Localize each LOG's camera images (no LiDAR needed) and write poses.parquet."""
     from dataclasses import replace
@@ -49,6 +52,7 @@ def command(ui, logs, workspace, map_ref, out, every, keyframes, top_k, model, c
     from stages.index.store import resolve
     from stages.localize.poses_io import write_poses
     from stages.localize.run import build_poses_table, check_compatible, concat_columns, localize_log
+    from stages.localize.sequence import SequenceParams
 
     if every is not None and keyframes is not None:
         raise ConfigError("--every and --keyframes exclude each other; give one")
@@ -58,6 +62,11 @@ def command(ui, logs, workspace, map_ref, out, every, keyframes, top_k, model, c
     top_k = top_k if top_k is not None else cfg.localize.top_k
     if top_k < 1:
         raise ConfigError(f"--top-k must be >= 1, got {top_k}")
+    window = sequence if sequence is not None else cfg.localize.sequence_window
+    if window < 0:
+        raise ConfigError(f"--sequence must be >= 0 frames, got {window}")
+    seq = SequenceParams(window=window, jump=cfg.localize.sequence_jump,
+                         max_speed_mps=cfg.localize.sequence_max_speed_mps) if window > 0 else None
     ws = Workspace.resolve(workspace)
     folder, _ = resolve(ws.maps_dir, map_ref)  # CURRENT read once: later switches do not affect this run
     lmap = open_map(folder)
@@ -71,13 +80,14 @@ def command(ui, logs, workspace, map_ref, out, every, keyframes, top_k, model, c
     encoder, _ = click.get_current_context().with_resource(executor_encoder(model_path, executor, ray_address, workers))
     check_compatible(lmap, encoder, preset)
     source = replace(cfg.source, camera_topic=camera_topic) if camera_topic else cfg.source
-    ui.info(f"localizing {len(logs)} log(s) against map {m.name} {m.version} ({m.keyframe_count} keyframes)")
+    how = f", sequence filter over ~{window} frames" if seq else ""
+    ui.info(f"localizing {len(logs)} log(s) against map {m.name} {m.version} ({m.keyframe_count} keyframes){how}")
     parts = []
     for log in logs:
         state = {}
         with ui.progress(None, f"localize {log.name}", unit="img") as update:
             cols, warnings = localize_log(log, lmap, encoder, source=source, fov=cfg.fov, every=every,
-                                          keyframes_m=spacing, top_k=top_k, batch_size=cfg.localize.batch_size,
+                                          keyframes_m=spacing, top_k=top_k, batch_size=cfg.localize.batch_size, sequence=seq,
                                           on_total=lambda n: state.setdefault("n", n), on_progress=update)
         for w in warnings:
             ui.warn(w)
@@ -85,6 +95,6 @@ def command(ui, logs, workspace, map_ref, out, every, keyframes, top_k, model, c
         med = f", median error {sorted(errs)[len(errs) // 2]:.1f} m" if errs else ""
         ui.info(f"  {log.name}: {len(cols['stamp_ns'])} queries ({cols['protocol'][0] if cols['protocol'] else '-'}){med}")
         parts.append(cols)
-    table = build_poses_table(concat_columns(parts), lmap, top_k)
+    table = build_poses_table(concat_columns(parts), lmap, top_k, window)
     write_poses(table, out)
     ui.info(f"wrote {out} ({table.num_rows} rows)")

@@ -21,10 +21,12 @@ def plot_recall_curve(metrics: dict, path: Path) -> None:
     """recall@N against N, one line per protocol."""
     plt = _plt()
     fig, ax = plt.subplots(figsize=(5, 3.5), dpi=100)
-    for proto, res in metrics["protocols"].items():
+    lines = [(p, r, "-") for p, r in metrics["protocols"].items()]
+    lines += [(f"{p}, each image alone", r, "--") for p, r in metrics.get("image_only", {}).items()]
+    for proto, res, style in lines:
         curve = res.get("recall_curve") or []
         if curve:
-            ax.plot(np.arange(1, len(curve) + 1), np.asarray(curve) * 100, marker="o", ms=3, label=proto)
+            ax.plot(np.arange(1, len(curve) + 1), np.asarray(curve) * 100, style, marker="o", ms=3, label=proto)
     ax.set_xlabel("N (top-N matches)")
     ax.set_ylabel(f"recall@N within {metrics['threshold_m']:g} m (%)")
     ax.set_ylim(0, 101)

@@ -19,12 +19,20 @@ def _ragged(col: pa.ChunkedArray, k: int) -> np.ndarray:
     return out
 
 
-def query_arrays(table: pa.Table) -> dict[str, np.ndarray]:
-    """gt (Q,3) with NaN where missing, topk positions (Q,K,3), nearest-map distance (Q,), protocol, drive."""
-    k = max((len(r) for r in table.column("topk_ids").to_pylist()), default=0)
+def has_image_columns(table: pa.Table) -> bool:
+    """True when the table holds per-image matches beside a sequence filter's (poses 1.1, ``--sequence``)."""
+    return "image_topk_x" in table.column_names and table.num_rows > 0 and table.column("image_topk_x").null_count == 0
+
+
+def query_arrays(table: pa.Table, prefix: str = "") -> dict[str, np.ndarray]:
+    """gt (Q,3) with NaN where missing, topk positions (Q,K,3), nearest-map distance (Q,), protocol, drive.
+
+    ``prefix='image_'`` reads the per-image ranking instead of the estimate's (sequence-filtered tables).
+    """
+    k = max((len(r) for r in table.column(f"{prefix}topk_ids").to_pylist()), default=0)
     gt = np.stack([np.asarray(table.column(c).to_pylist(), dtype=np.float64) if table.num_rows else np.zeros(0)
                    for c in ("gt_x", "gt_y", "gt_z")], axis=1) if table.num_rows else np.zeros((0, 3))
-    topk = np.stack([_ragged(table.column(c), k) for c in ("topk_x", "topk_y", "topk_z")], axis=2) if table.num_rows else np.zeros((0, k, 3))
+    topk = np.stack([_ragged(table.column(prefix + c), k) for c in ("topk_x", "topk_y", "topk_z")], axis=2) if table.num_rows else np.zeros((0, k, 3))
     nearest = np.asarray(table.column("gt_nearest_map_m").to_pylist(), dtype=np.float64)
     est = np.stack([np.asarray(table.column(c).to_numpy(), dtype=np.float64) for c in ("x", "y", "z")], axis=1) if table.num_rows else np.zeros((0, 3))
     return {"gt": gt, "topk": topk, "nearest": nearest, "est": est,
@@ -43,14 +51,24 @@ def evaluate_table(table: pa.Table, threshold_m: float = 10.0, thresholds_m=SWEE
     if not np.isfinite(a["nearest"]).any():
         raise InputError(f"{where}: no query has ground truth in the map's world frame; nothing to evaluate "
                          "(the query drive needs poses in the map's frame)")
+    window = int(meta.get("sequence_window", "0") or 0)
     out = {"map_name": meta.get("map_name"), "map_version": meta.get("map_version"), "map_keyframes": map_n,
-           "threshold_m": float(threshold_m), "protocols": {}}
+           "threshold_m": float(threshold_m), "sequence_window": window,
+           "protocols": _per_protocol(a, map_n, threshold_m, thresholds_m)}
+    if has_image_columns(table):
+        # the same queries ranked by each image alone: what the descriptor does without the filter
+        out["image_only"] = _per_protocol(query_arrays(table, "image_"), map_n, threshold_m, thresholds_m)
+    return out
+
+
+def _per_protocol(a: dict[str, np.ndarray], map_n: int, threshold_m: float, thresholds_m) -> dict:
+    res_all = {}
     for proto in sorted(set(a["protocol"])):
         sel = a["protocol"] == proto
         res = evaluate_queries(a["gt"][sel], a["topk"][sel], a["nearest"][sel], map_n, threshold_m, thresholds_m)
         res["drives"] = sorted(set(a["drive"][sel]))
-        out["protocols"][proto] = res
-    return out
+        res_all[proto] = res
+    return res_all
 
 
 def correct_mask(table: pa.Table, threshold_m: float = 10.0) -> tuple[np.ndarray, np.ndarray]:

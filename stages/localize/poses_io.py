@@ -7,13 +7,18 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from schemas.errors import InputError
-from schemas.poses import POSES_CONTRACT, POSES_SCHEMA
+from schemas.poses import POSES_CONTRACT, IMAGE_COLS, POSES_SCHEMA, REQUIRED_COLS
 from schemas.versioning import read_metadata_version
 from stages.io.atomic import atomic_path
 
 
 def poses_table(columns: dict, metadata: dict[str, str]) -> pa.Table:
-    """Build a poses table from column lists, with ``modalink.*`` file metadata added."""
+    """Build a poses table from column lists, with ``modalink.*`` file metadata added.
+
+    The optional ``image_*`` columns (sequence filter only) are null when not given.
+    """
+    n = len(next(iter(columns.values()))) if columns else 0
+    columns = {**{c: [None] * n for c in IMAGE_COLS}, **columns}
     meta = {**POSES_SCHEMA.metadata, **{f"modalink.{k}".encode(): str(v).encode() for k, v in metadata.items()}}
     return pa.table(columns, schema=POSES_SCHEMA.with_metadata(meta))
 
@@ -34,7 +39,7 @@ def read_poses(path: Path) -> pa.Table:
     except (pa.ArrowInvalid, OSError) as exc:
         raise InputError(f"{path}: not a readable Parquet file ({str(exc)[:100]}); re-run `modalink localize`") from None
     read_metadata_version(table.schema.metadata, POSES_CONTRACT, str(path))
-    missing = [f.name for f in POSES_SCHEMA if f.name not in table.column_names]
+    missing = [c for c in REQUIRED_COLS if c not in table.column_names]
     if missing:
         raise InputError(f"{path}: poses file lacks columns {', '.join(missing)}; re-run `modalink localize`")
     return table

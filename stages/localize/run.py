@@ -21,11 +21,12 @@ from scipy.spatial import cKDTree
 
 from schemas.config import FovConfig, SourceConfig
 from schemas.errors import CalibrationError, ConfigError, InputError
-from schemas.poses import GT_COLS, POSE_COLS, PROTOCOL_REVISIT, PROTOCOL_SAME
+from schemas.poses import GT_COLS, IMAGE_COLS, POSE_COLS, PROTOCOL_REVISIT, PROTOCOL_SAME
 from stages.evaluate.metrics import one_percent_n
 from stages.index.geometry import pose_columns
 from stages.index.loaded import LoadedMap
 from stages.localize.poses_io import poses_table
+from stages.localize.sequence import SequenceParams, filter_matches, map_chains
 
 
 
@@ -121,6 +122,7 @@ def localize_log(
     keyframes_m: float = 0.0,
     top_k: int = 10,
     batch_size: int = 16,
+    sequence: SequenceParams | None = None,
     on_total: Callable[[int], None] | None = None,
     on_progress: Callable[[int], None] | None = None,
 ) -> tuple[dict[str, list], list[str]]:
@@ -166,12 +168,30 @@ def localize_log(
     ids = np.concatenate(ids_all) if ids_all else np.zeros((0, k), np.int64)
     if len(ids) != len(plan.cam_idx):
         raise InputError(f"{log_path}: read {len(ids)} of {len(plan.cam_idx)} query images; the log is truncated")
-    return result_columns(plan, lmap, scores, ids), plan.warnings
+    return result_columns(plan, lmap, scores, ids, sequence), plan.warnings
 
 
-def result_columns(plan: QueryPlan, lmap: LoadedMap, scores: np.ndarray, ids: np.ndarray) -> dict[str, list]:
-    """Poses columns from search results (pure: arrays in, columns out)."""
+def sequence_filter(plan: QueryPlan, lmap: LoadedMap, scores: np.ndarray, ids: np.ndarray,
+                    params: SequenceParams) -> tuple[np.ndarray, np.ndarray]:
+    """The sequence filter's (scores, ids) for one drive's per-image search results (same shapes)."""
+    band_gap = params.max_band + 1  # drives never touch: a band cannot reach across the gap
+    chains = map_chains(lmap.drive, lmap.keyframe_index, lmap.positions, gap=band_gap)
+    f_ids, f_scores = filter_matches(ids, scores, plan.stamps_ns, chains, params, k=ids.shape[1])
+    return f_scores, f_ids
+
+
+def result_columns(plan: QueryPlan, lmap: LoadedMap, scores: np.ndarray, ids: np.ndarray,
+                   sequence: SequenceParams | None = None) -> dict[str, list]:
+    """Poses columns from search results (pure: arrays in, columns out).
+
+    With ``sequence`` (window > 0) the estimate and ``topk_*`` come from the sequence filter and the
+    ``image_*`` columns keep the per-image results; otherwise ``image_*`` are null.
+    """
     q = len(ids)
+    image = None
+    if sequence is not None and sequence.window > 0 and q:
+        image = (scores, ids)
+        scores, ids = sequence_filter(plan, lmap, scores, ids, sequence)
     best = ids[:, 0] if q else np.zeros(0, np.int64)
     est = lmap.pose[best] if q else np.zeros((0, 7))
     protocol = PROTOCOL_SAME if plan.drive in set(lmap.manifest.drives) else PROTOCOL_REVISIT
@@ -203,9 +223,27 @@ def result_columns(plan: QueryPlan, lmap: LoadedMap, scores: np.ndarray, ids: np
         cols["error_m"] = _nullable(err)
         cols["gt_nearest_map_m"] = _nullable(nearest)
     else:
+        gt = None
         for c in (*GT_COLS, "error_m", "gt_nearest_map_m"):
             cols[c] = [None] * q
+    cols.update(_image_columns(lmap, image, gt, q))
     return cols
+
+
+def _image_columns(lmap: LoadedMap, image: tuple[np.ndarray, np.ndarray] | None, gt: np.ndarray | None,
+                   q: int) -> dict[str, list]:
+    """The per-image match columns (null when the estimate is the image's own match)."""
+    if image is None:
+        return {c: [None] * q for c in IMAGE_COLS}
+    scores, ids = image
+    best = ids[:, 0]
+    err = np.linalg.norm(lmap.pose[best, :3] - gt[:, :3], axis=1) if gt is not None else np.full(q, np.nan)
+    return {
+        "image_match_id": best.astype(np.int64).tolist(), "image_score": scores[:, 0].astype(np.float32).tolist(),
+        "image_topk_ids": [list(map(int, r)) for r in ids],
+        "image_topk_x": [list(lmap.pose[r, 0]) for r in ids], "image_topk_y": [list(lmap.pose[r, 1]) for r in ids],
+        "image_topk_z": [list(lmap.pose[r, 2]) for r in ids], "image_error_m": _nullable(err),
+    }
 
 
 def _nullable(a: np.ndarray) -> list:
@@ -221,8 +259,9 @@ def concat_columns(parts: list[dict[str, list]]) -> dict[str, list]:
     return out
 
 
-def build_poses_table(columns: dict[str, list], lmap: LoadedMap, top_k: int):
-    """The poses table with file metadata (map name, version, keyframes, asked top-k)."""
+def build_poses_table(columns: dict[str, list], lmap: LoadedMap, top_k: int, sequence_window: int = 0):
+    """The poses table with file metadata (map name, version, keyframes, asked top-k, sequence window)."""
     m = lmap.manifest
     return poses_table(columns, {"map_name": m.name, "map_version": m.version,
-                                 "map_keyframes": m.keyframe_count, "top_k": top_k})
+                                 "map_keyframes": m.keyframe_count, "top_k": top_k,
+                                 "sequence_window": sequence_window})

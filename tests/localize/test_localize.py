@@ -53,11 +53,28 @@ def test_build_map_cli_then_localize_revisit(env, run_cli):
     assert np.all(np.asarray(t.column("score").to_pylist()) > 0.99)
     meta = poses_metadata(t)
     assert (meta["map_name"], meta["map_version"], meta["map_keyframes"], meta["top_k"]) == ("default", "v0001", "12", "3")
-    assert pq.ParquetFile(poses).schema_arrow.metadata[b"modalink.schema_version"] == b"1.0"
+    assert pq.ParquetFile(poses).schema_arrow.metadata[b"modalink.schema_version"] == b"1.1"
 
     code, out, err = run_cli("evaluate", str(poses), "--out", str(root / "ev"))
     assert code == 0, err
     assert "revisit" in out and "100.0%" in out and "12" in out
+    assert t.column("image_match_id").null_count == 12  # no sequence filter: no separate image columns
+
+    # the sequence filter keeps the right chain, and the per-image ranking beside it
+    seq = root / "seq.parquet"
+    code, out, err = run_cli("localize", str(log), "--workspace", str(ws), "--out", str(seq), "--sequence", "4")
+    assert code == 0, err
+    assert "sequence filter over ~4 frames" in out
+    s = read_poses(seq)
+    assert s.column("match_keyframe_index").to_pylist() == list(range(12))
+    assert s.column("image_match_id").to_pylist() == t.column("match_id").to_pylist()
+    np.testing.assert_allclose(s.column("image_error_m").to_pylist(), np.hypot(0.5, 1.5), atol=1e-6)
+    assert poses_metadata(s)["sequence_window"] == "4"
+    code, out, err = run_cli("evaluate", str(seq), "--out", str(root / "ev-seq"))
+    assert code == 0, err
+    assert "revisit (sequence ~4 frames)" in out and "revisit (each image alone)" in out
+    code, out, err = run_cli("localize", str(log), "--workspace", str(ws), "--out", str(seq), "--sequence", "-1")
+    assert code != 0 and "--sequence must be >= 0" in err
 
 
 def test_localize_every_keyframes_and_same_traversal(env, run_cli):

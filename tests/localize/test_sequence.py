@@ -1,0 +1,88 @@
+"""The sequence filter: chains along map drives, motion band from stamps, recovery from ambiguous images."""
+from __future__ import annotations
+
+import numpy as np
+
+from stages.localize.sequence import SequenceParams, evidence, filter_matches, map_chains
+
+
+def _map(n_per_drive: int = 40, spacing_m: float = 5.0):
+    # two mapped drives along parallel streets 100 m apart, keyframe ids interleaved to test the ordering
+    drive = np.array(["a", "b"] * n_per_drive)
+    kf = np.repeat(np.arange(n_per_drive), 2)
+    pos = np.zeros((2 * n_per_drive, 3))
+    pos[:, 0] = kf * spacing_m
+    pos[drive == "b", 1] = 100.0
+    return drive, kf, pos
+
+
+def test_chains_order_drives_and_spacing():
+    drive, kf, pos = _map(5)
+    ch = map_chains(drive, kf, pos, gap=3)
+    assert ch.spacing_m == 5.0
+    # drive a: ids 0,2,4,6,8 in slots 0..4; 3 empty slots; drive b: ids 1,3,.. in slots 8..12
+    assert ch.id_at.tolist() == [0, 2, 4, 6, 8, -1, -1, -1, 1, 3, 5, 7, 9]
+    assert ch.slot_of[[0, 8, 1, 9]].tolist() == [0, 4, 8, 12]
+
+
+def test_evidence_scaled_per_query():
+    e = evidence(np.array([3, 1, 2]), np.array([0.9, 0.7, 0.5]), 5)
+    np.testing.assert_allclose(e, [0.0, 0.5, 0.0, 1.0, 0.0])
+
+
+def _queries(truth_ids: np.ndarray, decoy_ids: np.ndarray, confuse: np.ndarray, k: int = 3):
+    """Top-k lists where the true keyframe is first, except on `confuse` frames where a decoy wins."""
+    q = len(truth_ids)
+    ids = np.zeros((q, k), np.int64)
+    scores = np.tile(np.array([0.8, 0.7, 0.6], np.float32)[:k], (q, 1))
+    for t in range(q):
+        others = [m for m in (decoy_ids[t], (truth_ids[t] + 20) % 80, (truth_ids[t] + 40) % 80) if m != truth_ids[t]]
+        if confuse[t]:
+            ids[t] = [decoy_ids[t], truth_ids[t], others[1]][:k]
+        else:
+            ids[t] = [truth_ids[t], *others[:k - 1]]
+    return ids, scores
+
+
+def test_filter_recovers_confused_frames_along_a_drive():
+    drive, kf, pos = _map(40)
+    ch = map_chains(drive, kf, pos, gap=26)
+    # the car drives drive a's street at 10 m/s, one query each 0.5 s (one keyframe per query)
+    truth = 2 * np.arange(30)  # ids of drive a's keyframes 0..29
+    rng = np.random.default_rng(0)
+    decoys = 2 * rng.integers(0, 40, 30) + 1  # look-alike places on drive b
+    confuse = np.zeros(30, bool)
+    confuse[[5, 9, 12, 13, 20, 27]] = True
+    ids, scores = _queries(truth, decoys, confuse)
+    stamps = (np.arange(30) * 0.5e9).astype(np.int64)
+    assert (ids[:, 0] == truth).sum() == 24  # each image alone: 24 / 30
+    out, out_scores = filter_matches(ids, scores, stamps, ch, SequenceParams(window=8, jump=1.0))
+    assert out.shape == (30, 3)
+    assert (out[:, 0] == truth).sum() == 30  # with the filter: every frame on drive a's chain
+    assert np.all(np.diff(out_scores, axis=1) <= 0)  # ranked best first
+
+
+def test_filter_follows_a_jump_to_another_drive():
+    drive, kf, pos = _map(40)
+    ch = map_chains(drive, kf, pos, gap=26)
+    # 15 frames on drive a, then the car turns into drive b's street (ids 2k+1) at keyframe 10
+    truth = np.concatenate([2 * np.arange(15), 2 * np.arange(10, 25) + 1])
+    ids, scores = _queries(truth, (truth + 2) % 80, np.zeros(30, bool))
+    stamps = (np.arange(30) * 0.5e9).astype(np.int64)
+    out, _ = filter_matches(ids, scores, stamps, ch, SequenceParams(window=8, jump=1.0))
+    wrong = np.flatnonzero(out[:, 0] != truth)
+    assert wrong.tolist() in ([], [15], [15, 16])  # re-localised within two frames of the turn
+    assert (out[17:, 0] == truth[17:]).all()
+
+
+def test_motion_band_comes_from_stamps():
+    drive, kf, pos = _map(40)
+    ch = map_chains(drive, kf, pos, gap=26)
+    # frame 1 comes 0.05 s after frame 0: at 30 m/s at most 1.5 m, so one keyframe (5 m) at most
+    ids = np.array([[0, 1, 3], [10, 2, 5]], np.int64)  # keyframe id 10 is 25 m along drive a from id 0
+    scores = np.array([[0.9, 0.5, 0.4], [0.9, 0.85, 0.4]], np.float32)
+    params = SequenceParams(window=10, jump=5.0)
+    fast = filter_matches(ids, scores, np.array([0, 50_000_000]), ch, params)[0]
+    assert fast[1, 0] == 2  # id 2 (5 m on) is reachable, id 10 (25 m) is not worth the jump
+    slow = filter_matches(ids, scores, np.array([0, 2_000_000_000]), ch, params)[0]
+    assert slow[1, 0] == 10  # after 2 s, 25 m is within the band and its evidence wins
