@@ -37,10 +37,15 @@ def _tiny() -> ModalinkConfig:
             # synthetic shards, 150 steps: recall@1 0.175 -> 0.675 with it, -> 0.325 without.
             modality_bn=True,
         ),
-        # More queries per image budget (16 x (2 + 4) images a step); negatives beyond the 10 m recall
-        # threshold, so near-identical views 5-10 m apart are not pushed apart.
-        train=TrainConfig(epochs=12, batch_size=16, negatives=4, negative_radius_m=10.0, lr=1e-3, lr_step_epochs=8,
-                          cache_refresh_steps=50),
+        # In-batch InfoNCE with a trunk warm-up (first 20 % of the budget, stages/training/warmup.py), camera
+        # photometric jitter and pair mirroring: on the simulated town, 5 minutes of this reached revisit
+        # recall@1 0.37 (R@10 0.83) where the lazy triplet stayed at chance (see README, Status).
+        # Negatives beyond the 10 m recall threshold, so near-identical views 5-10 m apart are not pushed
+        # apart; positives within 3 m and 35 degrees of view (another drive's view of the same place).
+        train=TrainConfig(epochs=100, max_minutes=5.0, batch_size=32, loss="infonce", temperature=0.07,
+                          positive_radius_m=3.0, positive_max_angle_deg=35.0, negative_radius_m=10.0,
+                          lr=1e-3, lr_step_epochs=100, warmup_fraction=0.2, aux_weight=1.0,
+                          augment_flip=0.5, augment_photometric=1.0, augment_prob=0.0, val_every_epochs=5),
     )
 
 

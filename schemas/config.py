@@ -107,6 +107,18 @@ class TrainConfig:
     cache_rows: int = 4096  # decoded keyframes kept in memory (LRU); the rest stream from Parquet
     init_samples: int = 64  # keyframes whose features initialise the NMF basis and NetVLAD centroids
     val_block: int = 8  # validation holds out whole runs of this many consecutive keyframes
+    val_every_epochs: int = 1  # validation recall every N epochs (and after the last)
+    # 'lazy_triplet' (paper eq. 4, mined negatives) | 'infonce' (symmetric in-batch InfoNCE: every other
+    # place in the batch is a negative; same-place pairs within negative_radius_m are left out)
+    loss: str = "lazy_triplet"
+    temperature: float = 0.07  # InfoNCE
+    positive_max_angle_deg: float = 0.0  # > 0: positives must also look within this angle of the query's view
+    # Share of training (of max_minutes when set, else of all steps) spent warming the trunk up through an
+    # auxiliary pooled head before NMF / NetVLAD are re-initialised on it (stages/training/warmup.py); 0 = off.
+    warmup_fraction: float = 0.0
+    aux_weight: float = 1.0  # weight of the auxiliary head's loss after the warm-up (when warmup_fraction > 0)
+    augment_flip: float = 0.0  # probability of mirroring a (camera, depth) pair together
+    augment_photometric: float = 0.0  # strength of exposure / gamma / white-balance jitter of camera images
 
 
 @dataclass(frozen=True)

@@ -73,14 +73,21 @@ def command(ui, workspace, drives, name, out_path, epochs, resume, backbone_weig
     last = {"recall": float("nan")}
     with ui.progress(steps, "train", unit="step") as update:
         def on_step(s: dict) -> None:
-            update(1, epoch=s["epoch"] + 1, loss=s["loss"], recall=last["recall"], img_s=s["images_per_s"])
+            if s.get("event") == "warmup_done":
+                ui.detail(f"step {s['step']}: trunk warm-up done; NMF and NetVLADs re-initialised on it ({s['init']})")
+                return
+            if s["loss"] == s["loss"]:  # the progress bar is the only per-step output
+                update(1, epoch=s["epoch"] + 1, loss=s["loss"], recall=last["recall"], img_s=s["images_per_s"])
 
         def on_epoch(e: dict) -> None:
-            last["recall"] = e["recall_at_1"]
+            if e["recall_at_1"] == e["recall_at_1"]:  # not validated this epoch (warm-up, val_every_epochs): keep the last
+                last["recall"] = e["recall_at_1"]
             ui.detail(f"epoch {e['epoch']}/{total_epochs}: loss {e['loss']:.4f}, recall@1 {e['recall_at_1']:.3f}, "
                       f"{e['images_per_s']:.1f} images/s")
 
         result = trainer.run(on_step=on_step, on_epoch=on_epoch)
     h = result["history"][-1]
+    if h["recall_at_1"] != h["recall_at_1"]:
+        h = dict(h, recall_at_1=last["recall"])
     ui.info(f"epoch {h['epoch']}: loss {h['loss']:.4f}, validation recall@1 ({cfg.train.val_threshold_m:g} m) "
             f"{h['recall_at_1']:.3f}, {h['images_per_s']:.1f} images/s -> {out_path}")

@@ -68,6 +68,11 @@ class ModaLinkNet(nn.Module):
     def forward_pair(self, rgb: torch.Tensor, depth: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Encode camera and depth images in one pass through the shared body (one set of BatchNorm
         statistics over both modalities, the mix the running statistics then hold)."""
+        d = self.head(self.features_pair(rgb, depth))
+        return d[: len(rgb)], d[len(rgb):]
+
+    def features_pair(self, rgb: torch.Tensor, depth: torch.Tensor) -> torch.Tensor:
+        """Trunk feature maps of ``cat([rgb, depth])`` computed in one pass (see ``forward_pair``)."""
         bb = self.backbone
         if self.depth_conv1 is None:
             if self.cfg.modality_bn:
@@ -83,8 +88,7 @@ class ModaLinkNet(nn.Module):
             else:
                 s_rgb, s_depth = bb.stem(rgb), bb.maxpool(bb.relu(bb.bn1(self.depth_conv1(depth))))
             stem = torch.cat([s_rgb, s_depth])
-        d = self.head(bb.body(stem))
-        return d[: len(rgb)], d[len(rgb):]
+        return bb.body(stem)
 
     def forward(self, x: torch.Tensor, modality: str = RGB) -> torch.Tensor:
         return self.head(self.features(x, modality))

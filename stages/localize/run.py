@@ -2,10 +2,9 @@
 
 Only camera images are read (``need_lidar=False``). The FoV crop is the one ingest applied to the
 map's keyframes, taken from the map's manifest (its shards' FovConfig), computed from the query
-drive's *own* CameraInfo: the crop window follows the query camera's intrinsics. When the query log
-also carries a LiDAR->camera extrinsic (``T_cam_lidar``), it is passed to the crop so the window is
-cut exactly as ingest cut it from that rig; a camera-only log gets the window from intrinsics and
-the FoV config alone (the LiDAR's elevation limit), which is what a camera-only car can know.
+drive's *own* CameraInfo: the crop window follows the query camera's intrinsics. Its elevation limit
+is measured in the LiDAR's frame when the log has a LiDAR->camera extrinsic, else in the vehicle body's
+frame from the camera's mounting (see ``crop_reference``), else level with the camera.
 
 Ground truth: when the query drive has poses whose world frame is the map's, each query gets its
 interpolated ``T_world_cam`` and the error of the estimate; otherwise those columns are null.
@@ -106,6 +105,22 @@ def plan_queries(index, lmap: LoadedMap, every: int = 1, keyframes_m: float = 0.
                      T_world_cam_gt=None if T_gt is None else T_gt[sel], warnings=warnings)
 
 
+def crop_reference(index) -> np.ndarray | None:
+    """The frame whose horizontal plane the FoV crop's elevation limit is measured in, as ``T_cam_ref``.
+
+    The map's crop cut the rows above the LiDAR's top beam, in the LiDAR's frame. A query log read
+    without LiDAR has no LiDAR frame, so the crop is measured against the vehicle body (``T_body_cam``
+    from the log's static transforms): vehicle LiDARs are mounted level with the body (KITTI, the
+    simulator). Only when neither is known does the crop assume a LiDAR level with the camera; a camera
+    pitched down 1 deg then shifts the window by ~6 px at fy 360, which halved recall@1 on the demo.
+    """
+    if index.T_cam_lidar is not None:
+        return index.T_cam_lidar
+    if getattr(index, "T_body_cam", None) is not None:
+        return np.linalg.inv(np.asarray(index.T_body_cam, np.float64))
+    return None
+
+
 def stored_k(top_k: int, map_keyframes: int) -> int:
     """How many matches a row keeps: the asked top-k, at least 10 and recall@1 %'s N, at most the map."""
     return int(min(map_keyframes, max(top_k, 10, one_percent_n(map_keyframes))))
@@ -142,21 +157,24 @@ def localize_log(
             on_total(len(plan.cam_idx))
         K = np.asarray(index.camera_calibration.K, dtype=np.float64)
         k = stored_k(top_k, lmap.manifest.keyframe_count)
+        # the sequence filter weighs deeper per-image lists than the stored top-k
+        k_search = min(lmap.manifest.keyframe_count, max(k, sequence.search_k)) if sequence and sequence.window > 0 else k
         refs = [index.camera[i] for i in plan.cam_idx]
         scores_all, ids_all = [], []
         batch: list[np.ndarray] = []
 
         def flush():
             d = np.asarray(encoder.encode_rgb(np.stack(batch)), dtype=np.float32)
-            s, i = lmap.search(d, k)
+            s, i = lmap.search(d, k_search)
             scores_all.append(s)
             ids_all.append(i)
             if on_progress is not None:
                 on_progress(len(batch))
             batch.clear()
 
+        T_cam_ref = crop_reference(index)
         for _ref, rgb in log.read_images(refs):
-            out, _K_out, _window = crop_camera_image(rgb, K, index.T_cam_lidar, fov)
+            out, _K_out, _window = crop_camera_image(rgb, K, T_cam_ref, fov)
             batch.append(out)
             if len(batch) >= batch_size:
                 flush()
@@ -164,11 +182,11 @@ def localize_log(
             flush()
     finally:
         log.close()
-    scores = np.concatenate(scores_all) if scores_all else np.zeros((0, k), np.float32)
-    ids = np.concatenate(ids_all) if ids_all else np.zeros((0, k), np.int64)
+    scores = np.concatenate(scores_all) if scores_all else np.zeros((0, k_search), np.float32)
+    ids = np.concatenate(ids_all) if ids_all else np.zeros((0, k_search), np.int64)
     if len(ids) != len(plan.cam_idx):
         raise InputError(f"{log_path}: read {len(ids)} of {len(plan.cam_idx)} query images; the log is truncated")
-    return result_columns(plan, lmap, scores, ids, sequence), plan.warnings
+    return result_columns(plan, lmap, scores, ids, sequence, keep=k), plan.warnings
 
 
 def sequence_filter(plan: QueryPlan, lmap: LoadedMap, scores: np.ndarray, ids: np.ndarray,
@@ -181,17 +199,19 @@ def sequence_filter(plan: QueryPlan, lmap: LoadedMap, scores: np.ndarray, ids: n
 
 
 def result_columns(plan: QueryPlan, lmap: LoadedMap, scores: np.ndarray, ids: np.ndarray,
-                   sequence: SequenceParams | None = None) -> dict[str, list]:
+                   sequence: SequenceParams | None = None, keep: int | None = None) -> dict[str, list]:
     """Poses columns from search results (pure: arrays in, columns out).
 
     With ``sequence`` (window > 0) the estimate and ``topk_*`` come from the sequence filter and the
-    ``image_*`` columns keep the per-image results; otherwise ``image_*`` are null.
+    ``image_*`` columns keep the per-image results; otherwise ``image_*`` are null. ``keep``: ranked
+    matches stored per row (default: all given).
     """
     q = len(ids)
     image = None
     if sequence is not None and sequence.window > 0 and q:
-        image = (scores, ids)
+        image = (scores[:, :keep], ids[:, :keep])
         scores, ids = sequence_filter(plan, lmap, scores, ids, sequence)
+    scores, ids = scores[:, :keep], ids[:, :keep]
     best = ids[:, 0] if q else np.zeros(0, np.int64)
     est = lmap.pose[best] if q else np.zeros((0, 7))
     protocol = PROTOCOL_SAME if plan.drive in set(lmap.manifest.drives) else PROTOCOL_REVISIT

@@ -39,6 +39,7 @@ class SequenceParams:
     jump: float = 1.0
     max_speed_mps: float = 30.0
     max_band: int = 25  # at most this many keyframes passed between two queries (slow rates, big gaps)
+    search_k: int = 50  # per-image matches the filter takes as evidence (more than the stored top-k)
 
 
 @dataclass

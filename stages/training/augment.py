@@ -37,3 +37,42 @@ def augmented_depth(cloud_xyz: np.ndarray, T_cam_lidar: np.ndarray, K: np.ndarra
     cfg = replace(fov, completion_search_px=max(1, int(round(fov.completion_search_px * scale))))
     depth, _ = reproject_depth(cloud_xyz, K, T_cam_lidar, width, height, cfg, R_aug=R, t_aug=t)
     return depth.astype(np.float32)
+
+
+# --- pair augmentation on network inputs (camera and depth tensors) --------------------------------------
+
+_MEAN = np.array([0.485, 0.456, 0.406], np.float32).reshape(1, 3, 1, 1)
+_STD = np.array([0.229, 0.224, 0.225], np.float32).reshape(1, 3, 1, 1)
+
+
+def photometric(rgb, rng: np.random.Generator, strength: float):
+    """Random exposure, gamma and white balance per camera image (normalised (B, 3, H, W) tensor).
+
+    Why: a map drive is recorded under one light; the car that localizes later drives under another. With
+    ``strength`` 1: gamma in exp(+-0.4), gain in [0.7, 1.3], per-channel gain in [0.9, 1.1].
+    """
+    import torch
+
+    if strength <= 0:
+        return rgb
+    b = rgb.shape[0]
+    mean, std = torch.from_numpy(_MEAN).to(rgb), torch.from_numpy(_STD).to(rgb)
+    u = (rgb * std + mean).clamp(0, 1)
+    gamma = torch.from_numpy(np.exp(rng.uniform(-0.4, 0.4, (b, 1, 1, 1)) * strength).astype(np.float32)).to(rgb)
+    gain = torch.from_numpy((1 + rng.uniform(-0.3, 0.3, (b, 1, 1, 1)) * strength).astype(np.float32)).to(rgb)
+    wb = torch.from_numpy((1 + rng.uniform(-0.1, 0.1, (b, 3, 1, 1)) * strength).astype(np.float32)).to(rgb)
+    return ((u ** gamma * gain * wb).clamp(0, 1) - mean) / std
+
+
+def flip_pairs(rgb, depth, rng: np.random.Generator, prob: float):
+    """Mirror (camera image, depth image) pairs left-right together with probability ``prob``.
+
+    A mirrored pair is still a consistent pair (the same mirrored place seen by both sensors), so it is
+    a new training place for free.
+    """
+    import torch
+
+    if prob <= 0:
+        return rgb, depth
+    f = torch.from_numpy(rng.random(len(rgb)) < prob).to(rgb.device)
+    return (torch.where(f.view(-1, 1, 1, 1), rgb.flip(3), rgb), torch.where(f.view(-1, 1, 1, 1), depth.flip(3), depth))

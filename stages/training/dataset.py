@@ -43,7 +43,7 @@ class KeyframeStore:
         self.cache_rows = max(int(cache_rows), 1)
         self._files: dict[Path, pq.ParquetFile] = {}
         self._rows: list[tuple[Path, int, int]] = []  # (part, row group, row within group)
-        drive_ids, kf_index, positions = [], [], []
+        drive_ids, kf_index, positions, views = [], [], [], []
         for path in parts:
             pf = open_part(Path(path))
             self._files[Path(path)] = pf
@@ -53,12 +53,15 @@ class KeyframeStore:
                     self._rows.append((Path(path), g, r))
                     drive_ids.append(d)
                     kf_index.append(k)
-                    positions.append(np.asarray(T, np.float64).reshape(4, 4)[:3, 3])
+                    T = np.asarray(T, np.float64).reshape(4, 4)
+                    positions.append(T[:3, 3])
+                    views.append(T[:3, 2])  # optical axis (camera z) in the world frame
         if not self._rows:
             raise InputError("the shards hold no keyframes; ingest longer drives (a keyframe every 5 m)")
         self.drive_ids = np.asarray(drive_ids)
         self.keyframe_index = np.asarray(kf_index, np.int64)
         self.positions_m = np.asarray(positions, np.float64)  # camera centres, world frame
+        self.view_dirs = np.asarray(views, np.float64)  # unit viewing directions, world frame
         self._lru: OrderedDict[int, Keyframe] = OrderedDict()
         self.decoded_groups = 0  # how many row groups were read (for tests of the bound)
 

@@ -1,5 +1,6 @@
-"""The training loop: lazy triplet loss (paper eq. 4) with cached hard-negative mining, per-epoch
-validation recall@1 and atomic checkpoints. Reports through callbacks; never prints.
+"""The training loop: lazy triplet loss (paper eq. 4) with cached hard-negative mining, or in-batch
+InfoNCE, an optional trunk warm-up (stages/training/warmup.py), validation recall@1 and atomic
+checkpoints every epoch. Reports through callbacks; never prints.
 
 Reproducibility: every epoch reseeds numpy and torch from ``(seed, epoch)`` and refreshes the mining cache
 at its start, so a run resumed from an epoch checkpoint continues exactly as an uninterrupted run.
@@ -24,10 +25,11 @@ from stages.encoder.model import DEPTH, RGB, ModaLinkNet, config_to_dict, model_
 from stages.encoder.preprocess import depth_to_input, rgb_to_input
 from stages.encoder.resnet import load_backbone_weights
 from stages.io.atomic import write_json_atomic
-from stages.training.augment import augmented_depth
+from stages.training.augment import augmented_depth, flip_pairs, photometric
 from stages.training.dataset import KeyframeStore
 from stages.training.kmeans import init_clusters
-from stages.training.loss import lazy_triplet_loss
+from stages.training.loss import info_nce_loss, lazy_triplet_loss
+from stages.training.warmup import PooledHead
 from stages.training.mining import best_positive, negative_candidates, pick_negatives, place_neighbours
 
 Callback = Callable[[dict], None]
@@ -62,8 +64,32 @@ def recall_at_1(query_desc: np.ndarray, query_pos: np.ndarray, db_desc: np.ndarr
     return float(np.mean(err <= threshold_m))
 
 
+def busy_cores(sample_s: float = 0.3) -> float:
+    """Cores busy right now, from two /proc/stat samples ``sample_s`` apart (Linux); else the 1-min load.
+
+    Why not the load average alone: it lags by a minute, so a stage that starts right after another
+    (the demo: ingest, then train) would see the finished stage's load and take one thread of two.
+    """
+    def snap():
+        with open("/proc/stat") as fh:
+            vals = [float(v) for v in fh.readline().split()[1:]]
+        idle = vals[3] + (vals[4] if len(vals) > 4 else 0.0)  # idle + iowait
+        return sum(vals), idle
+
+    try:
+        t0, i0 = snap()
+        time.sleep(sample_s)
+        t1, i1 = snap()
+        return (os.cpu_count() or 1) * (1.0 - (i1 - i0) / max(t1 - t0, 1e-9))
+    except (OSError, ValueError, IndexError):
+        try:
+            return float(os.getloadavg()[0])
+        except OSError:  # pragma: no cover - no load average on this platform
+            return 0.0
+
+
 def auto_threads(requested: int) -> int:
-    """torch threads for training: ``requested`` if > 0, else the cores not already busy.
+    """torch threads for training: ``requested`` if > 0, else the cores not busy with other work now.
 
     Why: on a small shared machine, two OpenMP threads on a CPU that other processes also load spin at
     every barrier; measured on 2 busy cores, 1 thread encoded 571 images/s and 2 threads 39. On an idle
@@ -72,10 +98,7 @@ def auto_threads(requested: int) -> int:
     if requested > 0:
         return requested
     cores = os.cpu_count() or 1
-    try:
-        busy = int(os.getloadavg()[0] + 0.5)
-    except OSError:  # pragma: no cover - no load average on this platform
-        busy = 0
+    busy = int(busy_cores() + 0.5)
     return max(1, min(cores, cores - busy))
 
 
@@ -91,6 +114,10 @@ class Trainer:
         self.shard_sets = shard_sets or []
         if self.tc.positive_choice not in ("descriptor", "nearest"):
             raise ConfigError(f"train.positive_choice {self.tc.positive_choice!r}: choose 'descriptor' or 'nearest'")
+        if self.tc.loss not in ("lazy_triplet", "infonce"):
+            raise ConfigError(f"train.loss {self.tc.loss!r}: choose 'lazy_triplet' or 'infonce'")
+        if not 0.0 <= self.tc.warmup_fraction < 1.0:
+            raise ConfigError(f"train.warmup_fraction {self.tc.warmup_fraction}: must be in [0, 1)")
         self.threads = auto_threads(self.tc.num_threads)
         torch.set_num_threads(self.threads)
         self.device = pick_device(self.tc.device)
@@ -100,6 +127,11 @@ class Trainer:
             raise WorkspaceError(f"only {len(self.train_idx)} training keyframes; ingest more or longer drives to train")
         pos = self.store.positions_m[self.train_idx]
         self.positives, self.near = place_neighbours(pos, self.tc.positive_radius_m, self.tc.negative_radius_m)
+        if self.tc.positive_max_angle_deg > 0:
+            # a place seen from the opposite lane or at a crossing from another street is not a positive
+            views = self.store.view_dirs[self.train_idx]
+            cos_min = math.cos(math.radians(self.tc.positive_max_angle_deg))
+            self.positives = [p[(views[p] @ views[i]) >= cos_min] for i, p in enumerate(self.positives)]
         self.neg_candidates = [negative_candidates(len(pos), n) for n in self.near]
         if all(len(c) == 0 for c in self.neg_candidates):
             raise WorkspaceError(f"no keyframe lies beyond {self.tc.negative_radius_m} m of another: drives too short to mine negatives")
@@ -119,8 +151,13 @@ class Trainer:
             if self.net.depth_conv1 is not None:
                 with torch.no_grad():
                     self.net.depth_conv1.weight.copy_(self.net.backbone.conv1.weight.sum(dim=1, keepdim=True))
+        # auxiliary pooled head: trains the trunk first (warm-up), then stays as a second loss
+        self.aux = PooledHead(self.net.backbone.out_channels) if self.tc.warmup_fraction > 0 else None
+        self.warm_done = self.aux is None
+        self.train_s = 0.0  # optimiser time so far (warm-up end under a time budget)
         self.net.to(self.device)
-        self.opt = torch.optim.Adam(self.net.parameters(), lr=self.tc.lr, weight_decay=self.tc.weight_decay)
+        params = list(self.net.parameters()) + (list(self.aux.parameters()) if self.aux is not None else [])
+        self.opt = torch.optim.Adam(params, lr=self.tc.lr, weight_decay=self.tc.weight_decay)
         self.sched = torch.optim.lr_scheduler.StepLR(self.opt, step_size=max(1, self.tc.lr_step_epochs), gamma=self.tc.lr_gamma)
         self.init_info: dict = {}
         if resumed:
@@ -129,6 +166,11 @@ class Trainer:
             self.epoch = int(ckpt["epoch"])
             self.step = int(ckpt.get("step", 0))
             self.history = list(ckpt.get("metrics", {}).get("history", []))
+            warm = ckpt.get("warmup") or {}
+            if self.aux is not None and warm.get("aux_state"):
+                self.aux.load_state_dict(warm["aux_state"])
+            self.warm_done = bool(warm.get("done", self.aux is None))
+            self.train_s = float(warm.get("train_s", 0.0))
         else:
             self._init_clusters()
         self.resumed = resumed
@@ -212,6 +254,51 @@ class Trainer:
         self.step += 1
         return float(loss.item())
 
+    def _warmup_over(self, total_steps: int) -> bool:
+        """The warm-up's share is over: of the steps of all epochs, or of the time budget when one is set
+        (whichever ends first, so a short run with few epochs still trains the paper's head)."""
+        tc = self.tc
+        by_time = tc.max_minutes > 0 and self.train_s >= tc.warmup_fraction * tc.max_minutes * 60
+        return by_time or self.step >= tc.warmup_fraction * total_steps
+
+    def end_warmup(self) -> dict:
+        """Re-initialise NMF and both NetVLADs by k-means on the warmed trunk (see warmup.py)."""
+        self._init_clusters()
+        self.warm_done = True
+        return self.init_info
+
+    def _positive_of(self, q: int, rng: np.random.Generator) -> int:
+        cands = self.positives[q]
+        return int(cands[rng.integers(len(cands))]) if len(cands) else int(q)
+
+    def train_step_infonce(self, local_q: np.ndarray, rng: np.random.Generator) -> float:
+        """One step of in-batch InfoNCE (through the auxiliary head only while warming up)."""
+        tc = self.tc
+        pos = np.array([self._positive_of(int(q), rng) for q in local_q])
+        g = self.train_idx
+        rgb = photometric(self._rgb_batch(g[local_q]), rng, tc.augment_photometric)
+        depth = self._depth_batch(g[pos], rng)
+        rgb, depth = flip_pairs(rgb, depth, rng, tc.augment_flip)
+        P = self.store.positions_m
+        dist = np.linalg.norm(P[g[local_q]][:, None] - P[g[pos]][None], axis=2)
+        same = torch.from_numpy(dist <= tc.negative_radius_m).to(self.device)
+        self.net.train()
+        B = len(local_q)
+        feats = self.net.features_pair(rgb, depth)
+        loss = torch.zeros((), device=self.device)
+        if self.warm_done:
+            d = self.net.head(feats)
+            loss = info_nce_loss(d[:B], d[B:], same, tc.temperature)
+        if self.aux is not None:
+            a = self.aux(feats)
+            w = 1.0 if not self.warm_done else tc.aux_weight
+            loss = loss + w * info_nce_loss(a[:B], a[B:], same, tc.temperature)
+        self.opt.zero_grad(set_to_none=True)
+        loss.backward()
+        self.opt.step()
+        self.step += 1
+        return float(loss.item())
+
     # --- checkpoint ---------------------------------------------------------------------------------
     def checkpoint(self) -> dict[str, Any]:
         """The checkpoint dict (schemas/model.py) of the current state."""
@@ -229,6 +316,8 @@ class Trainer:
                         "recall_at_1": self.history[-1]["recall_at_1"] if self.history else None},
             "shard_sets": self.shard_sets,
             "rng": {"seed": self.tc.seed},
+            "warmup": {"done": self.warm_done, "train_s": self.train_s,
+                       "aux_state": {k: v.detach().cpu() for k, v in self.aux.state_dict().items()} if self.aux is not None else {}},
         }
 
     def save(self) -> str:
@@ -248,6 +337,8 @@ class Trainer:
         total_epochs = tc.epochs if epochs is None else epochs
         B = max(1, min(tc.batch_size, len(self.train_idx)))
         steps_per_epoch = self.steps_per_epoch
+        infonce = tc.loss == "infonce"
+        mining = not infonce and (tc.hard_fraction > 0 or tc.positive_choice == "descriptor")
         t_start = time.perf_counter()
         stop = False
         while self.epoch < total_epochs and not stop:
@@ -256,14 +347,24 @@ class Trainer:
             order = rng.permutation(len(self.train_idx))
             losses, images, t_epoch = [], 0, time.perf_counter()
             for s in range(steps_per_epoch):
-                if tc.cache_refresh_steps > 0 and s % tc.cache_refresh_steps == 0 and (tc.hard_fraction > 0 or tc.positive_choice == "descriptor"):
+                if not self.warm_done and self._warmup_over(tc.epochs * steps_per_epoch):  # the config's schedule, not this call's
+                    info = self.end_warmup()
+                    if on_step:
+                        on_step({"epoch": self.epoch, "step": self.step, "event": "warmup_done", "init": info,
+                                 "steps_per_epoch": steps_per_epoch})
+                if mining and tc.cache_refresh_steps > 0 and s % tc.cache_refresh_steps == 0:
                     self.refresh_cache()
                 local_q = order[s * B:(s + 1) * B]
                 if len(local_q) == 0:
                     break
                 t0 = time.perf_counter()
-                loss = self.train_step(local_q, rng)
-                n_img = len(local_q) * (2 + tc.negatives)
+                if infonce or not self.warm_done:
+                    loss = self.train_step_infonce(local_q, rng)
+                    n_img = 2 * len(local_q)
+                else:
+                    loss = self.train_step(local_q, rng)
+                    n_img = len(local_q) * (2 + tc.negatives)
+                self.train_s += time.perf_counter() - t0
                 images += n_img
                 losses.append(loss)
                 if on_step:
@@ -276,7 +377,9 @@ class Trainer:
             train_s = time.perf_counter() - t_epoch
             self.sched.step()
             self.epoch += 1
-            recall = self.validate()
+            last = stop or self.epoch >= total_epochs
+            due = self.warm_done and (last or self.epoch % max(1, tc.val_every_epochs) == 0)
+            recall = self.validate() if due else float("nan")
             record = {"epoch": self.epoch, "loss": float(np.mean(losses)) if losses else float("nan"),
                       "recall_at_1": recall, "images_per_s": images / max(train_s, 1e-9),
                       "train_s": train_s, "lr": float(self.opt.param_groups[0]["lr"]), "stopped_early": stop}

@@ -13,7 +13,8 @@ import pyarrow.parquet as pq
 import pytest
 
 
-ARGS = ("demo", "--seconds", "24", "--rate", "2", "--epochs", "1", "--train-minutes", "1", "--query-drive", "0")
+ARGS = ("demo", "--seconds", "24", "--rate", "2", "--map-rate", "2", "--train-drives", "3", "--train-seconds", "12",
+        "--epochs", "1", "--train-minutes", "1", "--query-drive", "0", "--sequence", "5")
 
 
 @pytest.mark.slow
@@ -21,14 +22,18 @@ def test_demo_reduced_size_end_to_end(run_cli, tmp_path):
     out = tmp_path / "demo"
     code, stdout, err = run_cli(*ARGS, "--out", out)
     assert code == 0, err
-    for stage in ("simulate drive 0", "== ingest", "train the tiny preset",
+    for stage in ("simulate drive 0", "simulate drive 3", "== ingest", "ingest training pairs", "train the tiny preset",
                   "build the map", "localize town0_drive0", "evaluate", "demo finished in"):
         assert stage in stdout
     ws = out / "workspace"
-    manifests = {d: json.loads((ws / "shards" / d / "manifest.json").read_text()) for d in ("town0_drive0",)}
-    # 24 s at ~10 m/s is ~200+ m: dozens of 5 m keyframes per drive.
-    for m in manifests.values():
-        assert 20 <= m["counts"]["keyframes"] <= 60
+    manifests = {d: json.loads((ws / "shards" / d / "manifest.json").read_text())
+                 for d in ("town0_drive0", "town0_drive0_1m", "town0_drive3")}
+    # 24 s at ~10 m/s is ~200+ m: dozens of 5 m keyframes; at 2 Hz the 1 m spacing keeps every frame
+    assert 20 <= manifests["town0_drive0"]["counts"]["keyframes"] <= 60
+    assert manifests["town0_drive0_1m"]["counts"]["keyframes"] == 48
+    assert manifests["town0_drive3"]["counts"]["keyframes"] == 24
+    model = json.loads((ws / "models" / "demo" / "manifest.json").read_text())
+    assert sorted(s["drive_id"] for s in model["shard_sets"]) == ["town0_drive0_1m", "town0_drive3"]
     assert (ws / "models" / "demo" / "model.pt").is_file()
     assert (ws / "maps" / "demo" / "CURRENT").read_text().strip() == "v0001"
     poses = pq.read_table(out / "poses.parquet").to_pydict()
@@ -37,6 +42,7 @@ def test_demo_reduced_size_end_to_end(run_cli, tmp_path):
     assert set(poses["protocol"]) == {"same-traversal"}
     metrics = json.loads((out / "eval" / "metrics.json").read_text())
     revisit = metrics["protocols"]["same-traversal"]
+    assert metrics["sequence_window"] == 5 and "same-traversal" in metrics["image_only"]
     # Recompute recall@1 within 10 m by its definition: the top-1 match lies within 10 m of the truth,
     # over the queries that have a map keyframe within 10 m.
     gt = np.stack([np.array(poses[c], float) for c in ("gt_x", "gt_y", "gt_z")], axis=1)

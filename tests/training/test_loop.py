@@ -15,11 +15,16 @@ from stages.training.loop import Trainer, recall_at_1, split_validation
 from synthetic import write_drives
 
 
+# the paper's trainer (lazy triplet, mined negatives), on the tiny model
+TRIPLET = dict(loss="lazy_triplet", warmup_fraction=0.0, max_minutes=0.0, positive_radius_m=5.0, positive_max_angle_deg=0.0,
+               augment_flip=0.0, augment_photometric=0.0, val_every_epochs=1, lr_step_epochs=8)
+
+
 def _cfg(epochs: int, **train):
     cfg = preset("tiny")
     return replace(cfg, model=replace(cfg.model, input_width=160, input_height=32),
-                   train=replace(cfg.train, **{**dict(epochs=epochs, batch_size=8, negatives=4, negative_radius_m=10.0,
-                                                    augment_prob=0.0, lr=1e-3, val_fraction=0.0, num_threads=1), **train}))
+                   train=replace(cfg.train, **{**TRIPLET, **dict(epochs=epochs, batch_size=8, negatives=4, negative_radius_m=10.0,
+                                                              augment_prob=0.0, lr=1e-3, val_fraction=0.0, num_threads=1), **train}))
 
 
 @pytest.fixture(scope="module")
@@ -86,3 +91,56 @@ def test_validation_holds_out_runs_of_keyframes(parts):
     # per drive of 20: runs of 4, every 4th run (offset 2) held out -> keyframes 8..11 of each drive
     assert sorted(tr.store.keyframe_index[val].tolist()) == [8, 8, 9, 9, 10, 10, 11, 11]
     assert len(train) == 32 and not set(train) & set(val)
+
+
+def _infonce_cfg(epochs: int, **train):
+    base = preset("tiny").train  # the tiny preset's own trainer: InfoNCE + warm-up, without its time budget
+    return _cfg(epochs, **{**dict(loss="infonce", warmup_fraction=base.warmup_fraction, positive_radius_m=3.0,
+                                  positive_max_angle_deg=35.0, augment_flip=0.5, augment_photometric=1.0,
+                                  val_every_epochs=1, max_minutes=0.0), **train})
+
+
+def test_infonce_with_warmup_reinitialises_the_head_and_raises_recall(parts, tmp_path):
+    torch.manual_seed(0)
+    # no photometric jitter here: in these synthetic streets the camera's brightness *is* the depth cue
+    cfg = _infonce_cfg(30, augment_photometric=0.0, augment_flip=0.0)
+    assert cfg.train.warmup_fraction == 0.2
+    tr = Trainer(parts, cfg, tmp_path / "w" / "model.pt")
+    before = _recall(tr)
+    events = []
+    res = tr.run(on_step=lambda s: events.append(s) if s.get("event") else None)
+    after = _recall(tr)
+    # warm-up over 20 % of the 150 steps, then one re-initialisation of NMF + NetVLADs on the warmed trunk
+    assert [(e["event"], e["step"]) for e in events] == [("warmup_done", 30)]
+    assert np.isnan(res["history"][0]["recall_at_1"])  # epochs of the warm-up are not validated
+    # measured (1 thread): recall@1 (5 m) 0.175 -> 0.525
+    assert before < 0.25
+    assert after >= 0.45
+    ck = read_checkpoint(tmp_path / "w" / "model.pt")
+    assert ck["warmup"]["done"] is True and "proj.weight" in ck["warmup"]["aux_state"]
+
+
+def test_infonce_resume_inside_the_warmup_continues_exactly(parts, tmp_path):
+    cfg = _infonce_cfg(4)  # warm-up = the first 4 of 20 steps: resumed after epoch 1 (5 steps), once done
+    full = Trainer(parts, cfg, tmp_path / "full" / "model.pt")
+    full.run()
+    half = Trainer(parts, cfg, tmp_path / "half" / "model.pt")
+    half.run(epochs=1)
+    assert read_checkpoint(tmp_path / "half" / "model.pt")["warmup"]["done"] is True
+    cfg6 = _infonce_cfg(4, warmup_fraction=0.35)  # 7 steps: the resume lands inside the warm-up
+    a = Trainer(parts, cfg6, tmp_path / "a" / "model.pt")
+    a.run()
+    b = Trainer(parts, cfg6, tmp_path / "b" / "model.pt")
+    b.run(epochs=1)
+    assert read_checkpoint(tmp_path / "b" / "model.pt")["warmup"]["done"] is False
+    b2 = Trainer(parts, cfg6, tmp_path / "b" / "model.pt", resume=True)
+    assert not b2.warm_done
+    b2.run()
+    ref, got = read_checkpoint(tmp_path / "a" / "model.pt"), read_checkpoint(tmp_path / "b" / "model.pt")
+    for k, v in ref["state_dict"].items():
+        assert torch.allclose(v.float(), got["state_dict"][k].float(), atol=1e-5), k
+
+
+def test_unknown_loss_is_a_config_error(parts):
+    with pytest.raises(ConfigError, match="train.loss 'contrastive'"):
+        Trainer(parts, _cfg(1, loss="contrastive"), "/nonexistent/never-written.pt")

@@ -71,3 +71,37 @@ def test_store_streams_with_a_bounded_cache(tmp_path):
     store.get(0)
     assert store.decoded_groups == 4  # evicted, decoded again
     assert kf.K[0, 0] == pytest.approx(recs[11].K[0, 0] * 0.5)
+
+
+def test_info_nce_on_hand_made_descriptors():
+    import math
+
+    import torch
+
+    from stages.training.loss import info_nce_loss
+
+    q = torch.tensor([[1.0, 0.0], [0.0, 1.0]])
+    p = torch.tensor([[1.0, 0.0], [0.0, 1.0]])
+    none = torch.zeros(2, 2, dtype=torch.bool)
+    # logits [[1, 0], [0, 1]] / 0.5: each row and column -log(e^2 / (e^2 + 1))
+    want = -math.log(math.exp(2) / (math.exp(2) + 1))
+    assert abs(info_nce_loss(q, p, none, 0.5).item() - want) < 1e-6
+    # the other pair lies at the same place: left out, so the loss is 0
+    same = torch.tensor([[False, True], [True, False]])
+    assert abs(info_nce_loss(q, p, same, 0.5).item()) < 1e-6
+
+
+def test_flip_pairs_mirrors_both_images_together():
+    import torch
+
+    from stages.training.augment import flip_pairs, photometric
+
+    rgb = torch.arange(2 * 3 * 2 * 4, dtype=torch.float32).reshape(2, 3, 2, 4)
+    depth = torch.arange(2 * 1 * 2 * 4, dtype=torch.float32).reshape(2, 1, 2, 4)
+    r, d = flip_pairs(rgb, depth, np.random.default_rng(0), 0.5)
+    flipped = [bool(torch.equal(r[i], rgb[i].flip(2))) for i in range(2)]
+    assert flipped == [bool(torch.equal(d[i], depth[i].flip(2))) for i in range(2)]
+    assert flipped == [False, True]  # seed 0 draws 0.64, 0.27: the second pair is mirrored
+    assert torch.equal(photometric(rgb, np.random.default_rng(0), 0.0), rgb)
+    out = photometric(torch.zeros(4, 3, 2, 2), np.random.default_rng(0), 1.0)
+    assert out.shape == (4, 3, 2, 2) and not torch.equal(out[0], out[1])  # per-image jitter
