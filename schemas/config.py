@@ -92,6 +92,9 @@ class TrainConfig:
     lr: float = 1e-4  # Adam, paper
     lr_step_epochs: int = 10
     lr_gamma: float = 0.5
+    # 'step' (StepLR every lr_step_epochs, the paper) | 'cosine' (after the warm-up, lr follows a cosine
+    # from lr to 2 % of it over the rest of the budget: max_minutes when set, else all epochs' steps)
+    lr_schedule: str = "step"
     weight_decay: float = 0.0
     cache_refresh_steps: int = 200  # descriptor cache for mining refreshed this often
     val_fraction: float = 0.15
@@ -119,6 +122,9 @@ class TrainConfig:
     aux_weight: float = 1.0  # weight of the auxiliary head's loss after the warm-up (when warmup_fraction > 0)
     augment_flip: float = 0.0  # probability of mirroring a (camera, depth) pair together
     augment_photometric: float = 0.0  # strength of exposure / gamma / white-balance jitter of camera images
+    # 'fp32' | 'bf16' (trunk under bfloat16 autocast, channels_last; NMF, NetVLAD and the loss in fp32) |
+    # 'auto' (bf16 where the CPU has AMX/AVX512-BF16 or on CUDA, else fp32)
+    precision: str = "fp32"
 
 
 @dataclass(frozen=True)
@@ -140,8 +146,10 @@ class LocalizeConfig:
     batch_size: int = 16
     # Sequence filter (stages/localize/sequence.py): look-back in query frames; 0 = each image alone.
     sequence_window: int = 0
-    sequence_jump: float = 1.0  # cost of leaving the mapped drive's chain, in units of one query's evidence
-    sequence_max_speed_mps: float = 30.0  # bounds how many map keyframes the car passes between two queries
+    # Tuned on the demo (tiny model, 2 Hz queries): jump 1 -> 4 raised recall@1 0.63 -> 0.72; 20 and 15 m/s
+    # gave the same, 30 m/s 0.02-0.05 less. Raise the speed bound for highway drives.
+    sequence_jump: float = 4.0  # cost of leaving the mapped drive's chain, in units of one query's evidence
+    sequence_max_speed_mps: float = 20.0  # bounds how many map keyframes the car passes between two queries
 
 
 @dataclass(frozen=True)

@@ -34,7 +34,7 @@ def resolve_model(ws: Workspace, given: str | None) -> tuple[Path, str]:
 @click.option("--model", "model", default=None, metavar="NAME|FILE", help="Model name in the workspace or a model.pt (default: newest).")
 @click.option("--name", "map_name", default="default", show_default=True, help="Map name.")
 @click.option("--index", "index_kind", type=click.Choice(["flat", "compact"]), default=None,
-              help="flat: exact inner product; compact: PCA-whitened + IVF/PQ as size demands (default: config map.index).")
+              help="flat: exact inner product; compact: PCA-reduced + IVF/PQ as size demands (default: config map.index).")
 @executor_options
 @config_options
 @click.pass_obj

@@ -43,7 +43,7 @@ def _stage(ui, title: str, argv: list[str]) -> float:
 @click.option("--train-seconds", type=float, default=120.0, show_default=True, help="Length of each extra training drive.")
 @click.option("--train-minutes", type=float, default=5.0, show_default=True, help="Training time budget.")
 @click.option("--epochs", type=int, default=None, help="Training epochs (default: the tiny preset's).")
-@click.option("--sequence", type=int, default=10, show_default=True,
+@click.option("--sequence", type=int, default=20, show_default=True,
               help="localize --sequence: filter matches over ~N frames (0: each image alone).")
 @click.option("--query-drive", type=int, default=1, show_default=True,
               help="Drive to localize: 1 (another traversal, the revisit protocol) or 0 (the mapped drive's own "

@@ -2,12 +2,12 @@
 the recall@1 it costs on a real simulated map.
 
 1M real keyframe descriptors do not exist here, so the database is *drawn*: a Gaussian mixture is fitted
-to the PCA-whitened descriptors of a real map (the map's own model on its own shards) and sampled;
+to the PCA-reduced descriptors of a real map (the map's own model on its own shards) and sampled;
 without a map, a clustered synthetic mixture stands in (the figures say which). The index is the one
-``stages.index.faiss_index.plan_index`` picks for that many keyframes (PCA-whitened, IVF, PQ at 1M),
+``stages.index.faiss_index.plan_index`` picks for that many keyframes (PCA-reduced, IVF, PQ at 1M),
 trained on a sample and filled incrementally in chunks, so memory stays that of the index plus one
-chunk. Sampling happens in the whitened space (what the inner IVF/PQ index stores), which keeps drawing
-1M vectors cheap; the whitening's own cost (one input_dim x dim product per query) is timed separately.
+chunk. Sampling happens in the PCA space (what the inner IVF/PQ index stores), which keeps drawing
+1M vectors cheap; the PCA's own cost (one input_dim x dim product per query) is timed separately.
 
 Everything returns plain dicts of figures; printing is the CLI's job.
 """
@@ -84,8 +84,8 @@ def clustered_synthetic(dim: int = 256, clusters: int = 256, seed: int = 0) -> M
 
 
 def whiten(descriptors: np.ndarray, dim: int):
-    """The compact index's own whitening (``stages.index.faiss_index.train_pca``) learned from
-    ``descriptors``; returns (the faiss LinearTransform, the whitened unit descriptors)."""
+    """The compact index's own PCA (``stages.index.faiss_index.train_pca``) learned from
+    ``descriptors``; returns (the faiss LinearTransform, the reduced unit descriptors)."""
     from stages.index.faiss_index import train_pca
 
     x = normalise(descriptors)
@@ -95,7 +95,7 @@ def whiten(descriptors: np.ndarray, dim: int):
 
 
 def _inner_index(spec, train: np.ndarray, niter: int, seed: int):
-    """The IVF / IVF-PQ / flat inner index of ``spec`` trained on ``train`` (already whitened)."""
+    """The IVF / IVF-PQ / flat inner index of ``spec`` trained on ``train`` (already PCA-reduced)."""
     faiss = _faiss()
     d = train.shape[1]
     if not spec.nlist:
@@ -299,7 +299,7 @@ def real_map_recall(real: RealMap, mixture: Mixture, big_spec_n: int = 1_000_000
 
 
 def true_match_cosine(real: RealMap, dim: int) -> float:
-    """Median cosine, in the whitened space, between each query and the map keyframe nearest to it in
+    """Median cosine, in the PCA space, between each query and the map keyframe nearest to it in
     position: how far a real camera query lies from its place (used to set the 1M queries' noise)."""
     pca, z_map = whiten(real.map_desc, dim)
     z_q = normalise(pca.apply(normalise(real.query_desc)))

@@ -1,8 +1,8 @@
-"""faiss indexes over L2-normalised descriptors: exact 'flat' and PCA-whitened 'compact'.
+"""faiss indexes over L2-normalised descriptors: exact 'flat' and PCA-reduced 'compact'.
 
 flat:    ``IndexFlatIP`` -- exact inner product (= cosine on normalised descriptors).
 compact: ``IndexPreTransform(LinearTransform -> L2 normalisation -> inner index)``; the linear map is a
-         PCA whitening (eigen power -0.5, regularised: see WHITEN_REG) learned from the map's own descriptors (a subsample, so training stays seconds
+         PCA (no whitening: see COMPACT_EIGEN_POWER) learned from the map's own descriptors (a subsample, so training stays seconds
          even at 17408-D); the inner index grows with the map: flat below ``IVF_MIN_KEYFRAMES``,
          IVF-Flat beyond, IVF-PQ beyond ``PQ_MIN_KEYFRAMES`` (where a flat IVF would exceed the memory
          budget of ~256 MB per 100k keyframes).
@@ -27,9 +27,13 @@ PCA_TRAIN_MAX = 4096  # descriptors used to learn the whitening (Gram-matrix PCA
 # Whitening scales component i by (lambda_i + eps)^-1/2. With eps = 0, components that are mostly noise
 # get the weight of the strongest ones: on test descriptors whose signal rank was below the kept dimension
 # that cost up to 55 points of recall@1 (plain PCA lost none). eps = 1 x the mean kept eigenvalue (a
-# shrinkage towards plain PCA) kept recall equal to flat where rank >= kept dim and bounded the loss
-# elsewhere; the value is recorded in the spec (whiten_reg).
-WHITEN_REG = 1.0
+# shrinkage towards plain PCA) bounded that loss -- but the map's axes are learned from *depth*
+# descriptors and searched with *camera* descriptors: on the demo map (274 keyframes, tiny model) revisit
+# recall@1 was 0.333 flat, 0.109 whitened to 256-D (eps = 1 x mean), 0.316 with plain PCA to 256-D and
+# 0.322 to 128-D. So compact indexes use plain PCA (eigen power 0); a whitening is still read from
+# older maps' specs.
+COMPACT_EIGEN_POWER = 0.0
+WHITEN_REG = 1.0  # used only when eigen_power < 0
 INDEX_KINDS = ("flat", "compact")
 
 
@@ -67,9 +71,10 @@ def plan_index(kind: str, n_keyframes: int, input_dim: int, compact_dim: int = 2
         if n_keyframes >= PQ_MIN_KEYFRAMES:
             pq_m = next(m for m in (64, 32, 16, 8, 4, 2, 1) if dim % m == 0)
             inner = f"IVF{nlist},PQ{pq_m}"
-    return IndexSpec(kind="compact", input_dim=input_dim, dim=dim, factory=f"PCAW{dim},L2norm,{inner}",
-                     nlist=nlist, nprobe=nprobe, pq_m=pq_m, pca_train_samples=n_train, eigen_power=-0.5,
-                     whiten_reg=WHITEN_REG)
+    pca = "PCAW" if COMPACT_EIGEN_POWER < 0 else "PCA"
+    return IndexSpec(kind="compact", input_dim=input_dim, dim=dim, factory=f"{pca}{dim},L2norm,{inner}",
+                     nlist=nlist, nprobe=nprobe, pq_m=pq_m, pca_train_samples=n_train, eigen_power=COMPACT_EIGEN_POWER,
+                     whiten_reg=WHITEN_REG if COMPACT_EIGEN_POWER < 0 else 0.0)
 
 
 def build_index(spec: IndexSpec, descriptors: np.ndarray | None = None, *, train_sample: np.ndarray | None = None, seed: int = 0):
@@ -92,11 +97,11 @@ def build_index(spec: IndexSpec, descriptors: np.ndarray | None = None, *, train
     return build_compact(spec, sample, [descriptors] if descriptors is not None else [], seed=seed)
 
 
-def pca_whitening(sample: np.ndarray, dim: int, reg: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Regularised PCA whitening learned from ``sample`` (n, D): ``(A (dim, D), b (dim,), eigenvalues)``.
+def pca_whitening(sample: np.ndarray, dim: int, reg: float, power: float = -0.5) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """PCA (``power`` 0) or regularised PCA whitening learned from ``sample`` (n, D): ``(A (dim, D), b (dim,), eigenvalues)``.
 
     ``y = A x + b`` projects on the top ``dim`` principal axes and scales axis i by
-    ``(lambda_i + eps)^-1/2`` with ``eps = reg * mean(lambda_1..dim)``. When n < D the axes come from the
+    ``(lambda_i + eps)^power`` with ``eps = reg * mean(lambda_1..dim)`` (``power`` 0: no scaling). When n < D the axes come from the
     n x n Gram matrix (one sgemm + a partial eigh), seconds at 4096 x 17408 where faiss' PCAMatrix took
     minutes and kept all n eigenvectors (285 MB) in the index file.
     """
@@ -117,7 +122,8 @@ def pca_whitening(sample: np.ndarray, dim: int, reg: float) -> tuple[np.ndarray,
         lam, axes = lam[::-1], axes[:, ::-1].astype(np.float32)
     lam = np.maximum(lam, 0.0)
     eps = max(reg * float(lam.mean()), 1e-12)
-    A = (axes.T / np.sqrt(lam + eps)[:, None].astype(np.float32)).astype(np.float32)
+    scale = np.ones_like(lam) if power == 0 else (lam + eps) ** power
+    A = (axes.T * scale[:, None].astype(np.float32)).astype(np.float32)
     b = (-(A @ mean)).astype(np.float32)
     return np.ascontiguousarray(A), b, lam
 
@@ -129,7 +135,7 @@ def train_pca(spec: IndexSpec, sample: np.ndarray, seed: int = 0):
     if len(sample) > spec.pca_train_samples:
         rng = np.random.default_rng(seed)
         sample = sample[np.sort(rng.choice(len(sample), spec.pca_train_samples, replace=False))]
-    A, b, _lam = pca_whitening(sample, spec.dim, spec.whiten_reg)
+    A, b, _lam = pca_whitening(sample, spec.dim, spec.whiten_reg, spec.eigen_power)
     lt = faiss.LinearTransform(spec.input_dim, spec.dim, True)
     faiss.copy_array_to_vector(A.reshape(-1), lt.A)
     faiss.copy_array_to_vector(b, lt.b)

@@ -35,9 +35,9 @@ NEG = -1e9
 class SequenceParams:
     """Filter settings: look-back window (frames), jump cost, speed bound for the motion band."""
 
-    window: int = 10
-    jump: float = 1.0
-    max_speed_mps: float = 30.0
+    window: int = 20
+    jump: float = 4.0
+    max_speed_mps: float = 20.0
     max_band: int = 25  # at most this many keyframes passed between two queries (slow rates, big gaps)
     search_k: int = 50  # per-image matches the filter takes as evidence (more than the stored top-k)
 

@@ -20,7 +20,7 @@ import torch
 from schemas.config import ModalinkConfig, TrainConfig
 from schemas.errors import ConfigError, InputError, WorkspaceError
 from schemas.model import MANIFEST_FILE, MODEL_CONTRACT
-from stages.encoder.api import pick_device, read_checkpoint, save_checkpoint
+from stages.encoder.api import _cpu_bf16, pick_device, read_checkpoint, save_checkpoint
 from stages.encoder.model import DEPTH, RGB, ModaLinkNet, config_to_dict, model_config_from_dict
 from stages.encoder.preprocess import depth_to_input, rgb_to_input
 from stages.encoder.resnet import load_backbone_weights
@@ -116,6 +116,10 @@ class Trainer:
             raise ConfigError(f"train.positive_choice {self.tc.positive_choice!r}: choose 'descriptor' or 'nearest'")
         if self.tc.loss not in ("lazy_triplet", "infonce"):
             raise ConfigError(f"train.loss {self.tc.loss!r}: choose 'lazy_triplet' or 'infonce'")
+        if self.tc.lr_schedule not in ("step", "cosine"):
+            raise ConfigError(f"train.lr_schedule {self.tc.lr_schedule!r}: choose step or cosine")
+        if self.tc.precision not in ("fp32", "bf16", "auto"):
+            raise ConfigError(f"train.precision {self.tc.precision!r}: choose fp32, bf16 or auto")
         if not 0.0 <= self.tc.warmup_fraction < 1.0:
             raise ConfigError(f"train.warmup_fraction {self.tc.warmup_fraction}: must be in [0, 1)")
         self.threads = auto_threads(self.tc.num_threads)
@@ -156,6 +160,10 @@ class Trainer:
         self.warm_done = self.aux is None
         self.train_s = 0.0  # optimiser time so far (warm-up end under a time budget)
         self.net.to(self.device)
+        fast = self.device == "cuda" or _cpu_bf16()
+        self.bf16 = self.tc.precision == "bf16" or (self.tc.precision == "auto" and fast)
+        if self.bf16:
+            self.net = self.net.to(memory_format=torch.channels_last)
         params = list(self.net.parameters()) + (list(self.aux.parameters()) if self.aux is not None else [])
         self.opt = torch.optim.Adam(params, lr=self.tc.lr, weight_decay=self.tc.weight_decay)
         self.sched = torch.optim.lr_scheduler.StepLR(self.opt, step_size=max(1, self.tc.lr_step_epochs), gamma=self.tc.lr_gamma)
@@ -245,8 +253,9 @@ class Trainer:
         rgb = self._rgb_batch(g[local_q])
         depth = self._depth_batch(g[np.concatenate([np.asarray(pos_ids)] + neg_ids)], rng)
         self.net.train()
-        d_rgb, d_depth = self.net.forward_pair(rgb, depth)
+        d = self.net.head(self._features_pair(rgb, depth))
         B = len(local_q)
+        d_rgb, d_depth = d[:B], d[B:]
         loss = lazy_triplet_loss(d_rgb, d_depth[:B], d_depth[B:].reshape(B, tc.negatives, -1), tc.margin)
         self.opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -261,11 +270,31 @@ class Trainer:
         by_time = tc.max_minutes > 0 and self.train_s >= tc.warmup_fraction * tc.max_minutes * 60
         return by_time or self.step >= tc.warmup_fraction * total_steps
 
+    def cosine_lr(self, total_steps: int) -> float:
+        """The cosine schedule's lr now: from ``lr`` after the warm-up down to 2 % at the budget's end."""
+        tc = self.tc
+        w = tc.warmup_fraction
+        if tc.max_minutes > 0:
+            budget = tc.max_minutes * 60
+            frac = (self.train_s - w * budget) / max(budget * (1 - w), 1e-9)
+        else:
+            frac = (self.step - w * total_steps) / max(total_steps * (1 - w), 1e-9)
+        frac = min(max(frac, 0.0), 1.0)
+        return tc.lr * (0.02 + 0.98 * 0.5 * (1 + math.cos(math.pi * frac)))
+
     def end_warmup(self) -> dict:
         """Re-initialise NMF and both NetVLADs by k-means on the warmed trunk (see warmup.py)."""
         self._init_clusters()
         self.warm_done = True
         return self.init_info
+
+    def _features_pair(self, rgb: torch.Tensor, depth: torch.Tensor) -> torch.Tensor:
+        """Trunk features of a (camera, depth) batch; the trunk under bf16 autocast when ``self.bf16``."""
+        if not self.bf16:
+            return self.net.features_pair(rgb, depth)
+        cl = torch.channels_last
+        with torch.autocast(self.device, dtype=torch.bfloat16):
+            return self.net.features_pair(rgb.contiguous(memory_format=cl), depth.contiguous(memory_format=cl)).float()
 
     def _positive_of(self, q: int, rng: np.random.Generator) -> int:
         cands = self.positives[q]
@@ -284,7 +313,7 @@ class Trainer:
         same = torch.from_numpy(dist <= tc.negative_radius_m).to(self.device)
         self.net.train()
         B = len(local_q)
-        feats = self.net.features_pair(rgb, depth)
+        feats = self._features_pair(rgb, depth)
         loss = torch.zeros((), device=self.device)
         if self.warm_done:
             d = self.net.head(feats)
@@ -352,6 +381,10 @@ class Trainer:
                     if on_step:
                         on_step({"epoch": self.epoch, "step": self.step, "event": "warmup_done", "init": info,
                                  "steps_per_epoch": steps_per_epoch})
+                if tc.lr_schedule == "cosine" and self.warm_done:
+                    lr_now = self.cosine_lr(tc.epochs * steps_per_epoch)
+                    for group in self.opt.param_groups:
+                        group["lr"] = lr_now
                 if mining and tc.cache_refresh_steps > 0 and s % tc.cache_refresh_steps == 0:
                     self.refresh_cache()
                 local_q = order[s * B:(s + 1) * B]

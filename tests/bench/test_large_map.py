@@ -10,7 +10,7 @@ from stages.bench.large_map import (RealMap, clustered_synthetic, fit_mixture, l
 def test_figures_small_flat_inner_index_is_exact():
     mix = clustered_synthetic(dim=64, clusters=16)
     f = large_map_figures(3000, mix, input_dim=1280, chunk=1000, n_queries=20)
-    assert f["index"] == "PCAW64,L2norm,FlatIP" and f["searched_dim"] == 64
+    assert f["index"] == "PCA64,L2norm,FlatIP" and f["searched_dim"] == 64
     assert f["ann_recall_at_1_vs_flat"] == 1.0  # a flat inner index is exact
     # 3000 x 64 float32 codes + the 1280x64 PCA matrix and mean, in MB
     assert abs(f["index_mb"] - (3000 * 64 * 4 + 4 * 1280 * 64 + 4 * 1280) / 1e6) < 0.01
@@ -40,9 +40,9 @@ def test_real_map_recall_flat_vs_compact_on_a_place_structured_map():
     _, z = whiten(places, 64)
     r = real_map_recall(real, fit_mixture(z), big_spec_n=30_000, train_size=3000, niter=4)
     assert r["recall_at_1_flat"] == 1.0
-    assert r["compact_index"] == "PCAW256,L2norm,FlatIP" or r["compact_index"].startswith("PCAW")
+    assert r["compact_index"] == "PCA256,L2norm,FlatIP" or r["compact_index"].startswith("PCA")
     assert r["recall_loss_points_compact"] == 100 * (r["recall_at_1_flat"] - r["recall_at_1_compact"])
-    assert r["big_index"].startswith("PCAW64,L2norm,IVF692,Flat")
+    assert r["big_index"].startswith("PCA64,L2norm,IVF692,Flat")
     assert 0.0 <= r["recall_at_1_big_index"] <= 1.0
 
 

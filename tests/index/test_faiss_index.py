@@ -38,7 +38,7 @@ def test_compact_recall_close_to_flat_and_round_trips(tmp_path):
     truth = np.arange(len(q))
     flat = build_index(plan_index("flat", len(x), 512), x)
     spec = plan_index("compact", len(x), 512, compact_dim=64)
-    assert (spec.dim, spec.nlist, spec.pca_train_samples, spec.eigen_power) == (64, 0, 3000, -0.5)
+    assert (spec.dim, spec.nlist, spec.pca_train_samples, spec.eigen_power) == (64, 0, 3000, 0.0)  # plain PCA
     compact = build_index(spec, x)
     r_flat = float((search(flat, q, 1)[1][:, 0] == truth).mean())
     r_compact = float((search(compact, q, 1)[1][:, 0] == truth).mean())
@@ -53,7 +53,7 @@ def test_plan_grows_with_map_size():
     assert plan_index("compact", 10, 1280, 256).dim == 9  # never more components than samples - 1
     big = plan_index("compact", 100_000, 17408, 256)
     assert (big.dim, big.nlist, big.pq_m, big.pca_train_samples) == (256, 1264, 0, 4096)
-    assert big.factory == "PCAW256,L2norm,IVF1264,Flat"
+    assert big.factory == "PCA256,L2norm,IVF1264,Flat"
     assert plan_index("compact", 2_000_000, 17408, 256).pq_m == 64
 
 

@@ -80,7 +80,7 @@ def test_compact_map(ws, tmp_path):
     enc = load_encoder(ws / "models" / "m0" / "model.pt")
     r = build_map(_sets(ws, ("d0", "d1")), enc, tmp_path / "c", map_name="c", model_name="m0", index_kind="compact")
     lm = open_map(tmp_path / "c" / r.version)
-    assert lm.spec.kind == "compact" and lm.spec.dim == 17 and lm.spec.factory == "PCAW17,L2norm,FlatIP"
+    assert lm.spec.kind == "compact" and lm.spec.dim == 17 and lm.spec.factory == "PCA17,L2norm,FlatIP"
     q = enc.encode_depth(np.stack([place_depth(p) for p in (3, 22)]))
     assert list(lm.search(q, 1)[1][:, 0]) == [3, 14]
 

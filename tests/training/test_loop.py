@@ -17,7 +17,7 @@ from synthetic import write_drives
 
 # the paper's trainer (lazy triplet, mined negatives), on the tiny model
 TRIPLET = dict(loss="lazy_triplet", warmup_fraction=0.0, max_minutes=0.0, positive_radius_m=5.0, positive_max_angle_deg=0.0,
-               augment_flip=0.0, augment_photometric=0.0, val_every_epochs=1, lr_step_epochs=8)
+               augment_flip=0.0, augment_photometric=0.0, val_every_epochs=1, lr_step_epochs=8, precision="fp32")
 
 
 def _cfg(epochs: int, **train):
@@ -144,3 +144,27 @@ def test_infonce_resume_inside_the_warmup_continues_exactly(parts, tmp_path):
 def test_unknown_loss_is_a_config_error(parts):
     with pytest.raises(ConfigError, match="train.loss 'contrastive'"):
         Trainer(parts, _cfg(1, loss="contrastive"), "/nonexistent/never-written.pt")
+
+
+def test_bf16_trunk_trains_and_its_checkpoint_encodes_in_fp32(parts, tmp_path):
+    torch.manual_seed(0)
+    tr = Trainer(parts, _infonce_cfg(2, precision="bf16", warmup_fraction=0.0), tmp_path / "b" / "model.pt")
+    assert tr.bf16
+    res = tr.run()
+    assert all(np.isfinite(h["loss"]) and h["loss"] > 0 for h in res["history"])
+    enc = load_encoder(tmp_path / "b" / "model.pt", precision="fp32")
+    kf = tr.store.get(0)
+    d = enc.encode_depth(kf.depth_m[None])
+    assert d.shape == (1, enc.descriptor_dim) and abs(float(np.linalg.norm(d)) - 1.0) < 1e-5
+    with pytest.raises(ConfigError, match="train.precision 'fp16'"):
+        Trainer(parts, _cfg(1, precision="fp16"), "/nonexistent/never-written.pt")
+
+
+def test_cosine_schedule_after_the_warmup(parts):
+    tr = Trainer(parts, _infonce_cfg(10, lr_schedule="cosine", lr=1e-3), "/nonexistent/never-written.pt")
+    total = 10 * tr.steps_per_epoch  # 50 steps; warm-up 20 % = 10
+    for step, want in ((0, 1e-3), (10, 1e-3), (30, 1e-3 * (0.02 + 0.49)), (50, 2e-5), (80, 2e-5)):
+        tr.step = step
+        assert tr.cosine_lr(total) == pytest.approx(want, rel=1e-9)
+    with pytest.raises(ConfigError, match="train.lr_schedule 'linear'"):
+        Trainer(parts, _cfg(1, lr_schedule="linear"), "/nonexistent/never-written.pt")
