@@ -66,6 +66,10 @@ def command(ui, workspace, drives, name, out_path, epochs, resume, backbone_weig
     if trainer.epoch >= total_epochs:
         ui.info(f"{out_path}: already trained for {trainer.epoch} epochs (asked {total_epochs}); nothing to do")
         return
+    if trainer.budget_spent:
+        ui.info(f"{out_path}: its {cfg.train.max_minutes:g}-minute budget is spent ({trainer.epoch} epochs); nothing to do "
+                "(raise train.max_minutes to train on)")
+        return
     ui.info(f"training {cfg.preset} on {len(drive_ids)} drive(s): {len(trainer.train_idx)} train / "
             f"{len(trainer.val_idx)} validation keyframes, device {trainer.device}"
             + (f", resuming at epoch {trainer.epoch}" if trainer.resumed else ""))

@@ -159,6 +159,7 @@ class Trainer:
         self.aux = PooledHead(self.net.backbone.out_channels) if self.tc.warmup_fraction > 0 else None
         self.warm_done = self.aux is None
         self.train_s = 0.0  # optimiser time so far (warm-up end under a time budget)
+        self.elapsed_s = 0.0  # wall time of all runs so far (the max_minutes budget spans resumes)
         self.net.to(self.device)
         fast = self.device == "cuda" or _cpu_bf16()
         self.bf16 = self.tc.precision == "bf16" or (self.tc.precision == "auto" and fast)
@@ -179,11 +180,17 @@ class Trainer:
                 self.aux.load_state_dict(warm["aux_state"])
             self.warm_done = bool(warm.get("done", self.aux is None))
             self.train_s = float(warm.get("train_s", 0.0))
+            self.elapsed_s = float(warm.get("elapsed_s", 0.0))
         else:
             self._init_clusters()
         self.resumed = resumed
         self.cache_rgb: np.ndarray | None = None
         self.cache_depth: np.ndarray | None = None
+
+    @property
+    def budget_spent(self) -> bool:
+        """The ``max_minutes`` budget is used up (by this run and the runs it resumes)."""
+        return self.tc.max_minutes > 0 and self.elapsed_s >= self.tc.max_minutes * 60
 
     @property
     def steps_per_epoch(self) -> int:
@@ -345,7 +352,7 @@ class Trainer:
                         "recall_at_1": self.history[-1]["recall_at_1"] if self.history else None},
             "shard_sets": self.shard_sets,
             "rng": {"seed": self.tc.seed},
-            "warmup": {"done": self.warm_done, "train_s": self.train_s,
+            "warmup": {"done": self.warm_done, "train_s": self.train_s, "elapsed_s": self.elapsed_s,
                        "aux_state": {k: v.detach().cpu() for k, v in self.aux.state_dict().items()} if self.aux is not None else {}},
         }
 
@@ -369,8 +376,9 @@ class Trainer:
         infonce = tc.loss == "infonce"
         mining = not infonce and (tc.hard_fraction > 0 or tc.positive_choice == "descriptor")
         t_start = time.perf_counter()
+        elapsed_before = self.elapsed_s
         stop = False
-        while self.epoch < total_epochs and not stop:
+        while self.epoch < total_epochs and not stop and not self.budget_spent:
             rng = np.random.default_rng([tc.seed, self.epoch])
             torch.manual_seed(tc.seed * 100003 + self.epoch)
             order = rng.permutation(len(self.train_idx))
@@ -404,7 +412,7 @@ class Trainer:
                     on_step({"epoch": self.epoch, "step": self.step, "loss": loss,
                              "images_per_s": n_img / max(time.perf_counter() - t0, 1e-9),
                              "steps_per_epoch": steps_per_epoch})
-                if tc.max_minutes > 0 and time.perf_counter() - t_start > tc.max_minutes * 60:
+                if tc.max_minutes > 0 and elapsed_before + time.perf_counter() - t_start > tc.max_minutes * 60:
                     stop = True
                     break
             train_s = time.perf_counter() - t_epoch
@@ -417,6 +425,7 @@ class Trainer:
                       "recall_at_1": recall, "images_per_s": images / max(train_s, 1e-9),
                       "train_s": train_s, "lr": float(self.opt.param_groups[0]["lr"]), "stopped_early": stop}
             self.history.append(record)
+            self.elapsed_s = elapsed_before + time.perf_counter() - t_start  # checkpoints included
             checksum = self.save()
             if on_epoch:
                 on_epoch(dict(record, checksum=checksum, path=str(self.out_path)))

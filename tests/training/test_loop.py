@@ -168,3 +168,14 @@ def test_cosine_schedule_after_the_warmup(parts):
         assert tr.cosine_lr(total) == pytest.approx(want, rel=1e-9)
     with pytest.raises(ConfigError, match="train.lr_schedule 'linear'"):
         Trainer(parts, _cfg(1, lr_schedule="linear"), "/nonexistent/never-written.pt")
+
+
+def test_time_budget_spans_resumes(parts, tmp_path):
+    cfg = _infonce_cfg(500, max_minutes=0.05)  # 3 s of a 500-epoch schedule
+    tr = Trainer(parts, cfg, tmp_path / "t" / "model.pt")
+    res = tr.run()
+    assert 1 <= res["epochs"] < 500 and res["history"][-1]["stopped_early"]
+    assert tr.budget_spent and 3.0 <= tr.elapsed_s < 30.0
+    again = Trainer(parts, cfg, tmp_path / "t" / "model.pt", resume=True)
+    assert again.budget_spent and again.elapsed_s == pytest.approx(tr.elapsed_s)
+    assert again.run()["epochs"] == res["epochs"]  # nothing more: a rerun of the demo does not train on
