@@ -29,9 +29,10 @@ PCA_TRAIN_MAX = 4096  # descriptors used to learn the whitening (Gram-matrix PCA
 # that cost up to 55 points of recall@1 (plain PCA lost none). eps = 1 x the mean kept eigenvalue (a
 # shrinkage towards plain PCA) bounded that loss -- but the map's axes are learned from *depth*
 # descriptors and searched with *camera* descriptors: on the demo map (274 keyframes, tiny model) revisit
-# recall@1 was 0.333 flat, 0.109 whitened to 256-D (eps = 1 x mean), 0.316 with plain PCA to 256-D and
-# 0.322 to 128-D. So compact indexes use plain PCA (eigen power 0); a whitening is still read from
-# older maps' specs.
+# recall@1 was 0.333 flat, 0.109 whitened to 256-D (eps = 1 x mean), 0.316 with centred plain PCA to 256-D.
+# With the final demo model: 0.362 flat, 0.368 / 0.374 / 0.362 with *uncentred* PCA to 256 / 128 / 64-D.
+# So compact indexes use uncentred plain PCA (eigen power 0); a whitening is still read from older maps'
+# specs (their transform is stored in the index file).
 COMPACT_EIGEN_POWER = 0.0
 WHITEN_REG = 1.0  # used only when eigen_power < 0
 INDEX_KINDS = ("flat", "compact")
@@ -98,7 +99,8 @@ def build_index(spec: IndexSpec, descriptors: np.ndarray | None = None, *, train
 
 
 def pca_whitening(sample: np.ndarray, dim: int, reg: float, power: float = -0.5) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """PCA (``power`` 0) or regularised PCA whitening learned from ``sample`` (n, D): ``(A (dim, D), b (dim,), eigenvalues)``.
+    """Uncentred PCA (``power`` 0) or centred, regularised PCA whitening learned from ``sample`` (n, D):
+    ``(A (dim, D), b (dim,), eigenvalues)``.
 
     ``y = A x + b`` projects on the top ``dim`` principal axes and scales axis i by
     ``(lambda_i + eps)^power`` with ``eps = reg * mean(lambda_1..dim)`` (``power`` 0: no scaling). When n < D the axes come from the
@@ -109,7 +111,11 @@ def pca_whitening(sample: np.ndarray, dim: int, reg: float, power: float = -0.5)
 
     x = np.asarray(sample, dtype=np.float32)
     n, d_in = x.shape
-    mean = x.mean(axis=0, dtype=np.float64).astype(np.float32)
+    # Plain PCA (power 0) is not centred: the axes are the top right singular vectors of the raw unit
+    # descriptors, so the map is a rotation + truncation that keeps inner products (and unit norms) of
+    # vectors in the kept span. Centring first changed every map vector's norm before the L2
+    # normalisation and cost camera queries ~5 points of recall@1 on the demo map (see COMPACT_EIGEN_POWER).
+    mean = x.mean(axis=0, dtype=np.float64).astype(np.float32) if power != 0 else np.zeros(d_in, np.float32)
     xc = x - mean
     if n < d_in:
         gram = (xc @ xc.T).astype(np.float64) / n
