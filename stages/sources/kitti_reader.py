@@ -206,7 +206,8 @@ class KittiDriveLog:
             log_path=self.path, drive_id=self.drive_id, camera_topic="image_02",
             lidar_topic="velodyne_points" if need_lidar else None, pose_source="oxts" if poses is not None else None,
             camera=camera, lidar=lidar, poses=poses, camera_calibration=calib, T_body_cam=T_body_cam,
-            T_cam_lidar=T_cam2_velo if need_lidar else None, skipped=skipped, warnings=warnings,
+            # the calibration files are there either way: a camera-only read (localize) crops like ingest
+            T_cam_lidar=T_cam2_velo, skipped=skipped, warnings=warnings,
             calibration_source="calib_cam_to_cam.txt + calib_velo_to_cam.txt + calib_imu_to_velo.txt")
 
     def read_images(self, refs: list[SensorRef]) -> Iterator[tuple[SensorRef, np.ndarray]]:

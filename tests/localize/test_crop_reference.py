@@ -39,3 +39,16 @@ def test_camera_only_read_of_a_simulated_drive_gets_the_ingest_window(run_cli, t
     assert camera_only.T_cam_lidar is None
     assert fov_crop_window(K, 621, 188, crop_reference(camera_only), 5.0) == ingest_window
     assert fov_crop_window(K, 621, 188, None, 5.0) == (63, 188)  # the old assumption: 7 rows off
+
+
+def test_kitti_camera_only_read_gets_the_ingest_window(kitti_drive):
+    reader = open_log(kitti_drive)
+    try:
+        camera_only = reader.index(SourceConfig(), need_lidar=False)
+        with_lidar = reader.index(SourceConfig(), need_lidar=True)
+    finally:
+        reader.close()
+    K = np.asarray(camera_only.camera_calibration.K)
+    got = fov_crop_window(K, 1242, 375, crop_reference(camera_only), 5.0)
+    # the calibration's Velodyne -> cam2 even without reading a scan: rows [118, 375) as ingest cut them
+    assert got == fov_crop_window(K, 1242, 375, with_lidar.T_cam_lidar, 5.0) == (118, 375)
