@@ -2,10 +2,11 @@
 from __future__ import annotations
 
 import json
+from collections import deque
 from dataclasses import asdict, dataclass, is_dataclass
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any, Callable, Iterator, Protocol
+from typing import Any, Callable, Iterable, Iterator, Protocol
 
 import numpy as np
 import pyarrow as pa
@@ -22,6 +23,29 @@ from stages.shards.reader import iter_batches, list_parts, read_meta
 
 SHARD_SET_MANIFEST = "manifest.json"
 _DEPTH_COLUMNS = ["drive_id", "keyframe_index", "stamp_ns", "T_world_cam", "world_frame", "depth_png", "depth_scale_m"]
+
+
+def encode_batches(encoder: Any, modality: str, items: Iterable[tuple[Any, np.ndarray]]) -> Iterator[tuple[Any, np.ndarray]]:
+    """``(tag, batch)`` pairs -> ``(tag, descriptors)`` in order.
+
+    When the encoder offers ``map(modality, batches)`` (the executors' pooled encoders: process pool or Ray
+    actors), batches are pipelined, several in flight on every worker; each batch is still encoded whole
+    by one worker, so the descriptors are the same bits as one batch at a time.
+    """
+    mapper = getattr(encoder, "map", None)
+    if mapper is None:
+        for tag, x in items:
+            yield tag, (encoder.encode_depth(x) if modality == "depth" else encoder.encode_rgb(x))
+        return
+    tags: deque = deque()
+
+    def arrays() -> Iterator[np.ndarray]:
+        for tag, x in items:
+            tags.append(tag)
+            yield x
+
+    for d in mapper(modality, arrays()):
+        yield tags.popleft(), d
 
 
 class DescriptorModel(Protocol):
@@ -178,10 +202,12 @@ def build_map(
         frames: set[str] = set()
         row = 0
         with pq.ParquetWriter(tmp / DESCRIPTORS_NAME, schema, compression="zstd") as writer:
-            for meta, depth_m in iter_depth_batches(sets, batch_size):
-                d = normalise(np.asarray(encoder.encode_depth(depth_m), dtype=np.float32))
-                if d.shape != (len(depth_m), dim):
-                    raise InputError(f"encoder returned descriptors of shape {d.shape}, expected ({len(depth_m)}, {dim}); the model file is inconsistent")
+            batches = ((meta, depth_m) for meta, depth_m in iter_depth_batches(sets, batch_size))
+            for meta, d in encode_batches(encoder, "depth", batches):
+                d = normalise(np.asarray(d, dtype=np.float32))
+                n_in = len(meta["stamp_ns"])
+                if d.shape != (n_in, dim):
+                    raise InputError(f"encoder returned descriptors of shape {d.shape}, expected ({n_in}, {dim}); the model file is inconsistent")
                 b = len(d)
                 if row + b > n_total:
                     raise InputError("the shards changed while the map was being built; run `modalink build-map` again")

@@ -22,6 +22,7 @@ from schemas.config import FovConfig, SourceConfig
 from schemas.errors import CalibrationError, ConfigError, InputError
 from schemas.poses import GT_COLS, IMAGE_COLS, POSE_COLS, PROTOCOL_REVISIT, PROTOCOL_SAME
 from stages.evaluate.metrics import one_percent_n
+from stages.index.build import encode_batches
 from stages.index.geometry import pose_columns
 from stages.index.loaded import LoadedMap
 from stages.localize.poses_io import poses_table
@@ -161,25 +162,26 @@ def localize_log(
         k_search = min(lmap.manifest.keyframe_count, max(k, sequence.search_k)) if sequence and sequence.window > 0 else k
         refs = [index.camera[i] for i in plan.cam_idx]
         scores_all, ids_all = [], []
-        batch: list[np.ndarray] = []
+        T_cam_ref = crop_reference(index)
 
-        def flush():
-            d = np.asarray(encoder.encode_rgb(np.stack(batch)), dtype=np.float32)
-            s, i = lmap.search(d, k_search)
+        def crops():
+            batch: list[np.ndarray] = []
+            for _ref, rgb in log.read_images(refs):
+                out, _K_out, _window = crop_camera_image(rgb, K, T_cam_ref, fov)
+                batch.append(out)
+                if len(batch) >= batch_size:
+                    yield len(batch), np.stack(batch)
+                    batch = []
+            if batch:
+                yield len(batch), np.stack(batch)
+
+        # pipelined over the executor's workers when the encoder is pooled (same bits per batch)
+        for n, d in encode_batches(encoder, "rgb", crops()):
+            s, i = lmap.search(np.asarray(d, dtype=np.float32), k_search)
             scores_all.append(s)
             ids_all.append(i)
             if on_progress is not None:
-                on_progress(len(batch))
-            batch.clear()
-
-        T_cam_ref = crop_reference(index)
-        for _ref, rgb in log.read_images(refs):
-            out, _K_out, _window = crop_camera_image(rgb, K, T_cam_ref, fov)
-            batch.append(out)
-            if len(batch) >= batch_size:
-                flush()
-        if batch:
-            flush()
+                on_progress(n)
     finally:
         log.close()
     scores = np.concatenate(scores_all) if scores_all else np.zeros((0, k_search), np.float32)
