@@ -14,6 +14,15 @@ from stages.localize.run import crop_reference
 from stages.sources.open import open_log
 
 
+def _indexes(log):
+    """(camera-only, with-LiDAR) indexes of one log."""
+    reader = open_log(log)
+    try:
+        return reader.index(SourceConfig(), need_lidar=False), reader.index(SourceConfig(), need_lidar=True)
+    finally:
+        reader.close()
+
+
 def test_body_frame_stands_in_for_a_missing_lidar():
     T_body_cam = np.eye(4)
     T_body_cam[:3, 3] = [1.0, 0.0, 1.6]
@@ -27,12 +36,7 @@ def test_camera_only_read_of_a_simulated_drive_gets_the_ingest_window(run_cli, t
     log = tmp_path / "d1.mcap"
     code, _out, err = run_cli("simulate", "--drive", "1", "--seconds", "1.5", "--rate", "2", "--out", str(log))
     assert code == 0, err
-    reader = open_log(log)
-    try:
-        with_lidar = reader.index(SourceConfig(), need_lidar=True)
-        camera_only = reader.index(SourceConfig(), need_lidar=False)
-    finally:
-        reader.close()
+    camera_only, with_lidar = _indexes(log)
     K = np.asarray(with_lidar.camera_calibration.K)
     ingest_window = fov_crop_window(K, 621, 188, with_lidar.T_cam_lidar, 5.0)
     assert ingest_window == (56, 188)  # +5 deg above a level LiDAR, camera pitched 1 deg down, fy = 360 px
@@ -42,12 +46,7 @@ def test_camera_only_read_of_a_simulated_drive_gets_the_ingest_window(run_cli, t
 
 
 def test_kitti_camera_only_read_gets_the_ingest_window(kitti_drive):
-    reader = open_log(kitti_drive)
-    try:
-        camera_only = reader.index(SourceConfig(), need_lidar=False)
-        with_lidar = reader.index(SourceConfig(), need_lidar=True)
-    finally:
-        reader.close()
+    camera_only, with_lidar = _indexes(kitti_drive)
     K = np.asarray(camera_only.camera_calibration.K)
     got = fov_crop_window(K, 1242, 375, crop_reference(camera_only), 5.0)
     # the calibration's Velodyne -> cam2 even without reading a scan: rows [118, 375) as ingest cut them
