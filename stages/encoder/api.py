@@ -9,10 +9,11 @@ Inputs of any HxW are resized to the model's input size here (RGB INTER_AREA, de
 from __future__ import annotations
 
 import json
+from collections import deque
 import zipfile
 import pickle
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterable, Iterator
 
 import numpy as np
 import torch
@@ -168,3 +169,26 @@ def load_encoder(path: Path, device: str = "cpu", precision: str = "fp32") -> En
         manifest = {k: ckpt.get(k) for k in ("format", "version", "model_config", "train_config", "epoch", "metrics", "shard_sets")}
     manifest = dict(manifest, checksum=checksum)
     return Encoder(net, cfg, checksum, manifest, device=pick_device(device), precision=precision)
+
+
+def encode_batches(encoder: Any, modality: str, items: Iterable[tuple[Any, np.ndarray]]) -> Iterator[tuple[Any, np.ndarray]]:
+    """``(tag, batch)`` pairs -> ``(tag, descriptors)`` in order.
+
+    When the encoder offers ``map(modality, batches)`` (the executors' pooled encoders: process pool or Ray
+    actors), batches are pipelined, several in flight on every worker; each batch is still encoded whole
+    by one worker, so the descriptors are the same bits as one batch at a time.
+    """
+    mapper = getattr(encoder, "map", None)
+    if mapper is None:
+        for tag, x in items:
+            yield tag, (encoder.encode_depth(x) if modality == "depth" else encoder.encode_rgb(x))
+        return
+    tags: deque = deque()
+
+    def arrays() -> Iterator[np.ndarray]:
+        for tag, x in items:
+            tags.append(tag)
+            yield x
+
+    for d in mapper(modality, arrays()):
+        yield tags.popleft(), d

@@ -2,11 +2,10 @@
 from __future__ import annotations
 
 import json
-from collections import deque
 from dataclasses import asdict, dataclass, is_dataclass
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any, Callable, Iterable, Iterator, Protocol
+from typing import Any, Callable, Iterator, Protocol
 
 import numpy as np
 import pyarrow as pa
@@ -14,6 +13,7 @@ import pyarrow.parquet as pq
 
 from schemas.errors import InputError
 from schemas.map import DESCRIPTORS_NAME, INDEX_NAME, MANIFEST_NAME, MapManifest, descriptors_schema
+from stages.encoder.api import encode_batches
 from stages.index.faiss_index import build_compact, build_index, normalise, plan_index, save_index, spec_dict
 from stages.index.geometry import pose_columns
 from stages.index.store import PublishResult, fingerprint, publish_version
@@ -23,29 +23,6 @@ from stages.shards.reader import iter_batches, list_parts, read_meta
 
 SHARD_SET_MANIFEST = "manifest.json"
 _DEPTH_COLUMNS = ["drive_id", "keyframe_index", "stamp_ns", "T_world_cam", "world_frame", "depth_png", "depth_scale_m"]
-
-
-def encode_batches(encoder: Any, modality: str, items: Iterable[tuple[Any, np.ndarray]]) -> Iterator[tuple[Any, np.ndarray]]:
-    """``(tag, batch)`` pairs -> ``(tag, descriptors)`` in order.
-
-    When the encoder offers ``map(modality, batches)`` (the executors' pooled encoders: process pool or Ray
-    actors), batches are pipelined, several in flight on every worker; each batch is still encoded whole
-    by one worker, so the descriptors are the same bits as one batch at a time.
-    """
-    mapper = getattr(encoder, "map", None)
-    if mapper is None:
-        for tag, x in items:
-            yield tag, (encoder.encode_depth(x) if modality == "depth" else encoder.encode_rgb(x))
-        return
-    tags: deque = deque()
-
-    def arrays() -> Iterator[np.ndarray]:
-        for tag, x in items:
-            tags.append(tag)
-            yield x
-
-    for d in mapper(modality, arrays()):
-        yield tags.popleft(), d
 
 
 class DescriptorModel(Protocol):

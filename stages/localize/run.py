@@ -22,7 +22,7 @@ from schemas.config import FovConfig, SourceConfig
 from schemas.errors import CalibrationError, ConfigError, InputError
 from schemas.poses import GT_COLS, IMAGE_COLS, POSE_COLS, PROTOCOL_REVISIT, PROTOCOL_SAME
 from stages.evaluate.metrics import one_percent_n
-from stages.index.build import encode_batches
+from stages.encoder.api import encode_batches
 from stages.index.geometry import pose_columns
 from stages.index.loaded import LoadedMap
 from stages.localize.poses_io import poses_table
