@@ -45,7 +45,8 @@ def _tiny() -> ModalinkConfig:
         train=TrainConfig(epochs=100, max_minutes=5.0, batch_size=32, loss="infonce", temperature=0.07,
                           positive_radius_m=3.0, positive_max_angle_deg=35.0, negative_radius_m=10.0,
                           lr=1e-3, lr_step_epochs=100, warmup_fraction=0.2, aux_weight=1.0,
-                          augment_flip=0.5, augment_photometric=1.0, augment_prob=0.0, val_every_epochs=5,
+                          augment_flip=0.5, augment_photometric=1.0, augment_shadow=0.6, augment_prob=0.0,
+                          val_every_epochs=5,
                           # bf16 trunk where the CPU has AMX/AVX512-BF16: 1.9x the steps in the same 5 minutes,
                           # revisit recall@1 0.36 -> 0.44 (same data, same seed)
                           precision="auto"),

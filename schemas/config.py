@@ -122,6 +122,7 @@ class TrainConfig:
     aux_weight: float = 1.0  # weight of the auxiliary head's loss after the warm-up (when warmup_fraction > 0)
     augment_flip: float = 0.0  # probability of mirroring a (camera, depth) pair together
     augment_photometric: float = 0.0  # strength of exposure / gamma / white-balance jitter of camera images
+    augment_shadow: float = 0.0  # probability of darkening random slanted bands of a camera image (cast shadows)
     # 'fp32' | 'bf16' (trunk under bfloat16 autocast, channels_last; NMF, NetVLAD and the loss in fp32) |
     # 'auto' (bf16 where the CPU has AMX/AVX512-BF16 or on CUDA, else fp32)
     precision: str = "fp32"

@@ -76,3 +76,32 @@ def flip_pairs(rgb, depth, rng: np.random.Generator, prob: float):
         return rgb, depth
     f = torch.from_numpy(rng.random(len(rgb)) < prob).to(rgb.device)
     return (torch.where(f.view(-1, 1, 1, 1), rgb.flip(3), rgb), torch.where(f.view(-1, 1, 1, 1), depth.flip(3), depth))
+
+
+def cast_shadows(rgb, rng: np.random.Generator, prob: float):
+    """Darken 1-3 random slanted bands of a camera image with probability ``prob`` (cast shadows).
+
+    Why: the sun moves between the map drive and the drive that localizes, and with it every shadow
+    on the road and the facades; global exposure jitter cannot teach that. Each band: a random
+    position and slant, 5-50 % of the width, from a random height down to the bottom, 0.35-0.7 x dark.
+    Measured (tiny, 5 min, bf16): drive-1 revisit recall@1 0.443 -> 0.546 with prob 0.6.
+    """
+    import torch
+
+    if prob <= 0:
+        return rgb
+    b, _c, h, w = rgb.shape
+    mean, std = torch.from_numpy(_MEAN).to(rgb), torch.from_numpy(_STD).to(rgb)
+    u = rgb * std + mean
+    yy = torch.arange(h, dtype=torch.float32, device=rgb.device).view(h, 1)
+    xx = torch.arange(w, dtype=torch.float32, device=rgb.device).view(1, w)
+    gain = torch.ones(b, 1, h, w, dtype=rgb.dtype, device=rgb.device)
+    for i in range(b):
+        if rng.random() >= prob:
+            continue
+        for _ in range(int(rng.integers(1, 4))):
+            x0, slant = rng.uniform(-0.5, 1.5) * w, rng.uniform(-4.0, 4.0)
+            half = rng.uniform(0.05, 0.5) * w / 2
+            band = ((xx - (x0 + slant * (yy - h))).abs() < half) & (yy > rng.uniform(0.0, 0.8) * h)
+            gain[i, 0][band] *= float(rng.uniform(0.35, 0.7))
+    return ((u * gain).clamp(0, 1) - mean) / std

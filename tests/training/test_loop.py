@@ -17,7 +17,8 @@ from synthetic import write_drives
 
 # the paper's trainer (lazy triplet, mined negatives), on the tiny model
 TRIPLET = dict(loss="lazy_triplet", warmup_fraction=0.0, max_minutes=0.0, positive_radius_m=5.0, positive_max_angle_deg=0.0,
-               augment_flip=0.0, augment_photometric=0.0, val_every_epochs=1, lr_step_epochs=8, precision="fp32")
+               augment_flip=0.0, augment_photometric=0.0, augment_shadow=0.0, val_every_epochs=1, lr_step_epochs=8,
+               precision="fp32")
 
 
 def _cfg(epochs: int, **train):

@@ -105,3 +105,20 @@ def test_flip_pairs_mirrors_both_images_together():
     assert torch.equal(photometric(rgb, np.random.default_rng(0), 0.0), rgb)
     out = photometric(torch.zeros(4, 3, 2, 2), np.random.default_rng(0), 1.0)
     assert out.shape == (4, 3, 2, 2) and not torch.equal(out[0], out[1])  # per-image jitter
+
+
+def test_cast_shadows_darkens_bands_only():
+    import torch
+
+    from stages.training.augment import _MEAN, _STD, cast_shadows
+
+    grey = torch.from_numpy(((np.full((3, 1, 1), 0.8, np.float32) - _MEAN[0]) / _STD[0]))
+    rgb = grey.expand(6, 3, 16, 32).clone()
+    out = cast_shadows(rgb, np.random.default_rng(1), 0.5)
+    assert torch.equal(cast_shadows(rgb, np.random.default_rng(1), 0.0), rgb)
+    u = out * torch.from_numpy(_STD) + torch.from_numpy(_MEAN)  # back to [0, 1]
+    changed = (u < 0.8 - 1e-4).any(dim=(1, 2, 3))
+    assert 0 < int(changed.sum()) < 6  # about half the images get shadows
+    assert float(u.min()) >= 0.8 * 0.35 ** 3 - 1e-4 and float(u.max()) <= 0.8 + 1e-4  # only darker, bounded
+    dark = (u[:, 0] < 0.8 - 1e-4)
+    assert torch.equal(dark, (u[:, 1] < 0.8 - 1e-4))  # the same band on every channel
