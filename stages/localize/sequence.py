@@ -55,23 +55,16 @@ def map_chains(drive: np.ndarray, keyframe_index: np.ndarray, positions: np.ndar
     """Order map keyframes by (drive, keyframe index) and leave ``gap`` empty slots between drives."""
     drive = np.asarray(drive).astype(str)
     order = np.lexsort((np.asarray(keyframe_index), drive))
+    _, rank = np.unique(drive[order], return_inverse=True)  # drive number of each keyframe, in order
+    rank = rank.ravel()
     slot_of = np.empty(len(order), np.int64)
-    id_at: list[int] = []
-    steps: list[np.ndarray] = []
-    prev = None
-    for m in order:
-        if prev is not None and drive[m] != drive[prev]:
-            id_at.extend([-1] * gap)
-        slot_of[m] = len(id_at)
-        id_at.append(int(m))
-        prev = m
-    for d in np.unique(drive):
-        ids = order[drive[order] == d]
-        if len(ids) > 1:
-            steps.append(np.linalg.norm(np.diff(positions[ids], axis=0), axis=1))
-    all_steps = np.concatenate(steps) if steps else np.array([5.0])
+    slot_of[order] = np.arange(len(order)) + gap * rank  # vectorised: maps of 1M keyframes too
+    id_at = np.full(len(order) + gap * (int(rank[-1]) if len(rank) else 0), -1, np.int64)
+    id_at[slot_of[order]] = order
+    same = rank[1:] == rank[:-1]  # consecutive keyframes of one drive
+    all_steps = np.linalg.norm(np.diff(np.asarray(positions)[order], axis=0), axis=1)[same]
     spacing = float(np.median(all_steps[all_steps > 0])) if (all_steps > 0).any() else 5.0
-    return MapChains(slot_of=slot_of, id_at=np.asarray(id_at, np.int64), spacing_m=spacing)
+    return MapChains(slot_of=slot_of, id_at=id_at, spacing_m=spacing)
 
 
 def evidence(topk_ids: np.ndarray, topk_scores: np.ndarray, n_map: int) -> np.ndarray:
