@@ -151,6 +151,11 @@ class LocalizeConfig:
     # gave the same, 30 m/s 0.02-0.05 less. Raise the speed bound for highway drives.
     sequence_jump: float = 4.0  # cost of leaving the mapped drive's chain, in units of one query's evidence
     sequence_max_speed_mps: float = 20.0  # bounds how many map keyframes the car passes between two queries
+    # "smooth": each query's match from the whole drive (forward-backward, for recorded logs); "causal":
+    # from its past only, as a car would run it online. Demo, same per-image matches: 0.76 causal, 0.87 smooth.
+    sequence_mode: str = "smooth"
+    sequence_step_cost: float = 0.05  # per keyframe moved between two queries (demo, smoothed: 0.873 -> 0.886)
+    sequence_search_k: int = 100  # per-image matches the filter weighs (demo, smoothed, cost 0.05: 50 -> 100: 0.873 -> 0.886)
 
 
 @dataclass(frozen=True)

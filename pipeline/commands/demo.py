@@ -2,7 +2,7 @@
 
 simulate (map drive 0, query drive 1, short training drives 3-5) -> ingest -> train (tiny preset, on
 drive 0 and the training drives, never the query drive) -> build-map (drive 0, 5 m keyframes) ->
-localize (drive 1's camera images only, sequence filter) -> evaluate. Each stage runs through the same CLI commands a
+localize (drive 1's camera images only, sequence smoothing over the drive) -> evaluate. Each stage runs through the same CLI commands a
 user would type, so the demo exercises exactly the product's paths; every artefact stays in ``--out``.
 """
 from __future__ import annotations

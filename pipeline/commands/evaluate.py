@@ -37,7 +37,8 @@ def command(ui, poses: Path, out_dir: Path | None, threshold_m: float) -> None:
             f"threshold {threshold_m:g} m")
     rows = []
     seq = metrics.get("sequence_window", 0)
-    ranked = [(f"{p} (sequence ~{seq} frames)" if seq else p, r) for p, r in metrics["protocols"].items()]
+    how = "smoothed" if metrics.get("sequence_mode") == "smooth" else "filtered"
+    ranked = [(f"{p} (sequence {how}, ~{seq} frames)" if seq else p, r) for p, r in metrics["protocols"].items()]
     ranked += [(f"{p} (each image alone)", r) for p, r in metrics.get("image_only", {}).items()]
     for proto, r in ranked:
         rows.append([proto, r["queries"], r["evaluable"], r["excluded_no_gt"] + r["excluded_unmapped"],

@@ -36,12 +36,15 @@ def parse_metres(value: str | None) -> float | None:
 @click.option("--sequence", "sequence", type=int, default=None, metavar="N",
               help="Filter matches over the last ~N camera frames along the map's drives (0: each image alone; "
                    "default: config localize.sequence_window). The image's own match stays in image_* columns.")
+@click.option("--sequence-mode", "sequence_mode", type=click.Choice(["smooth", "causal"]), default=None,
+              help="smooth: each match from the whole drive (forward-backward); causal: from past frames only, as "
+                   "online (default: config localize.sequence_mode).")
 @click.option("--model", "model", default=None, metavar="NAME|FILE", help="Model (default: the one the map was built with).")
 @click.option("--camera-topic", default=None, help="Camera topic (default: found by message type).")
 @executor_options
 @config_options
 @click.pass_obj
-def command(ui, logs, workspace, map_ref, out, every, keyframes, top_k, sequence, model, camera_topic, executor, ray_address, workers,
+def command(ui, logs, workspace, map_ref, out, every, keyframes, top_k, sequence, sequence_mode, model, camera_topic, executor, ray_address, workers,
             preset, config_path, overrides) -> None:
     """Localize each LOG's camera images (no LiDAR needed) and write poses.parquet."""
     from dataclasses import replace
@@ -52,6 +55,7 @@ def command(ui, logs, workspace, map_ref, out, every, keyframes, top_k, sequence
     from stages.index.store import resolve
     from stages.localize.poses_io import write_poses
     from stages.localize.run import build_poses_table, check_compatible, concat_columns, localize_log
+    from stages.localize.sequence import MODES as SEQUENCE_MODES
     from stages.localize.sequence import SequenceParams
 
     if every is not None and keyframes is not None:
@@ -65,8 +69,12 @@ def command(ui, logs, workspace, map_ref, out, every, keyframes, top_k, sequence
     window = sequence if sequence is not None else cfg.localize.sequence_window
     if window < 0:
         raise ConfigError(f"--sequence must be >= 0 frames, got {window}")
-    seq = SequenceParams(window=window, jump=cfg.localize.sequence_jump,
-                         max_speed_mps=cfg.localize.sequence_max_speed_mps) if window > 0 else None
+    mode = sequence_mode or cfg.localize.sequence_mode
+    if mode not in SEQUENCE_MODES:
+        raise ConfigError(f"localize.sequence_mode {mode!r}: choose one of {', '.join(SEQUENCE_MODES)}")
+    lc = cfg.localize
+    seq = SequenceParams(window=window, jump=lc.sequence_jump, max_speed_mps=lc.sequence_max_speed_mps,
+                         search_k=lc.sequence_search_k, step_cost=lc.sequence_step_cost, mode=mode) if window > 0 else None
     ws = Workspace.resolve(workspace)
     folder, _ = resolve(ws.maps_dir, map_ref)  # CURRENT read once: later switches do not affect this run
     lmap = open_map(folder)
@@ -80,7 +88,7 @@ def command(ui, logs, workspace, map_ref, out, every, keyframes, top_k, sequence
     encoder, _ = click.get_current_context().with_resource(executor_encoder(model_path, executor, ray_address, workers))
     check_compatible(lmap, encoder, preset)
     source = replace(cfg.source, camera_topic=camera_topic) if camera_topic else cfg.source
-    how = f", sequence filter over ~{window} frames" if seq else ""
+    how = f", sequence {'smoothing' if mode == 'smooth' else 'filter'} over ~{window} frames" if seq else ""
     ui.info(f"localizing {len(logs)} log(s) against map {m.name} {m.version} ({m.keyframe_count} keyframes){how}")
     parts = []
     for log in logs:
@@ -95,6 +103,6 @@ def command(ui, logs, workspace, map_ref, out, every, keyframes, top_k, sequence
         med = f", median error {sorted(errs)[len(errs) // 2]:.1f} m" if errs else ""
         ui.info(f"  {log.name}: {len(cols['stamp_ns'])} queries ({cols['protocol'][0] if cols['protocol'] else '-'}){med}")
         parts.append(cols)
-    table = build_poses_table(concat_columns(parts), lmap, top_k, window)
+    table = build_poses_table(concat_columns(parts), lmap, top_k, window, mode if seq else "")
     write_poses(table, out)
     ui.info(f"wrote {out} ({table.num_rows} rows)")

@@ -54,6 +54,8 @@ def evaluate_table(table: pa.Table, threshold_m: float = 10.0, thresholds_m=SWEE
     window = int(meta.get("sequence_window", "0") or 0)
     out = {"map_name": meta.get("map_name"), "map_version": meta.get("map_version"), "map_keyframes": map_n,
            "threshold_m": float(threshold_m), "sequence_window": window,
+           # 1.1 files before smoothing existed were filtered causally
+           "sequence_mode": (meta.get("sequence_mode") or "causal") if window else "",
            "protocols": _per_protocol(a, map_n, threshold_m, thresholds_m)}
     if has_image_columns(table):
         # the same queries ranked by each image alone: what the descriptor does without the filter

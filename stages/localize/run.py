@@ -281,9 +281,10 @@ def concat_columns(parts: list[dict[str, list]]) -> dict[str, list]:
     return out
 
 
-def build_poses_table(columns: dict[str, list], lmap: LoadedMap, top_k: int, sequence_window: int = 0):
-    """The poses table with file metadata (map name, version, keyframes, asked top-k, sequence window)."""
+def build_poses_table(columns: dict[str, list], lmap: LoadedMap, top_k: int, sequence_window: int = 0,
+                      sequence_mode: str = ""):
+    """The poses table with file metadata (map name, version, keyframes, asked top-k, sequence window and mode)."""
     m = lmap.manifest
     return poses_table(columns, {"map_name": m.name, "map_version": m.version,
                                  "map_keyframes": m.keyframe_count, "top_k": top_k,
-                                 "sequence_window": sequence_window})
+                                 "sequence_window": sequence_window, "sequence_mode": sequence_mode})

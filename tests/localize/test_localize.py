@@ -64,15 +64,23 @@ def test_build_map_cli_then_localize_revisit(env, run_cli):
     seq = root / "seq.parquet"
     code, out, err = run_cli("localize", str(log), "--workspace", str(ws), "--out", str(seq), "--sequence", "4")
     assert code == 0, err
-    assert "sequence filter over ~4 frames" in out
+    assert "sequence smoothing over ~4 frames" in out  # a recorded drive: smoothed over all of it by default
     s = read_poses(seq)
     assert s.column("match_keyframe_index").to_pylist() == list(range(12))
     assert s.column("image_match_id").to_pylist() == t.column("match_id").to_pylist()
     np.testing.assert_allclose(s.column("image_error_m").to_pylist(), np.hypot(0.5, 1.5), atol=1e-6)
-    assert poses_metadata(s)["sequence_window"] == "4"
+    assert (poses_metadata(s)["sequence_window"], poses_metadata(s)["sequence_mode"]) == ("4", "smooth")
     code, out, err = run_cli("evaluate", str(seq), "--out", str(root / "ev-seq"))
     assert code == 0, err
-    assert "revisit (sequence ~4 frames)" in out and "revisit (each image alone)" in out
+    assert "revisit (sequence smoothed, ~4 frames)" in out and "revisit (each image alone)" in out
+    code, out, err = run_cli("localize", str(log), "--workspace", str(ws), "--out", str(seq), "--sequence", "4",
+                             "--sequence-mode", "causal")
+    assert code == 0 and "sequence filter over ~4 frames" in out, err
+    assert poses_metadata(read_poses(seq))["sequence_mode"] == "causal"
+    assert read_poses(seq).column("match_keyframe_index").to_pylist() == list(range(12))
+    code, out, err = run_cli("localize", str(log), "--workspace", str(ws), "--out", str(seq), "--sequence", "4",
+                             "--set", "localize.sequence_mode=online")
+    assert code != 0 and "localize.sequence_mode 'online'" in err
     code, out, err = run_cli("localize", str(log), "--workspace", str(ws), "--out", str(seq), "--sequence", "-1")
     assert code != 0 and "--sequence must be >= 0" in err
 

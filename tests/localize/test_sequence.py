@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from stages.localize.sequence import SequenceParams, evidence, filter_matches, map_chains
+from stages.localize.sequence import SequenceParams, band_max, evidence, filter_matches, map_chains
 
 
 def _map(n_per_drive: int = 40, spacing_m: float = 5.0):
@@ -86,3 +86,76 @@ def test_motion_band_comes_from_stamps():
     assert fast[1, 0] == 2  # id 2 (5 m on) is reachable, id 10 (25 m) is not worth the jump
     slow = filter_matches(ids, scores, np.array([0, 2_000_000_000]), ch, params)[0]
     assert slow[1, 0] == 10  # after 2 s, 25 m is within the band and its evidence wins
+
+
+def _brute_smooth(ids, scores, stamps, ch, p):
+    """Reference smoother: every forward and backward array kept, bands by explicit loops."""
+    gamma = 1.0 - 1.0 / p.window
+    valid = ch.id_at >= 0
+    L, Q = len(ch.id_at), len(stamps)
+    E = np.zeros((Q, L))
+    for q in range(Q):
+        E[q, ch.slot_of] = evidence(ids[q], scores[q], len(ch.slot_of))
+
+    def one_pass(order):
+        out, a, prev = np.zeros((Q, L)), None, None
+        for q in order:
+            if a is None:
+                a = np.where(valid, E[q], -1e9)
+            else:
+                band = int(min(p.max_band, np.ceil(p.max_speed_mps * abs(stamps[q] - stamps[prev]) * 1e-9 / ch.spacing_m)))
+                stay = np.array([max(a[m + j] - p.step_cost * abs(j) for j in range(-band, band + 1) if 0 <= m + j < L)
+                                 for m in range(L)])
+                a = np.where(valid, E[q] + gamma * np.maximum(stay, a.max() - p.jump / gamma), -1e9)
+                a = a - a[valid].max()
+            out[q], prev = a, q
+        return out
+
+    M = one_pass(range(Q)) + one_pass(range(Q - 1, -1, -1)) - E
+    return np.where(valid, M, -1e9)
+
+
+def test_smoother_sees_the_future_where_the_causal_filter_cannot():
+    drive, kf, pos = _map(40)
+    ch = map_chains(drive, kf, pos, gap=26)
+    truth = 2 * np.arange(30)
+    rng = np.random.default_rng(1)
+    decoys = 2 * rng.integers(0, 40, 30) + 1
+    confuse = np.zeros(30, bool)
+    confuse[[0, 9, 17]] = True  # the first frame has no past to correct it
+    ids, scores = _queries(truth, decoys, confuse)
+    stamps = (np.arange(30) * 0.5e9).astype(np.int64)
+    causal = filter_matches(ids, scores, stamps, ch, SequenceParams(window=8, jump=1.0, mode="causal"))[0]
+    assert causal[0, 0] == decoys[0]  # frame 0 alone: the decoy wins
+    smooth = filter_matches(ids, scores, stamps, ch, SequenceParams(window=8, jump=1.0, mode="smooth"))[0]
+    assert (smooth[:, 0] == truth).sum() == 30
+
+
+def test_smoother_blocks_match_a_full_forward_backward_pass():
+    drive, kf, pos = _map(12)
+    ch = map_chains(drive, kf, pos, gap=4)
+    rng = np.random.default_rng(3)
+    for q_count in (1, 7, 23):  # 23: blocks of 5 with a short last block
+        ids = np.stack([rng.permutation(24)[:5] for _ in range(q_count)])
+        scores = np.sort(rng.random((q_count, 5)).astype(np.float32), axis=1)[:, ::-1]
+        stamps = np.sort(rng.integers(0, 20_000_000_000, q_count))
+        p = SequenceParams(window=6, jump=2.0, max_speed_mps=12.0, max_band=3, step_cost=0.1, mode="smooth")
+        got = filter_matches(ids, scores, stamps, ch, p, k=1)[0]
+        M = _brute_smooth(ids, scores, stamps, ch, p)
+        # the chosen keyframe is a best one of the reference's (ties: either)
+        best = M.max(axis=1)
+        np.testing.assert_allclose(M[np.arange(q_count), ch.slot_of[got[:, 0]]], best, atol=1e-5)
+
+
+def test_band_max_with_step_cost():
+    a = np.array([0.0, 5.0, 0.0, 0.0, 9.0, 0.0])
+    np.testing.assert_allclose(band_max(a, 2, 1.0), [4.0, 5.0, 7.0, 8.0, 9.0, 8.0])
+    np.testing.assert_allclose(band_max(a, 1, 0.0), [5.0, 5.0, 5.0, 9.0, 9.0, 9.0])
+    np.testing.assert_allclose(band_max(a, 0, 1.0), a)
+
+
+def test_unknown_mode_is_refused():
+    import pytest
+
+    with pytest.raises(ValueError, match="causal, smooth"):
+        SequenceParams(mode="viterbi")
