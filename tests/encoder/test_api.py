@@ -133,3 +133,17 @@ def test_depth_resize_takes_min_of_valid_and_maps_inverted():
     x = depth_to_input(np.full((1, 32, 64), 20.0, np.float32), cfg)
     assert x.shape == (1, 3, 32, 64)
     np.testing.assert_allclose(x[0, :, 0, 0], (0.75 - 0.449) / 0.226, atol=1e-3)
+
+
+def test_rgb_input_is_imagenet_normalised_channels_first():
+    rgb = np.zeros((2, 32, 64, 3), np.uint8)
+    rgb[0, :, :, 0] = 255  # red
+    rgb[1, 5, 7] = (0, 128, 255)
+    x = rgb_to_input(rgb, CFG)
+    assert x.shape == (2, 3, 32, 64) and x.dtype == np.float32 and x.flags["C_CONTIGUOUS"]
+    mean, std = np.array([0.485, 0.456, 0.406]), np.array([0.229, 0.224, 0.225])
+    np.testing.assert_allclose(x[0, :, 3, 3], (np.array([1.0, 0.0, 0.0]) - mean) / std, atol=1e-6)
+    np.testing.assert_allclose(x[1, :, 5, 7], (np.array([0.0, 128 / 255, 1.0]) - mean) / std, atol=1e-6)
+    # another size is area-resized first: a uniform image stays uniform
+    big = np.full((1, 64, 128, 3), 51, np.uint8)
+    np.testing.assert_allclose(rgb_to_input(big, CFG)[0, :, 10, 10], (0.2 - mean) / std, atol=1e-6)
