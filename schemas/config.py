@@ -123,6 +123,7 @@ class TrainConfig:
     augment_flip: float = 0.0  # probability of mirroring a (camera, depth) pair together
     augment_photometric: float = 0.0  # strength of exposure / gamma / white-balance jitter of camera images
     augment_shadow: float = 0.0  # probability of darkening random slanted bands of a camera image (cast shadows)
+    augment_relight: float = 0.0  # probability of scaling random vertical segments of a camera image (facades in sun/shade)
     # 'fp32' | 'bf16' (trunk under bfloat16 autocast, channels_last; NMF, NetVLAD and the loss in fp32) |
     # 'auto' (bf16 where the CPU has AMX/AVX512-BF16 or on CUDA, else fp32)
     precision: str = "fp32"
@@ -156,6 +157,11 @@ class LocalizeConfig:
     sequence_mode: str = "smooth"
     sequence_step_cost: float = 0.05  # per keyframe moved between two queries (demo, smoothed: 0.873 -> 0.886)
     sequence_search_k: int = 100  # per-image matches the filter weighs (demo, smoothed, cost 0.05: 50 -> 100: 0.873 -> 0.886)
+    # smooth mode: a second pass that keeps the car near its own local speed along the first pass's path
+    # (measured over +-sequence_speed_window queries; no odometry). Demo drive 1, four models: mean
+    # recall@1 0.888 -> 0.931 (speed cost 0.4, window 20).
+    sequence_speed_cost: float = 0.4
+    sequence_speed_window: int = 20
 
 
 @dataclass(frozen=True)

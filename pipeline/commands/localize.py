@@ -74,7 +74,8 @@ def command(ui, logs, workspace, map_ref, out, every, keyframes, top_k, sequence
         raise ConfigError(f"localize.sequence_mode {mode!r}: choose one of {', '.join(SEQUENCE_MODES)}")
     lc = cfg.localize
     seq = SequenceParams(window=window, jump=lc.sequence_jump, max_speed_mps=lc.sequence_max_speed_mps,
-                         search_k=lc.sequence_search_k, step_cost=lc.sequence_step_cost, mode=mode) if window > 0 else None
+                         search_k=lc.sequence_search_k, step_cost=lc.sequence_step_cost, mode=mode,
+                         speed_cost=lc.sequence_speed_cost, speed_window=lc.sequence_speed_window) if window > 0 else None
     ws = Workspace.resolve(workspace)
     folder, _ = resolve(ws.maps_dir, map_ref)  # CURRENT read once: later switches do not affect this run
     lmap = open_map(folder)

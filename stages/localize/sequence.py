@@ -28,6 +28,14 @@ filter's lag after ambiguous stretches and after the car re-enters the mapped ar
 same per-image matches, recall@1 0.76 causal -> 0.87 smoothed). The forward arrays are kept only at
 every ~sqrt(Q)-th query and recomputed block by block on the way back, so memory is O(sqrt(Q) * N).
 
+With ``speed_cost`` > 0 the smoother runs twice: the first pass's best path gives the car's local speed
+(keyframes per second over +-``speed_window`` queries, jumps left out: ``path_speed``), and the second
+pass charges ``speed_cost * | |j| - v dt |`` for moving j keyframes where the car's speed v predicts
+``v dt``. Why: where neighbouring keyframes look alike, the first pass's path slides two keyframes ahead
+or behind (10-15 m, just past the recall threshold) at no cost; a car does not change speed that way.
+The speed comes from the path itself, not from odometry, so stops and speed changes are followed over
+the window. On the demo (four models, the same drive-1 queries) mean recall@1 rose 0.888 -> 0.931.
+
 The filter's own ranking (top-k of ``a_t``) replaces the per-image ranking; ``localize`` keeps the
 per-image best match in ``image_*`` columns so both can be evaluated.
 """
@@ -52,6 +60,8 @@ class SequenceParams:
     max_band: int = 25  # at most this many keyframes passed between two queries (slow rates, big gaps)
     search_k: int = 50  # per-image matches the filter takes as evidence (more than the stored top-k)
     step_cost: float = 0.0  # cost per keyframe moved between two queries (prefers smooth paths)
+    speed_cost: float = 0.0  # smooth mode: cost per keyframe of deviation from the path's own local speed
+    speed_window: int = 10  # queries on each side over which that local speed is measured
     mode: str = "causal"  # "causal": each query from its past only (online); "smooth": from the whole drive
 
     def __post_init__(self):
@@ -96,17 +106,43 @@ def evidence(topk_ids: np.ndarray, topk_scores: np.ndarray, n_map: int) -> np.nd
     return e
 
 
-def band_max(a: np.ndarray, band: int, step_cost: float) -> np.ndarray:
-    """``max_{|j| <= band} a[m + j] - step_cost * |j|`` for every slot m (slots beyond the ends: NEG)."""
+def band_max(a: np.ndarray, band: int, step_cost: float, speed_cost: float = 0.0, expect: float = 0.0) -> np.ndarray:
+    """``max_{|j| <= band} a[m + j] - step_cost |j| - speed_cost | |j| - expect |`` for every slot m.
+
+    ``expect`` is how many keyframes the car is expected to pass (either direction); slots beyond the
+    ends count as NEG.
+    """
     if band <= 0:
         return a
-    if step_cost <= 0:
+    if step_cost <= 0 and speed_cost <= 0:
         return maximum_filter1d(a, size=2 * band + 1, mode="constant", cval=NEG)
-    out = a.copy()
+    out = a - speed_cost * abs(expect)
     for j in range(1, band + 1):
-        np.maximum(out[j:], a[:-j] - step_cost * j, out=out[j:])
-        np.maximum(out[:-j], a[j:] - step_cost * j, out=out[:-j])
+        cost = step_cost * j + speed_cost * abs(j - expect)
+        np.maximum(out[j:], a[:-j] - cost, out=out[j:])
+        np.maximum(out[:-j], a[j:] - cost, out=out[:-j])
     return out
+
+
+def path_speed(slots: np.ndarray, stamps_ns: np.ndarray, half_window: int, max_step: int) -> np.ndarray:
+    """(Q,) keyframes per second along a path (time order), each over its +-``half_window`` queries.
+
+    Steps longer than ``max_step`` slots are jumps between chains or wrong stretches, not motion: they
+    are left out. A query whose window has no step left takes the path's overall speed.
+    """
+    Q = len(slots)
+    if Q < 2:
+        return np.zeros(Q)
+    d = np.abs(np.diff(slots)).astype(np.float64)
+    dt = np.diff(np.asarray(stamps_ns, np.float64)) * 1e-9
+    ok = (d <= max_step) & (dt > 0)
+    d, dt = np.where(ok, d, 0.0), np.where(ok, dt, 0.0)
+    overall = d.sum() / dt.sum() if dt.sum() > 0 else 0.0
+    cd, ct = np.concatenate([[0.0], np.cumsum(d)]), np.concatenate([[0.0], np.cumsum(dt)])
+    i = np.arange(Q)
+    lo, hi = np.maximum(i - half_window, 0), np.minimum(i + half_window, Q - 1)  # steps lo..hi-1
+    dist, time = cd[hi] - cd[lo], ct[hi] - ct[lo]
+    return np.where(time > 0, dist / np.where(time > 0, time, 1.0), overall)
 
 
 class _Recursion:
@@ -118,6 +154,7 @@ class _Recursion:
         self.gamma = 1.0 - 1.0 / max(params.window, 1)
         self.valid = chains.id_at >= 0
         self.L = len(chains.id_at)
+        self.speed: np.ndarray | None = None  # (Q,) keyframes/s: the speed prior's, once known
 
     def evidence(self, q: int) -> np.ndarray:
         """(L,) evidence of query q on the laid-out slots."""
@@ -133,7 +170,11 @@ class _Recursion:
         p = self.p
         dt = abs(float(self.stamps[q] - self.stamps[prev])) * 1e-9
         band = int(min(p.max_band, np.ceil(p.max_speed_mps * dt / max(self.chains.spacing_m, 1e-3))))
-        stay = band_max(a, band, p.step_cost)
+        if self.speed is not None and p.speed_cost > 0:
+            expect = 0.5 * (self.speed[q] + self.speed[prev]) * dt
+            stay = band_max(a, band, p.step_cost, p.speed_cost, expect)
+        else:
+            stay = band_max(a, band, p.step_cost)
         a = np.where(self.valid, e + self.gamma * np.maximum(stay, a.max() - p.jump / self.gamma), NEG)
         return a - a[self.valid].max()  # keep the numbers bounded; the ranking is unchanged
 
@@ -179,7 +220,24 @@ def filter_matches(topk_ids: np.ndarray, topk_scores: np.ndarray, stamps_ns: np.
         for q, a in rec.run(order):
             emit(q, a)
         return out_ids, out_scores
-    # smooth: forward states kept at block starts, recomputed per block while the backward pass walks back
+    best = _smooth(rec, order, Q, lambda q, score: None)
+    if params.speed_cost > 0 and Q > 1:
+        # second pass: the same smoother, with the car's local speed along the first pass's path as a prior
+        path = chains.slot_of[np.maximum(best[order], 0)]
+        band = int(min(params.max_band, np.ceil(params.max_speed_mps * np.median(np.diff(rec.stamps[order])) * 1e-9
+                                                 / max(chains.spacing_m, 1e-3)))) if Q > 1 else 1
+        rec.speed = np.empty(Q)
+        rec.speed[order] = path_speed(path, rec.stamps[order], params.speed_window, max(band, 1))
+    _smooth(rec, order, Q, emit)
+    return out_ids, out_scores
+
+
+def _smooth(rec: _Recursion, order: np.ndarray, Q: int, emit) -> np.ndarray:
+    """One forward-backward pass; calls ``emit(q, max-marginal)`` per query, returns each query's best id.
+
+    Forward states are kept at block starts (every ~sqrt(Q) queries) and recomputed per block while the
+    backward pass walks back, so memory is O(sqrt(Q) L).
+    """
     block = max(1, int(np.ceil(np.sqrt(Q))))
     starts: dict[int, tuple[np.ndarray, int]] = {}  # position in order -> (a before it, its predecessor)
     a, prev = None, None
@@ -187,6 +245,7 @@ def filter_matches(topk_ids: np.ndarray, topk_scores: np.ndarray, stamps_ns: np.
         if pos % block == 0:
             starts[pos] = (a, prev)
         a, prev = a_next, q
+    best = np.full(Q, -1, np.int64)
     b, b_prev = None, None
     for s in sorted(starts, reverse=True):
         a0, p0 = starts[s]
@@ -195,5 +254,7 @@ def filter_matches(topk_ids: np.ndarray, topk_scores: np.ndarray, stamps_ns: np.
             q = int(order[pos])
             b = rec.step(b, q, b_prev)
             b_prev = q
-            emit(q, np.where(rec.valid, fwd[pos - s] + b - rec.evidence(q), NEG))
-    return out_ids, out_scores
+            score = np.where(rec.valid, fwd[pos - s] + b - rec.evidence(q), NEG)
+            best[q] = rec.chains.id_at[int(np.argmax(score))]
+            emit(q, score)
+    return best

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from stages.localize.sequence import SequenceParams, band_max, evidence, filter_matches, map_chains
+from stages.localize.sequence import SequenceParams, band_max, evidence, filter_matches, map_chains, path_speed
 
 
 def _map(n_per_drive: int = 40, spacing_m: float = 5.0):
@@ -159,3 +159,39 @@ def test_unknown_mode_is_refused():
 
     with pytest.raises(ValueError, match="causal, smooth"):
         SequenceParams(mode="viterbi")
+
+
+def test_band_max_with_a_speed_prior():
+    a = np.array([0.0, 5.0, 0.0, 0.0, 9.0, 0.0])
+    # expect 1 keyframe per query: staying costs 0.5, one step 0, two steps 0.5 (and 0.1 per step moved)
+    got = band_max(a, 2, 0.1, 0.5, 1.0)
+    want = [max(a[m + j] - 0.1 * abs(j) - 0.5 * abs(abs(j) - 1.0) for j in range(-2, 3) if 0 <= m + j < 6) for m in range(6)]
+    np.testing.assert_allclose(got, want)
+    np.testing.assert_allclose(got[[0, 3]], [4.9, 8.9])
+
+
+def test_path_speed_is_local_and_skips_jumps():
+    stamps = (np.arange(12) * 0.5e9).astype(np.int64)
+    slots = np.array([0, 1, 2, 3, 4, 4, 4, 4, 50, 51, 52, 53])  # moving, stopped, a jump, moving
+    v = path_speed(slots, stamps, half_window=1, max_step=3)
+    np.testing.assert_allclose(v[[1, 2, 6, 10]], [2.0, 2.0, 0.0, 2.0])  # keyframes per second
+    assert (v[7], v[8]) == (0.0, 2.0)  # the jump between them is left out of both windows
+    np.testing.assert_allclose(path_speed(slots, stamps, 100, 3), 7 / 5.0)  # 7 keyframes in 5 s of steps
+
+
+def test_speed_prior_keeps_the_path_off_look_alike_neighbours():
+    drive, kf, pos = _map(60)
+    ch = map_chains(drive, kf, pos, gap=26)
+    # the car passes one keyframe per query; on two stretches the images prefer the keyframe two ahead
+    # (or behind) by a hair, as overlapping views do on the demo
+    truth = 2 * (np.arange(40) + 3)
+    ids, scores = np.zeros((40, 5), np.int64), np.zeros((40, 5), np.float32)
+    for t in range(40):
+        off = [2, 0, 1, 3, -1] if 15 <= t < 22 else [-2, 0, -1, 1, -3] if 28 <= t < 33 else [0, 1, -1, 2, -2]
+        ids[t] = [2 * (t + 3 + o) for o in off]
+        scores[t] = [0.9, 0.88 if off[0] else 0.85, 0.8, 0.7, 0.6]
+    stamps = (np.arange(40) * 0.5e9).astype(np.int64)
+    plain = filter_matches(ids, scores, stamps, ch, SequenceParams(window=8, mode="smooth"))[0][:, 0]
+    prior = filter_matches(ids, scores, stamps, ch, SequenceParams(window=8, mode="smooth", speed_cost=0.4,
+                                                                   speed_window=10))[0][:, 0]
+    assert (plain == truth).sum() == 28 and (prior == truth).sum() == 38
