@@ -46,6 +46,8 @@ def _tiny() -> ModalinkConfig:
                           positive_radius_m=3.0, positive_max_angle_deg=35.0, negative_radius_m=10.0,
                           lr=1e-3, lr_step_epochs=100, warmup_fraction=0.2, aux_weight=1.0,
                           augment_flip=0.5, augment_photometric=1.0, augment_shadow=0.6, augment_prob=0.0,
+                          # facades in sun / shade (50 epochs, same seed: drive-1 recall@1 per image 0.382 -> 0.458)
+                          augment_relight=0.6,
                           val_every_epochs=5,
                           # bf16 trunk where the CPU has AMX/AVX512-BF16: 1.9x the steps in the same 5 minutes,
                           # revisit recall@1 0.36 -> 0.44 (same data, same seed)

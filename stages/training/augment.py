@@ -91,17 +91,52 @@ def cast_shadows(rgb, rng: np.random.Generator, prob: float):
     if prob <= 0:
         return rgb
     b, _c, h, w = rgb.shape
+    sel = np.flatnonzero(rng.random(b) < prob)
+    if len(sel) == 0:
+        return rgb
+    # all bands of the batch at once (a Python loop per band cost ~7 % of a training step)
+    counts = rng.integers(1, 4, len(sel))
+    nb = int(counts.sum())
+    x0, slant = rng.uniform(-0.5, 1.5, nb) * w, rng.uniform(-4.0, 4.0, nb)
+    half = rng.uniform(0.05, 0.5, nb) * w / 2
+    top, dark = rng.uniform(0.0, 0.8, nb) * h, rng.uniform(0.35, 0.7, nb)
+    yy = np.arange(h, dtype=np.float32).reshape(1, h, 1)
+    xx = np.arange(w, dtype=np.float32).reshape(1, 1, w)
+    col = lambda v: v.astype(np.float32).reshape(-1, 1, 1)
+    band = (np.abs(xx - (col(x0) + col(slant) * (yy - h))) < col(half)) & (yy > col(top))
+    factor = np.where(band, col(dark), np.float32(1.0))
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    gain = np.ones((b, 1, h, w), np.float32)
+    gain[sel, 0] = np.multiply.reduceat(factor, starts, axis=0)  # bands of one image multiply
     mean, std = torch.from_numpy(_MEAN).to(rgb), torch.from_numpy(_STD).to(rgb)
-    u = rgb * std + mean
-    yy = torch.arange(h, dtype=torch.float32, device=rgb.device).view(h, 1)
-    xx = torch.arange(w, dtype=torch.float32, device=rgb.device).view(1, w)
-    gain = torch.ones(b, 1, h, w, dtype=rgb.dtype, device=rgb.device)
+    return ((rgb * std + mean) * torch.from_numpy(gain).to(rgb)).clamp(0, 1).sub(mean).div(std)
+
+
+def relight_facades(rgb, rng: np.random.Generator, prob: float):
+    """Scale 2-6 random vertical segments of a camera image by gains in [0.55, 1.45] with probability ``prob``.
+
+    Why: when the sun moves, facades that faced it fall into shade and shaded ones light up; a street
+    seen under another sun is mostly that, column by column (buildings stand side by side). Segment
+    edges are softened over ~4 % of the width so the network cannot key on the seams. Measured (tiny,
+    50 epochs, same seed, with the shadows): drive-1 revisit recall@1 per image 0.382 -> 0.458 with prob 0.6.
+    """
+    import torch
+
+    if prob <= 0:
+        return rgb
+    b, _c, _h, w = rgb.shape
+    mean, std = torch.from_numpy(_MEAN).to(rgb), torch.from_numpy(_STD).to(rgb)
+    gains = np.ones((b, w), np.float32)
+    cols = np.arange(w)
+    soft = max(1, int(round(0.04 * w)))
+    kernel = np.ones(2 * soft + 1, np.float32) / (2 * soft + 1)
     for i in range(b):
         if rng.random() >= prob:
             continue
-        for _ in range(int(rng.integers(1, 4))):
-            x0, slant = rng.uniform(-0.5, 1.5) * w, rng.uniform(-4.0, 4.0)
-            half = rng.uniform(0.05, 0.5) * w / 2
-            band = ((xx - (x0 + slant * (yy - h))).abs() < half) & (yy > rng.uniform(0.0, 0.8) * h)
-            gain[i, 0][band] *= float(rng.uniform(0.35, 0.7))
-    return ((u * gain).clamp(0, 1) - mean) / std
+        n = int(rng.integers(2, 7))
+        cuts = np.sort(rng.uniform(0, w, n - 1))
+        seg = np.searchsorted(cuts, cols)
+        g = rng.uniform(0.55, 1.45, n).astype(np.float32)[seg]
+        gains[i] = np.convolve(np.pad(g, soft, mode="edge"), kernel, mode="valid")
+    gain = torch.from_numpy(gains).to(rgb).view(b, 1, 1, w)
+    return (((rgb * std + mean) * gain).clamp(0, 1) - mean) / std

@@ -25,7 +25,7 @@ from stages.encoder.model import DEPTH, RGB, ModaLinkNet, config_to_dict, model_
 from stages.encoder.preprocess import depth_to_input, rgb_to_input
 from stages.encoder.resnet import load_backbone_weights
 from stages.io.atomic import write_json_atomic
-from stages.training.augment import augmented_depth, cast_shadows, flip_pairs, photometric
+from stages.training.augment import augmented_depth, cast_shadows, flip_pairs, photometric, relight_facades
 from stages.training.dataset import KeyframeStore
 from stages.training.kmeans import init_clusters
 from stages.training.loss import info_nce_loss, lazy_triplet_loss
@@ -313,6 +313,7 @@ class Trainer:
         pos = np.array([self._positive_of(int(q), rng) for q in local_q])
         g = self.train_idx
         rgb = cast_shadows(photometric(self._rgb_batch(g[local_q]), rng, tc.augment_photometric), rng, tc.augment_shadow)
+        rgb = relight_facades(rgb, rng, tc.augment_relight)
         depth = self._depth_batch(g[pos], rng)
         rgb, depth = flip_pairs(rgb, depth, rng, tc.augment_flip)
         P = self.store.positions_m

@@ -122,3 +122,19 @@ def test_cast_shadows_darkens_bands_only():
     assert float(u.min()) >= 0.8 * 0.35 ** 3 - 1e-4 and float(u.max()) <= 0.8 + 1e-4  # only darker, bounded
     dark = (u[:, 0] < 0.8 - 1e-4)
     assert torch.equal(dark, (u[:, 1] < 0.8 - 1e-4))  # the same band on every channel
+
+
+def test_relight_scales_whole_columns_within_bounds():
+    import torch
+
+    from stages.training.augment import _MEAN, _STD, relight_facades
+
+    grey = torch.from_numpy(((np.full((3, 1, 1), 0.5, np.float32) - _MEAN[0]) / _STD[0]))
+    rgb = grey.expand(8, 3, 16, 64).clone()
+    assert torch.equal(relight_facades(rgb, np.random.default_rng(0), 0.0), rgb)
+    out = relight_facades(rgb, np.random.default_rng(2), 1.0)
+    u = (out * torch.from_numpy(_STD) + torch.from_numpy(_MEAN)).numpy()
+    gain = u[:, 0, 0, :] / 0.5  # (B, W)
+    np.testing.assert_allclose(u, np.broadcast_to(0.5 * gain[:, None, None, :], u.shape), atol=1e-5)  # same on rows, channels
+    assert gain.min() >= 0.55 - 1e-4 and gain.max() <= 1.45 + 1e-4
+    assert all(np.ptp(g) > 0.05 for g in gain)  # every image got at least two different segments
