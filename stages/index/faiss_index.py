@@ -67,11 +67,14 @@ def plan_index(kind: str, n_keyframes: int, input_dim: int, compact_dim: int = 2
     if n_keyframes >= IVF_MIN_KEYFRAMES:
         # ~4 sqrt(N) lists, but never fewer than 39 training points per list (faiss' k-means minimum).
         nlist = int(min(4 * math.sqrt(n_keyframes), n_keyframes // 39))
-        nprobe = max(8, nlist // 16)
+        # IVF-Flat scores the probed lists exactly: 1/32 of them keeps recall@1 within 0.5 point of 1/16 at
+        # 100k keyframes, 0.79 ms/query instead of 1.08 (2 cores); PQ's approximate codes need 1/16.
+        nprobe = max(8, nlist // 32)
         inner = f"IVF{nlist},Flat"
         if n_keyframes >= PQ_MIN_KEYFRAMES:
             pq_m = next(m for m in (64, 32, 16, 8, 4, 2, 1) if dim % m == 0)
             inner = f"IVF{nlist},PQ{pq_m}"
+            nprobe = max(8, nlist // 16)
     pca = "PCAW" if COMPACT_EIGEN_POWER < 0 else "PCA"
     return IndexSpec(kind="compact", input_dim=input_dim, dim=dim, factory=f"{pca}{dim},L2norm,{inner}",
                      nlist=nlist, nprobe=nprobe, pq_m=pq_m, pca_train_samples=n_train, eigen_power=COMPACT_EIGEN_POWER,

@@ -53,8 +53,9 @@ def test_plan_grows_with_map_size():
     assert plan_index("compact", 10, 1280, 256).dim == 9  # never more components than samples - 1
     big = plan_index("compact", 100_000, 17408, 256)
     assert (big.dim, big.nlist, big.pq_m, big.pca_train_samples) == (256, 1264, 0, 4096)
-    assert big.factory == "PCA256,L2norm,IVF1264,Flat"
-    assert plan_index("compact", 2_000_000, 17408, 256).pq_m == 64
+    assert big.factory == "PCA256,L2norm,IVF1264,Flat" and big.nprobe == 1264 // 32  # exact lists: 1/32 probed
+    huge = plan_index("compact", 2_000_000, 17408, 256)
+    assert (huge.pq_m, huge.nlist, huge.nprobe) == (64, 5656, 5656 // 16)  # PQ codes: 1/16 probed
 
 
 def test_ivf_compact_keeps_nprobe_after_reload(tmp_path, monkeypatch):
