@@ -163,8 +163,8 @@ class _Recursion:
         return e
 
     def step(self, a: np.ndarray | None, q: int, prev: int | None) -> np.ndarray:
-        """a_q from a_prev (None: the first query of the pass)."""
-        e = self.evidence(q)
+        """a_q from a_prev (None: the first query of the pass); q's evidence stays in ``last_evidence``."""
+        e = self.last_evidence = self.evidence(q)
         if a is None:
             return np.where(self.valid, e, NEG)
         p = self.p
@@ -220,14 +220,16 @@ def filter_matches(topk_ids: np.ndarray, topk_scores: np.ndarray, stamps_ns: np.
         for q, a in rec.run(order):
             emit(q, a)
         return out_ids, out_scores
+    if params.speed_cost <= 0 or Q < 2:
+        _smooth(rec, order, Q, emit)
+        return out_ids, out_scores
     best = _smooth(rec, order, Q, lambda q, score: None)
-    if params.speed_cost > 0 and Q > 1:
-        # second pass: the same smoother, with the car's local speed along the first pass's path as a prior
-        path = chains.slot_of[np.maximum(best[order], 0)]
-        band = int(min(params.max_band, np.ceil(params.max_speed_mps * np.median(np.diff(rec.stamps[order])) * 1e-9
-                                                 / max(chains.spacing_m, 1e-3)))) if Q > 1 else 1
-        rec.speed = np.empty(Q)
-        rec.speed[order] = path_speed(path, rec.stamps[order], params.speed_window, max(band, 1))
+    # second pass: the same smoother, with the car's local speed along the first pass's path as a prior
+    path = chains.slot_of[np.maximum(best[order], 0)]
+    band = int(min(params.max_band, np.ceil(params.max_speed_mps * np.median(np.diff(rec.stamps[order])) * 1e-9
+                                             / max(chains.spacing_m, 1e-3))))
+    rec.speed = np.empty(Q)
+    rec.speed[order] = path_speed(path, rec.stamps[order], params.speed_window, max(band, 1))
     _smooth(rec, order, Q, emit)
     return out_ids, out_scores
 
@@ -254,7 +256,7 @@ def _smooth(rec: _Recursion, order: np.ndarray, Q: int, emit) -> np.ndarray:
             q = int(order[pos])
             b = rec.step(b, q, b_prev)
             b_prev = q
-            score = np.where(rec.valid, fwd[pos - s] + b - rec.evidence(q), NEG)
+            score = np.where(rec.valid, fwd[pos - s] + b - rec.last_evidence, NEG)
             best[q] = rec.chains.id_at[int(np.argmax(score))]
             emit(q, score)
     return best
