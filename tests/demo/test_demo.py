@@ -43,6 +43,7 @@ def test_demo_reduced_size_end_to_end(run_cli, tmp_path):
     metrics = json.loads((out / "eval" / "metrics.json").read_text())
     revisit = metrics["protocols"]["same-traversal"]
     assert metrics["sequence_window"] == 5 and "same-traversal" in metrics["image_only"]
+    assert metrics["sequence_mode"] == "smooth"  # a recorded drive: smoothed over all of it
     # Recompute recall@1 within 10 m by its definition: the top-1 match lies within 10 m of the truth,
     # over the queries that have a map keyframe within 10 m.
     gt = np.stack([np.array(poses[c], float) for c in ("gt_x", "gt_y", "gt_z")], axis=1)

@@ -9,7 +9,8 @@ from stages.localize.poses_io import poses_table
 FAR = (1000.0, 1000.0, 0.0)
 
 
-def make_table(queries: list[dict], map_keyframes: int, k: int = 10, map_name: str = "m", version: str = "v0001"):
+def make_table(queries: list[dict], map_keyframes: int, k: int = 10, map_name: str = "m", version: str = "v0001",
+               extra_meta: dict | None = None):
     """``queries``: dicts with gt (xyz or None), topk (list of xyz, padded to k with FAR), nearest (m or None),
     protocol, drive."""
     cols: dict[str, list] = {c: [] for c in ("stamp_ns", "query_index", "frame_index", "drive", *POSE_COLS, "match_id",
@@ -42,7 +43,8 @@ def make_table(queries: list[dict], map_keyframes: int, k: int = 10, map_name: s
             cols[c].append(v)
         cols["error_m"].append(float(np.linalg.norm(np.subtract(est, g))) if g is not None else None)
         cols["gt_nearest_map_m"].append(q.get("nearest"))
-    return poses_table(cols, {"map_name": map_name, "map_version": version, "map_keyframes": map_keyframes, "top_k": k})
+    return poses_table(cols, {"map_name": map_name, "map_version": version, "map_keyframes": map_keyframes, "top_k": k,
+                              **(extra_meta or {})})
 
 
 # Five revisit queries with known answers at 10 m (see test_metrics): one correct at 1, one at 2,

@@ -47,6 +47,16 @@ def test_protocols_are_separate_and_short_lists_give_none():
     assert same["drives"] == ["m0"] and rev["drives"] == ["q"]
 
 
+def test_sequence_mode_is_reported_and_older_files_read_as_causal():
+    plain = evaluate_table(make_table(HAND_MADE, map_keyframes=150))
+    assert (plain["sequence_window"], plain["sequence_mode"]) == (0, "")
+    smooth = evaluate_table(make_table(HAND_MADE, map_keyframes=150, extra_meta={"sequence_window": 20, "sequence_mode": "smooth"}))
+    assert (smooth["sequence_window"], smooth["sequence_mode"]) == (20, "smooth")
+    # poses 1.1 written before smoothing existed: a window, no mode -> the causal filter wrote it
+    old = evaluate_table(make_table(HAND_MADE, map_keyframes=150, extra_meta={"sequence_window": 20}))
+    assert old["sequence_mode"] == "causal"
+
+
 def test_no_ground_truth_is_a_clear_error(tmp_path):
     t = make_table([HAND_MADE[4]], map_keyframes=10)
     with pytest.raises(InputError, match="no query has ground truth in the map's world frame; nothing to evaluate"):
