@@ -60,7 +60,8 @@ def save_checkpoint(path: Path, ckpt: dict[str, Any]) -> str:
 PRECISIONS = ("fp32", "bf16", "auto")
 
 
-def _cpu_bf16() -> bool:
+def cpu_has_bf16() -> bool:
+    """True when this CPU runs bfloat16 convolutions natively (oneDNN with AVX512-BF16 or AMX)."""
     try:
         return bool(torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported())
     except (AttributeError, RuntimeError):
@@ -82,7 +83,7 @@ class Encoder:
         if precision not in PRECISIONS:
             raise ConfigError(f"encoder precision {precision!r}: choose one of {', '.join(PRECISIONS)}")
         if precision == "auto":
-            precision = "bf16" if device == "cpu" and _cpu_bf16() else "fp32"
+            precision = "bf16" if device == "cpu" and cpu_has_bf16() else "fp32"
         self.precision = precision
         self.net = net.to(device).eval()
         if precision == "bf16":

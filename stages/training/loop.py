@@ -20,7 +20,7 @@ import torch
 from schemas.config import ModalinkConfig, TrainConfig
 from schemas.errors import ConfigError, InputError, WorkspaceError
 from schemas.model import MANIFEST_FILE, MODEL_CONTRACT
-from stages.encoder.api import _cpu_bf16, pick_device, read_checkpoint, save_checkpoint
+from stages.encoder.api import cpu_has_bf16, pick_device, read_checkpoint, save_checkpoint
 from stages.encoder.model import DEPTH, RGB, ModaLinkNet, config_to_dict, model_config_from_dict
 from stages.encoder.preprocess import depth_to_input, rgb_to_input
 from stages.encoder.resnet import load_backbone_weights
@@ -161,7 +161,7 @@ class Trainer:
         self.train_s = 0.0  # optimiser time so far (warm-up end under a time budget)
         self.elapsed_s = 0.0  # wall time of all runs so far (the max_minutes budget spans resumes)
         self.net.to(self.device)
-        fast = self.device == "cuda" or _cpu_bf16()
+        fast = self.device == "cuda" or cpu_has_bf16()
         self.bf16 = self.tc.precision == "bf16" or (self.tc.precision == "auto" and fast)
         if self.bf16:
             self.net = self.net.to(memory_format=torch.channels_last)
