@@ -156,6 +156,11 @@ class _Recursion:
         self.L = len(chains.id_at)
         self.speed: np.ndarray | None = None  # (Q,) keyframes/s: the speed prior's, once known
 
+    def band(self, dt_s: float) -> int:
+        """How many keyframes the car can pass in ``dt_s`` seconds (the motion band)."""
+        p = self.p
+        return int(min(p.max_band, np.ceil(p.max_speed_mps * dt_s / max(self.chains.spacing_m, 1e-3))))
+
     def evidence(self, q: int) -> np.ndarray:
         """(L,) evidence of query q on the laid-out slots."""
         e = np.zeros(self.L)
@@ -169,7 +174,7 @@ class _Recursion:
             return np.where(self.valid, e, NEG)
         p = self.p
         dt = abs(float(self.stamps[q] - self.stamps[prev])) * 1e-9
-        band = int(min(p.max_band, np.ceil(p.max_speed_mps * dt / max(self.chains.spacing_m, 1e-3))))
+        band = self.band(dt)
         if self.speed is not None and p.speed_cost > 0:
             expect = 0.5 * (self.speed[q] + self.speed[prev]) * dt
             stay = band_max(a, band, p.step_cost, p.speed_cost, expect)
@@ -225,11 +230,10 @@ def filter_matches(topk_ids: np.ndarray, topk_scores: np.ndarray, stamps_ns: np.
         return out_ids, out_scores
     best = _smooth(rec, order, Q, lambda q, score: None)
     # second pass: the same smoother, with the car's local speed along the first pass's path as a prior
-    path = chains.slot_of[np.maximum(best[order], 0)]
-    band = int(min(params.max_band, np.ceil(params.max_speed_mps * np.median(np.diff(rec.stamps[order])) * 1e-9
-                                             / max(chains.spacing_m, 1e-3))))
+    stamps = rec.stamps[order]
+    max_step = max(rec.band(float(np.median(np.diff(stamps))) * 1e-9), 1)  # longer steps are jumps
     rec.speed = np.empty(Q)
-    rec.speed[order] = path_speed(path, rec.stamps[order], params.speed_window, max(band, 1))
+    rec.speed[order] = path_speed(chains.slot_of[best[order]], stamps, params.speed_window, max_step)
     _smooth(rec, order, Q, emit)
     return out_ids, out_scores
 
