@@ -45,6 +45,14 @@ _MEAN = np.array([0.485, 0.456, 0.406], np.float32).reshape(1, 3, 1, 1)
 _STD = np.array([0.229, 0.224, 0.225], np.float32).reshape(1, 3, 1, 1)
 
 
+def _in_unit_range(rgb, change):
+    """``change`` applied to a normalised camera batch in [0, 1] pixel units, clamped and normalised back."""
+    import torch
+
+    mean, std = torch.from_numpy(_MEAN).to(rgb), torch.from_numpy(_STD).to(rgb)
+    return (change(rgb * std + mean).clamp(0, 1) - mean) / std
+
+
 def photometric(rgb, rng: np.random.Generator, strength: float):
     """Random exposure, gamma and white balance per camera image (normalised (B, 3, H, W) tensor).
 
@@ -56,12 +64,10 @@ def photometric(rgb, rng: np.random.Generator, strength: float):
     if strength <= 0:
         return rgb
     b = rgb.shape[0]
-    mean, std = torch.from_numpy(_MEAN).to(rgb), torch.from_numpy(_STD).to(rgb)
-    u = (rgb * std + mean).clamp(0, 1)
     gamma = torch.from_numpy(np.exp(rng.uniform(-0.4, 0.4, (b, 1, 1, 1)) * strength).astype(np.float32)).to(rgb)
     gain = torch.from_numpy((1 + rng.uniform(-0.3, 0.3, (b, 1, 1, 1)) * strength).astype(np.float32)).to(rgb)
     wb = torch.from_numpy((1 + rng.uniform(-0.1, 0.1, (b, 3, 1, 1)) * strength).astype(np.float32)).to(rgb)
-    return ((u ** gamma * gain * wb).clamp(0, 1) - mean) / std
+    return _in_unit_range(rgb, lambda u: u.clamp(0, 1) ** gamma * gain * wb)
 
 
 def flip_pairs(rgb, depth, rng: np.random.Generator, prob: float):
@@ -108,8 +114,7 @@ def cast_shadows(rgb, rng: np.random.Generator, prob: float):
     starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
     gain = np.ones((b, 1, h, w), np.float32)
     gain[sel, 0] = np.multiply.reduceat(factor, starts, axis=0)  # bands of one image multiply
-    mean, std = torch.from_numpy(_MEAN).to(rgb), torch.from_numpy(_STD).to(rgb)
-    return ((rgb * std + mean) * torch.from_numpy(gain).to(rgb)).clamp(0, 1).sub(mean).div(std)
+    return _in_unit_range(rgb, lambda u: u * torch.from_numpy(gain).to(rgb))
 
 
 def relight_facades(rgb, rng: np.random.Generator, prob: float):
@@ -125,7 +130,6 @@ def relight_facades(rgb, rng: np.random.Generator, prob: float):
     if prob <= 0:
         return rgb
     b, _c, _h, w = rgb.shape
-    mean, std = torch.from_numpy(_MEAN).to(rgb), torch.from_numpy(_STD).to(rgb)
     gains = np.ones((b, w), np.float32)
     cols = np.arange(w)
     soft = max(1, int(round(0.04 * w)))
@@ -139,4 +143,4 @@ def relight_facades(rgb, rng: np.random.Generator, prob: float):
         g = rng.uniform(0.55, 1.45, n).astype(np.float32)[seg]
         gains[i] = np.convolve(np.pad(g, soft, mode="edge"), kernel, mode="valid")
     gain = torch.from_numpy(gains).to(rgb).view(b, 1, 1, w)
-    return (((rgb * std + mean) * gain).clamp(0, 1) - mean) / std
+    return _in_unit_range(rgb, lambda u: u * gain)
