@@ -94,15 +94,21 @@ def map_chains(drive: np.ndarray, keyframe_index: np.ndarray, positions: np.ndar
     return MapChains(slot_of=slot_of, id_at=id_at, spacing_m=spacing)
 
 
-def evidence(topk_ids: np.ndarray, topk_scores: np.ndarray, n_map: int) -> np.ndarray:
-    """(N,) evidence of one query for every keyframe from its top-k list (listed: (s - s_k)/(s_1 - s_k))."""
-    e = np.zeros(n_map, np.float64)
+def listed_evidence(topk_ids: np.ndarray, topk_scores: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(ids, evidence) of the keyframes in one query's top-k list: ``(s - s_k) / (s_1 - s_k)`` (ids -1 dropped)."""
     ok = topk_ids >= 0
     ids, s = topk_ids[ok], topk_scores[ok].astype(np.float64)
     if len(s) == 0:
-        return e
+        return ids, s
     lo, hi = s.min(), s.max()
-    e[ids] = (s - lo) / (hi - lo) if hi > lo else 1.0
+    return ids, (s - lo) / (hi - lo) if hi > lo else np.ones_like(s)
+
+
+def evidence(topk_ids: np.ndarray, topk_scores: np.ndarray, n_map: int) -> np.ndarray:
+    """(N,) evidence of one query for every keyframe from its top-k list (listed: (s - s_k)/(s_1 - s_k))."""
+    e = np.zeros(n_map, np.float64)
+    ids, value = listed_evidence(topk_ids, topk_scores)
+    e[ids] = value
     return e
 
 
@@ -164,7 +170,8 @@ class _Recursion:
     def evidence(self, q: int) -> np.ndarray:
         """(L,) evidence of query q on the laid-out slots."""
         e = np.zeros(self.L)
-        e[self.chains.slot_of] = evidence(self.ids[q], self.scores[q], len(self.chains.slot_of))
+        ids, value = listed_evidence(self.ids[q], self.scores[q])
+        e[self.chains.slot_of[ids]] = value  # straight onto the slots: no (N,) array per query and pass
         return e
 
     def step(self, a: np.ndarray | None, q: int, prev: int | None) -> np.ndarray:
