@@ -68,8 +68,12 @@ def rgb_to_input(rgb: np.ndarray, cfg: ModelConfig) -> np.ndarray:
 def depth_to_unit(depth_m: np.ndarray, cfg: ModelConfig) -> np.ndarray:
     """Depth metres -> [0, 1] (near = 1, far = 0), empty pixels -> ``depth_empty_value``."""
     span = max(cfg.depth_max_m - cfg.depth_min_m, 1e-6)
-    unit = 1.0 - (np.clip(depth_m, cfg.depth_min_m, cfg.depth_max_m) - cfg.depth_min_m) / span
-    return np.where(depth_m > 0, unit, cfg.depth_empty_value).astype(np.float32)
+    # in place on one float32 copy (the trainer calls this every step)
+    unit = np.clip(depth_m, cfg.depth_min_m, cfg.depth_max_m).astype(np.float32)
+    unit -= np.float32(cfg.depth_max_m)
+    unit *= np.float32(-1.0 / span)
+    unit[~(depth_m > 0)] = cfg.depth_empty_value
+    return unit
 
 
 def depth_to_input(depth_m: np.ndarray, cfg: ModelConfig) -> np.ndarray:
@@ -77,9 +81,12 @@ def depth_to_input(depth_m: np.ndarray, cfg: ModelConfig) -> np.ndarray:
     depth_m = np.asarray(depth_m, dtype=np.float32)
     if depth_m.ndim != 3:
         raise ValueError(f"depth_m must be (B, H, W) float32, got shape {depth_m.shape}")
-    d = np.stack([resize_depth_min(im, cfg.input_width, cfg.input_height) for im in depth_m])
-    x = (depth_to_unit(d, cfg) - GREY_MEAN) / GREY_STD
-    x = x[:, None]
-    if cfg.depth_input == "replicate3":
-        x = np.repeat(x, 3, axis=1)
-    return np.ascontiguousarray(x, dtype=np.float32)
+    if depth_m.shape[1:] != (cfg.input_height, cfg.input_width):
+        depth_m = np.stack([resize_depth_min(im, cfg.input_width, cfg.input_height) for im in depth_m])
+    x = depth_to_unit(depth_m, cfg)
+    x -= np.float32(GREY_MEAN)
+    x /= np.float32(GREY_STD)
+    channels = 3 if cfg.depth_input == "replicate3" else 1
+    out = np.empty((len(x), channels) + x.shape[1:], np.float32)
+    out[:] = x[:, None]
+    return out

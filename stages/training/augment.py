@@ -14,6 +14,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from schemas.config import FovConfig
+from stages.encoder.preprocess import IMAGENET_MEAN, IMAGENET_STD
 from stages.fov.transform import reproject_depth
 
 
@@ -41,8 +42,8 @@ def augmented_depth(cloud_xyz: np.ndarray, T_cam_lidar: np.ndarray, K: np.ndarra
 
 # --- pair augmentation on network inputs (camera and depth tensors) --------------------------------------
 
-_MEAN = np.array([0.485, 0.456, 0.406], np.float32).reshape(1, 3, 1, 1)
-_STD = np.array([0.229, 0.224, 0.225], np.float32).reshape(1, 3, 1, 1)
+_MEAN = IMAGENET_MEAN.reshape(1, 3, 1, 1)
+_STD = IMAGENET_STD.reshape(1, 3, 1, 1)
 
 
 def _in_unit_range(rgb, change):
@@ -51,6 +52,14 @@ def _in_unit_range(rgb, change):
 
     mean, std = torch.from_numpy(_MEAN).to(rgb), torch.from_numpy(_STD).to(rgb)
     return (change(rgb * std + mean).clamp(0, 1) - mean) / std
+
+
+def _photometric_draw(rng: np.random.Generator, b: int, strength: float) -> tuple[np.ndarray, ...]:
+    """(gamma (b, 1), gain (b, 1), white balance (b, 3)) of ``photometric``."""
+    gamma = np.exp(rng.uniform(-0.4, 0.4, (b, 1)) * strength).astype(np.float32)
+    gain = (1 + rng.uniform(-0.3, 0.3, (b, 1)) * strength).astype(np.float32)
+    wb = (1 + rng.uniform(-0.1, 0.1, (b, 3)) * strength).astype(np.float32)
+    return gamma, gain, wb
 
 
 def photometric(rgb, rng: np.random.Generator, strength: float):
@@ -63,11 +72,15 @@ def photometric(rgb, rng: np.random.Generator, strength: float):
 
     if strength <= 0:
         return rgb
-    b = rgb.shape[0]
-    gamma = torch.from_numpy(np.exp(rng.uniform(-0.4, 0.4, (b, 1, 1, 1)) * strength).astype(np.float32)).to(rgb)
-    gain = torch.from_numpy((1 + rng.uniform(-0.3, 0.3, (b, 1, 1, 1)) * strength).astype(np.float32)).to(rgb)
-    wb = torch.from_numpy((1 + rng.uniform(-0.1, 0.1, (b, 3, 1, 1)) * strength).astype(np.float32)).to(rgb)
-    return _in_unit_range(rgb, lambda u: u.clamp(0, 1) ** gamma * gain * wb)
+    gamma, gain, wb = (torch.from_numpy(v).to(rgb) for v in _photometric_draw(rng, rgb.shape[0], strength))
+    return _in_unit_range(rgb, lambda u: u.clamp(0, 1) ** gamma.view(-1, 1, 1, 1) * gain.view(-1, 1, 1, 1) * wb.view(-1, 3, 1, 1))
+
+
+def flip_mask(rng: np.random.Generator, b: int, prob: float) -> np.ndarray:
+    """(b,) bool: which of b (camera, depth) pairs to mirror, each with probability ``prob``."""
+    if prob <= 0:
+        return np.zeros(b, bool)
+    return rng.random(b) < prob
 
 
 def flip_pairs(rgb, depth, rng: np.random.Generator, prob: float):
@@ -80,7 +93,7 @@ def flip_pairs(rgb, depth, rng: np.random.Generator, prob: float):
 
     if prob <= 0:
         return rgb, depth
-    f = torch.from_numpy(rng.random(len(rgb)) < prob).to(rgb.device)
+    f = torch.from_numpy(flip_mask(rng, len(rgb), prob)).to(rgb.device)
     return (torch.where(f.view(-1, 1, 1, 1), rgb.flip(3), rgb), torch.where(f.view(-1, 1, 1, 1), depth.flip(3), depth))
 
 
@@ -94,27 +107,42 @@ def cast_shadows(rgb, rng: np.random.Generator, prob: float):
     """
     import torch
 
-    if prob <= 0:
-        return rgb
     b, _c, h, w = rgb.shape
+    gain = _shadow_gain(rng, b, h, w, prob)
+    if gain is None:
+        return rgb
+    return _in_unit_range(rgb, lambda u: u * torch.from_numpy(gain).to(rgb))
+
+
+def _shadow_gain(rng: np.random.Generator, b: int, h: int, w: int, prob: float) -> np.ndarray | None:
+    """(b, 1, h, w) gains of ``cast_shadows`` (1 outside the bands); None when no image is shadowed."""
+    if prob <= 0:
+        return None
     sel = np.flatnonzero(rng.random(b) < prob)
     if len(sel) == 0:
-        return rgb
-    # all bands of the batch at once (a Python loop per band cost ~7 % of a training step)
+        return None
     counts = rng.integers(1, 4, len(sel))
     nb = int(counts.sum())
     x0, slant = rng.uniform(-0.5, 1.5, nb) * w, rng.uniform(-4.0, 4.0, nb)
     half = rng.uniform(0.05, 0.5, nb) * w / 2
     top, dark = rng.uniform(0.0, 0.8, nb) * h, rng.uniform(0.35, 0.7, nb)
-    yy = np.arange(h, dtype=np.float32).reshape(1, h, 1)
-    xx = np.arange(w, dtype=np.float32).reshape(1, 1, w)
-    col = lambda v: v.astype(np.float32).reshape(-1, 1, 1)
-    band = (np.abs(xx - (col(x0) + col(slant) * (yy - h))) < col(half)) & (yy > col(top))
-    factor = np.where(band, col(dark), np.float32(1.0))
-    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
-    gain = np.ones((b, 1, h, w), np.float32)
-    gain[sel, 0] = np.multiply.reduceat(factor, starts, axis=0)  # bands of one image multiply
-    return _in_unit_range(rgb, lambda u: u * torch.from_numpy(gain).to(rgb))
+    # Each band covers, in row y > top, the columns x with |x - centre(y)| < half. Bands of one image
+    # multiply, so their log-gains add: mark each row's interval in a difference array (+log at its
+    # first column, -log past its last), sum along the row, exponentiate. (A dense (bands, h, w) mask
+    # per band cost ~6 % of a training step.)
+    image = np.repeat(sel, counts)
+    yy = np.arange(h, dtype=np.float64)
+    centre = x0[:, None] + slant[:, None] * (yy[None, :] - h)  # (nb, h)
+    first = np.clip(np.floor(centre - half[:, None]) + 1, 0, w).astype(np.intp)
+    stop = np.clip(np.ceil(centre + half[:, None]), 0, w).astype(np.intp)
+    live = (yy[None, :] > top[:, None]) & (stop > first)
+    bi, yi = np.nonzero(live)
+    log_dark = np.log(dark)[bi]
+    row = (image[bi] * h + yi) * (w + 1)
+    flat = np.concatenate([row + first[bi, yi], row + stop[bi, yi]])
+    diff = np.bincount(flat, np.concatenate([log_dark, -log_dark]), minlength=b * h * (w + 1))
+    diff = diff.astype(np.float32).reshape(b, h, w + 1)[:, :, :w]
+    return np.exp(np.cumsum(diff, axis=2))[:, None]
 
 
 def relight_facades(rgb, rng: np.random.Generator, prob: float):
@@ -127,9 +155,18 @@ def relight_facades(rgb, rng: np.random.Generator, prob: float):
     """
     import torch
 
-    if prob <= 0:
-        return rgb
     b, _c, _h, w = rgb.shape
+    gains = _relight_gain(rng, b, w, prob)
+    if gains is None:
+        return rgb
+    gain = torch.from_numpy(gains).to(rgb).view(b, 1, 1, w)
+    return _in_unit_range(rgb, lambda u: u * gain)
+
+
+def _relight_gain(rng: np.random.Generator, b: int, w: int, prob: float) -> np.ndarray | None:
+    """(b, w) per-column gains of ``relight_facades``; None when ``prob`` is 0."""
+    if prob <= 0:
+        return None
     gains = np.ones((b, w), np.float32)
     cols = np.arange(w)
     soft = max(1, int(round(0.04 * w)))
@@ -142,5 +179,40 @@ def relight_facades(rgb, rng: np.random.Generator, prob: float):
         seg = np.searchsorted(cuts, cols)
         g = rng.uniform(0.55, 1.45, n).astype(np.float32)[seg]
         gains[i] = np.convolve(np.pad(g, soft, mode="edge"), kernel, mode="valid")
-    gain = torch.from_numpy(gains).to(rgb).view(b, 1, 1, w)
-    return _in_unit_range(rgb, lambda u: u * gain)
+    return gains
+
+
+def augmented_camera_input(rgb_u8: np.ndarray, rng: np.random.Generator, photometric_strength: float,
+                           shadow_prob: float, relight_prob: float):
+    """(B, H, W, 3) uint8 camera images -> normalised (B, 3, H, W) float tensor with ``photometric``,
+    ``cast_shadows`` and ``relight_facades`` applied, in that order (same draws from ``rng``).
+
+    The same result as the three functions one after another (up to float rounding), in one pass:
+    exposure, gamma and white balance become a 256-entry lookup table per image and channel (the input
+    is 8-bit), the shadow and relight gains one gain map, and [0, 1] pixels are normalised once. The
+    three in a row took ~20 ms of a ~120 ms tiny training step; this takes a few.
+    """
+    import torch
+
+    b, h, w, _c = rgb_u8.shape
+    levels = np.arange(256, dtype=np.float32) / 255.0
+    if photometric_strength > 0:
+        gamma, gain, wb = _photometric_draw(rng, b, photometric_strength)
+        lut = np.clip(levels[None, None, :] ** gamma[:, :, None] * gain[:, :, None] * wb[:, :, None], 0.0, 1.0)
+    else:
+        lut = np.broadcast_to(levels, (b, 3, 256))
+    shadow = _shadow_gain(rng, b, h, w, shadow_prob)
+    relight = _relight_gain(rng, b, w, relight_prob)
+    mean, std = _MEAN.reshape(1, 3, 1), _STD.reshape(1, 3, 1)
+    if shadow is None and relight is None:
+        lut = (lut - mean) / std  # normalised straight from the table
+    lut = torch.from_numpy(np.ascontiguousarray(lut, dtype=np.float32))
+    idx = torch.from_numpy(np.ascontiguousarray(rgb_u8.transpose(0, 3, 1, 2))).reshape(b, 3, h * w).long()
+    x = torch.gather(lut, 2, idx).view(b, 3, h, w)
+    if shadow is None and relight is None:
+        return x
+    g = torch.from_numpy(shadow) if shadow is not None else torch.ones((b, 1, h, w))
+    if relight is not None:
+        g = g * torch.from_numpy(relight).view(b, 1, 1, w)
+    x.mul_(g).clamp_(0.0, 1.0)
+    return x.sub_(torch.from_numpy(_MEAN)).div_(torch.from_numpy(_STD))

@@ -25,10 +25,11 @@ from stages.encoder.model import DEPTH, RGB, ModaLinkNet, config_to_dict, model_
 from stages.encoder.preprocess import depth_to_input, rgb_to_input
 from stages.encoder.resnet import load_backbone_weights
 from stages.io.atomic import write_json_atomic
-from stages.training.augment import augmented_depth, cast_shadows, flip_pairs, photometric, relight_facades
+from stages.training.augment import augmented_camera_input, augmented_depth, flip_mask
 from stages.training.dataset import KeyframeStore
 from stages.training.kmeans import init_clusters
-from stages.training.loss import info_nce_loss, lazy_triplet_loss
+from stages.training.loss import info_nce_loss, info_nce_memory_loss, lazy_triplet_loss
+from stages.training.memory import DescriptorMemory
 from stages.training.warmup import PooledHead
 from stages.training.mining import best_positive, negative_candidates, pick_negatives, place_neighbours
 
@@ -120,6 +121,8 @@ class Trainer:
             raise ConfigError(f"train.lr_schedule {self.tc.lr_schedule!r}: choose step or cosine")
         if self.tc.precision not in ("fp32", "bf16", "auto"):
             raise ConfigError(f"train.precision {self.tc.precision!r}: choose fp32, bf16 or auto")
+        if self.tc.memory_size < 0:
+            raise ConfigError(f"train.memory_size {self.tc.memory_size}: must be >= 0 (0 = no cross-batch memory)")
         if not 0.0 <= self.tc.warmup_fraction < 1.0:
             raise ConfigError(f"train.warmup_fraction {self.tc.warmup_fraction}: must be in [0, 1)")
         self.threads = auto_threads(self.tc.num_threads)
@@ -161,6 +164,8 @@ class Trainer:
         self.train_s = 0.0  # optimiser time so far (warm-up end under a time budget)
         self.elapsed_s = 0.0  # wall time of all runs so far (the max_minutes budget spans resumes)
         self.net.to(self.device)
+        use_memory = self.tc.loss == "infonce" and self.tc.memory_size > 0
+        self.memory = DescriptorMemory(self.tc.memory_size, self.net.descriptor_dim, self.device) if use_memory else None
         fast = self.device == "cuda" or cpu_has_bf16()
         self.bf16 = self.tc.precision == "bf16" or (self.tc.precision == "auto" and fast)
         if self.bf16:
@@ -181,6 +186,8 @@ class Trainer:
             self.warm_done = bool(warm.get("done", self.aux is None))
             self.train_s = float(warm.get("train_s", 0.0))
             self.elapsed_s = float(warm.get("elapsed_s", 0.0))
+            if self.memory is not None:
+                self.memory.load_state_dict(ckpt.get("memory") or {})
         else:
             self._init_clusters()
         self.resumed = resumed
@@ -201,7 +208,10 @@ class Trainer:
     def _rgb_batch(self, ids: Sequence[int]) -> torch.Tensor:
         return torch.from_numpy(rgb_to_input(np.stack([self.store.get(i).rgb for i in ids]), self.mc)).to(self.device)
 
-    def _depth_batch(self, ids: Sequence[int], rng: np.random.Generator | None = None) -> torch.Tensor:
+    def _depth_batch(self, ids: Sequence[int], rng: np.random.Generator | None = None,
+                     flip: np.ndarray | None = None) -> torch.Tensor:
+        """Network input of the depth images of keyframes ``ids`` (re-projected from a perturbed cloud with
+        probability ``augment_prob`` when ``rng`` is given; mirrored where ``flip`` is True)."""
         depths = []
         for i in ids:
             kf = self.store.get(i)
@@ -210,7 +220,10 @@ class Trainer:
                 d = augmented_depth(kf.cloud_xyz, kf.T_cam_lidar, kf.K, self.mc.input_width, self.mc.input_height, rng,
                                     self.tc.augment_rotation_deg, self.tc.augment_shift_m, self.cfg.fov, kf.scale)
             depths.append(kf.depth_m if d is None else d)
-        return torch.from_numpy(depth_to_input(np.stack(depths), self.mc)).to(self.device)
+        depths = np.stack(depths)
+        if flip is not None:
+            depths[flip] = depths[flip, :, ::-1]
+        return torch.from_numpy(depth_to_input(depths, self.mc)).to(self.device)
 
     @torch.no_grad()
     def _init_clusters(self) -> None:
@@ -293,6 +306,8 @@ class Trainer:
         """Re-initialise NMF and both NetVLADs by k-means on the warmed trunk (see warmup.py)."""
         self._init_clusters()
         self.warm_done = True
+        if self.memory is not None:
+            self.memory.clear()  # descriptors of the old head
         return self.init_info
 
     def _features_pair(self, rgb: torch.Tensor, depth: torch.Tensor) -> torch.Tensor:
@@ -310,22 +325,32 @@ class Trainer:
     def train_step_infonce(self, local_q: np.ndarray, rng: np.random.Generator) -> float:
         """One step of in-batch InfoNCE (through the auxiliary head only while warming up)."""
         tc = self.tc
+        B = len(local_q)
         pos = np.array([self._positive_of(int(q), rng) for q in local_q])
         g = self.train_idx
-        rgb = cast_shadows(photometric(self._rgb_batch(g[local_q]), rng, tc.augment_photometric), rng, tc.augment_shadow)
-        rgb = relight_facades(rgb, rng, tc.augment_relight)
-        depth = self._depth_batch(g[pos], rng)
-        rgb, depth = flip_pairs(rgb, depth, rng, tc.augment_flip)
+        # mirrored pairs (the same mirrored place seen by both sensors): a new training place for free
+        flip = flip_mask(rng, B, tc.augment_flip)
+        raw = np.stack([self.store.get(i).rgb for i in g[local_q]])
+        raw[flip] = raw[flip, :, ::-1]
+        rgb = augmented_camera_input(raw, rng, tc.augment_photometric, tc.augment_shadow, tc.augment_relight).to(self.device)
+        depth = self._depth_batch(g[pos], rng, flip=flip)
         P = self.store.positions_m
         dist = np.linalg.norm(P[g[local_q]][:, None] - P[g[pos]][None], axis=2)
         same = torch.from_numpy(dist <= tc.negative_radius_m).to(self.device)
         self.net.train()
-        B = len(local_q)
         feats = self._features_pair(rgb, depth)
         loss = torch.zeros((), device=self.device)
+        pending = None
         if self.warm_done:
             d = self.net.head(feats)
-            loss = info_nce_loss(d[:B], d[B:], same, tc.temperature)
+            if self.memory is None:
+                loss = info_nce_loss(d[:B], d[B:], same, tc.temperature)
+            else:
+                m_rgb, m_depth, m_pos = self.memory.view()
+                q_pos = P[g[local_q]]
+                m_same = torch.from_numpy(np.linalg.norm(q_pos[:, None] - m_pos[None], axis=2) <= tc.negative_radius_m)
+                loss = info_nce_memory_loss(d[:B], d[B:], same, tc.temperature, m_rgb, m_depth, m_same.to(self.device))
+                pending = (d[:B].detach(), d[B:].detach(), q_pos)  # pushed after backward: it reads the memory
         if self.aux is not None:
             a = self.aux(feats)
             w = 1.0 if not self.warm_done else tc.aux_weight
@@ -333,6 +358,8 @@ class Trainer:
         self.opt.zero_grad(set_to_none=True)
         loss.backward()
         self.opt.step()
+        if pending is not None:
+            self.memory.push(*pending)
         self.step += 1
         return float(loss.item())
 
@@ -352,6 +379,7 @@ class Trainer:
             "metrics": {"history": self.history, "init": self.init_info,
                         "recall_at_1": self.history[-1]["recall_at_1"] if self.history else None},
             "shard_sets": self.shard_sets,
+            "memory": self.memory.state_dict() if self.memory is not None else {},
             "rng": {"seed": self.tc.seed},
             "warmup": {"done": self.warm_done, "train_s": self.train_s, "elapsed_s": self.elapsed_s,
                        "aux_state": {k: v.detach().cpu() for k, v in self.aux.state_dict().items()} if self.aux is not None else {}},

@@ -138,3 +138,91 @@ def test_relight_scales_whole_columns_within_bounds():
     np.testing.assert_allclose(u, np.broadcast_to(0.5 * gain[:, None, None, :], u.shape), atol=1e-5)  # same on rows, channels
     assert gain.min() >= 0.55 - 1e-4 and gain.max() <= 1.45 + 1e-4
     assert all(np.ptp(g) > 0.05 for g in gain)  # every image got at least two different segments
+
+
+def test_augmented_camera_input_equals_the_three_augmentations_in_a_row():
+    import torch
+
+    from pipeline.config import preset
+    from stages.encoder.preprocess import rgb_to_input
+    from stages.training.augment import augmented_camera_input, cast_shadows, photometric, relight_facades
+
+    mc = replace(preset("tiny").model, input_width=48, input_height=16)
+    raw = np.random.default_rng(5).integers(0, 256, (6, 16, 48, 3), dtype=np.uint8)
+    for strength, shadow, relight in [(1.0, 0.6, 0.6), (0.0, 0.0, 0.0), (1.0, 0.0, 0.0), (0.0, 1.0, 1.0)]:
+        r1, r2 = np.random.default_rng(3), np.random.default_rng(3)
+        x = torch.from_numpy(rgb_to_input(raw, mc))
+        want = relight_facades(cast_shadows(photometric(x, r1, strength), r1, shadow), r1, relight)
+        got = augmented_camera_input(raw, r2, strength, shadow, relight)
+        assert got.shape == (6, 3, 16, 48) and got.dtype == torch.float32
+        assert float((got - want).abs().max()) < 1e-4, (strength, shadow, relight)
+        assert r1.random() == r2.random()  # the same draws, in the same order
+    assert not torch.equal(augmented_camera_input(raw, np.random.default_rng(3), 1.0, 0.6, 0.6), torch.from_numpy(rgb_to_input(raw, mc)))
+
+
+def test_shadow_gain_covers_exactly_the_band_pixels():
+    from stages.training.augment import _shadow_gain
+
+    b, h, w = 5, 12, 40
+    for seed in range(4):
+        gain = _shadow_gain(np.random.default_rng(seed), b, h, w, 0.7)[:, 0]
+        # the same draws, then each band as a dense mask (the definition in cast_shadows' docstring)
+        rng = np.random.default_rng(seed)
+        sel = np.flatnonzero(rng.random(b) < 0.7)
+        counts = rng.integers(1, 4, len(sel))
+        nb = int(counts.sum())
+        x0, slant = rng.uniform(-0.5, 1.5, nb) * w, rng.uniform(-4.0, 4.0, nb)
+        half = rng.uniform(0.05, 0.5, nb) * w / 2
+        top, dark = rng.uniform(0.0, 0.8, nb) * h, rng.uniform(0.35, 0.7, nb)
+        want = np.ones((b, h, w))
+        yy, xx = np.mgrid[0:h, 0:w]
+        for k, img in enumerate(np.repeat(sel, counts)):
+            band = (np.abs(xx - (x0[k] + slant[k] * (yy - h))) < half[k]) & (yy > top[k])
+            want[img][band] *= dark[k]
+        np.testing.assert_allclose(gain, want, rtol=1e-5)
+    assert _shadow_gain(np.random.default_rng(0), b, h, w, 0.0) is None
+
+
+def test_info_nce_memory_adds_the_memory_as_negatives():
+    import torch
+
+    from stages.training.loss import info_nce_loss, info_nce_memory_loss
+
+    q = torch.nn.functional.normalize(torch.randn(4, 8, generator=torch.Generator().manual_seed(0)), dim=1)
+    p = torch.nn.functional.normalize(torch.randn(4, 8, generator=torch.Generator().manual_seed(1)), dim=1)
+    same = torch.zeros(4, 4, dtype=torch.bool)
+    same[0, 1] = True  # not symmetric: each direction must use its own side of the mask
+    empty, none = torch.zeros(0, 8), torch.zeros(4, 0, dtype=torch.bool)
+    assert abs(info_nce_memory_loss(q, p, same, 0.1, empty, empty, none).item() - info_nce_loss(q, p, same, 0.1).item()) < 1e-6
+    # one place, one memory entry orthogonal to it (temperature 1): each direction is -log(e / (e + 1))
+    one = torch.tensor([[1.0, 0.0]])
+    m = torch.tensor([[0.0, 1.0]])
+    got = info_nce_memory_loss(one, one, torch.zeros(1, 1, dtype=torch.bool), 1.0, m, m, torch.zeros(1, 1, dtype=torch.bool))
+    assert abs(got.item() - np.log1p(np.exp(-1.0))) < 1e-6
+    # the same entry, marked as the same place: left out, nothing to tell apart
+    got = info_nce_memory_loss(one, one, torch.zeros(1, 1, dtype=torch.bool), 1.0, m, m, torch.ones(1, 1, dtype=torch.bool))
+    assert abs(got.item()) < 1e-6
+
+
+def test_descriptor_memory_is_a_fifo_and_round_trips():
+    import torch
+
+    from stages.training.memory import DescriptorMemory
+
+    mem = DescriptorMemory(3, 2)
+    rows = lambda v: torch.tensor(v, dtype=torch.float32)
+    mem.push(rows([[1, 0], [2, 0]]), rows([[1, 1], [2, 2]]), np.array([[1.0, 0, 0], [2.0, 0, 0]]))
+    assert mem.count == 2 and mem.head == 2
+    mem.push(rows([[3, 0], [4, 0]]), rows([[3, 3], [4, 4]]), np.array([[3.0, 0, 0], [4.0, 0, 0]]))
+    r, d, pos = mem.view()
+    assert mem.count == 3 and mem.head == 1
+    assert r[:, 0].tolist() == [4.0, 2.0, 3.0] and d[:, 1].tolist() == [4.0, 2.0, 3.0]  # 1 overwritten
+    assert pos[:, 0].tolist() == [4.0, 2.0, 3.0]
+    again = DescriptorMemory(3, 2)
+    again.load_state_dict(mem.state_dict())
+    assert again.count == 3 and again.head == 1 and torch.equal(again.view()[0], r)
+    other = DescriptorMemory(5, 2)
+    other.load_state_dict(mem.state_dict())  # another size: starts empty
+    assert other.count == 0
+    mem.clear()
+    assert mem.count == 0 and len(mem.view()[0]) == 0
