@@ -125,9 +125,6 @@ class TrainConfig:
     # auxiliary pooled head before NMF / NetVLAD are re-initialised on it (stages/training/warmup.py); 0 = off.
     warmup_fraction: float = 0.0
     aux_weight: float = 1.0  # weight of the auxiliary head's loss after the warm-up (when warmup_fraction > 0)
-    # InfoNCE: score each step's places also against the descriptors of the last memory_size places seen
-    # (a cross-batch memory, stages/training/memory.py); 0 = in-batch negatives only
-    memory_size: int = 0
     augment_flip: float = 0.0  # probability of mirroring a (camera, depth) pair together
     augment_photometric: float = 0.0  # strength of exposure / gamma / white-balance jitter of camera images
     augment_shadow: float = 0.0  # probability of darkening random slanted bands of a camera image (cast shadows)

@@ -28,8 +28,7 @@ from stages.io.atomic import write_json_atomic
 from stages.training.augment import augmented_camera_input, augmented_depth, flip_mask
 from stages.training.dataset import KeyframeStore
 from stages.training.kmeans import init_clusters
-from stages.training.loss import info_nce_loss, info_nce_memory_loss, lazy_triplet_loss
-from stages.training.memory import DescriptorMemory
+from stages.training.loss import info_nce_loss, lazy_triplet_loss
 from stages.training.warmup import PooledHead
 from stages.training.mining import best_positive, negative_candidates, pick_negatives, place_neighbours
 
@@ -121,8 +120,6 @@ class Trainer:
             raise ConfigError(f"train.lr_schedule {self.tc.lr_schedule!r}: choose step or cosine")
         if self.tc.precision not in ("fp32", "bf16", "auto"):
             raise ConfigError(f"train.precision {self.tc.precision!r}: choose fp32, bf16 or auto")
-        if self.tc.memory_size < 0:
-            raise ConfigError(f"train.memory_size {self.tc.memory_size}: must be >= 0 (0 = no cross-batch memory)")
         if not 0.0 <= self.tc.warmup_fraction < 1.0:
             raise ConfigError(f"train.warmup_fraction {self.tc.warmup_fraction}: must be in [0, 1)")
         self.threads = auto_threads(self.tc.num_threads)
@@ -164,8 +161,6 @@ class Trainer:
         self.train_s = 0.0  # optimiser time so far (warm-up end under a time budget)
         self.elapsed_s = 0.0  # wall time of all runs so far (the max_minutes budget spans resumes)
         self.net.to(self.device)
-        use_memory = self.tc.loss == "infonce" and self.tc.memory_size > 0
-        self.memory = DescriptorMemory(self.tc.memory_size, self.net.descriptor_dim, self.device) if use_memory else None
         fast = self.device == "cuda" or cpu_has_bf16()
         self.bf16 = self.tc.precision == "bf16" or (self.tc.precision == "auto" and fast)
         if self.bf16:
@@ -186,8 +181,6 @@ class Trainer:
             self.warm_done = bool(warm.get("done", self.aux is None))
             self.train_s = float(warm.get("train_s", 0.0))
             self.elapsed_s = float(warm.get("elapsed_s", 0.0))
-            if self.memory is not None:
-                self.memory.load_state_dict(ckpt.get("memory") or {})
         else:
             self._init_clusters()
         self.resumed = resumed
@@ -306,8 +299,6 @@ class Trainer:
         """Re-initialise NMF and both NetVLADs by k-means on the warmed trunk (see warmup.py)."""
         self._init_clusters()
         self.warm_done = True
-        if self.memory is not None:
-            self.memory.clear()  # descriptors of the old head
         return self.init_info
 
     def _features_pair(self, rgb: torch.Tensor, depth: torch.Tensor) -> torch.Tensor:
@@ -340,17 +331,9 @@ class Trainer:
         self.net.train()
         feats = self._features_pair(rgb, depth)
         loss = torch.zeros((), device=self.device)
-        pending = None
         if self.warm_done:
             d = self.net.head(feats)
-            if self.memory is None:
-                loss = info_nce_loss(d[:B], d[B:], same, tc.temperature)
-            else:
-                m_rgb, m_depth, m_pos = self.memory.view()
-                q_pos = P[g[local_q]]
-                m_same = torch.from_numpy(np.linalg.norm(q_pos[:, None] - m_pos[None], axis=2) <= tc.negative_radius_m)
-                loss = info_nce_memory_loss(d[:B], d[B:], same, tc.temperature, m_rgb, m_depth, m_same.to(self.device))
-                pending = (d[:B].detach(), d[B:].detach(), q_pos)  # pushed after backward: it reads the memory
+            loss = info_nce_loss(d[:B], d[B:], same, tc.temperature)
         if self.aux is not None:
             a = self.aux(feats)
             w = 1.0 if not self.warm_done else tc.aux_weight
@@ -358,8 +341,6 @@ class Trainer:
         self.opt.zero_grad(set_to_none=True)
         loss.backward()
         self.opt.step()
-        if pending is not None:
-            self.memory.push(*pending)
         self.step += 1
         return float(loss.item())
 
@@ -379,7 +360,6 @@ class Trainer:
             "metrics": {"history": self.history, "init": self.init_info,
                         "recall_at_1": self.history[-1]["recall_at_1"] if self.history else None},
             "shard_sets": self.shard_sets,
-            "memory": self.memory.state_dict() if self.memory is not None else {},
             "rng": {"seed": self.tc.seed},
             "warmup": {"done": self.warm_done, "train_s": self.train_s, "elapsed_s": self.elapsed_s,
                        "aux_state": {k: v.detach().cpu() for k, v in self.aux.state_dict().items()} if self.aux is not None else {}},

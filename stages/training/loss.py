@@ -33,27 +33,3 @@ def info_nce_loss(query: torch.Tensor, positive: torch.Tensor, same_place: torch
     labels = torch.arange(len(query), device=query.device)
     return 0.5 * (torch.nn.functional.cross_entropy(logits, labels) + torch.nn.functional.cross_entropy(logits.t(), labels))
 
-
-def info_nce_memory_loss(query: torch.Tensor, positive: torch.Tensor, same_place: torch.Tensor,
-                         temperature: float, memory_query: torch.Tensor, memory_positive: torch.Tensor,
-                         memory_same: torch.Tensor) -> torch.Tensor:
-    """Symmetric InfoNCE whose negatives are the batch's plus a cross-batch memory's (detached) descriptors.
-
-    Camera query i is scored against the batch's depth descriptors and ``memory_positive`` (depth
-    descriptors of earlier steps); depth descriptor i against the batch's camera descriptors and
-    ``memory_query``. With an empty memory this is ``info_nce_loss``.
-
-    Args:
-        query, positive, same_place, temperature: as in ``info_nce_loss``.
-        memory_query, memory_positive: (M, D) camera / depth descriptors of M earlier keyframes (no grad).
-        memory_same: (B, M) bool, True where memory entry m lies within the negative radius of batch
-            place i: neither positive nor negative, left out.
-    """
-    eye = torch.eye(len(query), dtype=torch.bool, device=query.device)
-    labels = torch.arange(len(query), device=query.device)
-    loss = 0.0
-    for q, p, mem, same in ((query, positive, memory_positive, same_place), (positive, query, memory_query, same_place.t())):
-        logits = torch.cat([q @ p.t(), q @ mem.t()], dim=1) / temperature
-        mask = torch.cat([same & ~eye, memory_same], dim=1)
-        loss = loss + torch.nn.functional.cross_entropy(logits.masked_fill(mask, float("-inf")), labels)
-    return 0.5 * loss

@@ -143,31 +143,6 @@ def test_infonce_resume_inside_the_warmup_continues_exactly(parts, tmp_path):
         assert torch.allclose(v.float(), got["state_dict"][k].float(), atol=1e-5), k
 
 
-def test_cross_batch_memory_fills_empties_at_warmup_end_and_resumes_exactly(parts, tmp_path):
-    cfg = _infonce_cfg(4, memory_size=12)  # batches of 8, 5 steps an epoch; warm-up = the first 4 steps
-    events = []
-    full = Trainer(parts, cfg, tmp_path / "full" / "model.pt")
-    assert full.memory is not None and full.memory.size == 12 and full.memory.rgb.shape[1] == full.net.descriptor_dim
-    full.run(epochs=1, on_step=lambda s: events.append((s.get("event"), full.memory.count)))
-    # nothing enters during the warm-up (the paper's head is not trained yet); step 5 pushes its 8 places
-    assert events[:4] == [(None, 0)] * 4 and events[4] == ("warmup_done", 0) and full.memory.count == 8
-    ck = read_checkpoint(tmp_path / "full" / "model.pt")
-    assert ck["memory"]["rgb"].shape == (8, full.net.descriptor_dim) and ck["memory"]["head"] == 8
-    full.run()
-    assert full.memory.count == 12
-    half = Trainer(parts, cfg, tmp_path / "half" / "model.pt")
-    half.run(epochs=2)
-    again = Trainer(parts, cfg, tmp_path / "half" / "model.pt", resume=True)
-    assert again.memory.count == 12 and torch.equal(again.memory.view()[1], half.memory.view()[1])
-    again.run()
-    ref, got = read_checkpoint(tmp_path / "full" / "model.pt"), read_checkpoint(tmp_path / "half" / "model.pt")
-    for k, v in ref["state_dict"].items():
-        assert torch.allclose(v.float(), got["state_dict"][k].float(), atol=1e-5), k
-    assert torch.allclose(ref["memory"]["depth"], got["memory"]["depth"], atol=1e-5)
-    with pytest.raises(ConfigError, match=r"memory_size"):
-        Trainer(parts, _infonce_cfg(1, memory_size=-1), tmp_path / "never.pt")
-
-
 def test_unknown_loss_is_a_config_error(parts):
     with pytest.raises(ConfigError, match="train.loss 'contrastive'"):
         Trainer(parts, _cfg(1, loss="contrastive"), "/nonexistent/never-written.pt")
