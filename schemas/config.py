@@ -66,11 +66,6 @@ class ModelConfig:
     # empty pixels (no return: sky, beyond range) take depth_empty_value, i.e. "as far as it sees".
     depth_max_m: float = 80.0
     depth_empty_value: float = 0.0
-    # 'linear' (above) | 'inverse': min(1, depth_inverse_ref_m / depth), empty = 0 (infinitely far) |
-    # 'inverse_grad': that, plus its row and column differences as channels 2 and 3 (surface orientation:
-    # a road's inverse depth grows steadily down the image, a facade's stays put); needs replicate3
-    depth_encoding: str = "linear"
-    depth_inverse_ref_m: float = 2.0
 
     @property
     def feature_channels(self) -> int:

@@ -17,7 +17,6 @@ from schemas.config import ModelConfig
 from schemas.errors import ConfigError
 from stages.encoder.netvlad import NetVLAD
 from stages.encoder.nmf import NMF
-from stages.encoder.preprocess import DEPTH_ENCODINGS
 from stages.encoder.resnet import ResNetTrunk
 
 RGB = "rgb"
@@ -32,10 +31,6 @@ class ModaLinkNet(nn.Module):
         super().__init__()
         if cfg.depth_input not in DEPTH_INPUTS:
             raise ConfigError(f"model.depth_input {cfg.depth_input!r}: choose one of {', '.join(DEPTH_INPUTS)}")
-        if cfg.depth_encoding not in DEPTH_ENCODINGS:
-            raise ConfigError(f"model.depth_encoding {cfg.depth_encoding!r}: choose one of {', '.join(DEPTH_ENCODINGS)}")
-        if cfg.depth_encoding == "inverse_grad" and cfg.depth_input != "replicate3":
-            raise ConfigError("model.depth_encoding 'inverse_grad' has three channels: it needs model.depth_input = 'replicate3'")
         self.cfg = cfg
         self.backbone = ResNetTrunk(cfg.width, cfg.blocks, in_channels=3, modality_bn=cfg.modality_bn)
         # 'stem1': depth gets its own 1-channel first conv; everything after it is shared.

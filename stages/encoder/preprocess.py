@@ -76,51 +76,17 @@ def depth_to_unit(depth_m: np.ndarray, cfg: ModelConfig) -> np.ndarray:
     return unit
 
 
-DEPTH_ENCODINGS = ("linear", "inverse", "inverse_grad")
-# row/column differences of inverse depth are scaled by the image height (so the paper and tiny presets
-# see alike values: ~1 on a road) and clipped (depth edges)
-_GRAD_CLIP = 3.0
-
-
-def depth_to_inverse(depth_m: np.ndarray, cfg: ModelConfig) -> np.ndarray:
-    """Depth metres -> ``min(1, depth_inverse_ref_m / depth)`` in [0, 1]; empty pixels -> 0 (infinitely far)."""
-    valid = depth_m > 0
-    inv = np.divide(np.float32(cfg.depth_inverse_ref_m), depth_m, out=np.zeros(depth_m.shape, np.float32), where=valid)
-    np.minimum(inv, 1.0, out=inv)
-    return inv
-
-
-def _differences(inv: np.ndarray, valid: np.ndarray, axis: int) -> np.ndarray:
-    """Forward difference of ``inv`` along ``axis`` (1 rows, 2 columns), 0 where either pixel is empty."""
-    out = np.zeros_like(inv)
-    a = [slice(None)] * 3
-    b = [slice(None)] * 3
-    a[axis], b[axis] = slice(0, -1), slice(1, None)
-    d = (inv[tuple(b)] - inv[tuple(a)]) * np.float32(inv.shape[1])
-    out[tuple(a)] = np.where(valid[tuple(a)] & valid[tuple(b)], np.clip(d, -_GRAD_CLIP, _GRAD_CLIP), 0.0)
-    return out
-
-
 def depth_to_input(depth_m: np.ndarray, cfg: ModelConfig) -> np.ndarray:
     """(B, H, W) float32 metres (0 = empty) -> (B, 3 or 1, h, w) float32 network input."""
     depth_m = np.asarray(depth_m, dtype=np.float32)
     if depth_m.ndim != 3:
         raise ValueError(f"depth_m must be (B, H, W) float32, got shape {depth_m.shape}")
-    if cfg.depth_encoding not in DEPTH_ENCODINGS:
-        raise ValueError(f"model.depth_encoding {cfg.depth_encoding!r}: choose one of {', '.join(DEPTH_ENCODINGS)}")
     if depth_m.shape[1:] != (cfg.input_height, cfg.input_width):
         depth_m = np.stack([resize_depth_min(im, cfg.input_width, cfg.input_height) for im in depth_m])
-    x = depth_to_unit(depth_m, cfg) if cfg.depth_encoding == "linear" else depth_to_inverse(depth_m, cfg)
-    channels = 3 if cfg.depth_input == "replicate3" else 1
-    out = np.empty((len(x), channels) + x.shape[1:], np.float32)
-    if cfg.depth_encoding == "inverse_grad":
-        valid = depth_m > 0
-        out[:, 1] = _differences(x, valid, 1)
-        out[:, 2] = _differences(x, valid, 2)
+    x = depth_to_unit(depth_m, cfg)
     x -= np.float32(GREY_MEAN)
     x /= np.float32(GREY_STD)
-    if cfg.depth_encoding == "inverse_grad":
-        out[:, 0] = x
-    else:
-        out[:] = x[:, None]
+    channels = 3 if cfg.depth_input == "replicate3" else 1
+    out = np.empty((len(x), channels) + x.shape[1:], np.float32)
+    out[:] = x[:, None]
     return out

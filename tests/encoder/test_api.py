@@ -135,30 +135,6 @@ def test_depth_resize_takes_min_of_valid_and_maps_inverted():
     np.testing.assert_allclose(x[0, :, 0, 0], (0.75 - 0.449) / 0.226, atol=1e-3)
 
 
-def test_inverse_depth_encodings_and_the_road_gradient():
-    cfg = replace(CFG, depth_encoding="inverse", depth_inverse_ref_m=2.0)
-    x = depth_to_input(np.array([[[0.0, 1.0, 2.0, 8.0]]], np.float32), replace(cfg, input_width=4, input_height=1))
-    # min(1, 2 / d), empty = 0 (infinitely far); then the grey ImageNet normalisation on all 3 channels
-    np.testing.assert_allclose(x[0, :, 0], np.broadcast_to((np.array([0.0, 1.0, 1.0, 0.25]) - 0.449) / 0.226, (3, 4)), atol=1e-3)
-    # a flat road under a level camera 1.7 m up (fy 40 px, horizon at row 16): inverse depth grows by
-    # 2 / (1.7 * 40) per row, times the image height (32) in channel 2; facades would give 0 there
-    H, W, fy = 32, 8, 40.0
-    v = np.arange(H)[:, None] + 0.5 - 16
-    road = np.where(v > 0, 1.7 * fy / np.maximum(v, 1e-6), 0.0) * np.ones((1, W))
-    road[road > 80] = 0.0
-    g = depth_to_input(road[None].astype(np.float32), replace(cfg, depth_encoding="inverse_grad", input_width=W, input_height=H))
-    assert g.shape == (1, 3, H, W)
-    on_road = road[:-1] > 0
-    on_road &= road[1:] > 0
-    np.testing.assert_allclose(g[0, 1, :-1][on_road], 32 * 2 / (1.7 * fy), rtol=1e-4)
-    assert np.all(g[0, 1, :-1][~on_road] == 0) and np.all(g[0, 2] == 0)  # empty neighbours; no change across columns
-    with pytest.raises(ValueError, match="depth_encoding"):
-        depth_to_input(road[None].astype(np.float32), replace(cfg, depth_encoding="log", input_width=W, input_height=H))
-    from stages.encoder.model import ModaLinkNet
-    with pytest.raises(ConfigError, match="needs model.depth_input = 'replicate3'"):
-        ModaLinkNet(replace(cfg, depth_encoding="inverse_grad", depth_input="stem1"))
-
-
 def test_rgb_input_is_imagenet_normalised_channels_first():
     rgb = np.zeros((2, 32, 64, 3), np.uint8)
     rgb[0, :, :, 0] = 255  # red
