@@ -189,8 +189,9 @@ def augmented_camera_input(rgb_u8: np.ndarray, rng: np.random.Generator, photome
 
     The same result as the three functions one after another (up to float rounding), in one pass:
     exposure, gamma and white balance become a 256-entry lookup table per image and channel (the input
-    is 8-bit), the shadow and relight gains one gain map, and [0, 1] pixels are normalised once. The
-    three in a row took ~20 ms of a ~120 ms tiny training step; this takes a few.
+    is 8-bit), the shadow and relight gains one gain map, and [0, 1] pixels are normalised once.
+    Measured with the depth input and mirroring (tiny preset, 32 pairs, 2 threads): 25-28 ms -> 12.6 ms
+    per training step of ~100 ms.
     """
     import torch
 

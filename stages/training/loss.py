@@ -32,4 +32,3 @@ def info_nce_loss(query: torch.Tensor, positive: torch.Tensor, same_place: torch
     logits = logits.masked_fill(same_place & ~eye, float("-inf"))
     labels = torch.arange(len(query), device=query.device)
     return 0.5 * (torch.nn.functional.cross_entropy(logits, labels) + torch.nn.functional.cross_entropy(logits.t(), labels))
-
