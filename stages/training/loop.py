@@ -198,8 +198,12 @@ class Trainer:
         return math.ceil(len(self.train_idx) / max(1, min(self.tc.batch_size, len(self.train_idx))))
 
     # --- data ---------------------------------------------------------------------------------------
+    def _raw_rgb(self, ids: Sequence[int]) -> np.ndarray:
+        """(B, h, w, 3) uint8 camera images of keyframes ``ids`` at the model input size."""
+        return np.stack([self.store.get(i).rgb for i in ids])
+
     def _rgb_batch(self, ids: Sequence[int]) -> torch.Tensor:
-        return torch.from_numpy(rgb_to_input(np.stack([self.store.get(i).rgb for i in ids]), self.mc)).to(self.device)
+        return torch.from_numpy(rgb_to_input(self._raw_rgb(ids), self.mc)).to(self.device)
 
     def _depth_batch(self, ids: Sequence[int], rng: np.random.Generator | None = None,
                      flip: np.ndarray | None = None) -> torch.Tensor:
@@ -321,7 +325,7 @@ class Trainer:
         g = self.train_idx
         # mirrored pairs (the same mirrored place seen by both sensors): a new training place for free
         flip = flip_mask(rng, B, tc.augment_flip)
-        raw = np.stack([self.store.get(i).rgb for i in g[local_q]])
+        raw = self._raw_rgb(g[local_q])
         raw[flip] = raw[flip, :, ::-1]
         rgb = augmented_camera_input(raw, rng, tc.augment_photometric, tc.augment_shadow, tc.augment_relight).to(self.device)
         depth = self._depth_batch(g[pos], rng, flip=flip)
