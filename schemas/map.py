@@ -9,9 +9,18 @@ A version folder is immutable: it appears under its final name only once complet
 folder), so a reader never sees a half version. The manifest names its files by bare file name only;
 :func:`check_member_name` refuses anything that could point outside the version folder.
 
+Since map 2.0 a row is one *view* of a keyframe: the depth image a camera at the keyframe's real camera
+position would see when yawed by ``view_yaw_deg`` about the vehicle's up axis (0 = the real camera;
+positive = counter-clockwise seen from above, i.e. turned to the left). ``x .. qw`` and ``T_world_cam`` are
+that view's camera pose, so a match gives the heading directly.
+
 Version history:
     modalink.map 1.0 -- first version.
+    modalink.map 2.0 -- ``view_yaws_deg`` (the headings each keyframe is rendered at) and
+        ``view_empty_fraction`` (drive -> yaw -> mean share of empty depth pixels) in the manifest.
     modalink.descriptors 1.0 -- first version.
+    modalink.descriptors 2.0 -- one row per (keyframe, view): ``view_yaw_deg``; the pose columns are the
+        view's camera pose. 1.x files read as one view at yaw 0.
 """
 from __future__ import annotations
 
@@ -24,8 +33,8 @@ import pyarrow as pa
 from schemas.errors import InputError
 from schemas.versioning import ContractVersion
 
-MAP_CONTRACT = ContractVersion("modalink.map", 1, 0)
-DESCRIPTORS_CONTRACT = ContractVersion("modalink.descriptors", 1, 0)
+MAP_CONTRACT = ContractVersion("modalink.map", 2, 0)
+DESCRIPTORS_CONTRACT = ContractVersion("modalink.descriptors", 2, 0)
 
 MANIFEST_NAME = "manifest.json"
 DESCRIPTORS_NAME = "descriptors.parquet"
@@ -97,6 +106,10 @@ class MapManifest:
     shard_sets: dict[str, Any]  # drive -> the shard-set manifest content (a copy; no outside paths)
     shard_set_sha256: dict[str, str]  # drive -> sha256 of the shard-set manifest bytes
     fingerprint: str  # sha256 over model checksum + shard-set hashes + index request
+    # headings (deg about the vehicle's up axis, 0 = the real camera) each keyframe is rendered at
+    view_yaws_deg: list[float] = field(default_factory=lambda: [0.0])
+    # drive -> str(yaw) -> mean share of empty depth pixels of that view (a LiDAR that is not 360 deg)
+    view_empty_fraction: dict[str, dict[str, float]] = field(default_factory=dict)
     files: dict[str, str] = field(default_factory=lambda: {"descriptors": DESCRIPTORS_NAME, "index": INDEX_NAME})
     sha256: dict[str, str] = field(default_factory=dict)  # file name -> sha256
     schema: str = MAP_CONTRACT.name
@@ -135,11 +148,12 @@ def descriptors_schema(dim: int) -> pa.Schema:
     f64 = pa.float64()
     return pa.schema(
         [
-            pa.field("keyframe_id", pa.int64(), nullable=False),  # row = faiss id
+            pa.field("keyframe_id", pa.int64(), nullable=False),  # row = faiss id (one id per view since 2.0)
             pa.field("drive", pa.string(), nullable=False),
             pa.field("keyframe_index", pa.int32(), nullable=False),
+            pa.field("view_yaw_deg", pa.float32(), nullable=False),  # 0 = the real camera's heading
             pa.field("stamp_ns", pa.int64(), nullable=False),
-            *[pa.field(c, f64, nullable=False) for c in ("x", "y", "z", "qx", "qy", "qz", "qw")],  # T_world_cam
+            *[pa.field(c, f64, nullable=False) for c in ("x", "y", "z", "qx", "qy", "qz", "qw")],  # the view's T_world_cam
             pa.field("T_world_cam", pa.list_(f64, 16), nullable=False),
             pa.field("descriptor", pa.list_(pa.float32(), dim), nullable=False),
         ],

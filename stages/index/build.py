@@ -195,6 +195,7 @@ def build_map(
                 T = np.asarray(meta["T_world_cam"], dtype=np.float64).reshape(-1, 4, 4)
                 cols = {"keyframe_id": np.arange(row, row + b, dtype=np.int64), "drive": meta["drive"],
                         "keyframe_index": np.asarray(meta["keyframe_index"], np.int32),
+                        "view_yaw_deg": np.zeros(b, np.float32),
                         "stamp_ns": np.asarray(meta["stamp_ns"], np.int64), **pose_columns(T),
                         "T_world_cam": pa.FixedSizeListArray.from_arrays(pa.array(T.reshape(-1)), 16),
                         "descriptor": pa.FixedSizeListArray.from_arrays(pa.array(d.reshape(-1)), dim)}

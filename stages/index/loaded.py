@@ -28,7 +28,12 @@ class LoadedMap:
     drive: np.ndarray  # (N,) str
     keyframe_index: np.ndarray  # (N,) int32
     stamp_ns: np.ndarray  # (N,) int64
-    pose: np.ndarray  # (N, 7) x, y, z, qx, qy, qz, qw of T_world_cam
+    pose: np.ndarray  # (N, 7) x, y, z, qx, qy, qz, qw of the view's T_world_cam
+    view_yaw_deg: np.ndarray | None = None  # (N,) float32, the view's yaw from the real camera (0 for 1.x maps)
+
+    def __post_init__(self):
+        if self.view_yaw_deg is None:
+            self.view_yaw_deg = np.zeros(len(self.drive), np.float32)
 
     @property
     def positions(self) -> np.ndarray:
@@ -47,6 +52,8 @@ def read_descriptors_meta(path: Path, columns: list[str] | None = None):
     except (OSError, Exception) as exc:  # pyarrow raises ArrowInvalid / OSError
         raise InputError(f"{path}: not a readable descriptors Parquet ({type(exc).__name__}); rebuild the map") from None
     read_metadata_version(pf.schema_arrow.metadata, DESCRIPTORS_CONTRACT, str(path))
+    if columns is not None:  # columns a 1.x file predates (view_yaw_deg) are left out; LoadedMap defaults them
+        columns = [c for c in columns if c in pf.schema_arrow.names]
     return pf.read(columns=columns)
 
 
@@ -71,7 +78,7 @@ def open_map(version_dir: Path, verify: bool = True) -> LoadedMap:
     except TypeError:
         raise InputError(f"{where}: unreadable index spec {manifest.index!r}; rebuild the map") from None
     index = load_index(index_path, spec)
-    table = read_descriptors_meta(desc_path, _META)
+    table = read_descriptors_meta(desc_path, _META + ["view_yaw_deg"])
     if table.num_rows != manifest.keyframe_count or index.ntotal != manifest.keyframe_count:
         raise InputError(f"{version_dir}: {table.num_rows} descriptor rows / {index.ntotal} indexed vs {manifest.keyframe_count} in the manifest; rebuild the map")
     cols = table.to_pydict()
@@ -80,4 +87,5 @@ def open_map(version_dir: Path, verify: bool = True) -> LoadedMap:
         drive=np.asarray(cols["drive"], dtype=object), keyframe_index=np.asarray(cols["keyframe_index"], np.int32),
         stamp_ns=np.asarray(cols["stamp_ns"], np.int64),
         pose=np.stack([np.asarray(cols[c], np.float64) for c in ("x", "y", "z", "qx", "qy", "qz", "qw")], axis=1),
+        view_yaw_deg=np.asarray(cols["view_yaw_deg"], np.float32) if "view_yaw_deg" in cols else None,
     )
