@@ -6,10 +6,10 @@ output manifest can embed ``asdict(config)``. Presets (``paper``, ``tiny``) and 
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field, asdict, fields, is_dataclass, replace
-from typing import Any
+from dataclasses import dataclass, field, asdict
+from typing import Any, Literal
 
-from schemas.errors import ConfigError
+from schemas.config_validation import apply_values
 
 
 @dataclass(frozen=True)
@@ -57,7 +57,7 @@ class ModelConfig:
     nmf_components: int = 16  # paper K = 16
     nmf_iterations: int = 10
     netvlad_clusters: int = 64
-    depth_input: str = "replicate3"  # 'replicate3' (same 3-channel stem) or 'stem1' (own 1-channel stem)
+    depth_input: Literal["replicate3", "stem1"] = "replicate3"  # 'replicate3' (same 3-channel stem) or 'stem1' (own 1-channel stem)
     # Separate BatchNorm statistics/affine per modality (conv weights shared): closes the camera/depth
     # feature-statistics gap an untrained trunk starts with. Off = the paper (fully shared).
     modality_bn: bool = False
@@ -94,7 +94,7 @@ class TrainConfig:
     lr_gamma: float = 0.5
     # 'step' (StepLR every lr_step_epochs, the paper) | 'cosine' (after the warm-up, lr follows a cosine
     # from lr to 2 % of it over the rest of the budget: max_minutes when set, else all epochs' steps)
-    lr_schedule: str = "step"
+    lr_schedule: Literal["step", "cosine"] = "step"
     weight_decay: float = 0.0
     cache_refresh_steps: int = 200  # descriptor cache for mining refreshed this often
     val_fraction: float = 0.15
@@ -103,9 +103,9 @@ class TrainConfig:
     augment_shift_m: float = 0.1  # paper: cloud shifted +-0.1 m
     seed: int = 0
     num_threads: int = 0  # 0 = auto: the cores not already busy (load average), at least 1
-    device: str = "auto"  # 'auto' | 'cpu' | 'cuda'
+    device: Literal["auto", "cpu", "cuda"] = "auto"
     max_minutes: float = 0.0  # 0 = no time budget
-    positive_choice: str = "descriptor"  # 'descriptor': closest cached descriptor among positives | 'nearest': nearest in space
+    positive_choice: Literal["descriptor", "nearest"] = "descriptor"  # 'descriptor': closest cached descriptor among positives | 'nearest': nearest in space
     augment_prob: float = 0.5  # share of depth images re-projected from a perturbed cloud
     cache_rows: int = 4096  # decoded keyframes kept in memory (LRU); the rest stream from Parquet
     init_samples: int = 64  # keyframes whose features initialise the NMF basis and NetVLAD centroids
@@ -113,7 +113,7 @@ class TrainConfig:
     val_every_epochs: int = 1  # validation recall every N epochs (and after the last)
     # 'lazy_triplet' (paper eq. 4, mined negatives) | 'infonce' (symmetric in-batch InfoNCE: every other
     # place in the batch is a negative; same-place pairs within negative_radius_m are left out)
-    loss: str = "lazy_triplet"
+    loss: Literal["lazy_triplet", "infonce"] = "lazy_triplet"
     temperature: float = 0.07  # InfoNCE
     positive_max_angle_deg: float = 0.0  # > 0: positives must also look within this angle of the query's view
     # Share of training (of max_minutes when set, else of all steps) spent warming the trunk up through an
@@ -126,14 +126,14 @@ class TrainConfig:
     augment_relight: float = 0.0  # probability of scaling random vertical segments of a camera image (facades in sun/shade)
     # 'fp32' | 'bf16' (trunk under bfloat16 autocast, channels_last; NMF, NetVLAD and the loss in fp32) |
     # 'auto' (bf16 where the CPU has AMX/AVX512-BF16 or on CUDA, else fp32)
-    precision: str = "fp32"
+    precision: Literal["fp32", "bf16", "auto"] = "fp32"
 
 
 @dataclass(frozen=True)
 class MapConfig:
     """Descriptor map index."""
 
-    index: str = "flat"  # 'flat' exact IP | 'compact' PCA-whitened + IVF/PQ
+    index: Literal["flat", "compact"] = "flat"  # 'flat' exact IP | 'compact' PCA-whitened + IVF/PQ
     compact_dim: int = 256
     batch_size: int = 16
 
@@ -154,7 +154,7 @@ class LocalizeConfig:
     sequence_max_speed_mps: float = 20.0  # bounds how many map keyframes the car passes between two queries
     # "smooth": each query's match from the whole drive (forward-backward, for recorded logs); "causal":
     # from its past only, as a car would run it online. Demo, same per-image matches: 0.76 causal, 0.87 smooth.
-    sequence_mode: str = "smooth"
+    sequence_mode: Literal["smooth", "causal"] = "smooth"
     sequence_step_cost: float = 0.05  # per keyframe moved between two queries (demo, smoothed: 0.873 -> 0.886)
     sequence_search_k: int = 100  # per-image matches the filter weighs (demo, smoothed, cost 0.05: 50 -> 100: 0.873 -> 0.886)
     # smooth mode: a second pass that keeps the car near its own local speed along the first pass's path
@@ -193,45 +193,7 @@ def _plain(obj: Any) -> Any:
 def apply_mapping(obj: Any, values: dict[str, Any], where: str) -> Any:
     """Return a copy of dataclass ``obj`` with ``values`` (nested dicts for nested sections) applied.
 
-    Unknown keys and wrongly typed values raise :class:`ConfigError` naming ``where`` and the key.
+    Checked against the field types (schemas/config_validation.py): unknown keys, wrong types and unknown
+    choices raise :class:`ConfigError` naming ``where``, the key, the value given and what is allowed.
     """
-    known = {f.name: f for f in fields(obj)}
-    changes: dict[str, Any] = {}
-    for key, value in values.items():
-        if key not in known:
-            raise ConfigError(f"{where}: unknown config key {key!r}; known keys: {', '.join(sorted(known))}")
-        current = getattr(obj, key)
-        if is_dataclass(current):
-            if not isinstance(value, dict):
-                raise ConfigError(f"{where}: {key!r} is a section; give a table of keys, not {value!r}")
-            changes[key] = apply_mapping(current, value, f"{where}.{key}")
-        else:
-            changes[key] = _coerce(current, value, f"{where}.{key}")
-    return replace(obj, **changes)
-
-
-def _coerce(current: Any, value: Any, where: str) -> Any:
-    if current is None or value is None:
-        return value
-    try:
-        if isinstance(current, bool):
-            if isinstance(value, str):
-                if value.lower() in ("1", "true", "yes", "on"):
-                    return True
-                if value.lower() in ("0", "false", "no", "off"):
-                    return False
-                raise ValueError(value)
-            return bool(value)
-        if isinstance(current, tuple):
-            if isinstance(value, str):
-                value = [v for v in value.replace("(", "").replace(")", "").split(",") if v.strip()]
-            return tuple(type(current[0])(v) for v in value) if current else tuple(value)
-        if isinstance(current, float):
-            return float(value)
-        if isinstance(current, int):
-            if isinstance(value, float) and not value.is_integer():
-                raise ValueError(value)
-            return int(value)
-        return type(current)(value)
-    except (TypeError, ValueError):
-        raise ConfigError(f"{where}: expected a {type(current).__name__}, got {value!r}") from None
+    return apply_values(obj, values, where)

@@ -55,7 +55,6 @@ def command(ui, logs, workspace, map_ref, out, every, keyframes, top_k, sequence
     from stages.index.store import resolve
     from stages.localize.poses_io import write_poses
     from stages.localize.run import build_poses_table, check_compatible, concat_columns, localize_log
-    from stages.localize.sequence import MODES as SEQUENCE_MODES
     from stages.localize.sequence import SequenceParams
 
     if every is not None and keyframes is not None:
@@ -70,8 +69,6 @@ def command(ui, logs, workspace, map_ref, out, every, keyframes, top_k, sequence
     if window < 0:
         raise ConfigError(f"--sequence must be >= 0 frames, got {window}")
     mode = sequence_mode or cfg.localize.sequence_mode
-    if mode not in SEQUENCE_MODES:
-        raise ConfigError(f"localize.sequence_mode {mode!r}: choose one of {', '.join(SEQUENCE_MODES)}")
     lc = cfg.localize
     seq = SequenceParams(window=window, jump=lc.sequence_jump, max_speed_mps=lc.sequence_max_speed_mps,
                          search_k=lc.sequence_search_k, step_cost=lc.sequence_step_cost, mode=mode,

@@ -14,14 +14,13 @@ import torch
 from torch import nn
 
 from schemas.config import ModelConfig
-from schemas.errors import ConfigError
+from schemas.config_validation import validated
 from stages.encoder.netvlad import NetVLAD
 from stages.encoder.nmf import NMF
 from stages.encoder.resnet import ResNetTrunk
 
 RGB = "rgb"
 DEPTH = "depth"
-DEPTH_INPUTS = ("replicate3", "stem1")
 
 
 class ModaLinkNet(nn.Module):
@@ -29,8 +28,6 @@ class ModaLinkNet(nn.Module):
 
     def __init__(self, cfg: ModelConfig):
         super().__init__()
-        if cfg.depth_input not in DEPTH_INPUTS:
-            raise ConfigError(f"model.depth_input {cfg.depth_input!r}: choose one of {', '.join(DEPTH_INPUTS)}")
         self.cfg = cfg
         self.backbone = ResNetTrunk(cfg.width, cfg.blocks, in_channels=3, modality_bn=cfg.modality_bn)
         # 'stem1': depth gets its own 1-channel first conv; everything after it is shared.
@@ -110,6 +107,4 @@ def model_config_from_dict(d: dict) -> ModelConfig:
     """Rebuild a ModelConfig from a checkpoint dict (unknown keys from newer minors are ignored)."""
     known = {f for f in ModelConfig.__dataclass_fields__}
     vals = {k: v for k, v in d.items() if k in known}
-    if "blocks" in vals:
-        vals["blocks"] = tuple(int(b) for b in vals["blocks"])
-    return ModelConfig(**vals)
+    return validated(ModelConfig, vals, "checkpoint model_config", "model.")

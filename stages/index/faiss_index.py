@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from schemas.errors import ConfigError, InputError
+from schemas.errors import InputError
 from schemas.map import IndexSpec
 from stages.io.atomic import atomic_path
 
@@ -35,7 +35,6 @@ PCA_TRAIN_MAX = 4096  # descriptors used to learn the whitening (Gram-matrix PCA
 # specs (their transform is stored in the index file).
 COMPACT_EIGEN_POWER = 0.0
 WHITEN_REG = 1.0  # used only when eigen_power < 0
-INDEX_KINDS = ("flat", "compact")
 
 
 def _faiss():
@@ -53,8 +52,6 @@ def normalise(x: np.ndarray) -> np.ndarray:
 
 def plan_index(kind: str, n_keyframes: int, input_dim: int, compact_dim: int = 256) -> IndexSpec:
     """Decide the index structure for ``n_keyframes`` descriptors of ``input_dim`` (no data needed)."""
-    if kind not in INDEX_KINDS:
-        raise ConfigError(f"unknown index kind {kind!r}; choose one of: {', '.join(INDEX_KINDS)}")
     if n_keyframes < 1:
         raise InputError("cannot index an empty map: no keyframes; ingest drives with `modalink ingest` first")
     if kind == "flat":

@@ -42,12 +42,12 @@ per-image best match in ``image_*`` columns so both can be evaluated.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 from scipy.ndimage import maximum_filter1d
 
 NEG = -1e9
-MODES = ("causal", "smooth")
 
 
 @dataclass(frozen=True)
@@ -62,11 +62,7 @@ class SequenceParams:
     step_cost: float = 0.0  # cost per keyframe moved between two queries (prefers smooth paths)
     speed_cost: float = 0.0  # smooth mode: cost per keyframe of deviation from the path's own local speed
     speed_window: int = 10  # queries on each side over which that local speed is measured
-    mode: str = "causal"  # "causal": each query from its past only (online); "smooth": from the whole drive
-
-    def __post_init__(self):
-        if self.mode not in MODES:
-            raise ValueError(f"sequence mode {self.mode!r}: choose one of {', '.join(MODES)}")
+    mode: Literal["causal", "smooth"] = "causal"  # "causal": each query from its past only (online); "smooth": from the whole drive
 
 
 @dataclass

@@ -18,6 +18,7 @@ import numpy as np
 import torch
 
 from schemas.config import ModalinkConfig, TrainConfig
+from schemas.config_validation import revalidated
 from schemas.errors import ConfigError, InputError, WorkspaceError
 from schemas.model import MANIFEST_FILE, MODEL_CONTRACT
 from stages.encoder.api import cpu_has_bf16, pick_device, read_checkpoint, save_checkpoint
@@ -112,14 +113,9 @@ class Trainer:
         self.mc = cfg.model
         self.out_path = Path(out_path)
         self.shard_sets = shard_sets or []
-        if self.tc.positive_choice not in ("descriptor", "nearest"):
-            raise ConfigError(f"train.positive_choice {self.tc.positive_choice!r}: choose 'descriptor' or 'nearest'")
-        if self.tc.loss not in ("lazy_triplet", "infonce"):
-            raise ConfigError(f"train.loss {self.tc.loss!r}: choose 'lazy_triplet' or 'infonce'")
-        if self.tc.lr_schedule not in ("step", "cosine"):
-            raise ConfigError(f"train.lr_schedule {self.tc.lr_schedule!r}: choose step or cosine")
-        if self.tc.precision not in ("fp32", "bf16", "auto"):
-            raise ConfigError(f"train.precision {self.tc.precision!r}: choose fp32, bf16 or auto")
+        # configs built in code (replace(...)) skip the loader: check them against the field types here
+        revalidated(self.tc, "train")
+        revalidated(self.mc, "model")
         if not 0.0 <= self.tc.warmup_fraction < 1.0:
             raise ConfigError(f"train.warmup_fraction {self.tc.warmup_fraction}: must be in [0, 1)")
         self.threads = auto_threads(self.tc.num_threads)

@@ -9,7 +9,7 @@ import torch
 
 from pipeline.config import preset
 from schemas.errors import ConfigError
-from stages.encoder.model import DEPTH, RGB, ModaLinkNet
+from stages.encoder.model import DEPTH, RGB, ModaLinkNet, config_to_dict, model_config_from_dict
 from stages.encoder.netvlad import NetVLAD
 from stages.encoder.nmf import NMF, reconstruction_error, solve_p
 
@@ -38,8 +38,10 @@ def test_stem1_depth_input_has_its_own_first_conv():
     with torch.inference_mode():
         d = net(torch.randn(2, 1, 32, 64), DEPTH)
     assert d.shape == (2, 1280)
-    with pytest.raises(ConfigError, match=r"model.depth_input 'x': choose one of replicate3, stem1"):
-        ModaLinkNet(replace(cfg, depth_input="x"))
+    with pytest.raises(ConfigError, match=r"^checkpoint model_config: model.depth_input: got 'x', "
+                                          r"expected one of 'replicate3', 'stem1'$"):
+        model_config_from_dict(dict(config_to_dict(cfg), depth_input="x"))
+    assert model_config_from_dict(config_to_dict(cfg)) == cfg  # lists in the checkpoint come back as tuples
 
 
 def test_nmf_is_batch_independent():

@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from schemas.errors import ConfigError, InputError
+from schemas.errors import InputError
 from stages.index.faiss_index import build_index, load_index, normalise, plan_index, save_index, search
 
 
@@ -76,8 +76,6 @@ def test_ivf_compact_keeps_nprobe_after_reload(tmp_path, monkeypatch):
 
 
 def test_errors_are_clear(tmp_path):
-    with pytest.raises(ConfigError, match="unknown index kind 'hnsw'; choose one of: flat, compact"):
-        plan_index("hnsw", 10, 8)
     with pytest.raises(InputError, match="cannot index an empty map"):
         plan_index("flat", 0, 8)
     bad = tmp_path / "index.faiss"

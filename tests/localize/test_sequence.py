@@ -154,13 +154,6 @@ def test_band_max_with_step_cost():
     np.testing.assert_allclose(band_max(a, 0, 1.0), a)
 
 
-def test_unknown_mode_is_refused():
-    import pytest
-
-    with pytest.raises(ValueError, match="causal, smooth"):
-        SequenceParams(mode="viterbi")
-
-
 def test_band_max_with_a_speed_prior():
     a = np.array([0.0, 5.0, 0.0, 0.0, 9.0, 0.0])
     # expect 1 keyframe per query: staying costs 0.5, one step 0, two steps 0.5 (and 0.1 per step moved)
