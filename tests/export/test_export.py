@@ -50,7 +50,7 @@ def test_cli_tum_and_mcap_read_back(poses_file, tmp_path, run_cli):
     poses = [(c.topic, s.name, m, d) for s, c, m, d in msgs if c.topic == "/modalink/pose"]
     marks = [(c.topic, s.name, m, d) for s, c, m, d in msgs if c.topic == "/modalink/matches"]
     assert len(poses) == 5 and len(marks) == 5
-    assert poses[0][1] == "geometry_msgs/PoseStamped" and marks[0][1] == "visualization_msgs/MarkerArray"
+    assert poses[0][1] == "geometry_msgs/msg/PoseStamped" and marks[0][1] == "visualization_msgs/msg/MarkerArray"
     assert [d.pose.position.x for *_, d in poses] == [5.0, 130.0, 300.0, 420.0, 0.0]
     assert poses[1][3].header.stamp.sec == 10**9 and poses[1][3].header.stamp.nanosec == 500_000_000
     assert poses[1][2].log_time == 10**18 + 500_000_000
@@ -58,6 +58,31 @@ def test_cli_tum_and_mcap_read_back(poses_file, tmp_path, run_cli):
     assert len(m0) == 2 and len(m4) == 1  # sphere + truth line; no line without ground truth
     assert m0[0].color.g > 0.5 and m1[0].color.r > 0.5  # q0 within 10 m (green), q1 30 m off (red)
     assert [(p.x, p.y) for p in m1[1].points] == [(100.0, 0.0), (130.0, 0.0)]
+
+
+def test_mcap_reads_in_rosbags_anyreader_with_the_poses(poses_file, tmp_path, run_cli):
+    """A third-party ROS 2 reader (rosbags' AnyReader opens a bare .mcap) finds the types and decodes the poses."""
+    from rosbags.highlevel import AnyReader
+    from rosbags.typesys import Stores, get_typestore
+
+    mc = tmp_path / "poses.mcap"
+    code, _, err = run_cli("export", str(poses_file), "--mcap", str(mc), "--frame-id", "odom")
+    assert code == 0, err
+    with AnyReader([mc], default_typestore=get_typestore(Stores.ROS2_HUMBLE)) as reader:
+        types = {c.topic: c.msgtype for c in reader.connections}
+        assert types == {"/modalink/pose": "geometry_msgs/msg/PoseStamped",
+                         "/modalink/matches": "visualization_msgs/msg/MarkerArray"}
+        pose_conns = [c for c in reader.connections if c.topic == "/modalink/pose"]
+        got = [(t, reader.deserialize(raw, c.msgtype)) for c, t, raw in reader.messages(connections=pose_conns)]
+        marks = [reader.deserialize(raw, c.msgtype) for c, _, raw in reader.messages()
+                 if c.topic == "/modalink/matches"]
+    assert [t for t, _ in got] == [10**18 + i * 500_000_000 for i in range(5)]
+    assert [m.pose.position.x for _, m in got] == [5.0, 130.0, 300.0, 420.0, 0.0]
+    assert [(m.pose.position.y, m.pose.position.z) for _, m in got] == [(0.0, 0.0)] * 5
+    assert [(m.pose.orientation.x, m.pose.orientation.w) for _, m in got] == [(0.0, 1.0)] * 5
+    assert {m.header.frame_id for _, m in got} == {"odom"}
+    assert (got[1][1].header.stamp.sec, got[1][1].header.stamp.nanosec) == (10**9, 500_000_000)
+    assert [len(m.markers) for m in marks] == [2, 2, 2, 2, 1]
 
 
 def test_nothing_to_export_is_a_clear_error(poses_file, run_cli):
