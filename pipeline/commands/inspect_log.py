@@ -29,6 +29,47 @@ def _kind(path: Path) -> str:
     return "ROS 2 bag" if (path / "metadata.yaml").is_file() else "KITTI raw drive"
 
 
+def _candidates_table(ui, cands: dict, chosen: dict, open_roles: list[str]) -> None:
+    """Each role's candidate topics, the one used (chosen, the only one, the best pose type) and its flag."""
+    from stages.sources.role_candidates import ROLE_FLAGS
+
+    def uses(role: str, found: list) -> str:
+        if chosen.get(role):
+            return chosen[role]
+        return "? (several fit)" if role in open_roles else (found[0][0] if found else "-")
+
+    rows = [[role, uses(role, found), ", ".join(t for t, _ in found) or "-", ROLE_FLAGS[role]]
+            for role, found in cands.items()]
+    ui.info("role candidates:")
+    ui.table(["role", "uses", "candidates", "flag"], rows)
+
+
+def _index_or_candidates(ui, log, topics, source_cfg, log_path: Path):
+    """The log's index; or, where several topics fit a role and no flag chooses, the candidates (None)."""
+    from schemas.errors import InputError
+    from stages.sources.role_candidates import (CONFIG_KEYS, ROLE_FLAGS, camera_info_for, role_candidates,
+                                                unresolved_roles)
+
+    cands = role_candidates(topics)
+    try:
+        idx = log.index(source_cfg, need_lidar=True)
+    except InputError:
+        open_roles = unresolved_roles(cands, source_cfg)
+        if not open_roles:
+            raise
+        _candidates_table(ui, cands, {r: getattr(source_cfg, CONFIG_KEYS[r], None) for r in cands}, open_roles)
+        example = " ".join(f"{ROLE_FLAGS[r]} {cands[r][0][0]}" for r in open_roles)
+        ui.info(f"several topics fit {', '.join(open_roles)}: choose with {', '.join(ROLE_FLAGS[r] for r in open_roles)} "
+                f"(e.g. modalink inspect {log_path} {example}); the calibration shows once each role has one topic")
+        return None
+    if any(len(found) > 1 for found in cands.values()):
+        _candidates_table(ui, cands, {"camera": idx.camera_topic, "lidar": idx.lidar_topic,
+                                      "pose": idx.poses.source if idx.poses is not None else None,
+                                      "camera_info": getattr(source_cfg, "camera_info_topic", None)
+                                      or camera_info_for(cands["camera_info"], idx.camera_topic)}, [])
+    return idx
+
+
 @click.command(name="inspect")
 @click.argument("log_path", metavar="LOG", type=click.Path(path_type=Path))
 @click.option("--camera-topic", default=None, help="Camera topic when several fit (Image or CompressedImage).")
@@ -59,7 +100,9 @@ def command(ui, log_path: Path, camera_topic, camera_info_topic, lidar_topic, po
             rows.append([t.topic, t.msgtype, t.count, f"{t.rate_hz:.2f}" if t.rate_hz else "-",
                          f"{span:.2f}" if span is not None else "-"])
         ui.table(["topic", "type", "count", "rate_hz", "span_s"], rows)
-        idx = log.index(cfg.source, need_lidar=True)
+        idx = _index_or_candidates(ui, log, topics, cfg.source, log_path)
+        if idx is None:
+            return
         types = {t.topic: t.msgtype for t in topics}
         ui.info("roles:")
         ui.info(f"  camera       {idx.camera_topic} ({types.get(idx.camera_topic, '?')}), {len(idx.camera)} frames")

@@ -164,9 +164,7 @@ def test_inspect_cli_prints_roles_and_errors(tmp_path, run_cli):
     assert "translation [+0.0000 -0.3000 -0.5000] m" in out
     two = write_mcap_drive(tmp_path / "two.mcap", n_frames=2, camera_topics=("/a/image", "/b/image"))
     code, out, err = run_cli("inspect", str(two))
-    assert code == 2
-    assert err.strip().splitlines()[-1] == ("modalink: error: two.mcap: several camera topics: /a/image, /b/image; "
-                                            "choose one with --camera-topic")
+    assert code == 0 and "choose with --camera-topic" in out  # candidates listed (tests/cli/test_inspect_candidates.py)
     code, out, err = run_cli("inspect", str(two), "--camera-topic", "/b/image")
     assert code == 0 and "camera       /b/image" in out
     assert os.path.exists(two)
