@@ -5,6 +5,8 @@ from pathlib import Path
 
 import pytest
 
+from extras import in_ci
+
 REPO = Path(__file__).resolve().parents[1]
 KITTI_ROOT = REPO.parent / "shared" / "data" / "kitti-raw-0013"
 KITTI_DRIVE = KITTI_ROOT / "2011_09_26" / "2011_09_26_drive_0013_sync"
@@ -35,3 +37,21 @@ def run_cli(tmp_path, monkeypatch, capsys):
         return code, out, err
 
     return _run
+
+
+def pytest_collection_modifyitems(items):
+    """Tests on the local Ray cluster carry the ``ray`` marker (``-m "not ray"`` leaves them out)."""
+    for item in items:
+        if "ray_ex" in getattr(item, "fixturenames", ()):
+            item.add_marker(pytest.mark.ray)
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_makereport(item, call):
+    """Under CI a skipped Ray test is a failure: CI installs every extra, so nothing may go untested."""
+    outcome = yield
+    report = outcome.get_result()
+    if report.skipped and in_ci() and item.get_closest_marker("ray"):
+        reason = report.longrepr[2] if isinstance(report.longrepr, tuple) else str(report.longrepr)
+        report.outcome = "failed"
+        report.longrepr = f"CI runs every Ray test, but this one was skipped: {reason}"
