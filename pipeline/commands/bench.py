@@ -6,7 +6,6 @@ Engineers: add a subcommand per area below; keep the figure functions in stages/
 """
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import click

@@ -8,12 +8,11 @@ import statistics
 import time
 from contextlib import nullcontext
 
-import numpy as np
 import torch
 
 from schemas.config import ModalinkConfig
 from schemas.errors import ConfigError
-from stages.encoder.model import DEPTH, RGB, ModaLinkNet
+from stages.encoder.model import RGB, ModaLinkNet
 from stages.training.loss import lazy_triplet_loss
 
 

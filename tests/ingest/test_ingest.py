@@ -2,7 +2,6 @@
 no-op reruns, resume after an interruption, and the bad inputs that stop or skip."""
 from __future__ import annotations
 
-import json
 import sys
 from pathlib import Path
 

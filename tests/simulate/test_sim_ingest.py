@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 import pyarrow.parquet as pq
+import pytest
 
 from stages.simulate.drive import T_BASE_CAM, SimulateConfig, build_world, simulate_drive
 
@@ -18,8 +19,6 @@ def _expected_keyframes(world, spacing_m: float = 5.0) -> list[int]:
             last = travelled[k]
     return keep
 
-
-import pytest
 
 
 @pytest.mark.parametrize("suffix", [".mcap", ".bag"])
