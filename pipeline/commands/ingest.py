@@ -47,7 +47,7 @@ def command(ui, logs, workspace, drive_id, spacing_m, camera_topic, lidar_topic,
     Examples:
       modalink ingest drive.mcap
       modalink ingest a.bag b.mcap --workspace ws
-      modalink ingest ../shared/data/kitti-raw-0013/2011_09_26/2011_09_26_drive_0013_sync
+      modalink ingest 2011_09_26/2011_09_26_drive_0013_sync     # an unpacked KITTI raw drive
       modalink ingest logs/*.mcap --executor ray --ray-address auto
     """
     from pipeline.executors import get_executor
