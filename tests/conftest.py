@@ -5,7 +5,7 @@ from pathlib import Path
 
 import pytest
 
-from extras import in_ci
+from needs_extra import in_ci
 
 REPO = Path(__file__).resolve().parents[1]
 KITTI_ROOT = REPO.parent / "shared" / "data" / "kitti-raw-0013"

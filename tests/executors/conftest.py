@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import pytest
 
-from extras import require_extra
+from needs_extra import require_extra
 
 
 @pytest.fixture(scope="session")

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import pytest
 
-from extras import require_extra
+from needs_extra import require_extra
 
 
 def test_missing_extra_skips_naming_the_install_command(monkeypatch):
