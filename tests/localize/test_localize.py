@@ -80,7 +80,8 @@ def test_build_map_cli_then_localize_revisit(env, run_cli):
     assert read_poses(seq).column("match_keyframe_index").to_pylist() == list(range(12))
     code, out, err = run_cli("localize", str(log), "--workspace", str(ws), "--out", str(seq), "--sequence", "4",
                              "--set", "localize.sequence_mode=online")
-    assert code != 0 and "localize.sequence_mode 'online'" in err
+    assert code == 5 and err.strip().splitlines() == [
+        "modalink: error: --set: localize.sequence_mode: got 'online', expected one of 'smooth', 'causal'"]
     code, out, err = run_cli("localize", str(log), "--workspace", str(ws), "--out", str(seq), "--sequence", "-1")
     assert code != 0 and "--sequence must be >= 0" in err
 
