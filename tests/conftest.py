@@ -5,7 +5,8 @@ from pathlib import Path
 
 import pytest
 
-from needs_extra import in_ci
+# the ray marker and, under CI, a skipped Ray test as a failure (tests/needs_extra.py)
+from needs_extra import pytest_collection_modifyitems, pytest_runtest_makereport  # noqa: F401
 
 REPO = Path(__file__).resolve().parents[1]
 KITTI_ROOT = REPO.parent / "shared" / "data" / "kitti-raw-0013"
@@ -38,20 +39,3 @@ def run_cli(tmp_path, monkeypatch, capsys):
 
     return _run
 
-
-def pytest_collection_modifyitems(items):
-    """Tests on the local Ray cluster carry the ``ray`` marker (``-m "not ray"`` leaves them out)."""
-    for item in items:
-        if "ray_ex" in getattr(item, "fixturenames", ()):
-            item.add_marker(pytest.mark.ray)
-
-
-@pytest.hookimpl(hookwrapper=True)
-def pytest_runtest_makereport(item, call):
-    """Under CI a skipped Ray test is a failure: CI installs every extra, so nothing may go untested."""
-    outcome = yield
-    report = outcome.get_result()
-    if report.skipped and in_ci() and item.get_closest_marker("ray"):
-        reason = report.longrepr[2] if isinstance(report.longrepr, tuple) else str(report.longrepr)
-        report.outcome = "failed"
-        report.longrepr = f"CI runs every Ray test, but this one was skipped: {reason}"

@@ -21,3 +21,29 @@ def test_missing_extra_fails_under_ci(monkeypatch):
 def test_present_module_is_returned(monkeypatch):
     monkeypatch.setenv("CI", "true")
     assert require_extra("json", "none").dumps([1]) == "[1]"
+
+
+RAY_TEST_SKIPPED_FOR_ANOTHER_REASON = """
+import pytest
+
+@pytest.fixture
+def ray_ex():
+    pytest.skip("cluster unavailable")
+
+def test_on_ray(ray_ex):
+    pass
+
+def test_plain():
+    pass
+"""
+
+
+@pytest.mark.parametrize("ci, outcome", [("true", dict(passed=1, errors=1)), ("", dict(passed=1, skipped=1))])
+def test_a_skipped_ray_test_fails_only_under_ci(pytester, monkeypatch, ci, outcome):
+    monkeypatch.setenv("CI", ci)
+    pytester.makeconftest("from needs_extra import pytest_collection_modifyitems, pytest_runtest_makereport\n")
+    pytester.makepyfile(test_sub=RAY_TEST_SKIPPED_FOR_ANOTHER_REASON)
+    result = pytester.runpytest_inprocess("-p", "no:cacheprovider")
+    result.assert_outcomes(**outcome)
+    if ci:
+        result.stdout.fnmatch_lines(["*CI runs every Ray test, but this one was skipped: Skipped: cluster unavailable*"])
