@@ -35,10 +35,13 @@ def resolve_model(ws: Workspace, given: str | None) -> tuple[Path, str]:
 @click.option("--name", "map_name", default="default", show_default=True, help="Map name.")
 @click.option("--index", "index_kind", type=click.Choice(["flat", "compact"]), default=None,
               help="flat: exact inner product; compact: PCA-reduced + IVF/PQ as size demands (default: config map.index).")
+@click.option("--no-verify", "no_verify", is_flag=True,
+              help="Check shard parts' names, row counts and sizes only, not their sha256 (huge shard sets).")
 @executor_options
 @config_options
 @click.pass_obj
-def command(ui, workspace, drives, model, map_name, index_kind, executor, ray_address, workers, preset, config_path, overrides) -> None:
+def command(ui, workspace, drives, model, map_name, index_kind, no_verify, executor, ray_address, workers, preset,
+            config_path, overrides) -> None:
     """Encode the depth images of all keyframes and publish maps/NAME/vNNNN (a no-op for the same inputs)."""
     from pipeline.executors.encode_tasks import executor_encoder
     from stages.index.build import build_map, open_shard_set
@@ -47,13 +50,15 @@ def command(ui, workspace, drives, model, map_name, index_kind, executor, ray_ad
     ws = Workspace.resolve(workspace)
     check_name(map_name, "map")
     wanted = [d for item in drives for d in item.split(",") if d]
-    sets = [open_shard_set(d, ws.shard_dir(d)) for d in ws.require_drives(wanted)]
+    sets = [open_shard_set(d, ws.shard_dir(d), verify_sha256=not no_verify) for d in ws.require_drives(wanted)]
+    for w in (w for s in sets for w in s.warnings):
+        ui.warn(w)
     model_path, model_name = resolve_model(ws, model)
     # --executor: each batch runs whole on one pool worker or Ray actor (same batches: same bytes).
     encoder, _ = click.get_current_context().with_resource(executor_encoder(model_path, executor, ray_address, workers))
-    from stages.shards.reader import list_parts, read_meta
+    from stages.shards.reader import read_meta
 
-    total = sum(read_meta(list_parts(s.folder)).num_rows for s in sets)
+    total = sum(read_meta(s.parts).num_rows for s in sets)
     kind = index_kind or cfg.map.index
     from dataclasses import asdict
 

@@ -78,6 +78,8 @@ def command(ui, logs, workspace, drive_id, spacing_m, camera_topic, lidar_topic,
             return
         for w in result.warnings:
             ui.warn(f"{log_path}: {w}")
+        if result.remade_reason:
+            ui.info(f"{did}: shard set re-made: {result.remade_reason}")
         if result.up_to_date:
             ui.info(f"{did}: up to date ({result.keyframes} keyframes in {result.shard_dir})")
             total_kf += result.keyframes

@@ -11,18 +11,17 @@ from pipeline.workspace import Workspace, check_name
 from schemas.errors import ConfigError, WorkspaceError
 
 
-def _shard_sets(ws: Workspace, drives: list[str]) -> tuple[list[Path], list[dict]]:
-    from stages.io.atomic import sha256_file
-    from stages.shards.reader import list_parts
+def _shard_sets(ws: Workspace, drives: list[str], verify_sha256: bool = True, warn=None) -> tuple[list[Path], list[dict]]:
+    """The verified parts of ``drives`` (exactly those their manifests list) and their provenance."""
+    from stages.shards.verify import verify_shard_set
 
     parts, sets = [], []
     for d in drives:
-        folder = ws.shard_dir(d)
-        p = list_parts(folder)
-        if not p:
-            raise WorkspaceError(f"drive {d}: no shard parts in {folder}; re-run `modalink ingest` for it")
-        parts.extend(p)
-        sets.append({"drive_id": d, "parts": len(p), "manifest_sha256": sha256_file(folder / "manifest.json")})
+        v = verify_shard_set(ws.shard_dir(d), d, check_sha256=verify_sha256)
+        for w in v.warnings if warn else ():
+            warn(w)
+        parts.extend(v.parts)
+        sets.append({"drive_id": d, "parts": len(v.parts), "manifest_sha256": v.manifest_sha256})
     return parts, sets
 
 
@@ -38,10 +37,12 @@ def _shard_sets(ws: Workspace, drives: list[str]) -> tuple[list[Path], list[dict
               help="torchvision resnet34 ImageNet state_dict file for the trunk (paper preset; layer4/fc ignored).")
 @click.option("--max-minutes", type=float, default=None, help="Stop after this much training time (default: config train.max_minutes).")
 @click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default=None, help="Default: config train.device (auto).")
+@click.option("--no-verify", "no_verify", is_flag=True,
+              help="Check shard parts' names, row counts and sizes only, not their sha256 (huge shard sets).")
 @config_options
 @click.pass_obj
 def command(ui, workspace, drives, name, out_path, epochs, resume, backbone_weights, max_minutes, device,
-            preset, config_path, overrides) -> None:
+            no_verify, preset, config_path, overrides) -> None:
     """Train the encoder (lazy triplet loss, hard-negative mining); checkpoint + validation every epoch."""
     cfg = config_from_options(preset, config_path, overrides)
     given = {k: v for k, v in {"epochs": epochs, "max_minutes": max_minutes, "device": device}.items() if v is not None}
@@ -57,7 +58,7 @@ def command(ui, workspace, drives, name, out_path, epochs, resume, backbone_weig
     out_path = Path(out_path).expanduser().resolve()
     if out_path.exists() and not resume:
         raise WorkspaceError(f"{out_path} exists; pass --resume to continue training it, or --name/--out for a new model")
-    parts, sets = _shard_sets(ws, drive_ids)
+    parts, sets = _shard_sets(ws, drive_ids, verify_sha256=not no_verify, warn=ui.warn)
 
     from stages.training.loop import Trainer
 

@@ -29,7 +29,8 @@ def ingest_task(payload: dict[str, Any]):
             local_dir.mkdir()
             # The remote manifest, when present, makes a finished rerun a no-op as on a local disk.
             storage.fetch_file(storage.join(shard_dir, MANIFEST), local_dir / MANIFEST)
-            result = ingest_log(Path(log_path), local_dir, cfg, drive_id, **hooks)
+            # Only the manifest is local: the remote parts are checked where they are read.
+            result = ingest_log(Path(log_path), local_dir, cfg, drive_id, verify_existing=False, **hooks)
             if not result.up_to_date:
                 storage.publish_shard_dir(local_dir, shard_dir)
             result.shard_dir = shard_dir  # type: ignore[assignment]  # report where it now lives

@@ -2,7 +2,7 @@
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, dataclass, is_dataclass
+from dataclasses import asdict, dataclass, field, is_dataclass
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, Callable, Iterator, Protocol
@@ -18,8 +18,8 @@ from stages.index.faiss_index import build_compact, build_index, normalise, plan
 from stages.index.geometry import pose_columns
 from stages.index.store import PublishResult, fingerprint, publish_version
 from stages.io.atomic import sha256_file
-from stages.shards.codec import decode_png
-from stages.shards.reader import iter_batches, list_parts, read_meta
+from stages.shards.reader import decode_cell, iter_located_batches, read_meta
+from stages.shards.verify import verify_shard_set
 
 SHARD_SET_MANIFEST = "manifest.json"
 _DEPTH_COLUMNS = ["drive_id", "keyframe_index", "stamp_ns", "T_world_cam", "world_frame", "depth_png", "depth_scale_m"]
@@ -47,20 +47,16 @@ class ShardSet:
     folder: Path
     manifest: dict[str, Any]
     sha256: str
+    parts: list[Path] = field(default_factory=list)  # exactly the parts the manifest lists, verified
+    warnings: list[str] = field(default_factory=list)
 
 
-def open_shard_set(drive: str, folder: Path) -> ShardSet:
-    """Read ``<folder>/manifest.json`` (the drive's fingerprint is the sha256 of its bytes)."""
-    path = Path(folder) / SHARD_SET_MANIFEST
-    try:
-        data = json.loads(path.read_bytes())
-    except FileNotFoundError:
-        raise InputError(f"{path}: missing; the drive's ingest did not finish, run `modalink ingest` again") from None
-    except json.JSONDecodeError as exc:
-        raise InputError(f"{path}: not valid JSON ({exc}); re-run `modalink ingest` for drive {drive}") from None
-    if not list_parts(folder):
-        raise InputError(f"{folder}: no shard parts for drive {drive}; re-run `modalink ingest` for it")
-    return ShardSet(drive=drive, folder=Path(folder), manifest=data, sha256=sha256_file(path))
+def open_shard_set(drive: str, folder: Path, verify_sha256: bool = True) -> ShardSet:
+    """Verify ``<folder>`` against its manifest (see :mod:`stages.shards.verify`); the drive's fingerprint
+    is the sha256 of the manifest's bytes."""
+    v = verify_shard_set(Path(folder), drive, check_sha256=verify_sha256)
+    return ShardSet(drive=drive, folder=Path(folder), manifest=v.manifest, sha256=v.manifest_sha256,
+                    parts=v.parts, warnings=v.warnings)
 
 
 def _config_dict(cfg: Any) -> dict[str, Any]:
@@ -91,14 +87,15 @@ def iter_depth_batches(sets: list[ShardSet], batch_size: int) -> Iterator[tuple[
         return out
 
     for s in sets:
-        for batch in iter_batches(list_parts(s.folder), columns=_DEPTH_COLUMNS):
+        for part, group, batch in iter_located_batches(s.parts, columns=_DEPTH_COLUMNS):
             for row in batch.to_pylist():
                 meta["drive"].append(row["drive_id"])
                 meta["keyframe_index"].append(int(row["keyframe_index"]))
                 meta["stamp_ns"].append(int(row["stamp_ns"]))
                 meta["T_world_cam"].append(row["T_world_cam"])
                 meta["world_frame"].append(row["world_frame"])
-                depths.append(decode_png(row["depth_png"]).astype(np.float32) * float(row["depth_scale_m"]))
+                depth = decode_cell(row["depth_png"], part, "depth_png", group)
+                depths.append(depth.astype(np.float32) * float(row["depth_scale_m"]))
                 if len(depths) >= batch_size:
                     yield flush()
     if depths:
@@ -162,7 +159,7 @@ def build_map(
     sets = sorted(sets, key=lambda s: s.drive)
     if not sets:
         raise InputError("no drives to map; ingest drives with `modalink ingest` first")
-    counts = {s.drive: read_meta(list_parts(s.folder)).num_rows for s in sets}
+    counts = {s.drive: read_meta(s.parts).num_rows for s in sets}
     n_total = sum(counts.values())
     dim = int(encoder.descriptor_dim)
     spec = plan_index(index_kind, n_total, dim, compact_dim)

@@ -24,7 +24,7 @@ from schemas.errors import InputError, WorkspaceError
 from schemas.map import (
     CURRENT_NAME, MANIFEST_NAME, VERSION_RE, MapManifest, check_member_name, version_name, version_number,
 )
-from stages.io.atomic import TMP_PREFIX, fsync_dir, write_bytes_atomic
+from stages.io.atomic import fsync_dir, remove_stale_temps, temp_prefix, write_bytes_atomic
 
 
 def fingerprint(model_checksum: str, shard_set_sha256: dict[str, str], index_request: dict[str, Any]) -> str:
@@ -113,31 +113,9 @@ def resolve(maps_dir: Path, ref: str | None) -> tuple[Path, MapManifest]:
     return map_dir / ver, read_manifest(map_dir / ver)
 
 
-def _pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
-
-
 def remove_dead_temps(map_dir: Path) -> int:
     """Delete temp folders/files of writers that are no longer running (killed builds); return how many."""
-    map_dir = Path(map_dir)
-    if not map_dir.is_dir():
-        return 0
-    n = 0
-    for p in map_dir.glob(TMP_PREFIX + "*"):
-        parts = p.name.split(".")
-        pid = int(parts[2]) if len(parts) > 2 and parts[2].isdigit() else None
-        if pid is not None and pid != os.getpid() and _pid_alive(pid):
-            continue  # another build is writing right now
-        with contextlib.suppress(OSError):
-            shutil.rmtree(p) if p.is_dir() else p.unlink()
-            n += 1
-    return n
+    return remove_stale_temps(map_dir)
 
 
 def find_version(map_dir: Path, fp: str) -> str | None:
@@ -187,7 +165,7 @@ def publish_version(map_dir: Path, fp: str, write: Callable[[Path, str], None]) 
     number = (max(have) if have else 0) + 1
     while True:
         ver = version_name(number)
-        tmp = Path(tempfile.mkdtemp(prefix=f"{TMP_PREFIX}{ver}.{os.getpid()}.", dir=map_dir))
+        tmp = Path(tempfile.mkdtemp(prefix=temp_prefix(ver), dir=map_dir))
         try:
             write(tmp, ver)
             if not (tmp / MANIFEST_NAME).is_file():

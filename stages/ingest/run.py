@@ -6,10 +6,16 @@ and LiDAR by nearest stamp -> camera poses on the interpolated trajectory -> key
 transform -> shard sink. The shard-set manifest is written last: a drive folder without it is not a
 complete shard set, and readers ignore it.
 
+Re-ingest keeps the old set: the new set is written in ``<shards>/.staging/<drive>/`` and swapped in
+atomically only when complete (see :mod:`stages.ingest.swap`), so a failure or a kill leaves the old set
+exactly as it was.
+
 Resume and no-op: parts hold a fixed number of keyframes and are written atomically, so an interrupted run
 keeps its finished parts; a ``.progress.json`` beside them records the input fingerprint and config they
-were made with. A rerun with the same fingerprint and config skips finished parts (or the whole drive when
-the manifest exists), so a finished rerun changes no byte.
+were made with. A rerun with the same fingerprint and config skips finished parts, or the whole drive when
+its set is complete and its parts match the manifest (verified, sha256 included), so a finished rerun
+changes no byte. The fingerprint holds the shard contract version and the shard code version, so a set
+made by other code is re-made, and the result says why.
 """
 from __future__ import annotations
 
@@ -30,10 +36,13 @@ from schemas.errors import CalibrationError, InputError
 from schemas.shard import ROWS_PER_PART, SHARD_CONTRACT, SHARD_SET_CONTRACT, KeyframeRecord
 from stages.fov.transform import fov_transform
 from stages.ingest.fingerprint import log_fingerprint
-from stages.io.atomic import remove_stale_temps, sha256_file, write_json_atomic
+from stages.ingest.code_version import SHARD_CODE_VERSION
+from stages.ingest.swap import drive_lock, recover_interrupted_swap, staging_dir, swap_in
+from stages.io.atomic import remove_stale_temps, write_json_atomic
 from stages.poses.keyframes import select_keyframes
 from stages.poses.sync import pair_nearest
 from stages.poses.trajectory import Trajectory, travelled_m
+from stages.shards.verify import describe_parts, verify_shard_set
 from stages.shards.writer import ShardSink, part_name, record_to_row
 from stages.sources.open import open_log
 from stages.sources.records import DriveIndex
@@ -67,6 +76,7 @@ class IngestResult:
     up_to_date: bool = False
     warnings: list[str] = field(default_factory=list)
     manifest: dict = field(default_factory=dict)
+    remade_reason: str = ""  # why an existing shard set was replaced ("" when there was none)
 
 
 def plan_keyframes(index: DriveIndex, cfg: ModalinkConfig) -> KeyframePlan:
@@ -117,7 +127,43 @@ def _inputs_key(fingerprint: dict, cfg: ModalinkConfig, drive_id: str) -> dict:
     # Only what changes the shard bytes: the log, the drive id and the config sections ingest uses.
     c = cfg.to_dict()
     return {"drive_id": drive_id, "input": fingerprint,
-            "config": {k: c[k] for k in ("source", "keyframes", "fov")}}
+            "config": {k: c[k] for k in ("source", "keyframes", "fov")},
+            "shard_contract": str(SHARD_CONTRACT), "code_version": SHARD_CODE_VERSION}
+
+
+def _stale_reason(old: dict, key: dict) -> str:
+    """Why a set made with inputs key ``old`` is not what ``key`` would make (first difference)."""
+    if old.get("shard_contract") != key["shard_contract"]:
+        return f"it has shard contract {old.get('shard_contract', '1.0')}, this version writes {key['shard_contract']}"
+    if old.get("code_version", 1) != key["code_version"]:
+        return f"it was made by shard code version {old.get('code_version', 1)}, this version is {key['code_version']}"
+    if old.get("input") != key["input"]:
+        return "the log differs from the one it was made from"
+    changed = [k for k in key["config"] if (old.get("config") or {}).get(k) != key["config"][k]]
+    if changed:
+        return f"the config changed ({', '.join(changed)})"
+    return "its drive id or inputs differ"
+
+
+def _set_state(shard_dir: Path, key: dict, verify: bool) -> tuple[str | None, dict]:
+    """(None, manifest) when ``shard_dir`` holds a complete, verified set of ``key``; else (why not, {}).
+
+    The reason is "" when there is no set at all (a first ingest)."""
+    if not (shard_dir / MANIFEST).is_file():
+        return "", {}
+    try:
+        manifest = json.loads((shard_dir / MANIFEST).read_text())
+        old = manifest.get("inputs_key") if isinstance(manifest, dict) else None
+    except (json.JSONDecodeError, UnicodeDecodeError, OSError) as exc:
+        return f"its manifest is unreadable ({exc})", {}
+    if old != key:
+        return _stale_reason(old if isinstance(old, dict) else {}, key), {}
+    if verify:
+        try:
+            verify_shard_set(shard_dir, key["drive_id"], check_sha256=True)
+        except InputError as exc:
+            return str(exc).split(" (")[0].removeprefix(f"drive {key['drive_id']}: "), {}
+    return None, manifest
 
 
 def ingest_log(
@@ -128,18 +174,41 @@ def ingest_log(
     on_plan: Callable[[int], None] | None = None,
     on_keyframe: Callable[[], None] | None = None,
     rows_per_part: int = ROWS_PER_PART,
+    verify_existing: bool = True,
 ) -> IngestResult:
-    """Ingest one drive log into ``shard_dir``; resumes an interrupted run, no-op when up to date."""
+    """Ingest one drive log into ``shard_dir``; resumes an interrupted run, no-op when up to date.
+
+    An existing set of the drive stays in place, byte for byte, until the new one is complete.
+    ``verify_existing=False`` trusts a matching manifest without checking the parts (for a set whose
+    parts live elsewhere, e.g. behind a storage URI).
+    """
     t0 = time.perf_counter()
     log_path = Path(log_path)
     shard_dir = Path(shard_dir)
     key = _inputs_key(log_fingerprint(log_path), cfg, drive_id)
-    manifest_path = shard_dir / MANIFEST
-    if manifest_path.is_file():
-        manifest = json.loads(manifest_path.read_text())
-        if manifest.get("inputs_key") == key:
+    with drive_lock(shard_dir):
+        recover_interrupted_swap(shard_dir)
+        reason, manifest = _set_state(shard_dir, key, verify_existing)
+        if reason is None:
             return IngestResult(drive_id, shard_dir, manifest["counts"]["keyframes"], manifest["skipped"], 0,
                                 time.perf_counter() - t0, up_to_date=True, manifest=manifest)
+        staged = staging_dir(shard_dir)
+        missed_swap, staged_manifest = _set_state(staged, key, True)
+        if missed_swap is None:  # complete already: a previous run died just before its swap
+            res = IngestResult(drive_id, shard_dir, staged_manifest["counts"]["keyframes"],
+                               staged_manifest["skipped"], 0, 0.0, manifest=staged_manifest)
+        else:
+            res = _write_shard_set(log_path, staged, cfg, drive_id, key, on_plan, on_keyframe, rows_per_part)
+        swap_in(staged, shard_dir)
+    res.shard_dir, res.remade_reason, res.wall_s = shard_dir, reason, time.perf_counter() - t0
+    return res
+
+
+def _write_shard_set(log_path: Path, shard_dir: Path, cfg: ModalinkConfig, drive_id: str, key: dict,
+                     on_plan: Callable[[int], None] | None, on_keyframe: Callable[[], None] | None,
+                     rows_per_part: int) -> IngestResult:
+    """Write (or resume) the complete shard set of ``log_path`` in ``shard_dir``, manifest last."""
+    t0 = time.perf_counter()
     done = _resumable_parts(shard_dir, key, rows_per_part)
 
     log = open_log(log_path)
@@ -231,10 +300,10 @@ def ingest_log(
         "world_frame": index.poses.world_frame, "pose_source": index.pose_source,
         "camera_topic": index.camera_topic, "lidar_topic": index.lidar_topic,
         "calibration_source": index.calibration_source,
-        "parts": [{"name": p.name, "size": p.stat().st_size, "sha256": sha256_file(p)} for p in parts],
+        "parts": describe_parts(parts),
     }
-    write_json_atomic(manifest_path, manifest)
     (shard_dir / PROGRESS).unlink(missing_ok=True)
+    write_json_atomic(shard_dir / MANIFEST, manifest)
     return IngestResult(drive_id, shard_dir, n_written, manifest["skipped"], bytes_read,
                         time.perf_counter() - t0, warnings=warnings, manifest=manifest)
 

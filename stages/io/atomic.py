@@ -1,4 +1,9 @@
-"""Atomic outputs: write into a temp name in the same folder, fsync, rename. Nothing partial is visible."""
+"""Atomic outputs: write into a temp name in the same folder, fsync, rename. Nothing partial is visible.
+
+Temp names carry the writer's process id (``.tmp-<final name>.<pid>.<random>``), so a cleaner can tell a
+dead writer's leftovers (removed) from a live writer's files (kept): :func:`remove_stale_temps` serves
+shard folders and the map store alike.
+"""
 from __future__ import annotations
 
 import contextlib
@@ -29,7 +34,7 @@ def atomic_path(final: Path) -> Iterator[Path]:
     """
     final = Path(final)
     final.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp_name = tempfile.mkstemp(prefix=TMP_PREFIX + final.name + ".", dir=final.parent)
+    fd, tmp_name = tempfile.mkstemp(prefix=temp_prefix(final.name), dir=final.parent)
     os.close(fd)
     tmp = Path(tmp_name)
     try:
@@ -64,17 +69,45 @@ def sha256_file(path: Path, chunk: int = 1 << 20) -> str:
     return h.hexdigest()
 
 
+def temp_prefix(name: str) -> str:
+    """Prefix of a temp file or folder written by this process for the final name ``name``."""
+    return f"{TMP_PREFIX}{name}.{os.getpid()}."
+
+
+def temp_writer_pid(path: Path) -> int | None:
+    """The process id in a temp name ``.tmp-<name>.<pid>.<random>`` (the random part has no dots), or None."""
+    fields = Path(path).name[len(TMP_PREFIX):].split(".")
+    return int(fields[-2]) if len(fields) >= 3 and fields[-2].isdigit() else None
+
+
+def pid_alive(pid: int) -> bool:
+    """Whether a process with this id runs on this machine (one we may not signal counts as running)."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
 def remove_stale_temps(folder: Path) -> int:
-    """Delete temp files left by an interrupted writer in ``folder``; return how many."""
+    """Delete temp files and folders of writers that no longer run (killed, crashed); return how many.
+
+    A temp name with a live process id other than this one belongs to a writer at work and is kept.
+    """
+    import shutil
+
     folder = Path(folder)
     if not folder.is_dir():
         return 0
     n = 0
     for p in folder.glob(TMP_PREFIX + "*"):
+        pid = temp_writer_pid(p)
+        if pid is not None and pid != os.getpid() and pid_alive(pid):
+            continue  # another process is writing it right now
         with contextlib.suppress(OSError):
             if p.is_dir():
-                import shutil
-
                 shutil.rmtree(p)
             else:
                 p.unlink()

@@ -1,10 +1,14 @@
 """Pixel codecs for shard cells (PNG via cv2) and matrix flattening."""
 from __future__ import annotations
 
+import zlib
+
 import cv2
 import numpy as np
 
 from schemas.errors import InputError
+
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
 
 def encode_png(image: np.ndarray) -> bytes:
@@ -19,8 +23,34 @@ def encode_png(image: np.ndarray) -> bytes:
     return buf.tobytes()
 
 
+def png_problem(data: bytes) -> str | None:
+    """What is wrong with a PNG's framing (signature, chunk lengths, chunk CRCs), or None when intact.
+
+    Checked before decoding so a flipped bit gives one clear line instead of a libpng message on stderr.
+    """
+    buf = memoryview(data)
+    if bytes(buf[:8]) != _PNG_SIGNATURE:
+        return "not a PNG (bad signature)"
+    pos = 8
+    while pos + 12 <= len(buf):
+        length = int.from_bytes(buf[pos:pos + 4], "big")
+        end = pos + 12 + length
+        if end > len(buf):
+            return f"chunk at byte {pos} runs past the end"
+        crc = int.from_bytes(buf[end - 4:end], "big")
+        if zlib.crc32(buf[pos + 4:end - 4]) != crc:
+            return f"CRC mismatch in the {bytes(buf[pos + 4:pos + 8]).decode('latin-1')!r} chunk at byte {pos}"
+        if bytes(buf[pos + 4:pos + 8]) == b"IEND":
+            return None
+        pos = end
+    return "truncated (no IEND chunk)"
+
+
 def decode_png(data: bytes, color: bool = False) -> np.ndarray:
     """Decode a shard PNG cell; RGB order for colour images, dtype preserved for depth."""
+    problem = png_problem(data)
+    if problem is not None:
+        raise InputError(f"a shard PNG cell is corrupt ({problem}); re-run ingest for this drive")
     flag = cv2.IMREAD_COLOR if color else cv2.IMREAD_UNCHANGED
     img = cv2.imdecode(np.frombuffer(data, np.uint8), flag)
     if img is None:

@@ -23,18 +23,51 @@ def list_parts(folder: Path) -> list[Path]:
 
 
 def open_part(path: Path) -> pq.ParquetFile:
-    """Open a part and check its contract version."""
+    """Open a part and check its contract version; its pages' CRCs are verified as they are read."""
     try:
-        pf = pq.ParquetFile(path)
-    except (pa.ArrowInvalid, OSError) as exc:
+        pf = pq.ParquetFile(path, page_checksum_verification=True)
+    except (pa.ArrowException, OSError) as exc:
         raise InputError(f"{path}: not a readable Parquet shard ({exc}); re-run ingest for this drive") from None
     read_metadata_version(pf.schema_arrow.metadata, SHARD_CONTRACT, str(path))
     return pf
 
 
+def read_row_group(pf: pq.ParquetFile, path: Path, group: int, columns: list[str] | None = None) -> pa.Table:
+    """Row group ``group`` of an open part; a corrupt page is an InputError naming file, column and row group."""
+    try:
+        return pf.read_row_group(group, columns=columns)
+    except (pa.ArrowException, OSError) as exc:
+        # Read the columns one by one to name the one whose pages are corrupt.
+        bad = "?"
+        for col in columns or pf.schema_arrow.names:
+            try:
+                pf.read_row_group(group, columns=[col])
+            except (pa.ArrowException, OSError):
+                bad = col
+                break
+        raise InputError(f"{path}: column {bad}, row group {group}: corrupt data ({_first_line(exc)}); "
+                         f"re-ingest the drive") from None
+
+
+def decode_cell(data: bytes, path: Path, column: str, group: int, color: bool = False) -> np.ndarray:
+    """Decode one PNG cell; a corrupt cell is an InputError naming file, column and row group."""
+    try:
+        return decode_png(data, color=color)
+    except InputError as exc:
+        raise InputError(f"{path}: column {column}, row group {group}: {exc}") from None
+
+
+def _first_line(exc: BaseException) -> str:
+    text = str(exc).strip().splitlines()
+    return text[0] if text else type(exc).__name__
+
+
 def read_meta(parts: Sequence[Path]) -> pa.Table:
     """The light columns of all parts concatenated (no pixels)."""
-    tables = [open_part(p).read(columns=META_COLUMNS) for p in parts]
+    tables = []
+    for p in parts:
+        pf = open_part(p)
+        tables.extend(read_row_group(pf, p, g, META_COLUMNS) for g in range(pf.num_row_groups))
     if not tables:
         raise InputError("no shard parts to read; run `modalink ingest` first")
     return pa.concat_tables(tables)
@@ -42,10 +75,17 @@ def read_meta(parts: Sequence[Path]) -> pa.Table:
 
 def iter_batches(parts: Sequence[Path], columns: list[str] | None = None) -> Iterator[pa.RecordBatch]:
     """Stream record batches (one per row group) across parts."""
+    for path, group, batch in iter_located_batches(parts, columns):
+        yield batch
+
+
+def iter_located_batches(parts: Sequence[Path], columns: list[str] | None = None) -> Iterator[tuple[Path, int, pa.RecordBatch]]:
+    """Stream ``(part, row group, batch)`` across parts (where a batch came from, for error lines)."""
     for path in parts:
         pf = open_part(path)
         for i in range(pf.num_row_groups):
-            yield from pf.read_row_group(i, columns=columns).to_batches()
+            for batch in read_row_group(pf, path, i, columns).to_batches():
+                yield path, i, batch
 
 
 def row_to_record(row: dict) -> KeyframeRecord:

@@ -61,6 +61,7 @@ def write_part(path: Path, rows: list[dict]) -> None:
             row_group_size=ROWS_PER_ROW_GROUP,
             use_dictionary=["drive_id", "world_frame", "source", "camera_topic", "lidar_topic"],
             write_statistics=["drive_id", "keyframe_index", "stamp_ns"],
+            write_page_checksum=True,  # readers verify each page's CRC: a flipped bit is named, not decoded
         )
 
 

@@ -17,8 +17,7 @@ import pyarrow.parquet as pq
 from schemas.config import ModelConfig
 from schemas.errors import InputError
 from stages.encoder.preprocess import resize_depth_min, resize_rgb
-from stages.shards.codec import decode_png
-from stages.shards.reader import open_part
+from stages.shards.reader import decode_cell, open_part, read_row_group
 
 PIXEL_COLUMNS = ["rgb_png", "depth_png", "depth_scale_m", "cloud_xyz_f32", "T_cam_lidar", "K", "width", "height"]
 
@@ -48,7 +47,7 @@ class KeyframeStore:
             pf = open_part(Path(path))
             self._files[Path(path)] = pf
             for g in range(pf.num_row_groups):
-                meta = pf.read_row_group(g, columns=["drive_id", "keyframe_index", "T_world_cam"]).to_pydict()
+                meta = read_row_group(pf, Path(path), g, ["drive_id", "keyframe_index", "T_world_cam"]).to_pydict()
                 for r, (d, k, T) in enumerate(zip(meta["drive_id"], meta["keyframe_index"], meta["T_world_cam"])):
                     self._rows.append((Path(path), g, r))
                     drive_ids.append(d)
@@ -69,7 +68,7 @@ class KeyframeStore:
         return len(self._rows)
 
     def _load_group(self, path: Path, group: int, want: int) -> None:
-        table = self._files[path].read_row_group(group, columns=PIXEL_COLUMNS).to_pydict()
+        table = read_row_group(self._files[path], path, group, PIXEL_COLUMNS).to_pydict()
         self.decoded_groups += 1
         first = want - self._rows[want][2]  # global index of row 0 of this group
         w, h = self.cfg.input_width, self.cfg.input_height
@@ -77,8 +76,8 @@ class KeyframeStore:
             idx = first + r
             if idx in self._lru:
                 continue
-            rgb = resize_rgb(decode_png(table["rgb_png"][r], color=True), w, h)
-            depth = decode_png(table["depth_png"][r]).astype(np.float32) * float(table["depth_scale_m"][r])
+            rgb = resize_rgb(decode_cell(table["rgb_png"][r], path, "rgb_png", group, color=True), w, h)
+            depth = decode_cell(table["depth_png"][r], path, "depth_png", group).astype(np.float32) * float(table["depth_scale_m"][r])
             scale_x = w / float(table["width"][r])
             scale_y = h / float(table["height"][r])
             K = np.asarray(table["K"][r], np.float64).reshape(3, 3).copy()

@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from schemas.shard import MASK_EMPTY, MASK_MEASURED, SHARD_SET_CONTRACT, KeyframeRecord
+from stages.shards.verify import describe_parts
 from stages.shards.writer import write_records
 
 W, H = 320, 64  # the tiny preset's input size
@@ -62,8 +63,8 @@ def write_drive(shards_dir: Path, drive: str, places: list[int], world_frame: st
             rgb=depth_as_rgb(depth), depth_m=depth, mask=np.where(depth > 0, MASK_MEASURED, MASK_EMPTY).astype(np.uint8),
             cloud_xyz=np.zeros((0, 3), np.float32), crop_top=0, crop_bottom=H, source_width=W, source_height=H,
             K_source=K_TINY, world_frame=world_frame, source=f"{drive}.mcap", camera_topic="/cam", lidar_topic="/lidar"))
-    write_records(folder, recs, rows_per_part=8)
-    manifest = {"schema": SHARD_SET_CONTRACT.name, "schema_version": str(SHARD_SET_CONTRACT), "drive_id": drive,
+    parts = write_records(folder, recs, rows_per_part=8)
+    manifest = {"parts": describe_parts(parts), "schema": SHARD_SET_CONTRACT.name, "schema_version": str(SHARD_SET_CONTRACT), "drive_id": drive,
                 "config": {"fov": fov or {"out_width": W, "out_height": H}}, "world_frame": world_frame,
                 "counts": {"keyframes": len(places)}}
     (folder / "manifest.json").write_text(json.dumps(manifest, indent=2, sort_keys=True) + "\n")

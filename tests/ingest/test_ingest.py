@@ -15,6 +15,7 @@ from pipeline.config import build_config  # noqa: E402
 from schemas.errors import InputError  # noqa: E402
 from schemas.shard import MASK_MEASURED  # noqa: E402
 from stages.ingest.run import ingest_log  # noqa: E402
+from stages.ingest.swap import staging_dir  # noqa: E402
 from stages.shards.reader import iter_records, list_parts  # noqa: E402
 
 # Output at the source resolution (16 x 8) keeps depth values exact: no resize, crop only.
@@ -94,8 +95,9 @@ def test_interrupted_run_resumes_to_identical_output(tmp_path):
     target = tmp_path / "resumed" / "d"
     with pytest.raises(KeyboardInterrupt):
         ingest_log(log, target, CFG, "d", on_keyframe=crash_after_five, rows_per_part=2)
-    assert not (target / "manifest.json").exists()  # not a complete shard set
-    assert sorted(p.name for p in target.glob("part-*")) == ["part-00000.parquet", "part-00001.parquet"]
+    assert not target.exists()  # nothing visible until the set is complete
+    staged = staging_dir(target)
+    assert sorted(p.name for p in staged.glob("part-*")) == ["part-00000.parquet", "part-00001.parquet"]
     seen = {"n": 0}
     res = ingest_log(log, target, CFG, "d", on_keyframe=lambda: seen.__setitem__("n", seen["n"] + 1), rows_per_part=2)
     assert seen["n"] == 3  # only keyframes 4..6 were decoded again

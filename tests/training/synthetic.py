@@ -7,11 +7,13 @@ must learn to match across modalities), while places differ.
 """
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
 
 from schemas.shard import MASK_EMPTY, MASK_MEASURED, KeyframeRecord
+from stages.shards.verify import describe_parts
 from stages.shards.writer import write_records
 
 SEG_M = 2.0
@@ -98,5 +100,6 @@ def write_drives(root: Path, drives: dict[str, float], count: int, width: int = 
     for i, (drive, offset) in enumerate(drives.items()):
         folder = Path(root) / drive
         out[drive] = write_records(folder, drive_records(street, drive, offset, count, width, height, seed=100 + i))
-        (folder / "manifest.json").write_text('{"format": "modalink.shard_set", "version": "1.0"}\n')
+        manifest = {"format": "modalink.shard_set", "version": "1.0", "drive_id": drive, "parts": describe_parts(out[drive])}
+        (folder / "manifest.json").write_text(json.dumps(manifest) + "\n")
     return out
