@@ -11,7 +11,7 @@ import os
 from dataclasses import dataclass, field
 from typing import Any, Callable, Sequence
 
-from schemas.errors import ConfigError, ModalinkError
+from schemas.errors import CalibrationError, ConfigError, InputError, ModalinkError, SchemaVersionError, WorkspaceError
 
 EXECUTORS = ("local", "ray")
 
@@ -41,6 +41,15 @@ def error_line(exc: BaseException) -> str:
     return f"{type(exc).__name__}: {text[0] if text else ''}".rstrip(": ")
 
 
+# Failures that give the same result on every attempt (a corrupt log, a bad config): never retried.
+DETERMINISTIC_ERRORS = (InputError, CalibrationError, ConfigError, SchemaVersionError, WorkspaceError)
+
+
+def worth_retrying(exc: BaseException) -> bool:
+    """Whether another attempt could succeed: I/O hiccups and lost workers yes, input and config errors no."""
+    return not isinstance(exc, DETERMINISTIC_ERRORS)
+
+
 class Executor(abc.ABC):
     """Runs ``fn(payload)`` for each ``(name, payload)`` item; results come back in item order."""
 
@@ -54,7 +63,8 @@ class Executor(abc.ABC):
         Args:
             fn: a module-level function (it is sent to worker processes).
             items: ``(name, payload)`` pairs; names should be unique.
-            retries: extra attempts for a failed item (0 = no retry).
+            retries: extra attempts for a failed item (0 = no retry); deterministic errors (see
+                :func:`worth_retrying`) are reported at once.
             on_result: called in this process as each item finishes (for progress lines).
         """
 

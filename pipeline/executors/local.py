@@ -10,7 +10,9 @@ from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wai
 from concurrent.futures.process import BrokenProcessPool
 from typing import Any, Callable, Sequence
 
-from pipeline.executors.base import Executor, Item, ResultCallback, TaskResult, check_items, default_workers, error_line
+from pipeline.executors.base import (
+    Executor, Item, ResultCallback, TaskResult, check_items, default_workers, error_line, worth_retrying,
+)
 
 
 class LocalExecutor(Executor):
@@ -61,7 +63,7 @@ class LocalExecutor(Executor):
                         res = TaskResult(name, False, error=f"worker process died ({error_line(exc)})",
                                          attempts=attempts[name])
                     except Exception as exc:  # noqa: BLE001 -- any failure of one item is reported, not raised
-                        if attempts[name] <= retries:
+                        if attempts[name] <= retries and worth_retrying(exc):
                             submit(name)
                             continue
                         res = TaskResult(name, False, error=error_line(exc), attempts=attempts[name], exc=exc)
@@ -78,6 +80,8 @@ class LocalExecutor(Executor):
                 break
             except Exception as exc:  # noqa: BLE001
                 res = TaskResult(name, False, error=error_line(exc), attempts=attempt, exc=exc)
+                if not worth_retrying(exc):
+                    break
         if on_result:
             on_result(res)
         return res

@@ -13,7 +13,7 @@ import os
 import sys
 from typing import Any, Callable, Sequence
 
-from pipeline.executors.base import Executor, Item, ResultCallback, TaskResult, check_items, error_line
+from pipeline.executors.base import Executor, Item, ResultCallback, TaskResult, check_items, error_line, worth_retrying
 from schemas.errors import ConfigError
 
 
@@ -89,7 +89,7 @@ class RayExecutor(Executor):
                 try:
                     res = TaskResult(name, True, ray.get(ref), attempts=attempts[name])
                 except Exception as exc:  # noqa: BLE001 -- task errors and worker deaths alike
-                    if attempts[name] <= retries:
+                    if attempts[name] <= retries and worth_retrying(_cause(exc)):
                         submit(name)
                         continue
                     res = TaskResult(name, False, error=error_line(_cause(exc)), attempts=attempts[name], exc=_cause(exc))

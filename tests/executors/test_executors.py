@@ -22,13 +22,13 @@ def test_results_in_item_order_with_values(ex):
     assert all(r.ok and r.attempts == 1 for r in res)
 
 
-def test_failed_item_retried_then_reported_by_name_others_finish(ex):
+def test_failed_item_reported_by_name_others_finish(ex):
     seen: list[str] = []
     res = ex.map_tasks(task_fns.fail_on_negative, [("a", 1), ("bad", -3), ("c", 5)], retries=1,
                        on_result=lambda r: seen.append(r.name))
     assert res[0] == TaskResult("a", True, 2, attempts=1)
     assert res[2] == TaskResult("c", True, 6, attempts=1)
-    assert res[1].ok is False and res[1].attempts == 2
+    assert res[1].ok is False and res[1].attempts == 1  # an InputError: no retry
     assert res[1].error == "item -3 is negative"
     assert sorted(seen) == ["a", "bad", "c"]
 
@@ -60,3 +60,27 @@ def test_bad_executor_options():
         get_executor("local", workers=0)
     with pytest.raises(ConfigError, match="executor items must have unique names; repeated: a"):
         get_executor("local").map_tasks(task_fns.square, [("a", 1), ("a", 2)])
+
+
+@pytest.mark.parametrize("kind", ["InputError", "CalibrationError", "ConfigError", "SchemaVersionError"])
+def test_deterministic_errors_run_once(ex, tmp_path, kind):
+    res = ex.map_tasks(task_fns.count_and_fail, [("x", (str(tmp_path), kind))], retries=1)
+    assert res[0].ok is False and res[0].attempts == 1 and res[0].error == f"{kind} failure"
+    assert len(list(tmp_path.iterdir())) == 1  # the task body ran exactly once
+
+
+def test_transient_error_runs_twice(ex, tmp_path):
+    res = ex.map_tasks(task_fns.count_and_fail, [("x", (str(tmp_path), "os"))], retries=1)
+    assert res[0].ok is False and res[0].attempts == 2 and res[0].error == "OSError: os failure"
+    assert len(list(tmp_path.iterdir())) == 2
+
+
+def test_lost_ray_worker_is_retried(ray_ex, tmp_path):
+    res = ray_ex.map_tasks(task_fns.die_first_attempt, [("w", str(tmp_path))], retries=1)
+    assert res == [TaskResult("w", True, "ok", attempts=2)]
+
+
+def test_inline_run_does_not_retry_input_errors(tmp_path):
+    ex = get_executor("local", workers=1)
+    res = ex.map_tasks(task_fns.count_and_fail, [("x", (str(tmp_path), "InputError"))], retries=1)
+    assert res[0].attempts == 1 and len(list(tmp_path.iterdir())) == 1
