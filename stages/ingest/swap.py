@@ -39,19 +39,39 @@ def _old_dir(final: Path) -> Path:
 
 @contextlib.contextmanager
 def drive_lock(final: Path) -> Iterator[None]:
-    """Hold the exclusive ingest lock of one drive (released by the OS if the process dies)."""
+    """Hold the exclusive ingest lock of one drive (released by the OS if the process dies).
+
+    The lock file is removed on release; an acquirer that locked a file removed meanwhile retries on
+    the new one, so two writers never both hold the lock.
+    """
     lock_path = staging_dir(final).with_name(Path(final).name + ".lock")
-    lock_path.parent.mkdir(parents=True, exist_ok=True)
-    fd = os.open(lock_path, os.O_RDWR | os.O_CREAT, 0o644)
-    try:
+    while True:
+        lock_path.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            fd = os.open(lock_path, os.O_RDWR | os.O_CREAT, 0o644)
+        except FileNotFoundError:  # the staging folder was just removed by a finishing writer
+            continue
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
+            os.close(fd)
             raise InputError(f"drive {Path(final).name}: another ingest is writing it now ({lock_path}); "
                              f"wait for it to finish, then run again") from None
+        try:
+            same = os.stat(lock_path).st_ino == os.fstat(fd).st_ino
+        except FileNotFoundError:
+            same = False
+        if same:
+            break
+        os.close(fd)
+    try:
         yield
     finally:
+        with contextlib.suppress(OSError):
+            lock_path.unlink()
         os.close(fd)
+        with contextlib.suppress(OSError):
+            lock_path.parent.rmdir()  # only when empty: no other drive is being written
 
 
 def recover_interrupted_swap(final: Path) -> None:

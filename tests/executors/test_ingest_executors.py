@@ -54,7 +54,7 @@ def test_failed_log_retried_then_reported_others_finish(logs, tmp_path, name, ra
     by = {r.name: r for r in res}
     assert [r.name for r in res] == ["a", "b", "bad"]  # input order
     assert by["a"].ok and by["b"].ok and by["a"].value.keyframes == 4 and by["b"].value.keyframes == 5
-    assert not by["bad"].ok and by["bad"].attempts == 2
+    assert not by["bad"].ok and by["bad"].attempts == 1  # a truncated log (InputError) is not retried
     assert by["bad"].error.startswith("bad.mcap: the MCAP file is truncated"), by["bad"].error
     # Nothing partial visible: the failed drive has no complete shard set.
     assert ws.drive_ids() == ["a", "b"]
@@ -84,7 +84,7 @@ def test_cli_ingest_executor_ray_and_failed_log(logs, tmp_path, run_cli, ray_ex,
     assert "a: 4 keyframes, 19.0 m" in out + err
     code, out, err = run_cli("ingest", a, bad, b, "--preset", "tiny", "--workers", "2", "--workspace", tmp_path / "l")
     assert code == 2, (out, err)
-    assert f"{bad}: failed after 2 attempt(s): bad.mcap: the MCAP file is truncated" in err
+    assert f"{bad}: failed after 1 attempt(s): bad.mcap: the MCAP file is truncated" in err
     assert f"modalink: error: 1 of 3 logs failed: bad ({bad}); the other logs were ingested" in err
     assert Workspace(tmp_path / "l").drive_ids() == ["a", "b"]
     code, out, err = run_cli("ingest", bad, "--workspace", tmp_path / "one")  # one log: its own error line
