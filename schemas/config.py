@@ -22,6 +22,8 @@ class SourceConfig:
     camera_info_topic: str | None = None
     world_frame: str | None = None  # None: the pose source's own parent frame (e.g. 'map', 'odom')
     sync_tolerance_ms: float = 50.0  # camera/LiDAR nearest-stamp pairing window
+    backwards_stamps: Literal["error", "drop"] = "error"  # a stream's stamps going back in time: stop, or drop those
+    gnss_sigma_m: float = 3.0  # NavSatFix sigma (m) where the message's covariance is unknown; weights the smoothing
 
 
 @dataclass(frozen=True)

@@ -14,7 +14,9 @@ from scipy.spatial.transform import Rotation, Slerp
 from schemas.errors import CalibrationError, InputError
 from stages.sources import decode as dec
 from stages.sources import topics as tp
+from stages.sources.navsat_smooth import smooth_fix_track
 from stages.sources.records import DriveIndex, PoseSamples, SensorRef
+from stages.sources.stamp_order import keep_in_order
 from stages.sources.tf_tree import TfBuffer
 
 
@@ -32,6 +34,8 @@ class IndexBuilder:
         self.imu_msgs: list[tuple[int, object]] = []
         self.skipped: dict[str, int] = {}
         self.warnings: list[str] = []
+        self.stamp_policy = "error"  # source.backwards_stamps, set by finish()
+        self.gnss_sigma_m = 3.0  # source.gnss_sigma_m, set by finish()
 
     def light_topics(self) -> set[str]:
         """Topics whose messages the reader must decode and pass to :meth:`add_light`."""
@@ -73,19 +77,9 @@ class IndexBuilder:
         refs = self.heavy.get(topic, []) if topic else []
         if not refs:
             return []
-        out_of_order = sum(1 for a, b in zip(refs, refs[1:]) if b.stamp_ns < a.stamp_ns)
-        refs = sorted(refs, key=lambda r: r.stamp_ns)
-        kept = [refs[0]]
-        for r in refs[1:]:
-            if r.stamp_ns != kept[-1].stamp_ns:
-                kept.append(r)
-        dups = len(refs) - len(kept)
-        if dups:
-            self.skipped[f"{role}_duplicate_stamp"] = self.skipped.get(f"{role}_duplicate_stamp", 0) + dups
-            self.warnings.append(f"{topic}: {dups} message(s) with a duplicate stamp dropped")
-        if out_of_order:
-            self.warnings.append(f"{topic}: {out_of_order} message(s) out of stamp order, sorted")
-        return kept
+        keep = keep_in_order(np.array([r.stamp_ns for r in refs], dtype=np.int64), topic, self.stamp_policy,
+                             self.skipped, self.warnings, role)
+        return [refs[i] for i in keep]
 
     def _pose_samples(self, camera_frame: str, first_stamp: int) -> PoseSamples | None:
         r = self.roles
@@ -136,12 +130,15 @@ class IndexBuilder:
             return None
         body = dyn[0]  # lowest dynamic edge above the camera: the moving body
         world = path[-1]
+        for child in dyn:  # the TF buffer interpolates these edges; the stamp rule holds for each
+            keep_in_order(self.tf.logged_stamps(child), f"/tf {self.tf.parent(child)}->{child}", self.stamp_policy,
+                          self.skipped, self.warnings, "pose", what="transform")
         stamps = self.tf.dynamic_stamps(body)
         Ts = self.tf.lookup_many(world, body, stamps)
         return self._clean_poses(list(stamps), list(Ts), world, body, "/tf")
 
     def _navsat_poses(self) -> PoseSamples:
-        stamps, lat, lon, alt = [], [], [], []
+        stamps, lat, lon, alt, var = [], [], [], [], []
         frame = ""
         bad = 0
         for s, m in self.pose_msgs:
@@ -152,16 +149,21 @@ class IndexBuilder:
             lat.append(m.latitude)
             lon.append(m.longitude)
             alt.append(m.altitude)
+            var.append(dec.navsat_variances(m))
             frame = dec.normalize_frame(m.header.frame_id)
         if bad:
             self.skipped["pose_no_fix"] = bad
             self.warnings.append(f"{self.roles.pose}: {bad} NavSatFix message(s) without a fix dropped")
-        if len(stamps) < 2:
-            raise InputError(f"{self.log_name}: {self.roles.pose} has {len(stamps)} valid GPS fix(es); "
+        order = keep_in_order(np.asarray(stamps, dtype=np.int64), self.roles.pose, self.stamp_policy, self.skipped,
+                              self.warnings, "pose", what="pose")
+        if len(order) < 2:
+            raise InputError(f"{self.log_name}: {self.roles.pose} has {len(order)} valid GPS fix(es); "
                              "at least 2 are needed for a trajectory")
-        order = np.argsort(np.asarray(stamps), kind="stable")
         st = np.asarray(stamps, dtype=np.int64)[order]
         enu = dec.geodetic_to_local_enu(np.asarray(lat)[order], np.asarray(lon)[order], np.asarray(alt)[order])
+        # GPS noise would inflate the travelled distance the 5 m rule runs on: smooth the track first,
+        # each fix weighted by its reported covariance.
+        enu = smooth_fix_track(st, enu, np.asarray(var, dtype=np.float64).reshape(-1, 3)[order], self.gnss_sigma_m)
         if self.imu_msgs:
             imu_st = np.asarray([s for s, _ in self.imu_msgs], dtype=np.int64)
             q = np.asarray([[m.orientation.x, m.orientation.y, m.orientation.z, m.orientation.w]
@@ -198,13 +200,7 @@ class IndexBuilder:
             self.skipped["pose_non_finite"] = int((~finite).sum())
             self.warnings.append(f"{source}: {int((~finite).sum())} pose(s) with NaN dropped")
         st, T = st[finite], T[finite]
-        order = np.argsort(st, kind="stable")
-        st, T = st[order], T[order]
-        keep = np.concatenate([[True], np.diff(st) > 0]) if st.size else np.zeros(0, bool)
-        dups = int((~keep).sum())
-        if dups:
-            self.skipped["pose_duplicate_stamp"] = dups
-            self.warnings.append(f"{source}: {dups} pose(s) with a duplicate stamp dropped")
+        keep = keep_in_order(st, source, self.stamp_policy, self.skipped, self.warnings, "pose", what="pose")
         return PoseSamples(stamps_ns=st[keep], T_world_body=T[keep], world_frame=world, body_frame=body,
                            source=source)
 
@@ -217,6 +213,8 @@ class IndexBuilder:
     def finish(self, log_path: Path, drive_id: str, config, need_lidar: bool = True) -> DriveIndex:
         """Resolve everything and return the DriveIndex (raises on what cannot be resolved)."""
         r = self.roles
+        self.stamp_policy = getattr(config, "backwards_stamps", "error")
+        self.gnss_sigma_m = float(getattr(config, "gnss_sigma_m", self.gnss_sigma_m))
         camera = self._clean_refs(r.camera, "camera")
         if not camera:
             raise InputError(f"{self.log_name}: camera topic {r.camera} has no messages")

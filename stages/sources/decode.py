@@ -271,6 +271,14 @@ _A = 6378137.0
 _E2 = 6.69437999014e-3
 
 
+def navsat_variances(msg) -> tuple[float, float, float]:
+    """E, N, U position variances (m^2) a NavSatFix reports; NaN where its covariance type is unknown."""
+    if int(getattr(msg, "position_covariance_type", 0)) == 0:
+        return (math.nan, math.nan, math.nan)
+    cov = np.asarray(msg.position_covariance, dtype=np.float64).reshape(-1)
+    return (float(cov[0]), float(cov[4]), float(cov[8])) if cov.size == 9 else (math.nan, math.nan, math.nan)
+
+
 def geodetic_to_ecef(lat_deg: np.ndarray, lon_deg: np.ndarray, alt_m: np.ndarray) -> np.ndarray:
     """WGS84 latitude/longitude/altitude -> (N, 3) ECEF metres."""
     lat, lon = np.radians(lat_deg), np.radians(lon_deg)

@@ -23,6 +23,7 @@ from scipy.spatial.transform import Rotation
 
 from schemas.errors import CalibrationError, InputError
 from stages.sources.records import CameraCalibration, DriveIndex, PoseSamples, SensorRef, TopicInfo
+from stages.sources.stamp_order import keep_in_order
 
 SENSOR_DIRS = ("image_02", "velodyne_points", "oxts")
 CALIB_FILES = ("calib_cam_to_cam.txt", "calib_velo_to_cam.txt", "calib_imu_to_velo.txt")
@@ -157,27 +158,26 @@ class KittiDriveLog:
                                      int(st.max()) if len(st) else None))
         return out
 
-    def _refs(self, topic: str, files: list[Path], stamps: np.ndarray, skipped: dict, warnings: list) -> list[SensorRef]:
+    def _refs(self, topic: str, files: list[Path], stamps: np.ndarray, skipped: dict, warnings: list,
+              policy: str = "error") -> list[SensorRef]:
         refs = [SensorRef(topic=topic, index=k, stamp_ns=int(s), handle=(int(f.stem), str(f)))
                 for k, (f, s) in enumerate(zip(files, stamps))]
-        refs.sort(key=lambda r: r.stamp_ns)
-        kept = [r for i, r in enumerate(refs) if i == 0 or r.stamp_ns != refs[i - 1].stamp_ns]
-        if len(kept) != len(refs):
-            key = "camera_duplicate_stamp" if topic == "image_02" else "lidar_duplicate_stamp"
-            skipped[key] = len(refs) - len(kept)
-            warnings.append(f"{topic}: {len(refs) - len(kept)} frame(s) with a duplicate stamp dropped")
-        return kept
+        role = "camera" if topic == "image_02" else "lidar"
+        keep = keep_in_order(np.asarray(stamps, dtype=np.int64), f"{topic}/timestamps.txt", policy, skipped, warnings,
+                             role, what="frame")
+        return [refs[i] for i in keep]
 
     def index(self, config=None, need_lidar: bool = True) -> DriveIndex:
         """Stamps of every image and scan, the oxts trajectory and the calibration chain."""
         skipped: dict[str, int] = {}
         warnings: list[str] = []
+        policy = getattr(config, "backwards_stamps", "error")
         cam_files, cam_st = self._sensor("image_02", "png")
-        camera = self._refs("image_02", cam_files, cam_st, skipped, warnings)
+        camera = self._refs("image_02", cam_files, cam_st, skipped, warnings, policy)
         lidar: list[SensorRef] = []
         if need_lidar:
             lid_files, lid_st = self._sensor("velodyne_points", "bin")
-            lidar = self._refs("velodyne_points", lid_files, lid_st, skipped, warnings)
+            lidar = self._refs("velodyne_points", lid_files, lid_st, skipped, warnings, policy)
         ox = self._sensor("oxts", "txt", required=need_lidar)
         poses = None
         if ox is not None:
@@ -191,12 +191,8 @@ class KittiDriveLog:
                     raise InputError(f"{f}: oxts record has {len(vals)} values, expected 30")
                 rows.append([float(v) for v in vals])
             T = oxts_to_poses(np.asarray([r[:6] for r in rows]))
-            order = np.argsort(ox_st, kind="stable")
-            st, T = ox_st[order], T[order]
-            keep = np.concatenate([[True], np.diff(st) > 0])
-            if (~keep).any():
-                skipped["pose_duplicate_stamp"] = int((~keep).sum())
-                warnings.append(f"oxts: {int((~keep).sum())} record(s) with a duplicate stamp dropped")
+            keep = keep_in_order(ox_st, "oxts/timestamps.txt", policy, skipped, warnings, "pose", what="record")
+            st, T = ox_st[keep], T[keep]
             poses = PoseSamples(stamps_ns=st[keep], T_world_body=T[keep], world_frame="kitti_oxts_first",
                                 body_frame="imu", source="oxts")
         calib_dir = self.path.parent if (self.path.parent / CALIB_FILES[0]).is_file() else self.path

@@ -13,6 +13,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
 from schemas.errors import CalibrationError
+from stages.sources.stamp_order import stamp_order
 
 
 @dataclass
@@ -26,9 +27,9 @@ class _DynamicEdge:
         if self._cache is None:
             st = np.asarray(self.stamps, dtype=np.int64)
             Ts = np.asarray(self.Ts, dtype=np.float64)
-            order = np.argsort(st, kind="stable")
-            st, Ts = st[order], Ts[order]
-            keep = np.concatenate([[True], np.diff(st) > 0]) if st.size else np.zeros(0, bool)
+            # Log order, minus duplicates and samples stamped before an earlier one (see stamp_order);
+            # the pose source built from TF reports them (IndexBuilder._tf_poses).
+            keep = stamp_order(st)[0]
             st, Ts = st[keep], Ts[keep]
             slerp = Slerp(st.astype(np.float64), Rotation.from_matrix(Ts[:, :3, :3])) if st.size > 1 else None
             self._cache = (st, Ts, slerp, Ts[:, :3, 3])
@@ -75,6 +76,10 @@ class TfBuffer:
     def dynamic_stamps(self, child: str) -> np.ndarray:
         """Sorted unique sample stamps of the dynamic edge ending at ``child``."""
         return self._dynamic[child].freeze()[0]
+
+    def logged_stamps(self, child: str) -> np.ndarray:
+        """Every stamp of a dynamic edge as the log held them (order and duplicates kept)."""
+        return np.asarray(self._dynamic[child].stamps, dtype=np.int64)
 
     def dynamic_children(self) -> list[str]:
         """Child frames of all dynamic edges."""

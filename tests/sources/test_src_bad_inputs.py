@@ -170,16 +170,20 @@ def test_inspect_cli_prints_roles_and_errors(tmp_path, run_cli):
     assert os.path.exists(two)
 
 
-def test_out_of_order_header_stamps_are_sorted_with_a_warning(tmp_path):
+def test_out_of_order_camera_stamps_stop_or_are_dropped(tmp_path):
     msgs = drive_messages(n_frames=5)
     imgs = [m for t, _mt, _s, m in msgs if t == "/camera/image_raw"]
     imgs[2].header.stamp, imgs[3].header.stamp = imgs[3].header.stamp, imgs[2].header.stamp
     log = open_log(write_messages_mcap(tmp_path / "ooo.mcap", msgs))
-    idx = log.index(SourceConfig())
-    assert [r.index for r in idx.camera] == [0, 1, 3, 2, 4]
-    assert idx.warnings == ["/camera/image_raw: 1 message(s) out of stamp order, sorted"] and idx.skipped == {}
-    got = [r.index for r, _ in log.read_images(idx.camera[2:4])]
-    assert sorted(got) == [2, 3]
+    with pytest.raises(InputError, match=r"^/camera/image_raw: 1 message stamp\(s\) go backwards, the first at message 3, "
+                                         r"0.300 s into the stream: stamp \d+ ns is 0.1000 s before \d+ ns; fix the "
+                                         r"log's clock, or drop them with --set source.backwards_stamps=drop$"):
+        log.index(SourceConfig())
+    idx = log.index(SourceConfig(backwards_stamps="drop"))
+    assert [r.index for r in idx.camera] == [0, 1, 2, 4]  # message 3 is stamped before message 2: dropped
+    assert idx.warnings == ["/camera/image_raw: 1 message(s) stamped earlier than one before them dropped "
+                            "(the first at 0.300 s into the stream)"]
+    assert idx.skipped == {"camera_backwards_stamp": 1}
     log.close()
 
 
