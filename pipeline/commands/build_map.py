@@ -8,7 +8,7 @@ import click
 from pipeline.config import config_from_options, config_options, workspace_option
 from pipeline.executors.cli_options import executor_options
 from pipeline.workspace import Workspace, check_name
-from schemas.errors import WorkspaceError
+from schemas.errors import InputError, WorkspaceError
 
 
 def resolve_model(ws: Workspace, given: str | None) -> tuple[Path, str]:
@@ -17,6 +17,9 @@ def resolve_model(ws: Workspace, given: str | None) -> tuple[Path, str]:
         p = Path(given).expanduser()
         if p.is_file():
             return p.resolve(), (p.parent.name if p.name == "model.pt" else p.stem)
+        if "/" in given or "\\" in given or p.suffix == ".pt":  # a path, not a model name
+            raise InputError(f"{given}: model file not found; give an existing model.pt or a model name "
+                             f"(have: {', '.join(ws.model_names()) or 'none'})")
         path = ws.model_dir(check_name(given, "model")) / "model.pt"
         if not path.is_file():
             have = ", ".join(ws.model_names()) or "none"

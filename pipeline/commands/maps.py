@@ -19,15 +19,24 @@ def command() -> None:
 @click.pass_obj
 def list_cmd(ui, workspace) -> None:
     """One row per map version (CURRENT marked with *)."""
+    from schemas.errors import ModalinkError
     from stages.index.store import current_version, list_versions, read_manifest
 
     ws = Workspace.resolve(workspace)
     rows = []
     for name in ws.map_names():
         d = ws.map_dir(name)
-        cur = current_version(d)
+        try:
+            cur = current_version(d)
+        except ModalinkError as exc:  # a broken CURRENT: list the versions anyway, say so once
+            cur = None
+            ui.warn(f"map {name}: {exc}")
         for ver in list_versions(d):
-            m = read_manifest(d / ver)
+            try:
+                m = read_manifest(d / ver)
+            except ModalinkError as exc:  # one broken version must not hide the others
+                rows.append([name, ver + (" *" if ver == cur else ""), "broken", "", "", "", str(exc), ""])
+                continue
             rows.append([name, ver + (" *" if ver == cur else ""), m.keyframe_count, m.descriptor_dim,
                          m.index.get("factory", m.index.get("kind", "")), m.model_name, ",".join(m.drives), m.created_utc])
     if not rows:

@@ -14,17 +14,21 @@ import contextlib
 import hashlib
 import json
 import os
+import re
 import shutil
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
-from schemas.errors import InputError, WorkspaceError
+from schemas.errors import ConfigError, InputError, WorkspaceError
 from schemas.map import (
-    CURRENT_NAME, MANIFEST_NAME, VERSION_RE, MapManifest, check_member_name, version_name, version_number,
+    CURRENT_NAME, MANIFEST_NAME, VERSION_RE, MapManifest, version_name, version_number,
 )
 from stages.io.atomic import fsync_dir, remove_stale_temps, temp_prefix, write_bytes_atomic
+
+
+_MAP_NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")  # as the workspace's names
 
 
 def fingerprint(model_checksum: str, shard_set_sha256: dict[str, str], index_request: dict[str, Any]) -> str:
@@ -99,7 +103,9 @@ def resolve(maps_dir: Path, ref: str | None) -> tuple[Path, MapManifest]:
             raise WorkspaceError(f"several maps in {maps_dir} ({', '.join(names)}); choose one with --map NAME")
         ref = names[0] if len(names) == 1 else "default"
     name, ver = parse_ref(ref)
-    check_member_name(name, f"map reference {ref!r}")
+    if not _MAP_NAME_RE.match(name) or name in (".", ".."):
+        raise ConfigError(f"--map {ref!r}: {name!r} is not a map name (letters, digits, '.', '_', '-'; no paths); "
+                          f"see `modalink maps list`")
     map_dir = maps_dir / name
     if not map_dir.is_dir():
         raise WorkspaceError(f"no map named {name!r} in {maps_dir} (have: {', '.join(names) or 'none'}); see `modalink maps list`")

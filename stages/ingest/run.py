@@ -271,11 +271,13 @@ def _write_shard_set(log_path: Path, shard_dir: Path, cfg: ModalinkConfig, drive
                     )
                     in_flight.append((k, pool.submit(_keyframe_row, rgb, xyz, calib.K, index.T_cam_lidar, cfg, meta)))
                     drain(2 * _workers())
-            except BaseException:
+            except BaseException as exc:
                 # Interrupted (Ctrl-C, a bad frame): keep the keyframes already transformed so a rerun
                 # resumes after the last full part, then re-raise.
                 with contextlib.suppress(Exception):
                     drain(0)
+                if isinstance(exc, InputError) and str(log_path) not in str(exc):
+                    raise type(exc)(f"{log_path}: {exc}") from None  # a frame's error names its topic and time only
                 raise
             drain(0)
         sink.close()

@@ -43,6 +43,12 @@ class Roles:
     imu: str | None
 
 
+def _is_type(msgtype: str, types: str) -> bool:
+    """Whether ``msgtype`` is one of the types named in ``types`` ("sensor_msgs/Image or sensor_msgs/...")."""
+    short = normalize_msgtype(msgtype).replace("/msg/", "/")
+    return any(short == t.strip() for t in types.split(" or "))
+
+
 def _pick(cands: list[str], chosen: str | None, what: str, flag: str, types: str, all_topics: list[TopicInfo],
           log_name: str, required: bool) -> str | None:
     if chosen is not None:
@@ -60,7 +66,11 @@ def _pick(cands: list[str], chosen: str | None, what: str, flag: str, types: str
     if len(cands) > 1:
         raise InputError(f"{log_name}: several {what} topics: {', '.join(cands)}; choose one with {flag}")
     if required:
-        listing = ", ".join(f"{t.topic} ({t.msgtype})" for t in all_topics) or "none"
+        listing = ", ".join(f"{t.topic} ({t.msgtype})" for t in all_topics if t.count > 0) or "none"
+        empty = [t.topic for t in all_topics if t.count == 0 and _is_type(t.msgtype, types)]
+        if empty:
+            raise InputError(f"{log_name}: no {what} messages: {', '.join(empty)} ({types}) has none; "
+                             f"record the {what} or pass another topic with {flag}; topics with messages: {listing}")
         raise InputError(f"{log_name}: no {what} topic ({types}) in the log; topics: {listing}")
     return None
 

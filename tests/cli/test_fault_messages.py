@@ -1,0 +1,130 @@
+"""User-facing lines for faults: an empty LiDAR topic, a path given as a map name, a missing model file, a
+frame that does not decode, a broken map version in `maps list`; one PID-aware temp cleaner."""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import fixtures_logs as fx  # noqa: E402
+from index.map_fixtures import tiny_model, write_drive  # noqa: E402
+
+from pipeline.commands.build_map import resolve_model  # noqa: E402
+from pipeline.workspace import Workspace  # noqa: E402
+from schemas.errors import InputError  # noqa: E402
+from stages.index.build import build_map, open_shard_set  # noqa: E402
+from stages.index.store import remove_dead_temps  # noqa: E402
+from stages.io.atomic import TMP_PREFIX, remove_stale_temps, temp_prefix  # noqa: E402
+
+SMALL = ["--set", "fov.out_width=16", "--set", "fov.out_height=8", "--set", "fov.lidar_max_elevation_deg=60"]
+
+
+def _mcap_with_empty_lidar_channel(path: Path) -> Path:
+    from mcap.writer import Writer
+
+    store = fx.store_for(False)
+    msgs = fx.drive_messages(n_frames=8, lidar_topics=())
+    with open(path, "wb") as f:
+        w = Writer(f)
+        w.start(profile="ros2", library="modalink-tests")
+        schemas, channels = {}, {}
+        for msgtype, topic in [("sensor_msgs/msg/PointCloud2", "/lidar/points")] + [(m[1], m[0]) for m in msgs]:
+            if msgtype not in schemas:
+                text = store.generate_msgdef(msgtype, ros_version=2)[0]
+                schemas[msgtype] = w.register_schema(name=msgtype, encoding="ros2msg", data=text.encode())
+            if topic not in channels:
+                channels[topic] = w.register_channel(topic=topic, message_encoding="cdr", schema_id=schemas[msgtype])
+        for topic, msgtype, stamp, msg in msgs:
+            w.add_message(channel_id=channels[topic], log_time=stamp, publish_time=stamp,
+                          data=bytes(store.serialize_cdr(msg, msgtype)))
+        w.finish()
+    return path
+
+
+def test_empty_lidar_topic_is_named_as_empty(run_cli, tmp_path):
+    log = _mcap_with_empty_lidar_channel(tmp_path / "nolidar.mcap")
+    code, _, err = run_cli("ingest", log, *SMALL)
+    assert code == 2 and err.count("\n") == 1
+    assert err.startswith("modalink: error: nolidar.mcap: no lidar messages: /lidar/points (sensor_msgs/PointCloud2) "
+                          "has none; record the lidar or pass another topic with --lidar-topic; topics with messages: ")
+    assert "/lidar/points (" not in err.split("topics with messages: ")[1]
+
+
+def test_map_reference_that_is_a_path(run_cli, tmp_path):
+    log = fx.write_mcap_drive(tmp_path / "q.mcap", n_frames=8)
+    (tmp_path / "ws" / "maps").mkdir(parents=True)
+    code, _, err = run_cli("localize", log, "--map", "../x", "--out", tmp_path / "p.parquet")
+    assert code == 5 and err.count("\n") == 1
+    assert err == ("modalink: error: --map '../x': '../x' is not a map name (letters, digits, '.', '_', '-'; no paths); "
+                   "see `modalink maps list`\n")
+
+
+def test_missing_model_file_is_not_found_not_an_invalid_name(run_cli, tmp_path):
+    ws = Workspace(tmp_path / "ws")
+    with pytest.raises(InputError, match=r"^/missing/file.pt: model file not found; give an existing model.pt or a "
+                                         r"model name \(have: none\)$"):
+        resolve_model(ws, "/missing/file.pt")
+    write_drive(ws.shards_dir, "d", list(range(4)))
+    code, _, err = run_cli("build-map", "--model", "/missing/file.pt")
+    assert code == 2 and err == ("modalink: error: /missing/file.pt: model file not found; give an existing model.pt "
+                                 "or a model name (have: none)\n")
+
+
+def test_frame_decode_error_of_a_single_log_names_the_file(run_cli, tmp_path):
+    log = fx.write_messages_mcap(tmp_path / "badimg.mcap", fx.drive_messages(n_frames=12, encoding="yuv9"))
+    code, _, err = run_cli("ingest", log, *SMALL)
+    assert code == 2 and err.count("\n") == 1
+    assert err.startswith(f"modalink: error: {log.resolve()}: /camera/image_raw at ")
+    assert "unsupported image encoding 'yuv9'" in err
+
+
+def test_temp_cleaner_keeps_live_writers_files_in_shard_and_map_folders(tmp_path):
+    sleeper = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    try:
+        for folder, clean in ((tmp_path / "shards" / "d", remove_stale_temps), (tmp_path / "maps" / "m", remove_dead_temps)):
+            folder.mkdir(parents=True)
+            live_f = folder / f"{TMP_PREFIX}part-00000.parquet.{sleeper.pid}.abc123"
+            dead_f = folder / f"{TMP_PREFIX}part-00001.parquet.{dead.pid}.def456"
+            live_d = folder / f"{TMP_PREFIX}v0002.{sleeper.pid}.xyz"
+            dead_d = folder / f"{TMP_PREFIX}v0003.{dead.pid}.uvw"
+            old_style = folder / f"{TMP_PREFIX}manifest.json.k2j4h1"  # no pid: an older writer's, removed
+            for p in (live_f, dead_f, old_style):
+                p.write_text("partial")
+            live_d.mkdir()
+            dead_d.mkdir()
+            assert clean(folder) == 3
+            assert sorted(p.name for p in folder.iterdir()) == sorted([live_f.name, live_d.name])
+        assert temp_prefix("part-00000.parquet") == f"{TMP_PREFIX}part-00000.parquet.{os.getpid()}."
+    finally:
+        sleeper.kill()
+        sleeper.wait()
+
+
+def test_maps_list_shows_a_broken_version_and_lists_the_rest(run_cli, tmp_path):
+    from stages.encoder.api import load_encoder
+
+    ws = tmp_path / "ws"
+    write_drive(ws / "shards", "d", list(range(6)))
+    model = tiny_model(ws / "models" / "m" / "model.pt")
+    maps = ws / "maps" / "k"
+    build_map([open_shard_set("d", ws / "shards" / "d")], load_encoder(model), maps, map_name="k", model_name="m")
+    shutil.copytree(maps / "v0001", maps / "v0002")
+    (maps / "v0002" / "manifest.json").write_text("{ not json")
+    code, out, err = run_cli("maps", "list")
+    assert code == 0, err
+    lines = out.splitlines()
+    assert lines[2].split()[:4] == ["k", "v0001", "*", "6"]
+    assert lines[3].split()[:3] == ["k", "v0002", "broken"] and "not valid JSON" in lines[3]
+    (maps / "CURRENT").write_text("v0009\n")  # CURRENT names a version that is not there
+    m = json.loads((maps / "v0001" / "manifest.json").read_text())
+    code, out, err = run_cli("maps", "list")
+    assert code == 0 and "names v0009, which is not a complete version" in err and err.count("\n") == 1
+    assert out.splitlines()[2].split()[:3] == ["k", "v0001", str(m["keyframe_count"])]
