@@ -20,7 +20,7 @@ from pipeline.workspace import Workspace  # noqa: E402
 from schemas.errors import InputError  # noqa: E402
 from stages.index.build import build_map, open_shard_set  # noqa: E402
 from stages.index.store import remove_dead_temps  # noqa: E402
-from stages.io.atomic import TMP_PREFIX, remove_stale_temps, temp_prefix  # noqa: E402
+from stages.io.atomic import TMP_PREFIX, remove_stale_temps  # noqa: E402
 
 SMALL = ["--set", "fov.out_width=16", "--set", "fov.out_height=8", "--set", "fov.lidar_max_elevation_deg=60"]
 
@@ -102,6 +102,8 @@ def test_temp_cleaner_keeps_live_writers_files_in_shard_and_map_folders(tmp_path
             dead_d.mkdir()
             assert clean(folder) == 3
             assert sorted(p.name for p in folder.iterdir()) == sorted([live_f.name, live_d.name])
+        from stages.io.atomic import temp_prefix
+
         assert temp_prefix("part-00000.parquet") == f"{TMP_PREFIX}part-00000.parquet.{os.getpid()}."
     finally:
         sleeper.kill()

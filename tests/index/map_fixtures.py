@@ -8,7 +8,6 @@ from pathlib import Path
 import numpy as np
 
 from schemas.shard import MASK_EMPTY, MASK_MEASURED, SHARD_SET_CONTRACT, KeyframeRecord
-from stages.shards.verify import describe_parts
 from stages.shards.writer import write_records
 
 W, H = 320, 64  # the tiny preset's input size
@@ -64,7 +63,7 @@ def write_drive(shards_dir: Path, drive: str, places: list[int], world_frame: st
             cloud_xyz=np.zeros((0, 3), np.float32), crop_top=0, crop_bottom=H, source_width=W, source_height=H,
             K_source=K_TINY, world_frame=world_frame, source=f"{drive}.mcap", camera_topic="/cam", lidar_topic="/lidar"))
     parts = write_records(folder, recs, rows_per_part=8)
-    manifest = {"parts": describe_parts(parts), "schema": SHARD_SET_CONTRACT.name, "schema_version": str(SHARD_SET_CONTRACT), "drive_id": drive,
+    manifest = {"parts": manifest_parts(parts), "schema": SHARD_SET_CONTRACT.name, "schema_version": str(SHARD_SET_CONTRACT), "drive_id": drive,
                 "config": {"fov": fov or {"out_width": W, "out_height": H}}, "world_frame": world_frame,
                 "counts": {"keyframes": len(places)}}
     (folder / "manifest.json").write_text(json.dumps(manifest, indent=2, sort_keys=True) + "\n")
@@ -88,3 +87,13 @@ def tiny_model(path: Path, seed: int = 0) -> Path:
     save_checkpoint(path, {"format": MODEL_CONTRACT.name, "version": str(MODEL_CONTRACT), "model_config": config_to_dict(cfg),
                            "state_dict": {k: v.detach().clone() for k, v in net.state_dict().items()}})
     return path
+
+
+def manifest_parts(paths: list[Path]) -> list[dict]:
+    """The shard-set manifest's ``parts`` entries (name, rows, size, sha256) of written part files."""
+    import hashlib
+
+    import pyarrow.parquet as pq
+
+    return [{"name": p.name, "rows": pq.read_metadata(p).num_rows, "size": p.stat().st_size,
+             "sha256": hashlib.sha256(p.read_bytes()).hexdigest()} for p in paths]

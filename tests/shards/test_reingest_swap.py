@@ -20,12 +20,23 @@ from pipeline.workspace import Workspace  # noqa: E402
 from schemas.errors import InputError  # noqa: E402
 from stages.ingest import run as ingest_run  # noqa: E402
 from stages.ingest.run import ingest_log  # noqa: E402
-from stages.ingest.swap import recover_interrupted_swap, staging_dir, swap_in  # noqa: E402
-from stages.shards.verify import verify_shard_set  # noqa: E402
+from stages.shards.reader import read_meta  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[2]
 SMALL = ["fov.out_width=16", "fov.out_height=8", "fov.lidar_max_elevation_deg=60"]
 CFG = build_config("tiny", None, SMALL)
+
+
+def staging_dir(final: Path) -> Path:
+    return final.parent / ".staging" / final.name
+
+
+def keyframes_of(folder: Path) -> int:
+    """Rows of the parts the manifest lists (the complete set's keyframes)."""
+    import json
+
+    names = [p["name"] for p in json.loads((folder / "manifest.json").read_text())["parts"]]
+    return read_meta([folder / n for n in names]).num_rows
 
 
 def snapshot(folder: Path) -> dict[str, bytes]:
@@ -65,11 +76,14 @@ def test_finished_reingest_swaps_the_whole_new_set_in(tmp_path):
     assert ingest_log(log, shard_dir, CFG, "d").keyframes == 5
     res = ingest_log(log, shard_dir, build_config("tiny", None, SMALL + ["keyframes.spacing_m=2"]), "d")
     assert res.keyframes == 12 and res.remade_reason == "the config changed (keyframes)"
-    assert [p.name for p in verify_shard_set(shard_dir).parts] == ["part-00000.parquet"]
+    assert sorted(p.name for p in shard_dir.iterdir()) == ["manifest.json", "part-00000.parquet"]
+    assert keyframes_of(shard_dir) == 12
     assert not (tmp_path / "shards" / ".staging").exists()  # nothing left beside the set
 
 
 def test_two_step_swap_fallback_restores_the_old_set_after_a_kill(tmp_path):
+    from stages.ingest.swap import recover_interrupted_swap, swap_in
+
     final = tmp_path / "shards" / "d"
     final.mkdir(parents=True)
     (final / "manifest.json").write_text("old")
@@ -122,7 +136,7 @@ def test_kill9_at_20_random_points_of_a_reingest_leaves_the_old_set(tmp_path):
     proc, t0 = start()  # one full run (then restored) measures the write phase
     proc.wait(timeout=120)
     write_s = time.perf_counter() - t0
-    assert proc.returncode == 0 and verify_shard_set(shard_dir).manifest["counts"]["keyframes"] == 120
+    assert proc.returncode == 0 and keyframes_of(shard_dir) == 120
     rng = random.Random(13)
     killed_running = identical = 0
     for _ in range(20):
@@ -136,7 +150,7 @@ def test_kill9_at_20_random_points_of_a_reingest_leaves_the_old_set(tmp_path):
         killed_running += running
         now = snapshot(shard_dir)
         if now != old:  # only a run that got through its swap may change the set: then it is complete
-            assert verify_shard_set(shard_dir).manifest["counts"]["keyframes"] == 120
+            assert keyframes_of(shard_dir) == 120
         else:
             assert Workspace(ws).drive_ids() == ["d"]
             identical += 1

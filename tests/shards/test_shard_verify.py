@@ -20,8 +20,7 @@ from pipeline.workspace import Workspace  # noqa: E402
 from schemas.errors import InputError  # noqa: E402
 from stages.index.build import build_map, open_shard_set  # noqa: E402
 from stages.ingest.run import ingest_log  # noqa: E402
-from stages.shards.reader import iter_records  # noqa: E402
-from stages.shards.verify import describe_parts, verify_shard_set  # noqa: E402
+from stages.shards.reader import iter_records, list_parts  # noqa: E402
 from stages.shards.writer import write_part  # noqa: E402
 from stages.training.dataset import KeyframeStore  # noqa: E402
 
@@ -35,6 +34,12 @@ def ws(tmp_path):
     write_drive(root / "shards", "other", list(range(30, 82)))  # 52 keyframes
     tiny_model(root / "models" / "m" / "model.pt")
     return root
+
+
+def verify_shard_set(folder: Path, **kw):
+    from stages.shards.verify import verify_shard_set as verify
+
+    return verify(folder, **kw)
 
 
 def _encoder(root: Path):
@@ -150,12 +155,12 @@ def test_ingest_remakes_a_tampered_set_instead_of_calling_it_up_to_date(tmp_path
     other = fx.write_mcap_drive(tmp_path / "b.mcap", n_frames=60, speed_mps=5.0)
     a = ingest_log(log, tmp_path / "shards" / "a", cfg, "a")
     b = ingest_log(other, tmp_path / "shards" / "b", cfg, "b")
-    good = [r.frame_index for r in iter_records(verify_shard_set(a.shard_dir).parts)]
+    good = [r.frame_index for r in iter_records(list_parts(a.shard_dir))]
     shutil.copyfile(b.shard_dir / "part-00000.parquet", a.shard_dir / "part-00000.parquet")
     again = ingest_log(log, a.shard_dir, cfg, "a")
     assert not again.up_to_date
     assert again.remade_reason.startswith("part-00000.parquet has 6 rows, the manifest says 5")
-    assert [r.frame_index for r in iter_records(verify_shard_set(a.shard_dir).parts)] == good
+    assert [r.frame_index for r in iter_records(list_parts(a.shard_dir))] == good
     assert ingest_log(log, a.shard_dir, cfg, "a").up_to_date
-    assert describe_parts([a.shard_dir / "part-00000.parquet"])[0]["rows"] == 5
+    assert pq.read_metadata(a.shard_dir / "part-00000.parquet").num_rows == 5
     assert np.isfinite([r.travelled_m for r in iter_records([a.shard_dir / "part-00000.parquet"])]).all()

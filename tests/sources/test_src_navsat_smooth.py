@@ -8,7 +8,6 @@ import pytest
 
 from pipeline.config import build_config
 from stages.ingest.run import plan_keyframes
-from stages.sources.navsat_smooth import smooth_fix_track
 from stages.sources.open import open_log
 
 
@@ -17,6 +16,8 @@ def _length_m(enu: np.ndarray) -> float:
 
 
 def test_smoothing_removes_the_noise_length_and_weights_by_covariance():
+    from stages.sources.navsat_smooth import smooth_fix_track
+
     rng = np.random.default_rng(5)
     stamps = np.arange(600, dtype=np.int64) * 100_000_000  # 10 Hz, 60 s
     t = stamps * 1e-9

@@ -10,9 +10,7 @@ from fixtures_logs import (T0_NS, body_pose, drive_messages, index_log, navsatfi
 from pipeline.config import build_config
 from schemas.errors import InputError
 from stages.ingest.run import ingest_log
-from stages.shards.reader import iter_records
-from stages.shards.verify import verify_shard_set
-from stages.sources.stamp_order import stamp_order
+from stages.shards.reader import iter_records, list_parts
 
 STORE = store_for(False)
 SHIFT_NS = 2_000_500_000  # 2.0005 s
@@ -31,7 +29,8 @@ def _shift_back(msgs, topic: str, first: int, count: int) -> int:
     sel = [m for t, _mt, _s, m in msgs if t == topic]
     for m in sel[first:first + count]:
         _set_stamp(m, _stamp(m) - SHIFT_NS)
-    return int(stamp_order(np.array([_stamp(m) for m in sel]))[2].sum())
+    st = np.array([_stamp(m) for m in sel])
+    return int((st[1:] < np.maximum.accumulate(st)[:-1]).sum())
 
 
 def test_odometry_shifted_back_is_an_error_naming_topic_time_and_count(tmp_path):
@@ -60,7 +59,7 @@ def test_drop_option_is_counted_in_the_shard_manifest(tmp_path):
     assert n_back == 10 and res.manifest["skipped"]["pose_backwards_stamp"] == 10
     assert any("/odom: 10 pose(s) stamped earlier than one before them dropped" in w for w in res.warnings)
     # The kept samples are the true trajectory: keyframes on the 1 m-per-frame drive stay exact.
-    recs = list(iter_records(verify_shard_set(res.shard_dir).parts))
+    recs = list(iter_records(list_parts(res.shard_dir)))
     assert [round(r.travelled_m, 6) for r in recs] == [0.0, 5.0, 10.0, 15.0, 20.0, 25.0, 30.0]
 
 

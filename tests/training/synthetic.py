@@ -13,7 +13,6 @@ from pathlib import Path
 import numpy as np
 
 from schemas.shard import MASK_EMPTY, MASK_MEASURED, KeyframeRecord
-from stages.shards.verify import describe_parts
 from stages.shards.writer import write_records
 
 SEG_M = 2.0
@@ -100,6 +99,16 @@ def write_drives(root: Path, drives: dict[str, float], count: int, width: int = 
     for i, (drive, offset) in enumerate(drives.items()):
         folder = Path(root) / drive
         out[drive] = write_records(folder, drive_records(street, drive, offset, count, width, height, seed=100 + i))
-        manifest = {"format": "modalink.shard_set", "version": "1.0", "drive_id": drive, "parts": describe_parts(out[drive])}
+        manifest = {"format": "modalink.shard_set", "version": "1.0", "drive_id": drive, "parts": manifest_parts(out[drive])}
         (folder / "manifest.json").write_text(json.dumps(manifest) + "\n")
     return out
+
+
+def manifest_parts(paths: list[Path]) -> list[dict]:
+    """The shard-set manifest's ``parts`` entries (name, rows, size, sha256) of written part files."""
+    import hashlib
+
+    import pyarrow.parquet as pq
+
+    return [{"name": p.name, "rows": pq.read_metadata(p).num_rows, "size": p.stat().st_size,
+             "sha256": hashlib.sha256(p.read_bytes()).hexdigest()} for p in paths]
