@@ -75,7 +75,7 @@ def read_meta(parts: Sequence[Path]) -> pa.Table:
 
 def iter_batches(parts: Sequence[Path], columns: list[str] | None = None) -> Iterator[pa.RecordBatch]:
     """Stream record batches (one per row group) across parts."""
-    for path, group, batch in iter_located_batches(parts, columns):
+    for _path, _group, batch in iter_located_batches(parts, columns):
         yield batch
 
 
