@@ -133,8 +133,8 @@ def _inputs_key(fingerprint: dict, cfg: ModalinkConfig, drive_id: str) -> dict:
 
 def _stale_reason(old: dict, key: dict) -> str:
     """Why a set made with inputs key ``old`` is not what ``key`` would make (first difference)."""
-    if old.get("shard_contract") != key["shard_contract"]:
-        return f"it has shard contract {old.get('shard_contract', '1.0')}, this version writes {key['shard_contract']}"
+    if "shard_contract" in old and old["shard_contract"] != key["shard_contract"]:
+        return f"it has shard contract {old['shard_contract']}, this version writes {key['shard_contract']}"
     if old.get("code_version", 1) != key["code_version"]:
         return f"it was made by shard code version {old.get('code_version', 1)}, this version is {key['code_version']}"
     if old.get("input") != key["input"]:

@@ -109,9 +109,10 @@ def test_set_of_older_shard_code_is_remade_with_a_line(run_cli, tmp_path, monkey
     assert code == 0 and f"town: shard set re-made: it was made by shard code version {v - 1}, this version is {v}" in out
     code, out, _ = run_cli("ingest", log, *opts)
     assert code == 0 and out.startswith("town: up to date")
-    monkeypatch.setattr(ingest_run, "SHARD_CONTRACT", type(ingest_run.SHARD_CONTRACT)("modalink.shard", 9, 0))
+    made_with = str(ingest_run.SHARD_CONTRACT)
+    monkeypatch.setattr(ingest_run, "SHARD_CONTRACT", type(ingest_run.SHARD_CONTRACT)("modalink.shard", 99, 0))
     code, out, _ = run_cli("ingest", log, *opts)
-    assert code == 0 and "town: shard set re-made: it has shard contract 1.0, this version writes 9.0" in out
+    assert code == 0 and f"town: shard set re-made: it has shard contract {made_with}, this version writes 99.0" in out
 
 
 @pytest.mark.slow
@@ -157,3 +158,18 @@ def test_kill9_at_20_random_points_of_a_reingest_leaves_the_old_set(tmp_path):
     print(f"kill -9 trials: 20, killed while writing: {killed_running}, old set byte-identical: {identical}, "
           f"new set complete (killed after its swap): {20 - identical}, write phase {write_s:.2f} s")
     assert killed_running >= 15  # the kills landed while the re-ingest was writing
+
+
+def test_set_made_before_versions_were_recorded_is_remade(tmp_path):
+    import json
+
+    log = fx.write_mcap_drive(tmp_path / "d.mcap", n_frames=12)
+    shard_dir = tmp_path / "shards" / "d"
+    ingest_log(log, shard_dir, CFG, "d")
+    m = json.loads((shard_dir / "manifest.json").read_text())
+    for k in ("shard_contract", "code_version"):
+        del m["inputs_key"][k]  # what an older modalink wrote
+    (shard_dir / "manifest.json").write_text(json.dumps(m))
+    res = ingest_log(log, shard_dir, CFG, "d")
+    assert not res.up_to_date
+    assert res.remade_reason == f"it was made by shard code version 1, this version is {ingest_run.SHARD_CODE_VERSION}"
