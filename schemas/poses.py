@@ -20,6 +20,15 @@ Version history:
     1.0 -- first version.
     1.1 -- adds the nullable ``image_*`` columns (per-image match under the sequence filter) and the
            ``modalink.sequence_window`` metadata; 1.0 files still read (the columns are then absent).
+    1.2 -- views and headings (maps of several views per keyframe): ``view_yaw_deg`` of the matched map
+           view, ``heading_deg`` (the estimate's heading: the matched view pose's yaw about the world's up
+           axis, deg counter-clockwise from world x), ``gt_heading_deg``, ``heading_error_deg`` (absolute
+           wrapped difference of the two, [0, 180]), ``gt_heading_to_map_deg`` (true heading against the
+           nearest map keyframe's real camera: what ``evaluate`` splits by), and the same for the image's
+           own match (``image_view_yaw_deg``, ``image_heading_deg``, ``image_heading_error_deg``); all
+           nullable. Metadata ``modalink.sequence_window`` is the window used (derived from the query
+           rate by default), ``modalink.sequence_windows`` JSON per drive. 1.0 and 1.1 files still read
+           (the columns are then absent; ``evaluate`` leaves their rows out of the heading figures).
 """
 from __future__ import annotations
 
@@ -27,7 +36,7 @@ import pyarrow as pa
 
 from schemas.versioning import ContractVersion
 
-POSES_CONTRACT = ContractVersion("modalink.poses", 1, 1)
+POSES_CONTRACT = ContractVersion("modalink.poses", 1, 2)
 
 PROTOCOL_REVISIT = "revisit"
 PROTOCOL_SAME = "same-traversal"
@@ -67,11 +76,22 @@ POSES_SCHEMA = pa.schema(
         pa.field("image_topk_y", pa.list_(_f64), nullable=True),
         pa.field("image_topk_z", pa.list_(_f64), nullable=True),
         pa.field("image_error_m", _f64, nullable=True),
+        # 1.2: the matched view and the headings (deg, about the world's up axis; see stages/localize/heading.py)
+        pa.field("view_yaw_deg", pa.float32(), nullable=True),
+        pa.field("heading_deg", _f64, nullable=True),
+        pa.field("gt_heading_deg", _f64, nullable=True),
+        pa.field("heading_error_deg", _f64, nullable=True),
+        pa.field("gt_heading_to_map_deg", _f64, nullable=True),
+        pa.field("image_view_yaw_deg", pa.float32(), nullable=True),
+        pa.field("image_heading_deg", _f64, nullable=True),
+        pa.field("image_heading_error_deg", _f64, nullable=True),
     ],
     metadata=POSES_CONTRACT.metadata(),
 )
 
 IMAGE_COLS = ("image_match_id", "image_score", "image_topk_ids", "image_topk_x", "image_topk_y", "image_topk_z",
               "image_error_m")
-#: columns every readable poses file has (1.0); the 1.1 ``image_*`` columns may be absent
-REQUIRED_COLS = tuple(f.name for f in POSES_SCHEMA if f.name not in IMAGE_COLS)
+HEADING_COLS = ("view_yaw_deg", "heading_deg", "gt_heading_deg", "heading_error_deg", "gt_heading_to_map_deg",
+                "image_view_yaw_deg", "image_heading_deg", "image_heading_error_deg")
+#: columns every readable poses file has (1.0); the 1.1 ``image_*`` and 1.2 heading columns may be absent
+REQUIRED_COLS = tuple(f.name for f in POSES_SCHEMA if f.name not in IMAGE_COLS + HEADING_COLS)

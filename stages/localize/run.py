@@ -25,6 +25,7 @@ from stages.evaluate.metrics import one_percent_n
 from stages.encoder.api import encode_batches
 from stages.index.geometry import pose_columns
 from stages.index.loaded import LoadedMap
+from stages.localize.heading import heading_columns
 from stages.localize.poses_io import poses_table
 from stages.localize.sequence import SequenceParams, filter_matches, map_chains
 
@@ -195,7 +196,7 @@ def sequence_filter(plan: QueryPlan, lmap: LoadedMap, scores: np.ndarray, ids: n
                     params: SequenceParams) -> tuple[np.ndarray, np.ndarray]:
     """The sequence filter's (scores, ids) for one drive's per-image search results (same shapes)."""
     band_gap = params.max_band + 1  # drives never touch: a band cannot reach across the gap
-    chains = map_chains(lmap.drive, lmap.keyframe_index, lmap.positions, gap=band_gap)
+    chains = map_chains(lmap.drive, lmap.keyframe_index, lmap.positions, gap=band_gap, view_yaw_deg=lmap.view_yaw_deg)
     f_ids, f_scores = filter_matches(ids, scores, plan.stamps_ns, chains, params, k=ids.shape[1])
     return f_scores, f_ids
 
@@ -249,6 +250,7 @@ def result_columns(plan: QueryPlan, lmap: LoadedMap, scores: np.ndarray, ids: np
         for c in (*GT_COLS, "error_m", "gt_nearest_map_m"):
             cols[c] = [None] * q
     cols.update(_image_columns(lmap, image, gt, q))
+    cols.update(heading_columns(lmap.pose, lmap.view_yaw_deg, best, gt, None if image is None else image[1][:, 0]))
     return cols
 
 

@@ -8,9 +8,12 @@ camera frames must match map keyframes that are close along a mapped drive. This
 
     a_t(m) = e_t(m) + max( gamma * max_{|j| <= J_t} (a_{t-1}(m + j) - c |j|),   gamma * max_m' a_{t-1}(m') - jump )
 
-- States m are the map keyframes, ordered along each mapped drive (keyframe index); moving j steps along
-  the same drive is free, jumping anywhere else (the car left the mapped route, or the filter was wrong)
-  costs ``jump``. Both directions are allowed, so a drive that traverses the map backwards also works.
+- States m are the map rows (one per keyframe and view), laid out as one chain per (mapped drive, view)
+  in keyframe-index order; moving j steps along a chain is free, jumping anywhere else (another drive,
+  another view of the same keyframe, the car left the mapped route, or the filter was wrong) costs
+  ``jump``. The band and both costs depend on |j| only, so moving backwards along a chain is exactly as
+  cheap as moving forwards: a car driving against the mapped direction follows the 180 deg view's chain
+  at decreasing keyframe indices.
 - ``J_t`` is how many keyframes the car can pass between two queries: ``max_speed_mps * dt / spacing``,
   from the query stamps and the map's median keyframe spacing, so no odometry is needed.
 - ``e_t(m)`` is the evidence of query t for keyframe m from its top-k list only, scaled per query to
@@ -74,17 +77,27 @@ class MapChains:
     spacing_m: float  # median distance between consecutive keyframes of a drive
 
 
-def map_chains(drive: np.ndarray, keyframe_index: np.ndarray, positions: np.ndarray, gap: int) -> MapChains:
-    """Order map keyframes by (drive, keyframe index) and leave ``gap`` empty slots between drives."""
+def map_chains(drive: np.ndarray, keyframe_index: np.ndarray, positions: np.ndarray, gap: int,
+               view_yaw_deg: np.ndarray | None = None) -> MapChains:
+    """Lay map rows out as chains, one per (drive, view), each in keyframe-index order, ``gap`` empty slots apart.
+
+    A view's chain is the mapped drive seen at that heading: a car driving the street against the mapped
+    direction matches the 180 deg view at decreasing keyframe indices, which the symmetric motion band
+    makes as natural as moving forward. ``view_yaw_deg`` None: one view per keyframe (1.x maps).
+    """
     drive = np.asarray(drive).astype(str)
-    order = np.lexsort((np.asarray(keyframe_index), drive))
-    _, rank = np.unique(drive[order], return_inverse=True)  # drive number of each keyframe, in order
-    rank = rank.ravel()
+    views = np.zeros(len(drive), np.float64) if view_yaw_deg is None else np.asarray(view_yaw_deg, np.float64)
+    _, drive_rank = np.unique(drive, return_inverse=True)
+    order = np.lexsort((np.asarray(keyframe_index), views, drive_rank.ravel()))
+    keys = np.stack([drive_rank.ravel()[order], views[order]], axis=1)
+    # chain number of each row in order: a new chain starts where (drive, view) changes
+    starts = np.concatenate([[False], (keys[1:] != keys[:-1]).any(axis=1)]) if len(order) else np.zeros(0, bool)
+    rank = np.cumsum(starts)
     slot_of = np.empty(len(order), np.int64)
     slot_of[order] = np.arange(len(order)) + gap * rank  # vectorised: maps of 1M keyframes too
     id_at = np.full(len(order) + gap * (int(rank[-1]) if len(rank) else 0), -1, np.int64)
     id_at[slot_of[order]] = order
-    same = rank[1:] == rank[:-1]  # consecutive keyframes of one drive
+    same = ~starts[1:]  # consecutive keyframes of one chain
     all_steps = np.linalg.norm(np.diff(np.asarray(positions)[order], axis=0), axis=1)[same]
     spacing = float(np.median(all_steps[all_steps > 0])) if (all_steps > 0).any() else 5.0
     return MapChains(slot_of=slot_of, id_at=id_at, spacing_m=spacing)
