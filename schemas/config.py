@@ -148,8 +148,12 @@ class LocalizeConfig:
     every: int = 1  # take every Nth camera frame (ignored when keyframes_m > 0)
     keyframes_m: float = 0.0  # > 0: queries every so many metres (needs the drive's poses)
     batch_size: int = 16
-    # Sequence filter (stages/localize/sequence.py): look-back in query frames; 0 = each image alone.
-    sequence_window: int = 0
+    # Sequence filter (stages/localize/sequence.py): look-back in query frames; 0 = each image alone;
+    # -1 = derived per drive: frames covering sequence_window_keyframes map keyframe spacings at
+    # sequence_typical_speed_mps (stages/localize/window.py: 20 frames at 2 Hz on 5 m keyframes, 100 at 10 Hz).
+    sequence_window: int = -1
+    sequence_window_keyframes: float = 20.0  # road the derived window covers, in map keyframe spacings
+    sequence_typical_speed_mps: float = 10.0  # city speed (m/s) that turns that road into frames
     # Tuned on the demo (tiny model, 2 Hz queries): jump 1 -> 4 raised recall@1 0.63 -> 0.72; 20 and 15 m/s
     # gave the same, 30 m/s 0.02-0.05 less. Raise the speed bound for highway drives.
     sequence_jump: float = 4.0  # cost of leaving the mapped drive's chain, in units of one query's evidence

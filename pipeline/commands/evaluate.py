@@ -44,6 +44,15 @@ def command(ui, poses: Path, out_dir: Path | None, threshold_m: float) -> None:
         rows.append([proto, r["queries"], r["evaluable"], r["excluded_no_gt"] + r["excluded_unmapped"],
                      _pct(r["recall@1"]), _pct(r["recall@5"]), _pct(r["recall@10"]), f"{_pct(r['recall@1%'])} (N={r['one_percent_n']})"])
     ui.table(["protocol", "queries", "evaluable", "excluded", "R@1", "R@5", "R@10", "R@1%"], rows)
+    from pipeline.recall_report import HEADING_HEADERS, heading_rows
+
+    h_rows, notes = heading_rows(metrics)
+    if h_rows:
+        ui.info("\nby heading against the nearest mapped keyframe (same direction < 45 deg, opposite > 135 deg, "
+                "crossing between); heading ok: estimated heading within 45 deg")
+        ui.table(HEADING_HEADERS, h_rows)
+    for note in notes:
+        ui.info(f"note: {note}")
     for proto, r in metrics["protocols"].items():
         ui.info(f"\nsweep ({proto}): R@1 by threshold")
         ui.table(["threshold_m", "evaluable", "R@1", "R@5", "R@1%"],

@@ -25,6 +25,25 @@ def parse_metres(value: str | None) -> float | None:
     return v
 
 
+def parse_window(value: str | None) -> int | None:
+    """``--sequence``: 'auto' -> -1 (derived from the frame rate), else a frame count >= 0."""
+    if value is None:
+        return None
+    if value.strip().lower() == "auto":
+        return -1
+    try:
+        return int(value)
+    except ValueError:
+        raise ConfigError(f"--sequence {value!r}: expected a number of frames or 'auto'") from None
+
+
+def check_window(window: int, where: str) -> int:
+    """A window is 'auto' (-1) or >= 0 frames."""
+    if window < -1:
+        raise ConfigError(f"{where} must be >= 0 frames or 'auto' (-1), got {window}")
+    return window
+
+
 @click.command(name="localize")
 @click.argument("logs", nargs=-1, required=True, type=click.Path(exists=True, path_type=Path))
 @workspace_option
@@ -33,9 +52,10 @@ def parse_metres(value: str | None) -> float | None:
 @click.option("--every", type=int, default=None, help="Query every Nth camera frame (default 1).")
 @click.option("--keyframes", "keyframes", default=None, metavar="DIST", help="Query one frame per DIST of travel, e.g. 5m (needs the drive's poses).")
 @click.option("--top-k", "top_k", type=int, default=None, help="Matches kept per query (default: config localize.top_k).")
-@click.option("--sequence", "sequence", type=int, default=None, metavar="N",
-              help="Filter matches over the last ~N camera frames along the map's drives (0: each image alone; "
-                   "default: config localize.sequence_window). The image's own match stays in image_* columns.")
+@click.option("--sequence", "sequence", default=None, metavar="N|auto",
+              help="Smooth matches over ~N camera frames along the map's drives and views (0: each image alone; "
+                   "auto: ~20 keyframe spacings of travel at 10 m/s from the log's frame rate; default: config "
+                   "localize.sequence_window = auto). The image's own match stays in image_* columns.")
 @click.option("--sequence-mode", "sequence_mode", type=click.Choice(["smooth", "causal"]), default=None,
               help="smooth: each match from the whole drive (forward-backward); causal: from past frames only, as "
                    "online (default: config localize.sequence_mode).")
@@ -65,14 +85,17 @@ def command(ui, logs, workspace, map_ref, out, every, keyframes, top_k, sequence
     top_k = top_k if top_k is not None else cfg.localize.top_k
     if top_k < 1:
         raise ConfigError(f"--top-k must be >= 1, got {top_k}")
-    window = sequence if sequence is not None else cfg.localize.sequence_window
-    if window < 0:
-        raise ConfigError(f"--sequence must be >= 0 frames, got {window}")
+    if sequence is not None:
+        window = check_window(parse_window(sequence), "--sequence")
+    else:
+        window = check_window(cfg.localize.sequence_window, "localize.sequence_window")
     mode = sequence_mode or cfg.localize.sequence_mode
     lc = cfg.localize
     seq = SequenceParams(window=window, jump=lc.sequence_jump, max_speed_mps=lc.sequence_max_speed_mps,
                          search_k=lc.sequence_search_k, step_cost=lc.sequence_step_cost, mode=mode,
-                         speed_cost=lc.sequence_speed_cost, speed_window=lc.sequence_speed_window) if window > 0 else None
+                         speed_cost=lc.sequence_speed_cost, speed_window=lc.sequence_speed_window,
+                         window_keyframes=lc.sequence_window_keyframes,
+                         typical_speed_mps=lc.sequence_typical_speed_mps) if window != 0 else None
     ws = Workspace.resolve(workspace)
     folder, _ = resolve(ws.maps_dir, map_ref)  # CURRENT read once: later switches do not affect this run
     lmap = open_map(folder)
@@ -86,21 +109,35 @@ def command(ui, logs, workspace, map_ref, out, every, keyframes, top_k, sequence
     encoder, _ = click.get_current_context().with_resource(executor_encoder(model_path, executor, ray_address, workers))
     check_compatible(lmap, encoder, preset)
     source = replace(cfg.source, camera_topic=camera_topic) if camera_topic else cfg.source
-    how = f", sequence {'smoothing' if mode == 'smooth' else 'filter'} over ~{window} frames" if seq else ""
+    span = "a window derived from each log's frame rate" if window < 0 else f"~{window} frames"
+    how = f", sequence {'smoothing' if mode == 'smooth' else 'filter'} over {span}" if seq else ""
     ui.info(f"localizing {len(logs)} log(s) against map {m.name} {m.version} ({m.keyframe_count} keyframes){how}")
-    parts = []
+    parts, windows = [], {}
     for log in logs:
-        state = {}
+        state, chosen = {}, []
         with ui.progress(None, f"localize {log.name}", unit="img") as update:
             cols, warnings = localize_log(log, lmap, encoder, source=source, fov=cfg.fov, every=every,
                                           keyframes_m=spacing, top_k=top_k, batch_size=cfg.localize.batch_size, sequence=seq,
-                                          on_total=lambda n: state.setdefault("n", n), on_progress=update)
+                                          on_total=lambda n: state.setdefault("n", n), on_progress=update,
+                                          on_window=chosen.append)
         for w in warnings:
             ui.warn(w)
         errs = [e for e in cols["error_m"] if e is not None]
         med = f", median error {sorted(errs)[len(errs) // 2]:.1f} m" if errs else ""
-        ui.info(f"  {log.name}: {len(cols['stamp_ns'])} queries ({cols['protocol'][0] if cols['protocol'] else '-'}){med}")
+        ui.info(f"  {log.name}: {len(cols['stamp_ns'])} queries ({cols['protocol'][0] if cols['protocol'] else '-'}){med}"
+                f"{window_note(chosen[0]) if chosen else ''}")
+        if chosen and cols["drive"]:
+            windows[cols["drive"][0]] = chosen[0].frames
         parts.append(cols)
-    table = build_poses_table(concat_columns(parts), lmap, top_k, window, mode if seq else "")
+    table = build_poses_table(concat_columns(parts), lmap, top_k, max(window, 0), mode if seq else "",
+                              sequence_windows=windows or None)
     write_poses(table, out)
     ui.info(f"wrote {out} ({table.num_rows} rows)")
+
+
+def window_note(choice) -> str:
+    """', sequence window N frames (from R Hz queries and S m keyframes)' for the per-log line."""
+    if choice.query_rate_hz is None:
+        return f", sequence window {choice.frames} frames"
+    return (f", sequence window {choice.frames} frames (derived: {choice.query_rate_hz:.3g} Hz queries, "
+            f"{choice.spacing_m:.3g} m keyframes)")

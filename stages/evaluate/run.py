@@ -1,10 +1,13 @@
 """Evaluate a poses table: metrics per protocol (revisit / same-traversal) from its own columns."""
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pyarrow as pa
 
 from schemas.errors import InputError
+from stages.evaluate.heading import heading_metrics
 from stages.evaluate.metrics import SWEEP_THRESHOLDS_M, evaluate_queries, match_distances, correct_at
 from stages.localize.poses_io import poses_metadata
 
@@ -56,19 +59,26 @@ def evaluate_table(table: pa.Table, threshold_m: float = 10.0, thresholds_m=SWEE
            "threshold_m": float(threshold_m), "sequence_window": window,
            # 1.1 files before smoothing existed were filtered causally
            "sequence_mode": (meta.get("sequence_mode") or "causal") if window else "",
-           "protocols": _per_protocol(a, map_n, threshold_m, thresholds_m)}
+           "protocols": _per_protocol(a, map_n, threshold_m, thresholds_m, table)}
+    try:
+        out["sequence_windows"] = json.loads(meta["sequence_windows"]) if meta.get("sequence_windows") else {}
+    except ValueError:
+        out["sequence_windows"] = {}  # unreadable per-drive detail: the overall window still stands
     if has_image_columns(table):
         # the same queries ranked by each image alone: what the descriptor does without the filter
-        out["image_only"] = _per_protocol(query_arrays(table, "image_"), map_n, threshold_m, thresholds_m)
+        out["image_only"] = _per_protocol(query_arrays(table, "image_"), map_n, threshold_m, thresholds_m, table, "image_")
     return out
 
 
-def _per_protocol(a: dict[str, np.ndarray], map_n: int, threshold_m: float, thresholds_m) -> dict:
+def _per_protocol(a: dict[str, np.ndarray], map_n: int, threshold_m: float, thresholds_m, table: pa.Table | None = None,
+                  prefix: str = "") -> dict:
     res_all = {}
     for proto in sorted(set(a["protocol"])):
         sel = a["protocol"] == proto
         res = evaluate_queries(a["gt"][sel], a["topk"][sel], a["nearest"][sel], map_n, threshold_m, thresholds_m)
         res["drives"] = sorted(set(a["drive"][sel]))
+        if table is not None:  # split by heading against the map (same direction, opposite, crossing)
+            res["heading"] = heading_metrics(table, a, sel, map_n, threshold_m, prefix)
         res_all[proto] = res
     return res_all
 

@@ -28,6 +28,7 @@ from stages.index.loaded import LoadedMap
 from stages.localize.heading import heading_columns
 from stages.localize.poses_io import poses_table
 from stages.localize.sequence import SequenceParams, filter_matches, map_chains
+from stages.localize.window import DERIVED, WindowChoice, derived_window
 
 
 
@@ -142,8 +143,12 @@ def localize_log(
     sequence: SequenceParams | None = None,
     on_total: Callable[[int], None] | None = None,
     on_progress: Callable[[int], None] | None = None,
+    on_window: Callable[[WindowChoice], None] | None = None,
 ) -> tuple[dict[str, list], list[str]]:
-    """Localize one drive log's camera images; returns poses columns (see schemas/poses.py) and warnings."""
+    """Localize one drive log's camera images; returns poses columns (see schemas/poses.py) and warnings.
+
+    ``sequence.window`` -1 is derived from this drive's query rate (``on_window`` hears the choice).
+    """
     from stages.fov.transform import crop_camera_image
     from stages.sources.open import open_log
 
@@ -155,6 +160,7 @@ def localize_log(
             raise CalibrationError(f"{log_path}: no camera intrinsics (CameraInfo or KITTI calib_cam_to_cam.txt); "
                                    "localize needs them for the FoV crop")
         plan = plan_queries(index, lmap, every, keyframes_m)
+        sequence = resolve_window(sequence, plan, lmap, on_window)
         if on_total is not None:
             on_total(len(plan.cam_idx))
         K = np.asarray(index.camera_calibration.K, dtype=np.float64)
@@ -190,6 +196,30 @@ def localize_log(
     if len(ids) != len(plan.cam_idx):
         raise InputError(f"{log_path}: read {len(ids)} of {len(plan.cam_idx)} query images; the log is truncated")
     return result_columns(plan, lmap, scores, ids, sequence, keep=k), plan.warnings
+
+
+def resolve_window(sequence: SequenceParams | None, plan: QueryPlan, lmap: LoadedMap,
+                   on_window: Callable[[WindowChoice], None] | None = None) -> SequenceParams | None:
+    """``sequence`` for this drive: window -1 derived from its query rate (stages/localize/window.py), 0 None.
+
+    ``on_window`` hears the window used (and, when derived, the rate and spacing it came from).
+    """
+    from dataclasses import replace
+
+    if sequence is None or sequence.window == 0:
+        return None
+    if sequence.window > 0:
+        choice = WindowChoice(frames=sequence.window)
+    elif sequence.window == DERIVED:
+        spacing = map_chains(lmap.drive, lmap.keyframe_index, lmap.positions, gap=0,
+                             view_yaw_deg=lmap.view_yaw_deg).spacing_m
+        choice = derived_window(plan.stamps_ns, spacing, sequence.window_keyframes, sequence.typical_speed_mps)
+        sequence = replace(sequence, window=choice.frames)
+    else:
+        raise ConfigError(f"sequence window {sequence.window}: give -1 (derived from the frame rate) or >= 0 frames")
+    if on_window is not None:
+        on_window(choice)
+    return sequence
 
 
 def sequence_filter(plan: QueryPlan, lmap: LoadedMap, scores: np.ndarray, ids: np.ndarray,
@@ -284,9 +314,18 @@ def concat_columns(parts: list[dict[str, list]]) -> dict[str, list]:
 
 
 def build_poses_table(columns: dict[str, list], lmap: LoadedMap, top_k: int, sequence_window: int = 0,
-                      sequence_mode: str = ""):
-    """The poses table with file metadata (map name, version, keyframes, asked top-k, sequence window and mode)."""
+                      sequence_mode: str = "", sequence_windows: dict[str, int] | None = None):
+    """The poses table with file metadata (map name, version, keyframes, asked top-k, sequence window and mode).
+
+    ``sequence_windows``: the window each drive used (derived ones differ with the frame rate); the
+    ``sequence_window`` entry is then the largest of them.
+    """
+    import json
+
     m = lmap.manifest
-    return poses_table(columns, {"map_name": m.name, "map_version": m.version,
-                                 "map_keyframes": m.keyframe_count, "top_k": top_k,
-                                 "sequence_window": sequence_window, "sequence_mode": sequence_mode})
+    meta = {"map_name": m.name, "map_version": m.version, "map_keyframes": m.keyframe_count, "top_k": top_k,
+            "sequence_window": max(sequence_windows.values()) if sequence_windows else sequence_window,
+            "sequence_mode": sequence_mode}
+    if sequence_windows:
+        meta["sequence_windows"] = json.dumps(sequence_windows, sort_keys=True)
+    return poses_table(columns, meta)

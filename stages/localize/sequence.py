@@ -57,7 +57,7 @@ NEG = -1e9
 class SequenceParams:
     """Filter settings: look-back window (frames), jump cost, speed bound for the motion band."""
 
-    window: int = 20
+    window: int = 20  # -1: derived per drive from its query rate and the map's spacing (stages/localize/window.py)
     jump: float = 4.0
     max_speed_mps: float = 20.0
     max_band: int = 25  # at most this many keyframes passed between two queries (slow rates, big gaps)
@@ -66,6 +66,8 @@ class SequenceParams:
     speed_cost: float = 0.0  # smooth mode: cost per keyframe of deviation from the path's own local speed
     speed_window: int = 10  # queries on each side over which that local speed is measured
     mode: Literal["causal", "smooth"] = "causal"  # "causal": each query from its past only (online); "smooth": from the whole drive
+    window_keyframes: float = 20.0  # derived window: this many map keyframe spacings of travel...
+    typical_speed_mps: float = 10.0  # ... at this speed
 
 
 @dataclass
@@ -227,6 +229,8 @@ def filter_matches(topk_ids: np.ndarray, topk_scores: np.ndarray, stamps_ns: np.
     """
     Q, K = topk_ids.shape
     k = K if k is None else k
+    if params.window < 1:
+        raise ValueError(f"sequence window {params.window}: derive it first (stages.localize.window) or give >= 1 frame")
     rec = _Recursion(topk_ids, topk_scores, stamps_ns, chains, params)
     out_ids = np.full((Q, k), -1, np.int64)
     out_scores = np.zeros((Q, k), np.float32)

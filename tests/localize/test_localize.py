@@ -40,7 +40,8 @@ def test_build_map_cli_then_localize_revisit(env, run_cli):
     assert code == 0 and "1280" in out and "odom" in out
 
     poses = root / "poses.parquet"
-    code, out, err = run_cli("localize", str(log), "--workspace", str(ws), "--out", str(poses), "--top-k", "3")
+    code, out, err = run_cli("localize", str(log), "--workspace", str(ws), "--out", str(poses), "--top-k", "3",
+                             "--sequence", "0")
     assert code == 0, err
     t = read_poses(poses)
     assert t.num_rows == 12
@@ -53,7 +54,12 @@ def test_build_map_cli_then_localize_revisit(env, run_cli):
     assert np.all(np.asarray(t.column("score").to_pylist()) > 0.99)
     meta = poses_metadata(t)
     assert (meta["map_name"], meta["map_version"], meta["map_keyframes"], meta["top_k"]) == ("default", "v0001", "12", "3")
-    assert pq.ParquetFile(poses).schema_arrow.metadata[b"modalink.schema_version"] == b"1.1"
+    assert pq.ParquetFile(poses).schema_arrow.metadata[b"modalink.schema_version"] == b"1.2"
+    # one view per keyframe, the real camera's: heading along +x (0 deg) for map and query alike
+    assert set(t.column("view_yaw_deg").to_pylist()) == {0.0}
+    np.testing.assert_allclose(t.column("heading_deg").to_pylist(), 0.0, atol=1e-6)
+    np.testing.assert_allclose(t.column("heading_error_deg").to_pylist(), 0.0, atol=1e-6)
+    np.testing.assert_allclose(t.column("gt_heading_to_map_deg").to_pylist(), 0.0, atol=1e-6)
 
     code, out, err = run_cli("evaluate", str(poses), "--out", str(root / "ev"))
     assert code == 0, err
@@ -82,8 +88,38 @@ def test_build_map_cli_then_localize_revisit(env, run_cli):
                              "--set", "localize.sequence_mode=online")
     assert code == 5 and err.strip().splitlines() == [
         "modalink: error: --set: localize.sequence_mode: got 'online', expected one of 'smooth', 'causal'"]
-    code, out, err = run_cli("localize", str(log), "--workspace", str(ws), "--out", str(seq), "--sequence", "-1")
-    assert code != 0 and "--sequence must be >= 0" in err
+    code, out, err = run_cli("localize", str(log), "--workspace", str(ws), "--out", str(seq), "--sequence", "-2")
+    assert code != 0 and "--sequence must be >= 0 frames or 'auto' (-1), got -2" in err
+    code, out, err = run_cli("localize", str(log), "--workspace", str(ws), "--out", str(seq), "--sequence", "many")
+    assert code != 0 and "--sequence 'many': expected a number of frames or 'auto'" in err
+    code, out, err = run_cli("localize", str(log), "--workspace", str(ws), "--out", str(seq),
+                             "--set", "localize.sequence_window=-5")
+    assert code != 0 and "localize.sequence_window must be >= 0 frames or 'auto' (-1), got -5" in err
+
+
+def test_localize_smooths_by_default_with_a_window_from_the_frame_rate(env, run_cli):
+    """The card's command, no flags: smoothed, the window derived from 2 Hz queries on 5 m keyframes."""
+    root, ws, log = env
+    run_cli("build-map", "--workspace", str(ws), "--drives", "d0", "--model", "m0")
+    p = root / "default.parquet"
+    code, out, err = run_cli("localize", str(log), "--workspace", str(ws), "--map", "default", "--out", str(p))
+    assert code == 0, err
+    assert "sequence smoothing over a window derived from each log's frame rate" in out
+    # 20 keyframe spacings (100 m) at 10 m/s = 10 s = 20 frames at 2 Hz
+    assert "sequence window 20 frames (derived: 2 Hz queries, 5 m keyframes)" in out
+    t = read_poses(p)
+    meta = poses_metadata(t)
+    assert (meta["sequence_window"], meta["sequence_mode"], meta["sequence_windows"]) == ("20", "smooth", '{"q1": 20}')
+    assert t.column("match_keyframe_index").to_pylist() == list(range(12))
+    assert t.column("image_match_id").null_count == 0  # the per-image matches beside the smoother's
+    np.testing.assert_allclose(t.column("image_heading_error_deg").to_pylist(), 0.0, atol=1e-6)
+    code, out, err = run_cli("localize", str(log), "--workspace", str(ws), "--map", "default", "--out", str(p),
+                             "--sequence", "auto", "--every", "2")
+    assert code == 0 and "sequence window 10 frames (derived: 1 Hz queries, 5 m keyframes)" in out, err
+    code, out, err = run_cli("localize", str(log), "--workspace", str(ws), "--map", "default", "--out", str(p),
+                             "--set", "localize.sequence_window=0")
+    assert code == 0 and "sequence" not in out.split("\n")[0], err
+    assert read_poses(p).column("image_match_id").null_count == 12
 
 
 def test_localize_every_keyframes_and_same_traversal(env, run_cli):
