@@ -1,9 +1,11 @@
 """`modalink demo`: the whole product on the built-in simulated town, end to end, in one folder.
 
-simulate (map drive 0, query drive 1, short training drives 3-5) -> ingest -> train (tiny preset, on
-drive 0 and the training drives, never the query drive) -> build-map (drive 0, 5 m keyframes) ->
-localize (drive 1's camera images only, sequence smoothing over the drive) -> evaluate. Each stage runs through the same CLI commands a
-user would type, so the demo exercises exactly the product's paths; every artefact stays in ``--out``.
+simulate (map drive 0, query drive 1, reversed drive 2, short training drives 3-5) -> ingest -> train (tiny
+preset, on drive 0 and the training drives, never a query drive) -> build-map (drive 0, 5 m keyframes) ->
+localize (drive 1's camera images only, as a user types it: smoothed, window from the frame rate) ->
+evaluate; then the same for drive 2, the loop driven the other way, and both recall tables side by side.
+Each stage runs through the same CLI commands a user would type, so the demo exercises exactly the
+product's paths; every artefact stays in ``--out``.
 """
 from __future__ import annotations
 
@@ -43,14 +45,19 @@ def _stage(ui, title: str, argv: list[str]) -> float:
 @click.option("--train-seconds", type=float, default=120.0, show_default=True, help="Length of each extra training drive.")
 @click.option("--train-minutes", type=float, default=5.0, show_default=True, help="Training time budget.")
 @click.option("--epochs", type=int, default=None, help="Training epochs (default: the tiny preset's).")
-@click.option("--sequence", type=int, default=20, show_default=True,
-              help="localize --sequence: filter matches over ~N frames (0: each image alone).")
+@click.option("--sequence", default=None,
+              help="localize --sequence N|auto|0 (default: none given, localize's own default: smoothed, window "
+                   "from the frame rate).")
 @click.option("--query-drive", type=int, default=1, show_default=True,
               help="Drive to localize: 1 (another traversal, the revisit protocol) or 0 (the mapped drive's own "
                    "camera images, the paper's same-traversal protocol).")
+@click.option("--reversed-drive", "reversed_drive", type=int, default=2, show_default=True,
+              help="A second query drive localized against the same map: 2 is drive 0's loop driven the other way "
+                   "(-1: none).")
 @click.pass_obj
 def command(ui, out_dir: Path, town: int, seconds: float | None, rate: float, map_rate: float, train_drives: str,
-            train_seconds: float, train_minutes: float, epochs: int | None, sequence: int, query_drive: int) -> None:
+            train_seconds: float, train_minutes: float, epochs: int | None, sequence: str | None, query_drive: int,
+            reversed_drive: int) -> None:
     """Simulate a town, ingest, train the tiny preset, build the map, localize a new drive, evaluate.
 
     Finishes in under 10 minutes on 2 CPU cores; rerunning resumes (finished stages are no-ops).
@@ -59,8 +66,11 @@ def command(ui, out_dir: Path, town: int, seconds: float | None, rate: float, ma
         extra = sorted({int(d) for d in train_drives.split(",") if d.strip()})
     except ValueError:
         raise ModalinkError(f"--train-drives {train_drives!r}: expected drive numbers like 3,4,5") from None
-    if query_drive in extra or 0 in extra:
-        raise ModalinkError(f"--train-drives {train_drives!r} must not hold the map drive 0 or the query drive {query_drive}")
+    if query_drive in extra or 0 in extra or reversed_drive in extra:
+        raise ModalinkError(f"--train-drives {train_drives!r} must not hold the map drive 0 or a query drive "
+                            f"({query_drive}, {reversed_drive})")
+    if reversed_drive in (0, query_drive):
+        raise ModalinkError(f"--reversed-drive {reversed_drive} must differ from the map drive 0 and --query-drive {query_drive}")
     out_dir = out_dir.resolve()
     logs = out_dir / "logs"
     ws = out_dir / "workspace"
@@ -70,6 +80,8 @@ def command(ui, out_dir: Path, town: int, seconds: float | None, rate: float, ma
     # drive -> (rate, seconds); the map drive at its own (higher) rate
     plan = {0: (map_rate, seconds), query_drive: (rate, seconds) if query_drive else (map_rate, seconds)}
     plan.update({d: (rate, train_seconds) for d in extra})
+    if reversed_drive >= 0:
+        plan[reversed_drive] = (rate, seconds)
     drives = {d: logs / f"town{town}_drive{d}.mcap" for d in sorted(plan)}
     for drive, path in drives.items():
         if path.is_file():
@@ -103,11 +115,30 @@ def command(ui, out_dir: Path, town: int, seconds: float | None, rate: float, ma
     walls["train"] = _stage(ui, f"train the tiny preset on {', '.join(train_ids)}", train)
     walls["build-map"] = _stage(ui, f"build the map from {map_drive}",
                                 ["build-map", "--workspace", str(ws), "--drives", map_drive, "--model", "demo", "--name", "demo"])
-    poses = out_dir / "poses.parquet"
-    walls["localize"] = _stage(ui, f"localize {query_name} (camera images only)",
-                               ["localize", str(query_log), "--workspace", str(ws), "--map", "demo", "--out", str(poses),
-                                "--sequence", str(sequence)])
-    walls["evaluate"] = _stage(ui, "evaluate", ["evaluate", str(poses), "--out", str(out_dir / "eval")])
+    queries = [(query_name, query_log, out_dir / "poses.parquet", out_dir / "eval")]
+    if reversed_drive >= 0:
+        name = f"town{town}_drive{reversed_drive}"
+        queries.append((name, drives[reversed_drive], out_dir / f"poses_drive{reversed_drive}.parquet",
+                        out_dir / f"eval_drive{reversed_drive}"))
+    for name, log, poses, eval_dir in queries:
+        argv = ["localize", str(log), "--workspace", str(ws), "--map", "demo", "--out", str(poses)]
+        if sequence is not None:
+            argv += ["--sequence", str(sequence)]
+        walls[f"localize {name}"] = _stage(ui, f"localize {name} (camera images only)", argv)
+        walls[f"evaluate {name}"] = _stage(ui, f"evaluate {name}", ["evaluate", str(poses), "--out", str(eval_dir)])
+    _side_by_side(ui, [(name, eval_dir) for name, _log, _p, eval_dir in queries])
     total = time.perf_counter() - t_start
     ui.info("\n== demo finished in {:.1f} s ({})".format(total, ", ".join(f"{k} {v:.0f} s" for k, v in walls.items())))
-    ui.info(f"   artefacts in {out_dir}: logs/, workspace/, poses.parquet, eval/")
+    extra_out = f", poses_drive{reversed_drive}.parquet, eval_drive{reversed_drive}/" if reversed_drive >= 0 else ""
+    ui.info(f"   artefacts in {out_dir}: logs/, workspace/, poses.parquet, eval/{extra_out}")
+
+
+def _side_by_side(ui, evaluated: list[tuple[str, Path]]) -> None:
+    """The query drives' recall@1 (smoothed and per image) and heading-correct rates in one table."""
+    import json
+
+    from pipeline.recall_report import SUMMARY_HEADERS, summary_row
+
+    rows = [summary_row(name, json.loads((eval_dir / "metrics.json").read_text())) for name, eval_dir in evaluated]
+    ui.info("\n== recall@1 within 10 m, each query drive against the map of drive 0")
+    ui.table(SUMMARY_HEADERS, rows)

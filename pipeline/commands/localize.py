@@ -75,7 +75,7 @@ def command(ui, logs, workspace, map_ref, out, every, keyframes, top_k, sequence
     from stages.index.store import resolve
     from stages.localize.poses_io import write_poses
     from stages.localize.run import build_poses_table, check_compatible, concat_columns, localize_log
-    from stages.localize.sequence import SequenceParams
+    from stages.localize.window import sequence_params
 
     if every is not None and keyframes is not None:
         raise ConfigError("--every and --keyframes exclude each other; give one")
@@ -90,12 +90,7 @@ def command(ui, logs, workspace, map_ref, out, every, keyframes, top_k, sequence
     else:
         window = check_window(cfg.localize.sequence_window, "localize.sequence_window")
     mode = sequence_mode or cfg.localize.sequence_mode
-    lc = cfg.localize
-    seq = SequenceParams(window=window, jump=lc.sequence_jump, max_speed_mps=lc.sequence_max_speed_mps,
-                         search_k=lc.sequence_search_k, step_cost=lc.sequence_step_cost, mode=mode,
-                         speed_cost=lc.sequence_speed_cost, speed_window=lc.sequence_speed_window,
-                         window_keyframes=lc.sequence_window_keyframes,
-                         typical_speed_mps=lc.sequence_typical_speed_mps) if window != 0 else None
+    seq = sequence_params(cfg.localize, window, mode)
     ws = Workspace.resolve(workspace)
     folder, _ = resolve(ws.maps_dir, map_ref)  # CURRENT read once: later switches do not affect this run
     lmap = open_map(folder)

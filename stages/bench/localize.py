@@ -4,6 +4,10 @@ The query log is a simulated drive (stages.simulate, written once into ``work_di
 the workspace's map model (``workspace``) or an untrained network of each preset -- speed does not depend
 on the weights. The map is the workspace's (``workspace``) or a flat index of random unit descriptors
 of the preset's dimension (``map_keyframes`` of them), so the figure covers search too.
+
+Views: the random map is built with one view per keyframe and again with ``views`` (default 0 and 180
+deg: twice the rows), and each is localized per image and with the default smoother (window derived from
+the drive's rate), so the cost of a two-view map per query is a ratio measured in the same run.
 """
 from __future__ import annotations
 
@@ -29,36 +33,45 @@ def _untrained_encoder(preset_name: str, seed: int = 0):
     return Encoder(net, cfg, checksum=f"untrained-{preset_name}", manifest={})
 
 
-def _random_map(dim: int, n: int, seed: int = 0):
+def _random_map(dim: int, n: int, seed: int = 0, views: tuple[float, ...] = (0.0,)):
     from schemas.map import IndexSpec, MapManifest
     from stages.index.faiss_index import build_index, normalise, plan_index
     from stages.index.loaded import LoadedMap
 
+    from scipy.spatial.transform import Rotation
+
     rng = np.random.default_rng(seed)
-    x = normalise(rng.standard_normal((n, dim), dtype=np.float32))
-    spec: IndexSpec = plan_index("flat", n, dim)
+    rows = n * len(views)  # one row per (keyframe, view), keyframe-major as build-map writes them
+    x = normalise(rng.standard_normal((rows, dim), dtype=np.float32))
+    spec: IndexSpec = plan_index("flat", rows, dim)
     manifest = MapManifest(name="bench", version="v0001", created_utc="", model_name="bench", model_checksum="",
-                           model_config={}, preset="", descriptor_dim=dim, index={}, keyframe_count=n, drives=["bench-map"],
-                           world_frame="map", fov={}, shard_sets={}, shard_set_sha256={}, fingerprint="")
-    pose = np.zeros((n, 7))
-    pose[:, 0] = 5.0 * np.arange(n)
-    pose[:, 6] = 1.0
+                           model_config={}, preset="", descriptor_dim=dim, index={}, keyframe_count=rows, drives=["bench-map"],
+                           world_frame="map", fov={}, shard_sets={}, shard_set_sha256={}, fingerprint="",
+                           view_yaws_deg=[float(v) for v in views])
+    yaw = np.tile(np.asarray(views, np.float64), n)
+    pose = np.zeros((rows, 7))
+    pose[:, 0] = 5.0 * np.repeat(np.arange(n), len(views))
+    pose[:, 3:] = Rotation.from_euler("z", yaw[:, None], degrees=True).as_quat()  # each view turned about the up axis
     return LoadedMap(folder=Path("."), manifest=manifest, spec=spec, index=build_index(spec, x),
-                     drive=np.asarray(["bench-map"] * n, dtype=object), keyframe_index=np.arange(n, dtype=np.int32),
-                     stamp_ns=np.zeros(n, np.int64), pose=pose)
+                     drive=np.asarray(["bench-map"] * rows, dtype=object),
+                     keyframe_index=np.repeat(np.arange(n, dtype=np.int32), len(views)),
+                     stamp_ns=np.zeros(rows, np.int64), pose=pose, view_yaw_deg=yaw.astype(np.float32))
 
 
 def bench_localize(work_dir: Path = Path("bench-out") / "localize", quick: bool = False, workspace: str | None = None,
                    map_ref: str | None = None, presets: tuple[str, ...] = ("tiny", "paper"), seconds: float = 8.0,
-                   rate_hz: float = 4.0, map_keyframes: int = 2000, batch_size: int = 16) -> dict:
-    """images/s of `localize` on a simulated drive, per preset (or for the workspace's map and model)."""
+                   rate_hz: float = 4.0, map_keyframes: int = 2000, batch_size: int = 16,
+                   views: tuple[float, ...] = (0.0, 180.0), repeats: int = 3) -> dict:
+    """images/s and ms per query of `localize` on a simulated drive, per preset and map views (or the workspace's map)."""
     import torch
 
-    from schemas.config import FovConfig
+    from schemas.config import FovConfig, LocalizeConfig
     from stages.localize.run import localize_log
+    from stages.localize.window import DERIVED, sequence_params
 
     if quick:
         seconds, presets = min(seconds, 4.0), tuple(p for p in presets if p == "tiny") or presets[:1]
+        repeats = min(repeats, 2)
     work_dir = Path(work_dir)
     work_dir.mkdir(parents=True, exist_ok=True)
     log = work_dir / f"query_{seconds:g}s_{rate_hz:g}hz.mcap"
@@ -66,7 +79,8 @@ def bench_localize(work_dir: Path = Path("bench-out") / "localize", quick: bool 
         from stages.simulate.drive import SimulateConfig, simulate_drive
 
         simulate_drive(SimulateConfig(town=0, drive=1, seconds=seconds, rate_hz=rate_hz, odom_rate_hz=max(50.0, rate_hz)), log)
-    out: dict = {"setup": {"log": log.name, "torch_threads": torch.get_num_threads(), "batch_size": batch_size}}
+    out: dict = {"setup": {"log": log.name, "torch_threads": torch.get_num_threads(), "batch_size": batch_size,
+                           "repeats": repeats}}
     runs: list[tuple[str, object, object, FovConfig]] = []
     if workspace:
         from stages.encoder.api import load_encoder
@@ -81,16 +95,46 @@ def bench_localize(work_dir: Path = Path("bench-out") / "localize", quick: bool 
         for p in presets:
             enc = _untrained_encoder(p)
             fov = FovConfig(out_width=enc.config.input_width, out_height=enc.config.input_height)
-            runs.append((p, enc, _random_map(enc.descriptor_dim, map_keyframes), fov))
-    for name, enc, lmap, fov in runs:
+            for v in dict.fromkeys([(0.0,), tuple(views)]):
+                runs.append((f"{p}_{len(v)}view", enc, _random_map(enc.descriptor_dim, map_keyframes, views=v), fov))
+    smoother = sequence_params(LocalizeConfig(), DERIVED)
+    cases = [(name, how, enc, lmap, fov, seq) for name, enc, lmap, fov in runs
+             for how, seq in (("per_image", None), ("smoothed", smoother))]
+    times: dict[tuple[str, str], list[tuple[float, float]]] = {(c[0], c[1]): [] for c in cases}
+    counts: dict[str, int] = {}
+    for name, _enc, lmap, fov in runs:
         if not lmap.manifest.fov:
             lmap.manifest.fov = {"out_width": fov.out_width, "out_height": fov.out_height}
-        count = {"n": 0}
-        t0 = time.perf_counter()
-        cols, _w = localize_log(log, lmap, enc, fov=fov, batch_size=batch_size,
-                                on_progress=lambda n: count.__setitem__("n", count["n"] + n))
-        wall = time.perf_counter() - t0
-        n = len(cols["stamp_ns"])
-        out[name] = {"images": n, "wall_s": wall, "images_per_s": n / wall if wall > 0 else None,
-                     "descriptor_dim": int(enc.descriptor_dim), "map_keyframes": int(lmap.manifest.keyframe_count)}
+    # interleaved repeats: a shared, loaded machine drifts; each repeat times every case once
+    for _ in range(repeats):
+        for name, how, enc, lmap, fov, seq in cases:
+            t0, c0 = time.perf_counter(), time.process_time()
+            cols, _w = localize_log(log, lmap, enc, fov=fov, batch_size=batch_size, sequence=seq)
+            times[(name, how)].append((time.perf_counter() - t0, time.process_time() - c0))
+            counts[name] = len(cols["stamp_ns"])
+    for name, enc, lmap, _fov in runs:
+        row: dict = {"descriptor_dim": int(enc.descriptor_dim), "map_rows": int(lmap.manifest.keyframe_count),
+                     "views": len(set(np.asarray(lmap.view_yaw_deg).tolist()))}
+        n = counts[name]
+        for how in ("per_image", "smoothed"):
+            wall = float(np.median([t[0] for t in times[(name, how)]]))
+            cpu = float(np.median([t[1] for t in times[(name, how)]]))
+            row[how] = {"images": n, "wall_s": wall, "images_per_s": n / wall if wall > 0 else None,
+                        "ms_per_query": 1e3 * wall / n if n else None, "cpu_ms_per_query": 1e3 * cpu / n if n else None}
+        out[name] = row
+    _ratios(out, presets, len(views))
     return out
+
+
+def _ratios(out: dict, presets: tuple[str, ...], n_views: int) -> None:
+    """ms per query of the ``n_views`` map against the one-view map (same preset, same run)."""
+    for p in presets:
+        one, many = out.get(f"{p}_1view"), out.get(f"{p}_{n_views}view")
+        if not one or not many or one is many:
+            continue
+        ratio = {}
+        for key in ("ms_per_query", "cpu_ms_per_query"):
+            for how in ("per_image", "smoothed"):
+                ratio[f"{how}_{key}"] = many[how][key] / one[how][key]
+            ratio[f"smoothed_vs_one_view_per_image_{key}"] = many["smoothed"][key] / one["per_image"][key]
+        out[f"{p}_{n_views}view_vs_1view"] = ratio

@@ -53,3 +53,17 @@ def derived_window(stamps_ns: np.ndarray, spacing_m: float, keyframes: float = 2
         return WindowChoice(frames=int(max(MIN_WINDOW, round(keyframes))), spacing_m=spacing_m)
     frames = int(np.clip(round(keyframes * spacing_m / (typical_speed_mps * dt)), MIN_WINDOW, MAX_WINDOW))
     return WindowChoice(frames=frames, query_rate_hz=1.0 / dt, spacing_m=float(spacing_m))
+
+
+def sequence_params(localize_cfg, window: int | None = None, mode: str | None = None):
+    """SequenceParams from a LocalizeConfig (``window``/``mode`` override its sequence_window/_mode); None for 0."""
+    from stages.localize.sequence import SequenceParams
+
+    lc = localize_cfg
+    window = lc.sequence_window if window is None else window
+    if window == 0:
+        return None
+    return SequenceParams(window=window, jump=lc.sequence_jump, max_speed_mps=lc.sequence_max_speed_mps,
+                          search_k=lc.sequence_search_k, step_cost=lc.sequence_step_cost, mode=mode or lc.sequence_mode,
+                          speed_cost=lc.sequence_speed_cost, speed_window=lc.sequence_speed_window,
+                          window_keyframes=lc.sequence_window_keyframes, typical_speed_mps=lc.sequence_typical_speed_mps)
