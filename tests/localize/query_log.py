@@ -16,8 +16,11 @@ SPACING_M = 5.0
 RATE_HZ = 2.0  # 10 m/s at 2 Hz: one frame per 5 m, frame k at x = 5 k (base_link)
 
 
-def write_query_mcap(path: Path, places: list[int], world: str = "odom") -> Path:
-    """Frame k shows place ``places[k]``; the body is at x = 5 k in ``world``."""
+def write_query_mcap(path: Path, places: list[int], world: str = "odom", reverse: bool = False) -> Path:
+    """Frame k shows place ``places[k]``; the body is at x = 5 k in ``world``, facing +x.
+
+    ``reverse``: the body drives the other way, from x = 5 (len(places) - 1) down to 0, facing -x (yaw 180 deg).
+    """
     store = store_for(False)
     dt = int(1e9 / RATE_HZ)
     msgs = [("/tf_static", "tf2_msgs/msg/TFMessage", T0_NS,
@@ -27,6 +30,9 @@ def write_query_mcap(path: Path, places: list[int], world: str = "odom") -> Path
         s = T0_NS + j * dt // 2
         T = np.eye(4)
         T[0, 3] = SPACING_M * RATE_HZ * (s - T0_NS) * 1e-9
+        if reverse:
+            T[:2, :2] = [[-1.0, 0.0], [0.0, -1.0]]
+            T[0, 3] = SPACING_M * (len(places) - 1) - T[0, 3]
         msgs.append((ODOM_TOPIC, "nav_msgs/msg/Odometry", s + 2, odometry_msg(store, False, s, T, parent=world)))
     for k, p in enumerate(places):
         s = T0_NS + k * dt
