@@ -123,6 +123,10 @@ def bench_localize(work_dir: Path = Path("bench-out") / "localize", quick: bool 
                         "ms_per_query": 1e3 * wall / n if n else None, "cpu_ms_per_query": 1e3 * cpu / n if n else None}
         out[name] = row
     _ratios(out, presets, len(views))
+    if not workspace:
+        out["smoother_demo_size"] = bench_smoother(300, views, queries=100 if quick else 360, repeats=repeats)
+        out["smoother_100k"] = bench_smoother(10_000 if quick else 100_000, views, queries=50 if quick else 200,
+                                              repeats=repeats)
     return out
 
 
@@ -138,3 +142,41 @@ def _ratios(out: dict, presets: tuple[str, ...], n_views: int) -> None:
                 ratio[f"{how}_{key}"] = many[how][key] / one[how][key]
             ratio[f"smoothed_vs_one_view_per_image_{key}"] = many["smoothed"][key] / one["per_image"][key]
         out[f"{p}_{n_views}view_vs_1view"] = ratio
+
+
+def bench_smoother(n_keyframes: int = 100_000, views: tuple[float, ...] = (0.0, 180.0), queries: int = 200,
+                   rate_hz: float = 2.0, repeats: int = 3, seed: int = 0) -> dict:
+    """ms per query of the default smoother alone, on a one-view and a ``views`` map of ``n_keyframes``.
+
+    The per-image lists are synthetic (``sequence_search_k`` random rows per query, decreasing scores):
+    the smoother's cost depends on the map's row count and the lists' length, not on their content.
+    """
+    from schemas.config import LocalizeConfig
+    from stages.localize.sequence import filter_matches, map_chains
+    from stages.localize.window import derived_window, sequence_params
+
+    lc = LocalizeConfig()
+    stamps = (1e9 * np.arange(queries) / rate_hz).astype(np.int64)
+    cases = {}
+    for v in dict.fromkeys([(0.0,), tuple(views)]):
+        rows = n_keyframes * len(v)
+        pos = np.zeros((rows, 3))
+        pos[:, 0] = 5.0 * np.repeat(np.arange(n_keyframes), len(v))
+        chains = map_chains(np.zeros(rows, np.int64).astype(str), np.repeat(np.arange(n_keyframes), len(v)), pos,
+                            gap=26, view_yaw_deg=np.tile(np.asarray(v, np.float32), n_keyframes))
+        rng = np.random.default_rng(seed)
+        ids = np.stack([rng.choice(rows, lc.sequence_search_k, replace=False) for _ in range(queries)])
+        scores = np.sort(rng.uniform(0.3, 0.9, ids.shape).astype(np.float32), axis=1)[:, ::-1]
+        params = sequence_params(lc, derived_window(stamps, chains.spacing_m).frames)
+        cases[len(v)] = (ids, scores, chains, params)
+    walls: dict[int, list[float]] = {n: [] for n in cases}
+    for _ in range(repeats):  # interleaved: drift on a shared machine hits both alike
+        for n, (ids, scores, chains, params) in cases.items():
+            t0 = time.process_time()
+            filter_matches(ids, scores, stamps, chains, params, k=10)
+            walls[n].append(time.process_time() - t0)
+    out = {f"{n}view_cpu_ms_per_query": 1e3 * float(np.median(w)) / queries for n, w in walls.items()}
+    if len(cases) > 1:
+        out["ratio"] = out[f"{len(views)}view_cpu_ms_per_query"] / out["1view_cpu_ms_per_query"]
+    out.update({"map_keyframes": n_keyframes, "queries": queries, "repeats": repeats})
+    return out

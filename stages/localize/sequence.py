@@ -170,6 +170,7 @@ class _Recursion:
         self.chains, self.p = chains, params
         self.gamma = 1.0 - 1.0 / max(params.window, 1)
         self.valid = chains.id_at >= 0
+        self.gaps = np.flatnonzero(~self.valid)  # few slots (between chains): set to NEG in place
         self.L = len(chains.id_at)
         self.speed: np.ndarray | None = None  # (Q,) keyframes/s: the speed prior's, once known
 
@@ -198,8 +199,16 @@ class _Recursion:
             stay = band_max(a, band, p.step_cost, p.speed_cost, expect)
         else:
             stay = band_max(a, band, p.step_cost)
-        a = np.where(self.valid, e + self.gamma * np.maximum(stay, a.max() - p.jump / self.gamma), NEG)
-        return a - a[self.valid].max()  # keep the numbers bounded; the ranking is unchanged
+        if stay is a:
+            stay = a.copy()
+        # in place on the fresh array (no masked copies: a map of several views per keyframe has many slots)
+        np.maximum(stay, a.max() - p.jump / self.gamma, out=stay)
+        stay *= self.gamma
+        stay += e
+        stay[self.gaps] = NEG
+        stay -= stay.max()  # keep the numbers bounded; the ranking is unchanged (gaps hold NEG: max is a valid slot's)
+        stay[self.gaps] = NEG
+        return stay
 
     def run(self, order, a=None, prev=None):
         """Yield (q, a_q) along ``order``, starting from state ``a`` after query ``prev``."""
@@ -280,7 +289,9 @@ def _smooth(rec: _Recursion, order: np.ndarray, Q: int, emit) -> np.ndarray:
             q = int(order[pos])
             b = rec.step(b, q, b_prev)
             b_prev = q
-            score = np.where(rec.valid, fwd[pos - s] + b - rec.last_evidence, NEG)
+            score = fwd[pos - s] + b
+            score -= rec.last_evidence
+            score[rec.gaps] = NEG
             best[q] = rec.chains.id_at[int(np.argmax(score))]
             emit(q, score)
     return best
