@@ -152,12 +152,17 @@ def search_bench(n_keyframes, dim, compact_dim, n_queries, threads, no_flat, qui
 @click.option("--map", "map_ref", default=None, metavar="NAME[@vNNNN]")
 @click.option("--seconds", type=float, default=8.0, show_default=True, help="Length of the simulated query drive.")
 @click.option("--quick", is_flag=True, help="Tiny preset only, 4 s drive.")
+@click.option("--preset", "presets", multiple=True, type=click.Choice(["tiny", "paper"]), default=("tiny", "paper"),
+              show_default=True, help="Untrained presets to time (repeat the option for several).")
+@click.option("--repeats", type=int, default=3, show_default=True, help="Timed repeats per case (median reported).")
 @json_option
-def localize_bench(work_dir: Path, workspace, map_ref, seconds: float, quick: bool, json_path: Path | None) -> None:
-    """End-to-end localize images/s (read, FoV crop, encode, search) on a simulated drive."""
+def localize_bench(work_dir: Path, workspace, map_ref, seconds: float, quick: bool, presets, repeats: int,
+                   json_path: Path | None) -> None:
+    """End-to-end localize ms per query (read, FoV crop, encode, search, smoother), one-view vs two-view maps."""
     from stages.bench.localize import bench_localize
 
-    emit(bench_localize(work_dir, quick=quick, workspace=workspace, map_ref=map_ref, seconds=seconds), json_path)
+    emit(bench_localize(work_dir, quick=quick, workspace=workspace, map_ref=map_ref, seconds=seconds,
+                        presets=tuple(presets), repeats=repeats), json_path)
 
 
 @command.command(name="encode")
