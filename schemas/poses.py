@@ -27,7 +27,9 @@ Version history:
            nearest map keyframe's real camera: what ``evaluate`` splits by), and the same for the image's
            own match (``image_view_yaw_deg``, ``image_heading_deg``, ``image_heading_error_deg``); all
            nullable. Metadata ``modalink.sequence_window`` is the window used (derived from the query
-           rate by default), ``modalink.sequence_windows`` JSON per drive. 1.0 and 1.1 files still read
+           rate by default), ``modalink.sequence_windows`` JSON per drive. ``modalink.map_keyframes``
+           counts places (distinct keyframes: recall@1 %'s M), ``modalink.map_rows`` the index rows (one
+           per keyframe and view). 1.0 and 1.1 files still read
            (the columns are then absent; ``evaluate`` leaves their rows out of the heading figures).
 """
 from __future__ import annotations

@@ -106,7 +106,11 @@ def command(ui, logs, workspace, map_ref, out, every, keyframes, top_k, sequence
     source = replace(cfg.source, camera_topic=camera_topic) if camera_topic else cfg.source
     span = "a window derived from each log's frame rate" if window < 0 else f"~{window} frames"
     how = f", sequence {'smoothing' if mode == 'smooth' else 'filter'} over {span}" if seq else ""
-    ui.info(f"localizing {len(logs)} log(s) against map {m.name} {m.version} ({m.keyframe_count} keyframes){how}")
+    from stages.localize.run import map_places
+
+    views = len(set(lmap.view_yaw_deg.tolist()))
+    size = f"{map_places(lmap)} keyframes" + (f" x {views} views" if views > 1 else "")
+    ui.info(f"localizing {len(logs)} log(s) against map {m.name} {m.version} ({size}){how}")
     parts, windows = [], {}
     for log in logs:
         state, chosen = {}, []

@@ -124,9 +124,22 @@ def crop_reference(index) -> np.ndarray | None:
     return None
 
 
-def stored_k(top_k: int, map_keyframes: int) -> int:
-    """How many matches a row keeps: the asked top-k, at least 10 and recall@1 %'s N, at most the map."""
-    return int(min(map_keyframes, max(top_k, 10, one_percent_n(map_keyframes))))
+def stored_k(top_k: int, map_keyframes: int, map_rows: int | None = None) -> int:
+    """How many matches a row keeps: the asked top-k, at least 10 and recall@1 %'s N, at most the map's rows."""
+    rows = map_keyframes if map_rows is None else map_rows
+    return int(min(rows, max(top_k, 10, one_percent_n(map_keyframes))))
+
+
+def map_places(lmap: LoadedMap) -> int:
+    """Distinct keyframes (drive, keyframe index) of a map: its rows counted once per place, not per view.
+
+    recall@1 %'s N is 1 % of the places: a two-view map does not get a twice as lenient N.
+    """
+    if len(lmap.drive) == 0:
+        return 0
+    _, drive_rank = np.unique(np.asarray(lmap.drive).astype(str), return_inverse=True)
+    key = drive_rank.ravel().astype(np.int64) * (int(np.max(lmap.keyframe_index)) + 1) + lmap.keyframe_index
+    return int(len(np.unique(key)))
 
 
 def localize_log(
@@ -164,7 +177,7 @@ def localize_log(
         if on_total is not None:
             on_total(len(plan.cam_idx))
         K = np.asarray(index.camera_calibration.K, dtype=np.float64)
-        k = stored_k(top_k, lmap.manifest.keyframe_count)
+        k = stored_k(top_k, map_places(lmap), lmap.manifest.keyframe_count)
         # the sequence filter weighs deeper per-image lists than the stored top-k
         k_search = min(lmap.manifest.keyframe_count, max(k, sequence.search_k)) if sequence and sequence.window > 0 else k
         refs = [index.camera[i] for i in plan.cam_idx]
@@ -323,7 +336,9 @@ def build_poses_table(columns: dict[str, list], lmap: LoadedMap, top_k: int, seq
     import json
 
     m = lmap.manifest
-    meta = {"map_name": m.name, "map_version": m.version, "map_keyframes": m.keyframe_count, "top_k": top_k,
+    # map_keyframes: places (recall@1 %'s M); map_rows: index rows, one per (keyframe, view)
+    meta = {"map_name": m.name, "map_version": m.version, "map_keyframes": map_places(lmap), "map_rows": m.keyframe_count,
+            "top_k": top_k,
             "sequence_window": max(sequence_windows.values()) if sequence_windows else sequence_window,
             "sequence_mode": sequence_mode}
     if sequence_windows:

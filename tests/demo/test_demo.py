@@ -7,6 +7,7 @@ revisit demo is run by hand (see the closing notes)."""
 from __future__ import annotations
 
 import json
+import re
 
 import numpy as np
 import pyarrow.parquet as pq
@@ -27,7 +28,12 @@ def test_demo_reduced_size_end_to_end(run_cli, tmp_path):
                   "localize town0_drive2", "evaluate town0_drive2", "demo finished in"):
         assert stage in stdout
     # no --sequence flag reaches localize: its default (smoothed, window from the 2 Hz frame rate) is used
-    assert "--sequence" not in stdout and "sequence window 20 frames (derived: 2 Hz queries" in stdout
+    assert "--sequence" not in stdout
+    found = re.findall(r"sequence window (\d+) frames \(derived: 2 Hz queries, ([\d.]+) m keyframes\)", stdout)
+    assert len(found) == 2  # drives 0 and 2
+    window = int(found[0][0])
+    # 20 keyframe spacings at 10 m/s in 0.5 s frames (the spacing is printed to 3 digits)
+    assert abs(window - 20 * float(found[0][1]) / 5.0) <= 0.6
     ws = out / "workspace"
     manifests = {d: json.loads((ws / "shards" / d / "manifest.json").read_text())
                  for d in ("town0_drive0", "town0_drive0_1m", "town0_drive3")}
@@ -45,7 +51,7 @@ def test_demo_reduced_size_end_to_end(run_cli, tmp_path):
     assert set(poses["protocol"]) == {"same-traversal"}
     metrics = json.loads((out / "eval" / "metrics.json").read_text())
     revisit = metrics["protocols"]["same-traversal"]
-    assert metrics["sequence_window"] == 20 and "same-traversal" in metrics["image_only"]
+    assert metrics["sequence_window"] == window and "same-traversal" in metrics["image_only"]
     assert metrics["sequence_mode"] == "smooth"  # a recorded drive: smoothed over all of it
     # Recompute recall@1 within 10 m by its definition: the top-1 match lies within 10 m of the truth,
     # over the queries that have a map keyframe within 10 m.

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from stages.encoder.api import load_encoder
-from stages.localize.poses_io import read_poses
+from stages.localize.poses_io import poses_metadata, read_poses
 from tests.index.map_fixtures import place_depth, tiny_model, write_drive
 from tests.localize.query_log import write_query_mcap
 from tests.localize.test_localize import FOV
@@ -39,7 +39,7 @@ def two_view(tmp_path_factory):
 def test_reversed_drive_matches_the_back_views_with_its_heading(two_view, run_cli, sequence):
     root, ws, _fwd, rev = two_view
     out = root / f"rev-{sequence}.parquet"
-    code, stdout, err = run_cli("localize", str(rev), "--workspace", str(ws), "--out", str(out), "--sequence", sequence)
+    code, _stdout, err = run_cli("localize", str(rev), "--workspace", str(ws), "--out", str(out), "--sequence", sequence)
     assert code == 0, err
     t = read_poses(out)
     assert t.column("match_keyframe_index").to_pylist() == list(reversed(range(N)))  # decreasing keyframe index
@@ -54,7 +54,7 @@ def test_reversed_drive_matches_the_back_views_with_its_heading(two_view, run_cl
         assert t.column("image_view_yaw_deg").null_count == N
     # the estimate is the back view's pose: camera looking along -x (optical z = -x)
     np.testing.assert_allclose(t.column("error_m").to_pylist(), np.hypot(0.5, 1.5), atol=1e-6)
-    code, stdout, err = run_cli("evaluate", str(out), "--out", str(root / f"ev-{sequence}"))
+    code, _stdout, err = run_cli("evaluate", str(out), "--out", str(root / f"ev-{sequence}"))
     assert code == 0, err
     h = json.loads((root / f"ev-{sequence}" / "metrics.json").read_text())["protocols"]["revisit"]["heading"]
     assert h["splits"]["opposite"]["evaluable"] == N and h["splits"]["opposite"]["recall@1"] == 1.0
@@ -66,8 +66,10 @@ def test_forward_drive_keeps_the_real_camera_views(two_view, run_cli):
     out = root / "fwd.parquet"
     code, stdout, err = run_cli("localize", str(fwd), "--workspace", str(ws), "--out", str(out))
     assert code == 0, err
-    assert "(24 keyframes)" in stdout  # rows: 12 keyframes x 2 views
+    assert "against map default v0002 (12 keyframes x 2 views)" in stdout
     t = read_poses(out)
+    meta = poses_metadata(t)
+    assert (meta["map_keyframes"], meta["map_rows"]) == ("12", "24")  # recall@1 %'s N counts places, not views
     assert t.column("match_keyframe_index").to_pylist() == list(range(N))
     assert set(t.column("view_yaw_deg").to_pylist()) == {0.0} and set(t.column("image_view_yaw_deg").to_pylist()) == {0.0}
     np.testing.assert_allclose(t.column("heading_error_deg").to_pylist(), 0.0, atol=1e-6)

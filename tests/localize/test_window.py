@@ -6,7 +6,12 @@ import pytest
 
 from schemas.config import LocalizeConfig
 from stages.localize.sequence import SequenceParams, filter_matches, map_chains
-from stages.localize.window import DERIVED, derived_window, median_interval_s, sequence_params
+from stages.localize.window import (
+    DERIVED,
+    derived_window,
+    median_interval_s,
+    sequence_params,
+)
 
 
 def _stamps(rate_hz: float, n: int = 50, jitter: float = 0.0, seed: int = 0) -> np.ndarray:

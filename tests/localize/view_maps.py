@@ -10,7 +10,13 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from schemas.map import DESCRIPTORS_NAME, INDEX_NAME, MANIFEST_NAME, descriptors_schema
-from stages.index.faiss_index import build_index, normalise, plan_index, save_index, spec_dict
+from stages.index.faiss_index import (
+    build_index,
+    normalise,
+    plan_index,
+    save_index,
+    spec_dict,
+)
 from stages.index.geometry import pose_columns
 from stages.index.store import publish_version, read_manifest
 from stages.io.atomic import sha256_file
@@ -35,7 +41,7 @@ def add_back_views(version_dir: Path, encoder, back_depth_m: list[np.ndarray]) -
     T_back[:, :3, :3] = R_YAW_180 @ T_front[:, :3, :3]
     desc = np.stack([front, back], axis=1).reshape(2 * n, dim)
     T = np.stack([T_front, T_back], axis=1).reshape(2 * n, 4, 4)
-    twice = lambda key, dtype: np.repeat(np.asarray(src[key], dtype), 2)  # noqa: E731
+    twice = lambda key, dtype: np.repeat(np.asarray(src[key], dtype), 2)
     cols = {"keyframe_id": np.arange(2 * n, dtype=np.int64), "drive": list(twice("drive", object)),
             "keyframe_index": twice("keyframe_index", np.int32), "view_yaw_deg": np.tile(np.float32([0, 180]), n),
             "stamp_ns": twice("stamp_ns", np.int64), **pose_columns(T),
