@@ -154,6 +154,7 @@ class LocalizeConfig:
     sequence_window: int = -1
     sequence_window_keyframes: float = 20.0  # road the derived window covers, in map keyframe spacings
     sequence_typical_speed_mps: float = 10.0  # city speed (m/s) that turns that road into frames
+    sequence_max_view_empty: float = 0.9  # map views this empty on average (LiDAR not 360 deg) give the smoother no evidence
     # Tuned on the demo (tiny model, 2 Hz queries): jump 1 -> 4 raised recall@1 0.63 -> 0.72; 20 and 15 m/s
     # gave the same, 30 m/s 0.02-0.05 less. Raise the speed bound for highway drives.
     sequence_jump: float = 4.0  # cost of leaving the mapped drive's chain, in units of one query's evidence

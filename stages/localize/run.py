@@ -235,12 +235,34 @@ def resolve_window(sequence: SequenceParams | None, plan: QueryPlan, lmap: Loade
     return sequence
 
 
+def empty_view_rows(lmap: LoadedMap, max_empty: float) -> np.ndarray:
+    """(N,) bool: rows of a (drive, view) whose depth images are on average at least ``max_empty`` empty.
+
+    A LiDAR that does not see 360 deg leaves some views (nearly) empty: their descriptors are alike at
+    every keyframe, so as evidence they would hold the smoother still on one of them. From the manifest's
+    ``view_empty_fraction``; maps without it (1.x) have none.
+    """
+    frac = lmap.manifest.view_empty_fraction or {}
+    out = np.zeros(len(lmap.drive), bool)
+    for drive, views in frac.items():
+        for yaw, share in views.items():
+            try:
+                yaw_deg, share = float(yaw), float(share)
+            except (TypeError, ValueError):
+                continue  # an unreadable entry: the view stays evidence, as in a map without the figures
+            if share >= max_empty:
+                out |= (lmap.drive == drive) & np.isclose(lmap.view_yaw_deg, yaw_deg)
+    return out
+
+
 def sequence_filter(plan: QueryPlan, lmap: LoadedMap, scores: np.ndarray, ids: np.ndarray,
                     params: SequenceParams) -> tuple[np.ndarray, np.ndarray]:
     """The sequence filter's (scores, ids) for one drive's per-image search results (same shapes)."""
     band_gap = params.max_band + 1  # drives never touch: a band cannot reach across the gap
     chains = map_chains(lmap.drive, lmap.keyframe_index, lmap.positions, gap=band_gap, view_yaw_deg=lmap.view_yaw_deg)
-    f_ids, f_scores = filter_matches(ids, scores, plan.stamps_ns, chains, params, k=ids.shape[1])
+    empty = empty_view_rows(lmap, params.max_view_empty)
+    evidence_ids = np.where((ids >= 0) & ~empty[np.maximum(ids, 0)], ids, -1) if empty.any() else ids
+    f_ids, f_scores = filter_matches(evidence_ids, scores, plan.stamps_ns, chains, params, k=ids.shape[1])
     return f_scores, f_ids
 
 

@@ -68,6 +68,7 @@ class SequenceParams:
     mode: Literal["causal", "smooth"] = "causal"  # "causal": each query from its past only (online); "smooth": from the whole drive
     window_keyframes: float = 20.0  # derived window: this many map keyframe spacings of travel...
     typical_speed_mps: float = 10.0  # ... at this speed
+    max_view_empty: float = 0.9  # map views at least this empty on average give no evidence (localize)
 
 
 @dataclass

@@ -66,4 +66,5 @@ def sequence_params(localize_cfg, window: int | None = None, mode: str | None = 
     return SequenceParams(window=window, jump=lc.sequence_jump, max_speed_mps=lc.sequence_max_speed_mps,
                           search_k=lc.sequence_search_k, step_cost=lc.sequence_step_cost, mode=mode or lc.sequence_mode,
                           speed_cost=lc.sequence_speed_cost, speed_window=lc.sequence_speed_window,
-                          window_keyframes=lc.sequence_window_keyframes, typical_speed_mps=lc.sequence_typical_speed_mps)
+                          window_keyframes=lc.sequence_window_keyframes, typical_speed_mps=lc.sequence_typical_speed_mps,
+                          max_view_empty=lc.sequence_max_view_empty)

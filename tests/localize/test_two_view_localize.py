@@ -30,6 +30,8 @@ def two_view(tmp_path_factory):
     version = add_back_views(ws / "maps" / "default" / "v0001", load_encoder(model),
                              [place_depth(BACK + k) for k in range(N)])
     assert version == "v0002"
+    # the real cameras' rows alone (build-map may render more views by default): a one-view map
+    assert add_back_views(ws / "maps" / "default" / "v0001", None, None, tag="one-view") == "v0003"
     forward = write_query_mcap(root / "fwd.mcap", list(range(N)))
     backward = write_query_mcap(root / "rev.mcap", [BACK + k for k in reversed(range(N))], reverse=True)
     return root, ws, forward, backward
@@ -39,7 +41,8 @@ def two_view(tmp_path_factory):
 def test_reversed_drive_matches_the_back_views_with_its_heading(two_view, run_cli, sequence):
     root, ws, _fwd, rev = two_view
     out = root / f"rev-{sequence}.parquet"
-    code, _stdout, err = run_cli("localize", str(rev), "--workspace", str(ws), "--out", str(out), "--sequence", sequence)
+    code, _stdout, err = run_cli("localize", str(rev), "--workspace", str(ws), "--map", "default@v0002", "--out", str(out),
+                                  "--sequence", sequence)
     assert code == 0, err
     t = read_poses(out)
     assert t.column("match_keyframe_index").to_pylist() == list(reversed(range(N)))  # decreasing keyframe index
@@ -64,7 +67,7 @@ def test_reversed_drive_matches_the_back_views_with_its_heading(two_view, run_cl
 def test_forward_drive_keeps_the_real_camera_views(two_view, run_cli):
     root, ws, fwd, _rev = two_view
     out = root / "fwd.parquet"
-    code, stdout, err = run_cli("localize", str(fwd), "--workspace", str(ws), "--out", str(out))
+    code, stdout, err = run_cli("localize", str(fwd), "--workspace", str(ws), "--map", "default@v0002", "--out", str(out))
     assert code == 0, err
     assert "against map default v0002 (12 keyframes x 2 views)" in stdout
     t = read_poses(out)
@@ -79,9 +82,29 @@ def test_forward_drive_keeps_the_real_camera_views(two_view, run_cli):
 def test_the_one_view_map_cannot_place_the_reversed_drive(two_view, run_cli):
     root, ws, _fwd, rev = two_view
     out = root / "rev-v1.parquet"
-    code, _o, err = run_cli("localize", str(rev), "--workspace", str(ws), "--map", "default@v0001", "--out", str(out),
+    code, _o, err = run_cli("localize", str(rev), "--workspace", str(ws), "--map", "default@v0003", "--out", str(out),
                             "--sequence", "0")
     assert code == 0, err
     t = read_poses(out)
     assert set(t.column("view_yaw_deg").to_pylist()) == {0.0}
     np.testing.assert_allclose(t.column("heading_error_deg").to_pylist(), 180.0, atol=1e-6)
+
+
+def test_views_the_lidar_cannot_fill_give_the_smoother_no_evidence(two_view, run_cli):
+    """Empty back views look alike at every keyframe: as evidence they would hold the smoother still."""
+    root, ws, fwd, _rev = two_view
+    empty = [np.zeros_like(place_depth(0)) for _ in range(N)]
+    version = add_back_views(ws / "maps" / "default" / "v0001", load_encoder(ws / "models" / "m0" / "model.pt"), empty,
+                             empty_fraction={"d0": {"0.0": 0.2, "180.0": 1.0}}, tag="empty-back")
+    out = root / "fwd-empty.parquet"
+    ref = f"default@{version}"
+    code, _o, err = run_cli("localize", str(fwd), "--workspace", str(ws), "--map", ref, "--out", str(out))
+    assert code == 0, err
+    t = read_poses(out)
+    assert t.column("match_keyframe_index").to_pylist() == list(range(N))
+    assert set(t.column("view_yaw_deg").to_pylist()) == {0.0}
+    # the same map with the guard off: the smoother sits on the empty views
+    code, _o, err = run_cli("localize", str(fwd), "--workspace", str(ws), "--map", ref, "--out", str(out),
+                            "--set", "localize.sequence_max_view_empty=1.01")
+    assert code == 0, err
+    assert read_poses(out).column("match_keyframe_index").to_pylist() != list(range(N))
