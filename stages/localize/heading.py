@@ -87,8 +87,11 @@ def _heading_to_map(pose: np.ndarray, view_yaw_deg: np.ndarray, gt: np.ndarray |
     ok = np.isfinite(gt[:, :3]).all(axis=1) & np.isfinite(gt_heading)
     if not ok.any():
         return out
-    # every view of a keyframe sits at its camera's position; any of them gives the real camera's heading
-    _, nearest = cKDTree(pose[:, :3]).query(gt[ok, :3])
+    # the real cameras' rows (view 0) where the map has them; else any view, turned back by its yaw
+    real_rows = np.flatnonzero(np.isclose(view_yaw_deg, 0.0))
+    rows = real_rows if len(real_rows) else np.arange(len(pose))
+    _, near = cKDTree(pose[rows, :3]).query(gt[ok, :3])
+    nearest = rows[near]
     real = heading_deg(pose[nearest, 3:7]) - view_yaw_deg[nearest]
     out[ok] = angle_between_deg(gt_heading[ok], real)
     return out

@@ -107,3 +107,24 @@ def test_cli_prints_the_heading_table_and_writes_it_to_metrics(tmp_path, run_cli
     assert opposite.split()[2:5] == ["2", "100.0%", "-"] and opposite.split()[5] == "50.0%"
     metrics = json.loads((tmp_path / "ev" / "metrics.json").read_text())
     assert metrics["protocols"]["revisit"]["heading"]["splits"]["crossing"]["heading_correct"] == 1.0
+
+
+def test_heading_to_map_takes_the_nearest_real_camera():
+    from scipy.spatial.transform import Rotation
+
+    from stages.localize.heading import heading_columns
+
+    look_x = Rotation.from_matrix([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+    q0 = look_x.as_quat()
+    q180 = (Rotation.from_euler("z", 180, degrees=True) * look_x).as_quat()
+    # keyframe at x=0: views 0 and 180; the 180 row sits 1 m nearer the query than the real camera
+    pose = np.array([[0.0, 0, 0, *q0], [1.0, 0, 0, *q180], [50.0, 0, 0, *q0], [50.0, 0, 0, *q180]])
+    yaw = np.float32([0, 180, 0, 180])
+    gt = np.array([[1.5, 0, 0, *q180], [49.0, 0, 0, *(Rotation.from_euler("z", 90, degrees=True) * look_x).as_quat()]])
+    cols = heading_columns(pose, yaw, np.array([1, 2]), gt)
+    np.testing.assert_allclose(cols["gt_heading_to_map_deg"], [180.0, 90.0], atol=1e-9)  # against the real cameras
+    np.testing.assert_allclose(cols["heading_error_deg"], [0.0, 90.0], atol=1e-9)
+    assert cols["view_yaw_deg"] == [180.0, 0.0] and cols["image_view_yaw_deg"] == [None, None]
+    # a map without real-camera rows: any view, turned back by its yaw
+    only = heading_columns(pose[[1, 3]], yaw[[1, 3]], np.array([0, 1]), gt)
+    np.testing.assert_allclose(only["gt_heading_to_map_deg"], [180.0, 90.0], atol=1e-9)
