@@ -24,6 +24,9 @@ class SourceConfig:
     sync_tolerance_ms: float = 50.0  # camera/LiDAR nearest-stamp pairing window
     backwards_stamps: Literal["error", "drop"] = "error"  # a stream's stamps going back in time: stop, or drop those
     gnss_sigma_m: float = 3.0  # NavSatFix sigma (m) where the message's covariance is unknown; weights the smoothing
+    # MCAP: "auto" stamps unread images/clouds of compressed chunks from their log times (confirmed when a
+    # keyframe is read); "header" reads every header (decompresses every chunk) for logs whose offset drifts
+    heavy_stamps: Literal["auto", "header"] = "auto"
 
 
 @dataclass(frozen=True)

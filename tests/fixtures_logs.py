@@ -205,7 +205,7 @@ def _serialize(store, msg, msgtype: str, ros1: bool) -> bytes:
 
 
 def write_messages_mcap(path: Path, messages, compression: str = "none", chunk_size: int = 1 << 20,
-                        index: bool = True) -> Path:
+                        index: bool = True, heavy_chunks: bool = False, crcs: bool = True) -> Path:
     """Write (topic, msgtype, log_time_ns, msg) ROS 2 messages into an MCAP with the mcap writer."""
     from mcap.writer import CompressionType, IndexType, Writer
 
@@ -215,7 +215,7 @@ def write_messages_mcap(path: Path, messages, compression: str = "none", chunk_s
     with open(path, "wb") as f:
         kw = {} if index else {"index_types": IndexType.NONE, "use_summary_offsets": False,
                                "repeat_channels": False, "repeat_schemas": False, "use_statistics": False}
-        w = Writer(f, chunk_size=chunk_size, compression=comp, **kw)
+        w = Writer(f, chunk_size=chunk_size, compression=comp, enable_crcs=crcs, **kw)
         w.start(profile="ros2", library="modalink-tests")
         schemas, channels = {}, {}
         for topic, msgtype, stamp, msg in messages:
@@ -224,8 +224,13 @@ def write_messages_mcap(path: Path, messages, compression: str = "none", chunk_s
                 schemas[msgtype] = w.register_schema(name=msgtype, encoding="ros2msg", data=text.encode())
             if topic not in channels:
                 channels[topic] = w.register_channel(topic=topic, message_encoding="cdr", schema_id=schemas[msgtype])
+            heavy = heavy_chunks and msgtype in ("sensor_msgs/msg/Image", "sensor_msgs/msg/PointCloud2")
+            if heavy:  # images and clouds in chunks of their own (the simulator's layout)
+                w.flush()
             w.add_message(channel_id=channels[topic], log_time=stamp, publish_time=stamp,
                           data=_serialize(store, msg, msgtype, False))
+            if heavy:
+                w.flush()
         w.finish()
     if not index:
         _strip_summary(path)
@@ -243,10 +248,10 @@ def _strip_summary(path: Path) -> None:
 
 
 def write_mcap_drive(path: Path, n_frames: int = 10, compression: str = "none", chunk_size: int = 1 << 20,
-                     index: bool = True, **kw) -> Path:
+                     index: bool = True, heavy_chunks: bool = False, crcs: bool = True, **kw) -> Path:
     """A tiny drive as an MCAP file (ROS 2 CDR). ``kw`` go to :func:`drive_messages`."""
     return write_messages_mcap(path, drive_messages(ros1=False, n_frames=n_frames, **kw), compression,
-                               chunk_size, index)
+                               chunk_size, index, heavy_chunks, crcs)
 
 
 def write_ros1_bag_drive(path: Path, n_frames: int = 10, **kw) -> Path:

@@ -29,7 +29,11 @@ class LogSink(Protocol):
 class McapSink:
     """MCAP, profile ros2, ROS 2 message definitions (ros2msg) and CDR payloads."""
 
-    def __init__(self, stream, compression: str = "zstd", chunk_size: int = 1 << 20):
+    # Images and clouds go into chunks of their own, so a reader gets the light topics (poses, tf) without
+    # decompressing any image and reads a keyframe's image or cloud as one whole, CRC-checked chunk.
+    HEAVY_TYPES = ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage", "sensor_msgs/msg/PointCloud2")
+
+    def __init__(self, stream, compression: str = "zstd", chunk_size: int = 1 << 20, heavy_chunks: bool = True):
         from mcap.writer import CompressionType, Writer
 
         comp = {"none": CompressionType.NONE, "lz4": CompressionType.LZ4, "zstd": CompressionType.ZSTD}[compression]
@@ -39,6 +43,7 @@ class McapSink:
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
         self._seq: dict[str, int] = {}
+        self._heavy_chunks = heavy_chunks
 
     def write(self, topic: str, msgtype: str, log_time_ns: int, msg) -> None:
         """Serialise ``msg`` as CDR and add it on ``topic``."""
@@ -53,8 +58,13 @@ class McapSink:
             self._channels[topic] = ch
         seq = self._seq.get(topic, 0)
         self._seq[topic] = seq + 1
+        heavy = self._heavy_chunks and msgtype in self.HEAVY_TYPES
+        if heavy:
+            self._w.flush()  # ends the chunk in progress (a chunk with no message is not written)
         self._w.add_message(ch, log_time=int(log_time_ns), data=self.builder.serialize(msg, msgtype),
                             publish_time=int(log_time_ns), sequence=seq)
+        if heavy:
+            self._w.flush()
 
     def finish(self) -> None:
         """Write the summary section."""

@@ -27,20 +27,20 @@ def test_truncated_mcap(tmp_path):
 
 
 def test_bit_flipped_chunk_crc(tmp_path):
-    p = write_mcap_drive(tmp_path / "drive.mcap", n_frames=6, chunk_size=300)
+    # images and clouds in chunks of their own: image 2's chunk is read only for image 2, and checked then
+    p = write_mcap_drive(tmp_path / "drive.mcap", n_frames=6, heavy_chunks=True)
     log = McapDriveLog(p)
-    idx = log.index(SourceConfig())
-    ci, off, size = idx.camera[2].handle[1:]
-    chunk = log.chunks[ci]
-    where = log._chunk_records_start(chunk) + off + size // 2  # inside image 2's pixels
+    ref = log.index(SourceConfig()).camera[2]
+    chunk = log.chunks[ref.handle[1].ci]
     log.close()
     data = bytearray(p.read_bytes())
-    data[where] ^= 0x10
+    data[chunk.chunk_start_offset + chunk.chunk_length - 10] ^= 0x10  # inside image 2's pixels
     p.write_bytes(bytes(data))
     log = McapDriveLog(p)
-    idx = log.index(SourceConfig())  # the index pass only reads prefixes of heavy messages
-    with pytest.raises(InputError, match=rf"drive.mcap: MCAP chunk CRC mismatch at offset {chunk.offset}: the file is "
-                                         r"corrupt; re-record it or repair it with `mcap recover drive.mcap -o fixed.mcap`"):
+    idx = log.index(SourceConfig())  # the index pass reads no image chunk but the first
+    with pytest.raises(InputError, match=rf"drive.mcap: CRC mismatch in the MCAP chunk at offset {chunk.chunk_start_offset} "
+                                         rf"\(holding /camera/image_raw at log time {ref.handle[1].log_time} ns\): the "
+                                         r"file is corrupt; re-record it or repair it with `mcap recover drive.mcap -o fixed.mcap`"):
         list(log.read_images(idx.camera))
     log.close()
 
@@ -51,10 +51,10 @@ def test_bit_flipped_compressed_chunk(tmp_path):
     c = log.chunks[len(log.chunks) // 2]
     log.close()
     data = bytearray(p.read_bytes())
-    data[c.offset + c.length - 20] ^= 0x01
+    data[c.chunk_start_offset + c.chunk_length - 20] ^= 0x01
     p.write_bytes(bytes(data))
-    with pytest.raises(InputError, match=r"z.mcap: (MCAP chunk CRC mismatch|undecodable MCAP chunk \(\w+\)) at offset "
-                                         rf"{c.offset}: the file is corrupt"):
+    with pytest.raises(InputError, match=r"z.mcap: (CRC mismatch in|undecodable) the MCAP chunk at offset "
+                                         rf"{c.chunk_start_offset} \(holding /\w+ at log time \d+ ns\)"):
         _index(p)
 
 

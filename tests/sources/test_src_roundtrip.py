@@ -42,7 +42,10 @@ def test_roundtrip_exact(kind, tmp_path):
         assert (p.world_frame, p.body_frame, p.source) == ("odom", "base_link", "/odom")
         assert p.stamps_ns.size == 26
         np.testing.assert_allclose(p.T_world_body[:, 0, 3], 10.0 * (p.stamps_ns - T0_NS) * 1e-9, atol=1e-9)
-        assert idx.skipped == {} and idx.warnings == []
+        # rosbags writes MCAP chunks without CRCs: said once
+        no_crc = [f"{n} MCAP chunk(s) read were written without a CRC: their data cannot be verified "
+                  "(`modalink ingest --verify` checks what the file has)" for n in range(1, 99)]
+        assert idx.skipped == {} and (idx.warnings == [] if kind != "ros2_mcap" else idx.warnings[0] in no_crc)
         picked = idx.camera[1::5]
         got = list(log.read_images(picked))
         assert [r.index for r, _ in got] == [1, 6, 11]
@@ -105,19 +108,40 @@ def test_duplicate_stamps_dropped_counted_warned(tmp_path):
     log.close()
 
 
-def test_mcap_bytes_read_far_below_file_when_one_in_five(tmp_path):
-    # ~128 kB per frame (57.6 kB image + 64 kB cloud), 1 MB chunks: several heavy messages per chunk
-    path = write_mcap_drive(tmp_path / "big.mcap", n_frames=40, width=160, height=120, n_points=4000)
+@pytest.mark.parametrize("compression,index_share", [("none", 0.03), ("zstd", 0.06)])
+def test_mcap_bytes_read_far_below_file_when_one_in_five(tmp_path, monkeypatch, compression, index_share):
+    # ~128 kB per frame (57.6 kB image + 64 kB cloud), images and clouds in chunks of their own
+    path = write_mcap_drive(tmp_path / "big.mcap", n_frames=40, width=160, height=120, n_points=4000,
+                            compression=compression, heavy_chunks=True)
     size = path.stat().st_size
+    import stages.sources.mcap_reader as mr
+
+    loads = []
+    real = mr.get_chunk_data_stream
+    monkeypatch.setattr(mr, "get_chunk_data_stream", lambda c, **kw: (loads.append(c.message_start_time), real(c, **kw))[1])
     log = McapDriveLog(path)
     idx = log.index(SourceConfig())
     after_index = log.bytes_read()
-    assert after_index < 0.03 * size
-    imgs = list(log.read_images(idx.camera[::5]))
-    clouds = list(log.read_clouds(idx.lidar[::5]))
-    assert len(imgs) == len(clouds) == 8
-    np.testing.assert_array_equal(imgs[3][1], expected_image(15, 160, 120))
+    assert after_index < index_share * size, (after_index, size)
+    imgs = log.read_images(idx.camera[::5])
+    clouds = log.read_clouds(idx.lidar[::5])
+    pairs = list(zip(imgs, clouds))  # read interleaved, as ingest does
+    assert len(pairs) == 8
+    np.testing.assert_array_equal(pairs[3][0][1], expected_image(15, 160, 120))
+    np.testing.assert_array_equal(pairs[3][1][1], expected_cloud(15, 4000))
     assert log.bytes_read() <= 0.25 * size, (log.bytes_read(), size)
+    assert len(loads) == len(set(loads)), "a chunk was decompressed twice"
+    log.close()
+
+
+def test_mcap_every_frame_read_costs_about_the_file(tmp_path):
+    path = write_mcap_drive(tmp_path / "all.mcap", n_frames=20, width=160, height=120, n_points=4000,
+                            compression="zstd", heavy_chunks=True)
+    log = McapDriveLog(path)
+    idx = log.index(SourceConfig())
+    got = list(zip(log.read_images(idx.camera), log.read_clouds(idx.lidar)))
+    assert len(got) == 20
+    assert log.bytes_read() <= 1.05 * path.stat().st_size, (log.bytes_read(), path.stat().st_size)
     log.close()
 
 

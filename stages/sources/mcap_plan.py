@@ -1,0 +1,155 @@
+"""The index pass of an indexed MCAP file: which chunks are read whole, and how each image and cloud is
+stamped without reading it (see ``stages.sources.mcap_reader`` for the rules and what is verified)."""
+from __future__ import annotations
+
+import struct
+from dataclasses import dataclass
+
+from mcap.opcode import Opcode
+from mcap.records import Channel, Message, Schema
+
+from stages.sources import decode as dec
+from stages.sources.assemble import IndexBuilder
+from stages.sources.mcap_reader import _MSG_HEAD, _PREFIX, McapDriveLog, _Loc, _messages_in
+
+
+@dataclass
+class _Heavy:
+    topic: str
+    ci: int
+    offset: int
+    log_time: int
+    stamp_ns: int | None  # None: not read; stamped from the log time and the topic's offset
+    frame_id: str | None = None
+    estimated: bool = False  # stamp_ns = log time - the topic's offset, to be confirmed when read
+
+
+class IndexPass:
+    """Feeds an IndexBuilder from an indexed MCAP file, reading as few chunks as the layout allows."""
+
+    def __init__(self, log: McapDriveLog, builder: IndexBuilder, heavy_stamps: str = "auto") -> None:
+        self.log, self.b = log, builder
+        self.heavy_stamps = heavy_stamps
+        names = {cid: ch.topic for cid, ch in log.channels.items()}
+        light, heavy = builder.light_topics(), builder.heavy_topics()
+        self.info_ids = {c for c, t in names.items() if t == builder.roles.camera_info}
+        self.light_ids = {c for c, t in names.items() if t in light} - self.info_ids
+        self.heavy_ids = {c for c, t in names.items() if t in heavy}
+        self.heavy: list[_Heavy] = []
+        self.first_info: tuple[int, int] | None = None  # (log time, chunk) of the camera_info used
+        self.keep: set[int] = set()  # chunks read here and kept for the keyframe reads
+
+    def run(self) -> None:
+        """Read what the index needs and feed the builder (light messages decoded, heavy ones stamped)."""
+        log = self.log
+        idxs = log._message_indexes()
+        whole = self._chunks_read_whole(idxs)
+        for ci, idx in enumerate(idxs):
+            if ci in whole:
+                self._harvest(ci, whole[ci])
+            else:
+                self._stamp_unread(ci, idx)
+        self._fill_estimates()
+        ordinal: dict[str, int] = {}
+        for h in sorted(self.heavy, key=lambda h: (h.ci, h.offset)):
+            k = ordinal[h.topic] = ordinal.get(h.topic, -1) + 1
+            loc = _Loc(h.ci, h.offset, h.log_time, h.estimated)
+            self.b.add_heavy(h.topic, k, h.stamp_ns, ("chunk", loc), h.frame_id)
+
+    def _chunks_read_whole(self, idxs) -> dict[int, tuple[str, int]]:
+        """Chunk -> (topic, log time) of the used message it is read for."""
+        log = self.log
+        whole: dict[int, tuple[str, int]] = {}
+        first_heavy: dict[str, int] = {}
+        for ci, idx in enumerate(idxs):
+            if not idx:  # no message index: only reading it tells what it holds
+                whole[ci] = ("(chunk without message index)", log.chunks[ci].message_start_time)
+                continue
+            for cid, ents in idx.items():
+                if not ents:
+                    continue
+                topic = log.channels[cid].topic if cid in log.channels else ""
+                if cid in self.light_ids:
+                    whole.setdefault(ci, (topic, ents[0][0]))
+                elif cid in self.info_ids and (self.first_info is None or ents[0][0] < self.first_info[0]):
+                    self.first_info = (ents[0][0], ci)
+                elif cid in self.heavy_ids:
+                    first_heavy.setdefault(topic, ci)
+                    if log.chunks[ci].compression and self.heavy_stamps == "header":
+                        whole.setdefault(ci, (topic, ents[0][0]))
+        if self.first_info is not None:
+            whole.setdefault(self.first_info[1], (self.log.channels[next(iter(self.info_ids))].topic,
+                                                  self.first_info[0]))
+        for topic, ci in first_heavy.items():
+            if log.chunks[ci].compression:  # the first of each heavy topic: its frame_id and stamp offset
+                if ci not in whole:
+                    whole[ci] = (topic, idxs[ci][min(c for c in self.heavy_ids if c in idxs[ci])][0][0])
+                self.keep.add(ci)
+        return whole
+
+    def _harvest(self, ci: int, why: tuple[str, int]) -> None:
+        """Read chunk ``ci`` whole (CRC-checked): decode its used light messages, stamp its heavy ones."""
+        log = self.log
+        data = log._chunk(ci, *why)
+        if ci in self.keep:
+            log._cache[ci] = data  # its first images/clouds are usually keyframe 0: read it once
+        for off, rec in _messages_in(data):
+            if isinstance(rec, (Schema, Channel)):
+                (log.schemas if isinstance(rec, Schema) else log.channels).setdefault(rec.id, rec)
+                continue
+            cid = rec.channel_id
+            if cid in self.light_ids or (cid in self.info_ids and self.first_info
+                                         and (rec.log_time, ci) == self.first_info):
+                self.b.add_light(log.channels[cid].topic, rec.log_time,
+                                 log._deserialize(cid, rec.data, rec.log_time))
+            elif cid in self.heavy_ids:
+                self.heavy.append(self._from_prefix(cid, ci, off, rec.log_time, rec.data[:_PREFIX]))
+
+    def _from_prefix(self, cid: int, ci: int, off: int, log_time: int, prefix: bytes) -> _Heavy:
+        ros1 = self.log.channels[cid].message_encoding == "ros1"
+        hdr = dec.parse_header_prefix(prefix, ros1=ros1)
+        stamp = hdr[0] if hdr and hdr[0] > 0 else log_time
+        return _Heavy(self.log.channels[cid].topic, ci, off, log_time, stamp, hdr[1] if hdr else "")
+
+    def _stamp_unread(self, ci: int, idx: dict[int, list[tuple[int, int]]]) -> None:
+        """Heavy messages of a chunk not read whole: header prefix (uncompressed) or log time only."""
+        log = self.log
+        c = log.chunks[ci]
+        base = c.chunk_start_offset + 9 + 8 + 8 + 8 + 4 + 4 + len(c.compression.encode()) + 8
+        for cid, ents in idx.items():
+            if cid not in self.heavy_ids:
+                continue
+            for log_time, off in ents:
+                if off + _MSG_HEAD > c.uncompressed_size:
+                    raise log._corrupt("MCAP message index points outside its chunk", c.chunk_start_offset)
+                if c.compression:
+                    self.heavy.append(_Heavy(log.channels[cid].topic, ci, off, log_time, None))
+                    continue
+                rec = log._f.pread(base + off, _MSG_HEAD + _PREFIX)
+                if len(rec) < _MSG_HEAD or rec[0] != Opcode.MESSAGE or \
+                        struct.unpack_from("<HIQ", rec, 9)[::2] != (cid, log_time):
+                    raise log._corrupt("MCAP message record disagrees with its index", base + off)
+                self.heavy.append(self._from_prefix(cid, ci, off, log_time, rec[_MSG_HEAD:]))
+
+    def _fill_estimates(self) -> None:
+        """Stamp unread messages from log time minus their topic's offset, where that offset is constant
+        over every message whose header was read; otherwise read their chunks for the headers."""
+        offsets: dict[str, set[int]] = {}
+        for h in self.heavy:
+            if h.stamp_ns is not None:
+                offsets.setdefault(h.topic, set()).add(h.log_time - h.stamp_ns)
+        unread = [h for h in self.heavy if h.stamp_ns is None]
+        irregular = sorted({h.ci for h in unread if len(offsets.get(h.topic, ())) != 1})
+        for h in unread:
+            if len(offsets.get(h.topic, ())) == 1:
+                h.stamp_ns = h.log_time - next(iter(offsets[h.topic]))
+                h.estimated = True
+        if irregular:
+            self.heavy = [h for h in self.heavy if h.stamp_ns is not None]
+            idxs = self.log._message_indexes()
+            for ci in irregular:
+                data = self.log._chunk(ci, self.log.channels[min(c for c in self.heavy_ids if c in idxs[ci])].topic,
+                                       self.log.chunks[ci].message_start_time)
+                for off, rec in _messages_in(data):
+                    if isinstance(rec, Message) and rec.channel_id in self.heavy_ids:
+                        self.heavy.append(self._from_prefix(rec.channel_id, ci, off, rec.log_time, rec.data[:_PREFIX]))

@@ -1,0 +1,65 @@
+"""Message types of an MCAP file: the rosbags typestore built from its schemas, CDR / ROS 1 decoding, and
+which channels are light (decoded in the index pass) or heavy (images and clouds, read for keyframes)."""
+from __future__ import annotations
+
+from schemas.errors import InputError
+from stages.sources import decode as dec
+from stages.sources import topics as tp
+
+
+class McapTypes:
+    """Mixin for a reader with ``schemas`` / ``channels`` (``mcap.records`` types) and a ``name``."""
+
+    schemas: dict
+    channels: dict
+    name: str
+    _typestore = None
+
+    def _store(self):
+        if self._typestore is None:
+            from rosbags.typesys import Stores, get_typestore, get_types_from_idl, get_types_from_msg
+
+            store = get_typestore(Stores.ROS2_HUMBLE)
+            for s in self.schemas.values():
+                name = dec.normalize_msgtype(s.name)
+                if name in store.fielddefs:
+                    continue
+                try:
+                    text = s.data.decode("utf-8")
+                    if s.encoding in ("ros2msg", "ros1msg"):
+                        store.register(get_types_from_msg(text, name))
+                    elif s.encoding == "ros2idl":
+                        sep = "=" * 80 + "\n"
+                        for part in (text.split(sep)[1:] if text.startswith(sep + "IDL: ") else [text]):
+                            store.register(get_types_from_idl(part.split("\n", 1)[1] if part.startswith("IDL: ") else part))
+                except Exception:  # noqa: BLE001 - an exotic schema only matters if its topic is used
+                    pass
+            self._typestore = store
+        return self._typestore
+
+    def msgtype(self, channel_id: int) -> str:
+        """Normalised message type name of a channel ('' when it has no schema)."""
+        s = self.schemas.get(self.channels[channel_id].schema_id)
+        return dec.normalize_msgtype(s.name) if s else ""
+
+    def kind(self, channel_id: int) -> str | None:
+        """'light' (decoded in the index pass), 'heavy' (image / cloud) or None, by message type."""
+        mt = self.msgtype(channel_id)
+        mt = tp.ALIASES.get(mt, mt)
+        return "light" if mt in tp.LIGHT_TYPES else "heavy" if mt in tp.HEAVY_TYPES else None
+
+    def _deserialize(self, channel_id: int, data: bytes, log_time: int):
+        ch = self.channels[channel_id]
+        mt = self.msgtype(channel_id)
+        try:
+            if ch.message_encoding == "ros1":
+                return self._store().deserialize_ros1(data, mt)
+            if ch.message_encoding != "cdr":
+                raise InputError(f"{self.name}: topic {ch.topic} has message encoding {ch.message_encoding!r}; "
+                                 "modalink reads ROS 2 CDR (and ROS 1) encoded MCAP channels")
+            return self._store().deserialize_cdr(data, mt)
+        except InputError:
+            raise
+        except Exception as exc:  # noqa: BLE001 - rosbags raises several types for bad bytes
+            raise InputError(f"{self.name}: cannot deserialise {mt} on {ch.topic} at log time {log_time} ns "
+                             f"({type(exc).__name__}: {exc}); the message or its schema is corrupt") from None
