@@ -35,11 +35,12 @@ def source_overrides(camera_topic, lidar_topic, pose_topic, camera_info_topic, w
 @workspace_option
 @click.option("--drive-id", default=None, help="Drive id for a single log (default: from the file or folder name).")
 @click.option("--spacing-m", type=float, default=None, help="Keyframe spacing in metres (default 5.0, the paper).")
+@click.option("--verify", is_flag=True, help="First read and check every record and CRC of each MCAP file.")
 @source_options
 @executor_options
 @config_options
 @click.pass_obj
-def command(ui, logs, workspace, drive_id, spacing_m, camera_topic, lidar_topic, pose_topic, camera_info_topic,
+def command(ui, logs, workspace, drive_id, spacing_m, verify, camera_topic, lidar_topic, pose_topic, camera_info_topic,
             world_frame, executor, ray_address, workers, preset, config_path, overrides) -> None:
     """Stream drive logs (MCAP, ROS 1 .bag, ROS 2 bag folder, KITTI raw folder) into 5 m keyframe shards.
 
@@ -49,6 +50,7 @@ def command(ui, logs, workspace, drive_id, spacing_m, camera_topic, lidar_topic,
       modalink ingest a.bag b.mcap --workspace ws
       modalink ingest 2011_09_26/2011_09_26_drive_0013_sync     # an unpacked KITTI raw drive
       modalink ingest logs/*.mcap --executor ray --ray-address auto
+      modalink ingest drive.mcap --verify
     """
     from pipeline.executors import get_executor
     from pipeline.executors.ingest_tasks import run_ingest
@@ -64,6 +66,10 @@ def command(ui, logs, workspace, drive_id, spacing_m, camera_topic, lidar_topic,
     dupes = sorted({i for i in ids if ids.count(i) > 1})
     if dupes:
         raise ConfigError(f"several logs map to drive id {', '.join(dupes)}; ingest them in separate calls with --drive-id")
+    if verify:
+        from pipeline.commands.ingest_verify import verify_logs
+
+        verify_logs(ui, logs)
     total_kf = 0
     log_of = dict(zip(ids, logs))
     failed = []

@@ -1,0 +1,182 @@
+"""MCAP ingest reads keyframes at keyframe cost and verifies what it uses: corrupted chunks that hold a used
+message stop ingest with one clear line and no shard set; the shards equal those of a full header read."""
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import fixtures_logs as fx  # noqa: E402
+
+from pipeline.config import build_config  # noqa: E402
+from schemas.errors import InputError  # noqa: E402
+from stages.ingest.run import ingest_log, plan_keyframes  # noqa: E402
+from stages.shards.reader import iter_records, list_parts  # noqa: E402
+from stages.sources.mcap_reader import McapDriveLog  # noqa: E402
+from stages.sources.mcap_verify import verify_mcap  # noqa: E402
+
+CFG = build_config("tiny", None, ["fov.out_width=16", "fov.out_height=8", "fov.lidar_max_elevation_deg=60"])
+HEADER = build_config("tiny", None, ["fov.out_width=16", "fov.out_height=8", "fov.lidar_max_elevation_deg=60",
+                                     "source.heavy_stamps=header"])
+
+
+def _drive(tmp: Path, compression: str, name: str = "d.mcap", **kw) -> Path:
+    kw.setdefault("heavy_chunks", True)
+    return fx.write_mcap_drive(tmp / name, n_frames=16, compression=compression, **kw)  # keyframes 0, 5, 10, 15
+
+
+def _chunk_of(path: Path, role: str, frame: int):
+    """(chunk index record, log time) of the chunk holding frame ``frame`` of role 'camera' or 'lidar'."""
+    log = McapDriveLog(path)
+    try:
+        ref = getattr(log.index(CFG.source), role)[frame]
+        return log.chunks[ref.handle[1].ci], ref.handle[1].log_time
+    finally:
+        log.close()
+
+
+def _damage(path: Path, chunk) -> None:
+    """Invert the last 64 bytes of a chunk record: the end of its (only) image or cloud."""
+    data = bytearray(path.read_bytes())
+    end = chunk.chunk_start_offset + chunk.chunk_length
+    data[end - 64:end] = bytes(b ^ 0xFF for b in data[end - 64:end])
+    path.write_bytes(bytes(data))
+
+
+def _records(shard_dir: Path):
+    return list(iter_records(list_parts(shard_dir)))
+
+
+@pytest.mark.parametrize("compression", ["none", "zstd"])
+@pytest.mark.parametrize("role,topic", [("camera", fx.CAMERA_TOPIC), ("lidar", fx.LIDAR_TOPIC)])
+def test_corrupt_keyframe_chunk_stops_ingest_with_one_clear_line(tmp_path, compression, role, topic):
+    log = _drive(tmp_path, compression)
+    chunk, log_time = _chunk_of(log, role, 5)  # frame 5 is the second keyframe
+    _damage(log, chunk)
+    out = tmp_path / "shards" / "d"
+    with pytest.raises(InputError, match=rf"^d.mcap: (CRC mismatch in|undecodable) the MCAP chunk at offset "
+                                         rf"{chunk.chunk_start_offset} \(holding {topic} at log time {log_time} ns\)"
+                                         r"( \(\w+\))?: the file is corrupt; re-record it or repair it with "
+                                         r"`mcap recover d.mcap -o fixed.mcap`$"):
+        ingest_log(log, out, CFG, "d")
+    assert not (out / "manifest.json").exists()  # no visible shard set
+
+
+@pytest.mark.parametrize("compression", ["none", "zstd"])
+def test_corruption_in_an_unused_chunk_passes_and_verify_finds_it(tmp_path, compression):
+    clean = _records(ingest_log(_drive(tmp_path, compression, "clean.mcap"), tmp_path / "c", CFG, "d").shard_dir)
+    log = _drive(tmp_path, compression)
+    chunk, _ = _chunk_of(log, "camera", 7)  # frame 7 is no keyframe
+    _damage(log, chunk)
+    got = _records(ingest_log(log, tmp_path / "s", CFG, "d").shard_dir)
+    assert [r.frame_index for r in got] == [r.frame_index for r in clean] == [0, 5, 10, 15]
+    with pytest.raises(InputError, match=rf"d.mcap: (MCAP chunk CRC mismatch|undecodable MCAP chunk \(\w+\)) at "
+                                         rf"offset {chunk.chunk_start_offset}: the file is corrupt"):
+        verify_mcap(log)
+
+
+def test_chunk_holding_poses_is_checked_though_no_keyframe_lives_there(tmp_path):
+    # 1 kB chunks: odometry shares chunks with images and clouds, so every chunk holds a used pose
+    log = _drive(tmp_path, "none", heavy_chunks=False, chunk_size=1000)
+    chunk, log_time = _chunk_of(log, "camera", 7)
+    _damage(log, chunk)
+    with pytest.raises(InputError, match=rf"d.mcap: CRC mismatch in the MCAP chunk at offset {chunk.chunk_start_offset} "
+                                         rf"\(holding {fx.ODOM_TOPIC} at log time \d+ ns\)"):
+        ingest_log(log, tmp_path / "s", CFG, "d")
+
+
+def test_file_without_crcs_is_said_once(tmp_path):
+    res = ingest_log(_drive(tmp_path, "zstd", crcs=False), tmp_path / "s", CFG, "d")
+    assert res.keyframes == 4
+    no_crc = [w for w in res.warnings if "without a CRC" in w]
+    assert len(no_crc) == 1 and no_crc[0].endswith("MCAP chunk(s) read were written without a CRC: their data "
+                                                   "cannot be verified (`modalink ingest --verify` checks what the file has)")
+    check = verify_mcap(tmp_path / "d.mcap")
+    assert check.chunks_crc_checked == 0 and check.chunks_without_crc == check.chunks > 30
+
+
+@pytest.mark.parametrize("layout", [dict(compression="zstd"), dict(compression="lz4"),
+                                    dict(compression="zstd", heavy_chunks=False, chunk_size=3000)])
+def test_shards_equal_a_full_header_read(tmp_path, layout):
+    log = _drive(tmp_path, **layout)
+    fast = ingest_log(log, tmp_path / "a", CFG, "d")
+    full = ingest_log(log, tmp_path / "b", HEADER, "d")
+    plain = ingest_log(_drive(tmp_path, "none", "plain.mcap"), tmp_path / "c", CFG, "d")
+    a, b, c = (_records(r.shard_dir) for r in (fast, full, plain))
+    assert [r.frame_index for r in a] == [0, 5, 10, 15]
+    for x, y, z in zip(a, b, c):
+        assert x.stamp_ns == y.stamp_ns == z.stamp_ns and x.lidar_stamp_ns == y.lidar_stamp_ns == z.lidar_stamp_ns
+        for field in ("rgb", "depth_m", "T_world_cam", "T_world_lidar"):
+            assert np.array_equal(getattr(x, field), getattr(y, field))
+            assert np.array_equal(getattr(x, field), getattr(z, field))
+    assert fast.bytes_read < full.bytes_read or not layout.get("heavy_chunks", True)
+
+
+def test_log_time_offset_that_changes_is_caught_when_the_keyframe_is_read(tmp_path):
+    msgs = fx.drive_messages(n_frames=16)
+    frame5 = fx.T0_NS + 5 * 100_000_000
+    # image 5 logged 7 ns after its stamp, the others 3 ns: its log time plans it at the wrong stamp
+    msgs = [(t, mt, lt + 4 if t == fx.CAMERA_TOPIC and lt == frame5 + 3 else lt, m) for t, mt, lt, m in msgs]
+    log = fx.write_messages_mcap(tmp_path / "drift.mcap", msgs, compression="zstd", heavy_chunks=True)
+    with pytest.raises(InputError, match=rf"drift.mcap: {fx.CAMERA_TOPIC} at log time {frame5 + 7} ns has header "
+                                         rf"stamp {frame5} ns, not the {frame5 + 4} ns its log time gave in planning "
+                                         r"\(this log's log-time-to-stamp offset is not constant\); run again with "
+                                         r"--set source.heavy_stamps=header"):
+        ingest_log(log, tmp_path / "s", CFG, "d")
+    got = _records(ingest_log(log, tmp_path / "h", HEADER, "d").shard_dir)
+    assert [r.frame_index for r in got] == [0, 5, 10, 15] and got[1].stamp_ns == frame5
+
+
+def test_verify_reads_every_record(tmp_path):
+    log = _drive(tmp_path, "zstd")
+    check = verify_mcap(log)
+    assert check.bytes_read == log.stat().st_size
+    assert check.messages == 16 + 16 + 34 + 2 and check.chunks_crc_checked == check.chunks
+    assert check.summary_crc_checked
+
+
+def test_cli_verify_and_crc_error_line(tmp_path, run_cli):
+    log = _drive(tmp_path, "zstd")
+    code, out, err = run_cli("ingest", log, "--verify", "--preset", "tiny", "--set", "fov.out_width=16",
+                             "--set", "fov.out_height=8", "--set", "fov.lidar_max_elevation_deg=60")
+    assert code == 0, err
+    assert "d.mcap: verified " in out + err and "4 keyframes" in out + err
+    chunk, log_time = _chunk_of(log, "lidar", 10)
+    _damage(log, chunk)
+    code, out, err = run_cli("ingest", log, "--drive-id", "e", "--preset", "tiny")
+    assert code != 0 and "Traceback" not in err
+    assert err.count("\n") == 1 and f"at offset {chunk.chunk_start_offset} (holding {fx.LIDAR_TOPIC} at log time " \
+                                   f"{log_time} ns)" in err
+    assert not (tmp_path / "ws" / "shards" / "e" / "manifest.json").exists()
+    code, out, err = run_cli("ingest", log, "--verify", "--drive-id", "f")
+    assert code != 0 and f"at offset {chunk.chunk_start_offset}: the file is corrupt" in err
+
+
+KITTI = Path(__file__).resolve().parents[3] / "shared" / "data" / "kitti-raw-0013"
+
+
+def test_kitti2mcap_recording_reads_at_keyframe_cost_with_full_read_shards(tmp_path, capsys):
+    kitti2mcap = pytest.importorskip("kitti2mcap.cli", reason="kitti2mcap (test extra) is not installed")
+    if not KITTI.is_dir():
+        pytest.skip(f"{KITTI} is absent")
+    log = tmp_path / "kitti.mcap"
+    assert kitti2mcap.main(["--date", "2011_09_26", "--drive", "0013", "--kitti-dir", str(KITTI),
+                            "--output", str(log), "--frames", "12"]) == 0
+    capsys.readouterr()
+    cfg = build_config("tiny", None, [])
+    header = build_config("tiny", None, ["source.heavy_stamps=header"])
+    fast = ingest_log(log, tmp_path / "a", cfg, "k")
+    full = ingest_log(log, tmp_path / "b", header, "k")
+    a, b = _records(fast.shard_dir), _records(full.shard_dir)
+    assert len(a) == len(b) >= 3 and [r.frame_index for r in a] == [r.frame_index for r in b]
+    for x, y in zip(a, b):
+        assert x.stamp_ns == y.stamp_ns and x.lidar_stamp_ns == y.lidar_stamp_ns
+        assert np.array_equal(x.rgb, y.rgb) and np.array_equal(x.depth_m, y.depth_m)
+        assert np.array_equal(x.T_world_cam, y.T_world_cam) and x.source_width == 1242
+    # kitti2mcap puts /tf in the image chunks: every image chunk is read for its pose, clouds only for keyframes
+    assert fast.bytes_read < 0.9 * log.stat().st_size < full.bytes_read
+    assert json.loads((fast.shard_dir / "manifest.json").read_text())["pose_source"] == "/tf"
