@@ -42,12 +42,16 @@ def command() -> None:
 @click.option("--work-dir", type=click.Path(file_okay=False, path_type=Path), default=Path("bench-out"), show_default=True)
 @click.option("--repeats", type=int, default=1, show_default=True)
 @click.option("--keep", is_flag=True, help="Keep the written MCAP.")
+@click.option("--drop-caches", is_flag=True, help="Drop the page cache (machine-wide, root) before each cat and ingest.")
+@click.option("--log", "extra_logs", multiple=True, type=click.Path(exists=True, dir_okay=False, path_type=Path),
+              help="Also measure this MCAP (repeatable), e.g. a kitti2mcap recording.")
 @json_option
-def ingest_bench(size_gb: float, work_dir: Path, repeats: int, keep: bool, json_path: Path | None) -> None:
-    """Ingest of a >= 1 GB uncompressed MCAP vs `cat`, bytes read, keyframes/s, peak RSS, completion ms."""
+def ingest_bench(size_gb: float, work_dir: Path, repeats: int, keep: bool, drop_caches: bool,
+                 extra_logs: tuple[Path, ...], json_path: Path | None) -> None:
+    """Ingest of an uncompressed and a zstd MCAP of one drive vs `cat`: bytes read, keyframes/s, peak RSS."""
     from stages.bench.ingest import bench_ingest
 
-    emit(bench_ingest(work_dir, size_gb, repeats, keep), json_path)
+    emit(bench_ingest(work_dir, size_gb, repeats, keep, drop_caches, extra_logs), json_path)
 
 
 @command.command(name="all")

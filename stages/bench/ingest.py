@@ -1,11 +1,15 @@
-"""Ingest bench: writes an uncompressed MCAP of about ``size_gb`` (10 Hz, 1242x375 rgb8, ~120k-point
-clouds, 10 m/s so one frame in five is a 5 m keyframe), then measures in one run: file size, bytes the
-ingest read, ingest wall and keyframes/s, ``cat FILE > /dev/null`` wall for reference, peak RSS of the
-ingest process, and the completion time per 800x128 crop. Returns figures; prints nothing.
+"""Ingest bench: writes one drive (10 Hz, 1242x375 rgb8, ~120k-point clouds, 10 m/s so one frame in five
+is a 5 m keyframe) as an uncompressed MCAP of about ``size_gb`` and as a zstd MCAP (images and clouds in
+chunks of their own, the simulator's layout), then measures in one run, per file: bytes the ingest read
+(the reader's own count), ingest wall and keyframes/s, ``cat FILE > /dev/null`` wall beside it, peak RSS
+of the ingest process; and the zstd file once more with every frame a keyframe (1 m spacing). Other logs
+(e.g. a kitti2mcap recording) can be measured beside them. The page cache is left as it is unless
+``drop_caches`` (machine-wide, root only). Returns figures; prints nothing.
 """
 from __future__ import annotations
 
 import json
+import shutil
 import subprocess
 import sys
 import time
@@ -19,7 +23,7 @@ R_BASE_CAM = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
 
 
 def write_bench_mcap(path: Path, size_gb: float, speed_mps: float = 10.0, rate_hz: float = 10.0,
-                     n_points: int = 120_000) -> dict:
+                     n_points: int = 120_000, compression: str = "none") -> dict:
     """Write the bench drive; returns {frames, size_bytes, write_s}."""
     from stages.simulate.writer import McapSink
     from stages.io.atomic import atomic_path
@@ -39,7 +43,7 @@ def write_bench_mcap(path: Path, size_gb: float, speed_mps: float = 10.0, rate_h
     t_start = 1_700_000_000_000_000_000
     dt = int(1e9 / rate_hz)
     with atomic_path(path) as tmp, open(tmp, "wb") as fh:
-        sink = McapSink(fh, compression="none", chunk_size=4 << 20)
+        sink = McapSink(fh, compression=compression, chunk_size=4 << 20)
         b = sink.builder
         sink.write("/tf_static", "tf2_msgs/msg/TFMessage", t_start, b.tf([
             b.transform(t_start, "base_link", "camera", T_base_cam),
@@ -66,10 +70,12 @@ _CHILD = r"""
 import json, resource, sys, time
 from pathlib import Path
 from schemas.config import ModalinkConfig
+from pipeline.config import build_config
 from stages.ingest.run import ingest_log
-log, out = Path(sys.argv[1]), Path(sys.argv[2])
+log, out, spacing = Path(sys.argv[1]), Path(sys.argv[2]), sys.argv[3]
+cfg = build_config("paper", None, [f"keyframes.spacing_m={spacing}"])
 t0 = time.perf_counter()
-res = ingest_log(log, out, ModalinkConfig(), "bench")  # the defaults are the paper preset
+res = ingest_log(log, out, cfg, "bench")
 wall = time.perf_counter() - t0
 sys.stdout.write(json.dumps({"keyframes": res.keyframes, "bytes_read": res.bytes_read, "wall_s": wall,
                              "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}) + "\n")
@@ -85,46 +91,52 @@ def _drop_caches() -> bool:
         return False
 
 
-def bench_ingest(work_dir: Path, size_gb: float = 1.0, repeats: int = 1, keep: bool = False) -> dict:
-    """Write the bench MCAP under ``work_dir`` and measure ingest against ``cat``; see module docstring."""
+def measure_log(log: Path, work_dir: Path, repeats: int = 1, spacing_m: float = 5.0, drop_caches: bool = False) -> dict:
+    """Ingest ``log`` (paper preset, ``spacing_m``) and ``cat`` it, alternately, ``repeats`` times; medians."""
+    cats, runs = [], []
+    for r in range(repeats):
+        if drop_caches:
+            _drop_caches()
+        t0 = time.perf_counter()
+        subprocess.run(["cat", str(log)], stdout=subprocess.DEVNULL, check=True)
+        cats.append(time.perf_counter() - t0)
+        if drop_caches:
+            _drop_caches()
+        out = Path(work_dir) / f"shards-{log.stem}-{r}"
+        proc = subprocess.run([sys.executable, "-c", _CHILD, str(log), str(out), str(spacing_m)],
+                              capture_output=True, text=True, check=True)
+        runs.append(json.loads(proc.stdout.strip().splitlines()[-1]))
+        shutil.rmtree(out, ignore_errors=True)
+    size = log.stat().st_size
+    wall, cat = float(np.median([r["wall_s"] for r in runs])), float(np.median(cats))
+    return {
+        "file": log.name, "file_size_bytes": size, "keyframes": runs[0]["keyframes"],
+        "bytes_read": runs[0]["bytes_read"], "bytes_read_ratio": round(runs[0]["bytes_read"] / size, 4),
+        "ingest_wall_s": round(wall, 3), "keyframes_per_s": round(runs[0]["keyframes"] / wall, 2),
+        "cat_wall_s": round(cat, 3), "ingest_over_cat": round(wall / cat, 2),
+        "peak_rss_mb": round(max(r["peak_rss_mb"] for r in runs), 1),
+    }
+
+
+def bench_ingest(work_dir: Path, size_gb: float = 1.0, repeats: int = 1, keep: bool = False,
+                 drop_caches: bool = False, extra_logs: tuple[Path, ...] = ()) -> dict:
+    """Write the bench drive (uncompressed and zstd) under ``work_dir`` and measure; see module docstring."""
     work_dir = Path(work_dir)
     work_dir.mkdir(parents=True, exist_ok=True)
-    log = work_dir / "bench_ingest.mcap"
-    written = write_bench_mcap(log, size_gb)
-    cats, runs = [], []
-    cold = False
-    for r in range(repeats):
-        cold = _drop_caches()
-        t0 = time.perf_counter()
-        subprocess.run(f"cat '{log}' > /dev/null", shell=True, check=True)
-        cats.append(time.perf_counter() - t0)
-        cold = _drop_caches() and cold
-        out = work_dir / f"shards-{r}"
-        proc = subprocess.run([sys.executable, "-c", _CHILD, str(log), str(out)], capture_output=True, text=True, check=True)
-        runs.append(json.loads(proc.stdout.strip().splitlines()[-1]))
-        import shutil
-
-        shutil.rmtree(out, ignore_errors=True)
-    wall = float(np.median([r["wall_s"] for r in runs]))
-    size = written["size_bytes"]
-    figures = {
-        "file_size_bytes": size,
-        "frames": written["frames"],
-        "keyframes": runs[0]["keyframes"],
-        "bytes_read": runs[0]["bytes_read"],
-        "bytes_read_ratio": runs[0]["bytes_read"] / size,
-        "ingest_wall_s": wall,
-        "keyframes_per_s": runs[0]["keyframes"] / wall,
-        "cat_wall_s": float(np.median(cats)),
-        "ingest_over_cat": wall / float(np.median(cats)),
-        "peak_rss_mb": max(r["peak_rss_mb"] for r in runs),
-        "page_cache_dropped": cold,
-        "write_s": written["write_s"],
-        "repeats": repeats,
-    }
+    logs = {"uncompressed": work_dir / "bench_ingest.mcap", "zstd": work_dir / "bench_ingest_zstd.mcap"}
+    written = {k: write_bench_mcap(p, size_gb, compression="none" if k == "uncompressed" else "zstd")
+               for k, p in logs.items()}
+    figures: dict = {"frames": written["uncompressed"]["frames"], "repeats": repeats,
+                     "page_cache": "dropped before each run" if drop_caches else "left as it is (warm after writing)"}
+    for k, p in logs.items():
+        figures[k] = measure_log(p, work_dir, repeats, 5.0, drop_caches)
+    figures["zstd_every_frame_a_keyframe"] = measure_log(logs["zstd"], work_dir, repeats, 1.0, drop_caches)
+    for p in extra_logs:
+        figures[Path(p).name] = measure_log(Path(p), work_dir, repeats, 5.0, drop_caches)
     comp = time_completion(repeats=50)
     figures["completion_ms_per_800x128_crop"] = comp["completion_ms_median"]
     figures["fov_transform_ms_median"] = comp["fov_transform_ms_median"]
     if not keep:
-        log.unlink(missing_ok=True)
+        for p in logs.values():
+            p.unlink(missing_ok=True)
     return figures

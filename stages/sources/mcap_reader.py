@@ -24,12 +24,11 @@ Without a summary the reader streams the file (every chunk CRC-checked, one chun
 from __future__ import annotations
 
 import io
-import os
 import struct
 import zlib
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterator
+from collections.abc import Iterator
 
 from mcap.data_stream import ReadDataStream
 from mcap.exceptions import McapError
@@ -41,6 +40,7 @@ from schemas.errors import InputError
 from stages.sources import decode as dec
 from stages.sources import topics as tp
 from stages.sources.assemble import IndexBuilder
+from stages.sources.counting_file import CountingFile, RawCounting
 from stages.sources.mcap_store import McapTypes
 from stages.sources.records import DriveIndex, SensorRef, TopicInfo
 
@@ -49,53 +49,6 @@ _FOOTER_LEN = 1 + 8 + 8 + 8 + 4
 _MSG_HEAD = 1 + 8 + 2 + 4 + 8 + 8  # opcode, length, channel, sequence, log_time, publish_time
 _PREFIX = 96  # bytes of a heavy message's data that hold its header stamp and frame_id
 _CACHE_MAX = 8  # decompressed chunks held at most, whatever the registered uses say
-
-
-class CountingFile:
-    """An unbuffered binary file that counts the bytes actually read from it."""
-
-    def __init__(self, path: Path, parent: "CountingFile | None" = None) -> None:
-        self._f = open(path, "rb", buffering=0)
-        self._parent = parent  # a second handle on the same file adds its bytes to the parent's count
-        self.count = 0
-        self.size = os.fstat(self._f.fileno()).st_size
-
-    def _add(self, n: int) -> None:
-        self.count += n
-        if self._parent is not None:
-            self._parent._add(n)
-
-    def pread(self, offset: int, n: int) -> bytes:
-        """Up to ``n`` bytes at ``offset`` (fewer only at the end of the file)."""
-        data = os.pread(self._f.fileno(), n, offset)
-        while len(data) < n:
-            more = os.pread(self._f.fileno(), n - len(data), offset + len(data))
-            if not more:
-                break
-            data += more
-        self._add(len(data))
-        return data
-
-    def readinto(self, buf) -> int:
-        n = self._f.readinto(buf) or 0
-        self._add(n)
-        return n
-
-    def close(self) -> None:
-        self._f.close()
-
-
-class _Raw(io.RawIOBase):
-    """Lets io.BufferedReader sit on a CountingFile (so streamed bytes are counted too)."""
-
-    def __init__(self, f: CountingFile) -> None:
-        self._cf = f
-
-    def readable(self) -> bool:
-        return True
-
-    def readinto(self, b) -> int:
-        return self._cf.readinto(b)
 
 
 @dataclass(frozen=True)
@@ -141,6 +94,7 @@ class McapDriveLog(McapTypes):
         self._cache: dict[int, bytes] = {}
         self._uses: dict[int, int] = {}  # chunk -> registered reads still to come
         self._typestore = None
+        self.unverified_chunks = 0  # chunks read that were written without a CRC
         self._indexed = self._read_summary()
         self._msg_indexes: list[dict[int, list[tuple[int, int]]]] | None = None
         self._scan: tuple[dict, list] | None = None
@@ -282,7 +236,7 @@ class McapDriveLog(McapTypes):
     def _stream_messages(self) -> Iterator[Message]:
         """Every message in file order, one chunk in memory at a time, every CRC checked."""
         f = CountingFile(self.path, parent=self._f)  # own handle: an image and a cloud pass may interleave
-        reader = StreamReader(io.BufferedReader(_Raw(f), 1 << 20), validate_crcs=True)
+        reader = StreamReader(io.BufferedReader(RawCounting(f), 1 << 20), validate_crcs=True)
         try:
             for rec in reader.records:
                 if isinstance(rec, Schema):
@@ -383,7 +337,7 @@ class McapDriveLog(McapTypes):
                 self._uses[r.handle[1].ci] = self._uses.get(r.handle[1].ci, 0) + 1
         return list(refs)
 
-    def read_images(self, refs: list[SensorRef]) -> Iterator[tuple[SensorRef, "object"]]:
+    def read_images(self, refs: list[SensorRef]) -> Iterator[tuple[SensorRef, object]]:
         """Yield ``(ref, rgb)`` (H, W, 3) uint8 for exactly these refs, in the order given."""
         refs = self._register(refs)
 
@@ -396,7 +350,7 @@ class McapDriveLog(McapTypes):
                     yield r, dec.decode_image(msg, r.topic, r.stamp_ns)
         return gen()
 
-    def read_clouds(self, refs: list[SensorRef]) -> Iterator[tuple[SensorRef, "object"]]:
+    def read_clouds(self, refs: list[SensorRef]) -> Iterator[tuple[SensorRef, object]]:
         """Yield ``(ref, xyz)`` (N, 3) float32 in the LiDAR frame; an all-NaN cloud gives a (0, 3) array."""
         refs = self._register(refs)
 

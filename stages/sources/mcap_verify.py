@@ -15,7 +15,8 @@ from mcap.records import Chunk, ChunkIndex, DataEnd, Footer, Message, MessageInd
 from mcap.stream_reader import CRCValidationError, get_chunk_data_stream
 
 from schemas.errors import InputError
-from stages.sources.mcap_reader import MAGIC, CountingFile, _messages_in, _Raw
+from stages.sources.counting_file import CountingFile, RawCounting
+from stages.sources.mcap_reader import MAGIC, _messages_in
 
 
 @dataclass
@@ -48,7 +49,7 @@ def verify_mcap(path: Path) -> McapCheck:
         return InputError(f"{name}: {what} at offset {offset}: the file is corrupt; re-record it or repair it "
                           f"with `mcap recover {name} -o fixed.mcap`")
 
-    stream = ReadDataStream(io.BufferedReader(_Raw(f), 1 << 20), calculate_crc=True)
+    stream = ReadDataStream(io.BufferedReader(RawCounting(f), 1 << 20), calculate_crc=True)
     chunk_at: set[int] = set()
     indexed_chunks: list[ChunkIndex] = []
     last_chunk: dict[int, tuple[int, int]] = {}  # record offset -> (channel, log time) of the last chunk

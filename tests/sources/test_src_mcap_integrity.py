@@ -3,21 +3,18 @@ message stop ingest with one clear line and no shard set; the shards equal those
 from __future__ import annotations
 
 import json
-import sys
 from pathlib import Path
 
+import fixtures_logs as fx
 import numpy as np
 import pytest
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-import fixtures_logs as fx  # noqa: E402
-
-from pipeline.config import build_config  # noqa: E402
-from schemas.errors import InputError  # noqa: E402
-from stages.ingest.run import ingest_log, plan_keyframes  # noqa: E402
-from stages.shards.reader import iter_records, list_parts  # noqa: E402
-from stages.sources.mcap_reader import McapDriveLog  # noqa: E402
-from stages.sources.mcap_verify import verify_mcap  # noqa: E402
+from pipeline.config import build_config
+from schemas.errors import InputError
+from stages.ingest.run import ingest_log
+from stages.shards.reader import iter_records, list_parts
+from stages.sources.mcap_reader import McapDriveLog
+from stages.sources.mcap_verify import verify_mcap
 
 CFG = build_config("tiny", None, ["fov.out_width=16", "fov.out_height=8", "fov.lidar_max_elevation_deg=60"])
 HEADER = build_config("tiny", None, ["fov.out_width=16", "fov.out_height=8", "fov.lidar_max_elevation_deg=60",
@@ -82,7 +79,7 @@ def test_corruption_in_an_unused_chunk_passes_and_verify_finds_it(tmp_path, comp
 def test_chunk_holding_poses_is_checked_though_no_keyframe_lives_there(tmp_path):
     # 1 kB chunks: odometry shares chunks with images and clouds, so every chunk holds a used pose
     log = _drive(tmp_path, "none", heavy_chunks=False, chunk_size=1000)
-    chunk, log_time = _chunk_of(log, "camera", 7)
+    chunk, _ = _chunk_of(log, "camera", 7)
     _damage(log, chunk)
     with pytest.raises(InputError, match=rf"d.mcap: CRC mismatch in the MCAP chunk at offset {chunk.chunk_start_offset} "
                                          rf"\(holding {fx.ODOM_TOPIC} at log time \d+ ns\)"):
@@ -99,8 +96,8 @@ def test_file_without_crcs_is_said_once(tmp_path):
     assert check.chunks_crc_checked == 0 and check.chunks_without_crc == check.chunks > 30
 
 
-@pytest.mark.parametrize("layout", [dict(compression="zstd"), dict(compression="lz4"),
-                                    dict(compression="zstd", heavy_chunks=False, chunk_size=3000)])
+@pytest.mark.parametrize("layout", [{"compression": "zstd"}, {"compression": "lz4"},
+                                    {"compression": "zstd", "heavy_chunks": False, "chunk_size": 3000}])
 def test_shards_equal_a_full_header_read(tmp_path, layout):
     log = _drive(tmp_path, **layout)
     fast = ingest_log(log, tmp_path / "a", CFG, "d")
