@@ -1,7 +1,7 @@
 """Ingest bench: writes one drive (10 Hz, 1242x375 rgb8, ~120k-point clouds, 10 m/s so one frame in five
 is a 5 m keyframe) as an uncompressed MCAP of about ``size_gb`` and as a zstd MCAP (images and clouds in
 chunks of their own, the simulator's layout), then measures in one run, per file: bytes the ingest read
-(the reader's own count), ingest wall and keyframes/s, ``cat FILE > /dev/null`` wall beside it, peak RSS
+(the reader's own count), ingest wall (after the process's one-off imports) and keyframes/s, ``cat FILE > /dev/null`` wall beside it, peak RSS
 of the ingest process; and the zstd file once more with every frame a keyframe (1 m spacing). Other logs
 (e.g. a kitti2mcap recording) can be measured beside them. The page cache is left as it is unless
 ``drop_caches`` (machine-wide, root only). Returns figures; prints nothing.
@@ -69,7 +69,7 @@ def write_bench_mcap(path: Path, size_gb: float, speed_mps: float = 10.0, rate_h
 _CHILD = r"""
 import json, resource, sys, time
 from pathlib import Path
-from schemas.config import ModalinkConfig
+import cv2, pyarrow.parquet, scipy.spatial.transform  # one-off imports ingest does lazily: not timed
 from pipeline.config import build_config
 from stages.ingest.run import ingest_log
 log, out, spacing = Path(sys.argv[1]), Path(sys.argv[2]), sys.argv[3]

@@ -5,6 +5,7 @@ from __future__ import annotations
 import struct
 from dataclasses import dataclass
 
+from mcap.exceptions import McapError
 from mcap.opcode import Opcode
 from mcap.records import Channel, Message, Schema
 
@@ -93,7 +94,7 @@ class IndexPass:
         data = log._chunk(ci, *why)
         if ci in self.keep:
             log._cache[ci] = data  # its first images/clouds are usually keyframe 0: read it once
-        for off, rec in _messages_in(data):
+        for off, rec in self._records(ci, data):
             if isinstance(rec, (Schema, Channel)):
                 (log.schemas if isinstance(rec, Schema) else log.channels).setdefault(rec.id, rec)
                 continue
@@ -104,6 +105,13 @@ class IndexPass:
                                  log._deserialize(cid, rec.data, rec.log_time))
             elif cid in self.heavy_ids:
                 self.heavy.append(self._from_prefix(cid, ci, off, rec.log_time, rec.data[:_PREFIX]))
+
+    def _records(self, ci: int, data: bytes):
+        try:
+            yield from _messages_in(data)
+        except (McapError, ValueError, struct.error, UnicodeDecodeError) as exc:
+            raise self.log._corrupt(f"unreadable records inside an MCAP chunk ({exc})",
+                                    self.log.chunks[ci].chunk_start_offset) from None
 
     def _from_prefix(self, cid: int, ci: int, off: int, log_time: int, prefix: bytes) -> _Heavy:
         ros1 = self.log.channels[cid].message_encoding == "ros1"
@@ -150,6 +158,6 @@ class IndexPass:
             for ci in irregular:
                 data = self.log._chunk(ci, self.log.channels[min(c for c in self.heavy_ids if c in idxs[ci])].topic,
                                        self.log.chunks[ci].message_start_time)
-                for off, rec in _messages_in(data):
+                for off, rec in self._records(ci, data):
                     if isinstance(rec, Message) and rec.channel_id in self.heavy_ids:
                         self.heavy.append(self._from_prefix(rec.channel_id, ci, off, rec.log_time, rec.data[:_PREFIX]))

@@ -68,6 +68,8 @@ def _messages_in(data: bytes) -> Iterator[tuple[int, Message | Schema | Channel]
     while stream.count < len(data):
         off = stream.count
         opcode, length = stream.read1(), stream.read8()
+        if off + 9 + length > len(data) or (opcode == Opcode.MESSAGE and length < _MSG_HEAD - 9):
+            raise ValueError(f"record of {length} bytes at offset {off} does not fit its chunk")
         if opcode == Opcode.MESSAGE:
             yield off, Message.read(stream, length)
         elif opcode in (Opcode.SCHEMA, Opcode.CHANNEL):
@@ -204,6 +206,8 @@ class McapDriveLog(McapTypes):
         if off + _MSG_HEAD > len(data) or data[off] != Opcode.MESSAGE:
             raise self._corrupt("MCAP message index points at no message", self.chunks[ci].chunk_start_offset)
         (length,) = struct.unpack_from("<Q", data, off + 1)
+        if off + 9 + length > len(data) or length < _MSG_HEAD - 9:
+            raise self._corrupt("MCAP message record runs past its chunk", self.chunks[ci].chunk_start_offset)
         return Message.read(ReadDataStream(io.BytesIO(data[off + 9:off + 9 + length])), length)
 
     # ---- topics ---------------------------------------------------------------------------------
