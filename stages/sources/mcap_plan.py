@@ -61,7 +61,8 @@ class IndexPass:
         """Chunk -> (topic, log time) of the used message it is read for."""
         log = self.log
         whole: dict[int, tuple[str, int]] = {}
-        first_heavy: dict[str, int] = {}
+        first_heavy: dict[str, tuple[int, int]] = {}  # topic -> (chunk, log time) of its first message
+        last_heavy: dict[str, tuple[int, int]] = {}
         for ci, idx in enumerate(idxs):
             if not idx:  # no message index: only reading it tells what it holds
                 whole[ci] = ("(chunk without message index)", log.chunks[ci].message_start_time)
@@ -75,16 +76,19 @@ class IndexPass:
                 elif cid in self.info_ids and (self.first_info is None or ents[0][0] < self.first_info[0]):
                     self.first_info = (ents[0][0], ci)
                 elif cid in self.heavy_ids:
-                    first_heavy.setdefault(topic, ci)
+                    first_heavy.setdefault(topic, (ci, ents[0][0]))
+                    last_heavy[topic] = (ci, ents[-1][0])
                     if log.chunks[ci].compression and self.heavy_stamps == "header":
                         whole.setdefault(ci, (topic, ents[0][0]))
         if self.first_info is not None:
             whole.setdefault(self.first_info[1], (self.log.channels[next(iter(self.info_ids))].topic,
                                                   self.first_info[0]))
-        for topic, ci in first_heavy.items():
-            if log.chunks[ci].compression:  # the first of each heavy topic: its frame_id and stamp offset
-                if ci not in whole:
-                    whole[ci] = (topic, idxs[ci][min(c for c in self.heavy_ids if c in idxs[ci])][0][0])
+        for topic, (ci, log_time) in first_heavy.items():
+            if log.chunks[ci].compression:
+                # The first and last chunk of each heavy topic: its frame_id, and its log-time-to-stamp
+                # offset at both ends of the log (a drifting offset then stamps the topic from headers).
+                whole.setdefault(ci, (topic, log_time))
+                whole.setdefault(last_heavy[topic][0], (topic, last_heavy[topic][1]))
                 self.keep.add(ci)
         return whole
 
@@ -153,7 +157,7 @@ class IndexPass:
                 h.stamp_ns = h.log_time - next(iter(offsets[h.topic]))
                 h.estimated = True
         if irregular:
-            self.heavy = [h for h in self.heavy if h.stamp_ns is not None]
+            self.heavy = [h for h in self.heavy if h.ci not in irregular]
             idxs = self.log._message_indexes()
             for ci in irregular:
                 data = self.log._chunk(ci, self.log.channels[min(c for c in self.heavy_ids if c in idxs[ci])].topic,

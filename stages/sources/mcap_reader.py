@@ -12,8 +12,8 @@ What is read when (indexed files):
 * A chunk that holds only images and clouds is not read in the index pass: uncompressed, the ~96-byte
   header prefix of each message gives its stamp; compressed, the message-index log time does, shifted by
   the topic's constant log-time-minus-stamp offset learnt from the chunks that were decompressed (the
-  first chunk of each heavy topic always is). A topic whose offset is not constant is stamped from its
-  headers: every chunk of it is then decompressed in the index pass (``source.heavy_stamps = "header"``
+  first and last chunk of each heavy topic always are). A topic whose offset is not constant is stamped
+  from its headers: every chunk of it is then decompressed in the index pass (``source.heavy_stamps = "header"``
   forces that for all topics).
 * ``read_images / read_clouds`` read each keyframe's chunk whole, decompress it once (chunks are kept
   until their last registered use), check its CRC and confirm the message's header stamp against the

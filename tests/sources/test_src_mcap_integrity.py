@@ -177,3 +177,16 @@ def test_kitti2mcap_recording_reads_at_keyframe_cost_with_full_read_shards(tmp_p
     # kitti2mcap puts /tf in the image chunks: every image chunk is read for its pose, clouds only for keyframes
     assert fast.bytes_read < 0.9 * log.stat().st_size < full.bytes_read
     assert json.loads((fast.shard_dir / "manifest.json").read_text())["pose_source"] == "/tf"
+
+
+def test_drifting_log_time_offset_falls_back_to_header_stamps(tmp_path):
+    # clouds logged 5 ns + k us after their stamps; 600-byte chunks leave most clouds in chunks of their own
+    msgs = [(t, mt, lt + ((lt - fx.T0_NS) // 100_000_000) * 1000 if t == fx.LIDAR_TOPIC else lt, m)
+            for t, mt, lt, m in fx.drive_messages(n_frames=10)]
+    path = fx.write_messages_mcap(tmp_path / "drift.mcap", sorted(msgs, key=lambda m: m[2]), compression="zstd",
+                                  chunk_size=600)
+    log = McapDriveLog(path)
+    idx = log.index(CFG.source)
+    assert [r.stamp_ns - fx.T0_NS for r in idx.lidar] == [k * 100_000_000 for k in range(10)]
+    assert not any(r.handle[1].estimated for r in idx.lidar)
+    log.close()
