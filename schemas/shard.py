@@ -68,7 +68,9 @@ SHARD_SCHEMA = pa.schema(
 
 # Rows per Parquet row group: ~64 keyframes (a few MB) keeps streaming reads bounded in memory.
 ROWS_PER_ROW_GROUP = 64
-ROWS_PER_PART = 512
+# Rows per part: ingest holds a part's rows until it is written (~2.5 MB each in memory at the paper's
+# 800x128 with the frustum cloud), so 128 rows keep ingest's peak RSS near 0.6 GB whatever the drive's length.
+ROWS_PER_PART = 128
 
 
 @dataclass
