@@ -190,3 +190,17 @@ def test_drifting_log_time_offset_falls_back_to_header_stamps(tmp_path):
     assert [r.stamp_ns - fx.T0_NS for r in idx.lidar] == [k * 100_000_000 for k in range(10)]
     assert not any(r.handle[1].estimated for r in idx.lidar)
     log.close()
+
+
+def test_verify_names_a_message_index_that_points_at_no_message(tmp_path):
+    log = _drive(tmp_path, "none")
+    m = McapDriveLog(log)
+    c = m.chunks[3]
+    at = c.chunk_start_offset + c.chunk_length  # the chunk's first message index record
+    m.close()
+    data = bytearray(log.read_bytes())
+    data[at + 9 + 2 + 4] ^= 0x01  # its first entry's log time
+    log.write_bytes(bytes(data))
+    with pytest.raises(InputError, match=rf"d.mcap: message index of channel \d+ points at no such message \(log time "
+                                         rf"\d+ ns, chunk offset \d+\) at offset {at}: the file is corrupt"):
+        verify_mcap(log)
