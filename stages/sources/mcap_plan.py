@@ -89,7 +89,7 @@ class IndexPass:
                 # offset at both ends of the log (a drifting offset then stamps the topic from headers).
                 whole.setdefault(ci, (topic, log_time))
                 whole.setdefault(last_heavy[topic][0], (topic, last_heavy[topic][1]))
-                self.keep.add(ci)
+                self.keep |= {ci, last_heavy[topic][0]}
         return whole
 
     def _harvest(self, ci: int, why: tuple[str, int]) -> None:
@@ -97,7 +97,7 @@ class IndexPass:
         log = self.log
         data = log._chunk(ci, *why)
         if ci in self.keep:
-            log._cache[ci] = data  # its first images/clouds are usually keyframe 0: read it once
+            log._cache[ci] = data  # the first (and often the last) frame is a keyframe: read its chunk once
         for off, rec in self._records(ci, data):
             if isinstance(rec, (Schema, Channel)):
                 (log.schemas if isinstance(rec, Schema) else log.channels).setdefault(rec.id, rec)
