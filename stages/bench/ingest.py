@@ -74,10 +74,10 @@ from pipeline.config import build_config
 from stages.ingest.run import ingest_log
 log, out, spacing = Path(sys.argv[1]), Path(sys.argv[2]), sys.argv[3]
 cfg = build_config("paper", None, [f"keyframes.spacing_m={spacing}"])
-t0 = time.perf_counter()
+t0, c0 = time.perf_counter(), time.process_time()
 res = ingest_log(log, out, cfg, "bench")
-wall = time.perf_counter() - t0
-sys.stdout.write(json.dumps({"keyframes": res.keyframes, "bytes_read": res.bytes_read, "wall_s": wall,
+wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+sys.stdout.write(json.dumps({"keyframes": res.keyframes, "bytes_read": res.bytes_read, "wall_s": wall, "cpu_s": cpu,
                              "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}) + "\n")
 """
 
@@ -113,6 +113,9 @@ def measure_log(log: Path, work_dir: Path, repeats: int = 1, spacing_m: float = 
         "file": log.name, "file_size_bytes": size, "keyframes": runs[0]["keyframes"],
         "bytes_read": runs[0]["bytes_read"], "bytes_read_ratio": round(runs[0]["bytes_read"] / size, 4),
         "ingest_wall_s": round(wall, 3), "keyframes_per_s": round(runs[0]["keyframes"] / wall, 2),
+        # CPU seconds (all threads) per keyframe: what a loaded machine's wall time hides
+        "ingest_cpu_s": round(float(np.median([r["cpu_s"] for r in runs])), 3),
+        "keyframes_per_cpu_s": round(runs[0]["keyframes"] / float(np.median([r["cpu_s"] for r in runs])), 2),
         "cat_wall_s": round(cat, 3), "ingest_over_cat": round(wall / cat, 2),
         "peak_rss_mb": round(max(r["peak_rss_mb"] for r in runs), 1),
     }
