@@ -105,7 +105,7 @@ def test_shards_equal_a_full_header_read(tmp_path, layout):
     plain = ingest_log(_drive(tmp_path, "none", "plain.mcap"), tmp_path / "c", CFG, "d")
     a, b, c = (_records(r.shard_dir) for r in (fast, full, plain))
     assert [r.frame_index for r in a] == [0, 5, 10, 15]
-    for x, y, z in zip(a, b, c):
+    for x, y, z in zip(a, b, c, strict=True):
         assert x.stamp_ns == y.stamp_ns == z.stamp_ns and x.lidar_stamp_ns == y.lidar_stamp_ns == z.lidar_stamp_ns
         for field in ("rgb", "depth_m", "T_world_cam", "T_world_lidar"):
             assert np.array_equal(getattr(x, field), getattr(y, field))
@@ -170,7 +170,7 @@ def test_kitti2mcap_recording_reads_at_keyframe_cost_with_full_read_shards(tmp_p
     full = ingest_log(log, tmp_path / "b", header, "k")
     a, b = _records(fast.shard_dir), _records(full.shard_dir)
     assert len(a) == len(b) >= 3 and [r.frame_index for r in a] == [r.frame_index for r in b]
-    for x, y in zip(a, b):
+    for x, y in zip(a, b, strict=True):
         assert x.stamp_ns == y.stamp_ns and x.lidar_stamp_ns == y.lidar_stamp_ns
         assert np.array_equal(x.rgb, y.rgb) and np.array_equal(x.depth_m, y.depth_m)
         assert np.array_equal(x.T_world_cam, y.T_world_cam) and x.source_width == 1242
