@@ -276,7 +276,8 @@ def _write_shard_set(log_path: Path, shard_dir: Path, cfg: ModalinkConfig, drive
                 # resumes after the last full part, then re-raise.
                 with contextlib.suppress(Exception):
                     drain(0)
-                if isinstance(exc, InputError) and str(log_path) not in str(exc):
+                if isinstance(exc, InputError) and str(log_path) not in str(exc) \
+                        and not str(exc).startswith(f"{log_path.name}: "):  # a reader's own error names the file
                     raise type(exc)(f"{log_path}: {exc}") from None  # a frame's error names its topic and time only
                 raise
             drain(0)

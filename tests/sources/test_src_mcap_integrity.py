@@ -3,11 +3,13 @@ message stop ingest with one clear line and no shard set; the shards equal those
 from __future__ import annotations
 
 import json
+import sys
 from pathlib import Path
 
 import fixtures_logs as fx
 import numpy as np
 import pytest
+from needs_extra import require_extra
 
 from pipeline.config import build_config
 from schemas.errors import InputError
@@ -153,15 +155,12 @@ def test_cli_verify_and_crc_error_line(tmp_path, run_cli):
     assert code != 0 and f"at offset {chunk.chunk_start_offset}: the file is corrupt" in err
 
 
-KITTI = Path(__file__).resolve().parents[3] / "shared" / "data" / "kitti-raw-0013"
-
-
-def test_kitti2mcap_recording_reads_at_keyframe_cost_with_full_read_shards(tmp_path, capsys):
-    kitti2mcap = pytest.importorskip("kitti2mcap.cli", reason="kitti2mcap (test extra) is not installed")
-    if not KITTI.is_dir():
-        pytest.skip(f"{KITTI} is absent")
+def test_kitti2mcap_recording_reads_at_keyframe_cost_with_full_read_shards(tmp_path, capsys, kitti_drive):
+    if sys.version_info < (3, 11):
+        pytest.skip("kitti2mcap (test extra) needs Python 3.11")
+    kitti2mcap = require_extra("kitti2mcap.cli", "test")
     log = tmp_path / "kitti.mcap"
-    assert kitti2mcap.main(["--date", "2011_09_26", "--drive", "0013", "--kitti-dir", str(KITTI),
+    assert kitti2mcap.main(["--date", "2011_09_26", "--drive", "0013", "--kitti-dir", str(kitti_drive.parents[1]),
                             "--output", str(log), "--frames", "12"]) == 0
     capsys.readouterr()
     cfg = build_config("tiny", None, [])
