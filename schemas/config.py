@@ -164,6 +164,19 @@ class LocalizeConfig:
     # recall@1 0.888 -> 0.931 (speed cost 0.4, window 20).
     sequence_speed_cost: float = 0.4
     sequence_speed_window: int = 20
+    # GNSS prior (stages/localize/prior.py): "auto" = on when the log has GNSS and the map is georeferenced
+    prior: Literal["auto", "gnss", "none"] = "auto"
+    prior_radius_m: float = 50.0  # smallest search gate around the fix, m (urban-canyon GNSS is off by 20-50 m)
+    prior_sigma_k: float = 3.0  # the gate is at least this many of the fix's reported sigmas
+    # prior cost in descriptor-score units at d = 3 sigma of the fix (Gaussian: x (d / 3 sigma)^2, capped at 2x that
+    # distance). Demo drive 1, 5 m GNSS: 0.05 / 0.1 / 0.2 -> per-image recall@1 0.915 / 0.935 / 0.951, smoothed 0.987 / 0.980 / 0.967
+    prior_weight: float = 0.1
+    prior_scale_floor_m: float = 10.0  # the cost scale (3 sigma) is never sharper than this, m
+    # gate best score this far below the global best: search the whole map (demo drive 1, 5 m GNSS: 0.1 dropped
+    # 6 % of good gates, per-image recall@1 0.935 -> 0.882; 0.2 and 1.0 gave the same)
+    prior_fallback_margin: float = 0.2
+    prior_outlier_m: float = 0.0  # fix this far from the smoothed path: search the whole map (0: 2 x gate radius)
+    prior_outside_m: float = 300.0  # no fix within this of any map view: the drive is outside the map
 
 
 @dataclass(frozen=True)

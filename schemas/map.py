@@ -18,6 +18,9 @@ Version history:
     modalink.map 1.0 -- first version.
     modalink.map 2.0 -- ``view_yaws_deg`` (the headings each keyframe is rendered at) and
         ``view_empty_fraction`` (drive -> yaw -> mean share of empty depth pixels) in the manifest.
+    modalink.map 2.1 -- ``georef``: the map frame on WGS84 (ENU origin, yaw and translation fitted to the
+        mapping drives' GNSS track, RMS residual), or ``{"georeferenced": false, "reason": ...}``;
+        absent in 2.0 manifests (read as not georeferenced).
     modalink.descriptors 1.0 -- first version.
     modalink.descriptors 2.0 -- one row per (keyframe, view): ``view_yaw_deg``; the pose columns are the
         view's camera pose. 1.x files read as one view at yaw 0.
@@ -33,7 +36,7 @@ import pyarrow as pa
 from schemas.errors import InputError
 from schemas.versioning import ContractVersion
 
-MAP_CONTRACT = ContractVersion("modalink.map", 2, 0)
+MAP_CONTRACT = ContractVersion("modalink.map", 2, 1)
 DESCRIPTORS_CONTRACT = ContractVersion("modalink.descriptors", 2, 0)
 
 MANIFEST_NAME = "manifest.json"
@@ -110,6 +113,8 @@ class MapManifest:
     view_yaws_deg: list[float] = field(default_factory=lambda: [0.0])
     # drive -> str(yaw) -> mean share of empty depth pixels of that view (a LiDAR that is not 360 deg)
     view_empty_fraction: dict[str, dict[str, float]] = field(default_factory=dict)
+    # 2.1: the map frame on WGS84 (stages.index.georef.Georef.to_dict), or georeferenced false and why
+    georef: dict[str, Any] = field(default_factory=dict)
     files: dict[str, str] = field(default_factory=lambda: {"descriptors": DESCRIPTORS_NAME, "index": INDEX_NAME})
     sha256: dict[str, str] = field(default_factory=dict)  # file name -> sha256
     schema: str = MAP_CONTRACT.name

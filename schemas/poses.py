@@ -20,6 +20,12 @@ Version history:
     1.0 -- first version.
     1.1 -- adds the nullable ``image_*`` columns (per-image match under the sequence filter) and the
            ``modalink.sequence_window`` metadata; 1.0 files still read (the columns are then absent).
+    1.2 -- GNSS prior (``localize --prior``): ``prior_used`` (the query's search was gated to its fix),
+           ``prior_radius_m`` (the gate), ``gnss_x/y/z`` (the fix in the map frame), ``gnss_estimate_m``
+           (horizontal distance fix -> estimate), ``gnss_error_m`` (fix -> ground truth: the GNSS-only
+           baseline) and ``noprior_error_m`` (the image's global top-1 error: recall without the prior);
+           all nullable, absent in older files. With the prior, scores are descriptor score minus the
+           prior's cost (stages/localize/prior.py).
 """
 from __future__ import annotations
 
@@ -27,7 +33,7 @@ import pyarrow as pa
 
 from schemas.versioning import ContractVersion
 
-POSES_CONTRACT = ContractVersion("modalink.poses", 1, 1)
+POSES_CONTRACT = ContractVersion("modalink.poses", 1, 2)
 
 PROTOCOL_REVISIT = "revisit"
 PROTOCOL_SAME = "same-traversal"
@@ -67,11 +73,20 @@ POSES_SCHEMA = pa.schema(
         pa.field("image_topk_y", pa.list_(_f64), nullable=True),
         pa.field("image_topk_z", pa.list_(_f64), nullable=True),
         pa.field("image_error_m", _f64, nullable=True),
+        # 1.2: the GNSS prior
+        pa.field("prior_used", pa.bool_(), nullable=True),
+        pa.field("prior_radius_m", _f64, nullable=True),
+        *[pa.field(c, _f64, nullable=True) for c in ("gnss_x", "gnss_y", "gnss_z")],
+        pa.field("gnss_estimate_m", _f64, nullable=True),
+        pa.field("gnss_error_m", _f64, nullable=True),
+        pa.field("noprior_error_m", _f64, nullable=True),
     ],
     metadata=POSES_CONTRACT.metadata(),
 )
 
 IMAGE_COLS = ("image_match_id", "image_score", "image_topk_ids", "image_topk_x", "image_topk_y", "image_topk_z",
               "image_error_m")
-#: columns every readable poses file has (1.0); the 1.1 ``image_*`` columns may be absent
-REQUIRED_COLS = tuple(f.name for f in POSES_SCHEMA if f.name not in IMAGE_COLS)
+PRIOR_COLS = ("prior_used", "prior_radius_m", "gnss_x", "gnss_y", "gnss_z", "gnss_estimate_m", "gnss_error_m",
+              "noprior_error_m")
+#: columns every readable poses file has (1.0); the 1.1 ``image_*`` and 1.2 prior columns may be absent
+REQUIRED_COLS = tuple(f.name for f in POSES_SCHEMA if f.name not in IMAGE_COLS + PRIOR_COLS)

@@ -48,6 +48,7 @@ def command(ui, poses: Path, out_dir: Path | None, threshold_m: float) -> None:
         ui.info(f"\nsweep ({proto}): R@1 by threshold")
         ui.table(["threshold_m", "evaluable", "R@1", "R@5", "R@1%"],
                  [[f"{s['threshold_m']:g}", s["evaluable"], _pct(s["recall@1"]), _pct(s["recall@5"]), _pct(s["recall@1%"])] for s in r["sweep"]])
+    _print_prior(ui, metrics.get("gnss_prior"), threshold_m)
     write_json_atomic(out_dir / "metrics.json", metrics)
     plot_recall_curve(metrics, out_dir / "recall_at_n.png")
     a = query_arrays(table)
@@ -55,3 +56,19 @@ def command(ui, poses: Path, out_dir: Path | None, threshold_m: float) -> None:
     have = np.isfinite(a["gt"][:, 0])
     plot_trajectory(a["gt"][have][:, :2], correct[have], evaluable[have], a["est"][:, :2], out_dir / "trajectory.png", threshold_m)
     ui.info(f"\nwrote {out_dir / 'metrics.json'}, recall_at_n.png, trajectory.png")
+
+
+def _print_prior(ui, p: dict | None, threshold_m: float) -> None:
+    """The GNSS prior's lines: use, recall with / without it, and the GNSS-only baseline."""
+    if not p:
+        return
+    def m(v):
+        return "-" if v is None else f"{v:.1f} m"
+    ui.info(f"\nGNSS prior: used for {p['prior_used']} of {p['queries']} queries ({_pct(p['prior_used_share'])})")
+    rows = [["estimate", _pct(p.get("recall@1_estimate")), m(p["estimate_median_error_m"]), m(p["estimate_p95_error_m"])]]
+    if "recall@1_image_with_prior" in p:
+        rows.append(["each image, with the prior", _pct(p["recall@1_image_with_prior"]), "", ""])
+    if "recall@1_image_without_prior" in p:
+        rows.append(["each image, without the prior", _pct(p["recall@1_image_without_prior"]), "", ""])
+    rows.append(["GNSS alone (baseline)", _pct(p.get("recall@1_gnss_only")), m(p["gnss_median_error_m"]), m(p["gnss_p95_error_m"])])
+    ui.table(["position from", f"R@1 ({threshold_m:g} m)", "median error", "p95 error"], rows)

@@ -40,11 +40,14 @@ def parse_metres(value: str | None) -> float | None:
               help="smooth: each match from the whole drive (forward-backward); causal: from past frames only, as "
                    "online (default: config localize.sequence_mode).")
 @click.option("--model", "model", default=None, metavar="NAME|FILE", help="Model (default: the one the map was built with).")
+@click.option("--prior", "prior", type=click.Choice(["gnss", "none", "auto"]), default=None,
+              help="gnss: search only map views near each image's GNSS fix (soft prior, global fallback); none: the "
+                   "whole map; default (auto, config localize.prior): gnss when the log has GNSS and the map is georeferenced.")
 @click.option("--camera-topic", default=None, help="Camera topic (default: found by message type).")
 @executor_options
 @config_options
 @click.pass_obj
-def command(ui, logs, workspace, map_ref, out, every, keyframes, top_k, sequence, sequence_mode, model, camera_topic, executor, ray_address, workers,
+def command(ui, logs, workspace, map_ref, out, every, keyframes, top_k, sequence, sequence_mode, model, prior, camera_topic, executor, ray_address, workers,
             preset, config_path, overrides) -> None:
     """Localize each LOG's camera images (no LiDAR needed) and write poses.parquet."""
     from dataclasses import replace
@@ -73,6 +76,7 @@ def command(ui, logs, workspace, map_ref, out, every, keyframes, top_k, sequence
     seq = SequenceParams(window=window, jump=lc.sequence_jump, max_speed_mps=lc.sequence_max_speed_mps,
                          search_k=lc.sequence_search_k, step_cost=lc.sequence_step_cost, mode=mode,
                          speed_cost=lc.sequence_speed_cost, speed_window=lc.sequence_speed_window) if window > 0 else None
+    prior_mode, prior_params = prior_settings(lc, prior)
     ws = Workspace.resolve(workspace)
     folder, _ = resolve(ws.maps_dir, map_ref)  # CURRENT read once: later switches do not affect this run
     lmap = open_map(folder)
@@ -94,13 +98,30 @@ def command(ui, logs, workspace, map_ref, out, every, keyframes, top_k, sequence
         with ui.progress(None, f"localize {log.name}", unit="img") as update:
             cols, warnings = localize_log(log, lmap, encoder, source=source, fov=cfg.fov, every=every,
                                           keyframes_m=spacing, top_k=top_k, batch_size=cfg.localize.batch_size, sequence=seq,
+                                          prior=prior_mode, prior_params=prior_params,
                                           on_total=lambda n: state.setdefault("n", n), on_progress=update)
         for w in warnings:
             ui.warn(w)
         errs = [e for e in cols["error_m"] if e is not None]
         med = f", median error {sorted(errs)[len(errs) // 2]:.1f} m" if errs else ""
-        ui.info(f"  {log.name}: {len(cols['stamp_ns'])} queries ({cols['protocol'][0] if cols['protocol'] else '-'}){med}")
+        used = sum(1 for u in cols.get("prior_used", []) if u)
+        gated = f", GNSS prior on {used}/{len(cols['stamp_ns'])}" if used else ""
+        ui.info(f"  {log.name}: {len(cols['stamp_ns'])} queries ({cols['protocol'][0] if cols['protocol'] else '-'}){med}{gated}")
         parts.append(cols)
     table = build_poses_table(concat_columns(parts), lmap, top_k, window, mode if seq else "")
     write_poses(table, out)
     ui.info(f"wrote {out} ({table.num_rows} rows)")
+
+
+def prior_settings(lc, flag: str | None):
+    """(mode, PriorParams) from ``--prior`` and the config's ``localize.prior_*``."""
+    from stages.localize.prior import PRIOR_MODES, PriorParams
+
+    mode = flag or lc.prior
+    if mode not in PRIOR_MODES:
+        raise ConfigError(f"localize.prior {mode!r}: choose one of {', '.join(PRIOR_MODES)}")
+    if not lc.prior_radius_m > 0:
+        raise ConfigError(f"localize.prior_radius_m must be > 0 m, got {lc.prior_radius_m}")
+    return mode, PriorParams(radius_m=lc.prior_radius_m, sigma_k=lc.prior_sigma_k, weight=lc.prior_weight,
+                             fallback_margin=lc.prior_fallback_margin, outlier_m=lc.prior_outlier_m,
+                             outside_m=lc.prior_outside_m, scale_floor_m=lc.prior_scale_floor_m)

@@ -65,5 +65,20 @@ def show_cmd(ui, workspace, ref: str, as_json: bool) -> None:
         ["model", f"{m.model_name} (sha256 {m.model_checksum[:16]}, preset {m.preset or '?'})"],
         ["descriptor dim", m.descriptor_dim], ["index", m.index.get("factory", m.index.get("kind"))],
         ["fingerprint", m.fingerprint[:16]],
+        ["georeference", georef_line(m.georef)],
     ]
     ui.table(["field", "value"], rows)
+
+
+def georef_line(georef: dict) -> str:
+    """One line on where the map frame sits on WGS84 (or why it does not know)."""
+    from stages.index.georef import Georef
+
+    g = Georef.from_dict(georef)
+    if g is None:
+        why = (georef or {}).get("reason") or "the map predates georeferencing (map contract < 2.1)"
+        return f"none ({why}); localize --prior gnss is not available"
+    return (f"{g.datum} ENU origin {g.origin_lat_deg:.7f}, {g.origin_lon_deg:.7f}, {g.origin_alt_m:.1f} m; "
+            f"map yaw {g.yaw_deg:.2f} deg, offset {g.t_enu_map_m[0]:.2f}, {g.t_enu_map_m[1]:.2f}, {g.t_enu_map_m[2]:.2f} m; "
+            f"fit RMS {g.rms_m:.2f} m (max {g.max_m:.2f} m) over {g.fixes} fixes"
+            + (f", {g.outliers} outlier(s) left out" if g.outliers else ""))

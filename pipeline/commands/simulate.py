@@ -35,6 +35,8 @@ def _default_workers() -> int:
               help="MCAP chunk compression (ROS 1 bags: none or lz4; zstd writes an uncompressed bag).")
 @click.option("--no-shadows", is_flag=True, help="Skip the sun's shadow rays (faster, flatter images).")
 @click.option("--no-gps", is_flag=True, help="Do not write the noisy /gps/fix NavSatFix topic.")
+@click.option("--gnss-noise-m", type=click.FloatRange(min=0.0), default=0.0, show_default=True,
+              help="GNSS error model: slow bias of this RMS (m, Gauss-Markov) plus multipath jumps; 0 = ~1 m.")
 @click.option("--workers", type=int, default=None, help="Render processes (default: min(2, CPUs)).")
 @click.option("--preview", "preview_path", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="Also save a contact sheet PNG: a few frames with the LiDAR projected, coloured by range.")
@@ -42,7 +44,7 @@ def _default_workers() -> int:
 @click.pass_obj
 def command(ui, town, drive, out_path, seconds, length_m, speed_mps, rate_hz, odom_rate_hz, width, height,
             azimuth_res_deg, compressed, jpeg_quality, compression, no_shadows, no_gps, workers, preview_path,
-            preview_frames) -> None:
+            preview_frames, gnss_noise_m=0.0) -> None:
     """Simulate a drive through a seeded procedural town with a camera, a 64-beam LiDAR and ground truth.
 
     \b
@@ -65,7 +67,8 @@ def command(ui, town, drive, out_path, seconds, length_m, speed_mps, rate_hz, od
     cfg = SimulateConfig(town=town, drive=drive, seconds=seconds, length_m=length_m, speed_mps=speed_mps,
                          rate_hz=rate_hz, odom_rate_hz=odom_rate_hz, width=width, height=height,
                          azimuth_res_deg=azimuth_res_deg, compressed=compressed, jpeg_quality=jpeg_quality,
-                         compression=compression, shadows=not no_shadows, gps=not no_gps).validate()
+                         compression=compression, shadows=not no_shadows, gps=not no_gps,
+                         gnss_noise_m=gnss_noise_m).validate()
     t0 = time.perf_counter()
     world = build_world(cfg)
     n = len(world.lidar_ns)

@@ -257,12 +257,15 @@ def _recall_at1(ids: np.ndarray, real: RealMap, radius_m: float) -> float:
 
 
 def real_map_recall(real: RealMap, mixture: Mixture, big_spec_n: int = 1_000_000, radius_m: float = 10.0,
-                    train_size: int = 65_536, niter: int = 8, distractors: int = 0, seed: int = 0) -> dict:
+                    train_size: int = 65_536, niter: int = 8, distractors: int = 0, seed: int = 0,
+                    gnss_noise_m: float | None = 5.0) -> dict:
     """recall@1 (within ``radius_m``) of real queries: flat vs the product's compact index vs the 1M structure.
 
     The 1M structure (IVF-PQ as ``plan_index`` picks at ``big_spec_n``) cannot be trained on a few hundred
     keyframes, so it is trained on a sample of ``mixture`` (fitted to this map) and holds the real map;
-    with ``distractors`` > 0, that many mixture samples (no pose: a top-1 on one is a miss) are added too.
+    with ``distractors`` > 0, that many mixture samples (no pose: a top-1 on one is a miss) are added too,
+    and (``gnss_noise_m`` not None) the same queries are searched with a simulated GNSS prior, the
+    distractors spread over a city around the map (``stages.bench.large_map_prior``).
     """
     faiss = _faiss()
     n, input_dim = real.map_desc.shape
@@ -292,6 +295,15 @@ def real_map_recall(real: RealMap, mixture: Mixture, big_spec_n: int = 1_000_000
         ids_d = np.where(ids_d >= n, -1, ids_d)  # a distractor is no place: a miss
         out["distractors"] = distractors
         out["recall_at_1_big_index_with_distractors"] = _recall_at1(ids_d, real, radius_m)
+        if gnss_noise_m is not None:  # the same index and queries, each search gated by a simulated GNSS fix
+            from stages.bench.large_map_prior import city_positions, prior_figures
+
+            city = city_positions(distractors, real.map_xyz[:, :2].mean(axis=0), np.random.default_rng([seed, 8]))
+            all_xyz = np.concatenate([real.map_xyz, city])
+            out["prior"] = prior_figures(inner, normalise(z_q[:, :big.dim]), real.query_xyz, all_xyz, n, radius_m,
+                                         noise_m=gnss_noise_m, seed=seed)
+            out["prior"]["distractor_area_km"] = float(np.ptp(city[:, 0]) / 1e3)
+            out["prior"]["big_index_mb"] = faiss.serialize_index(inner).nbytes / 1e6
     out["recall_loss_points_compact"] = 100 * (out["recall_at_1_flat"] - out["recall_at_1_compact"])
     out["recall_loss_points_big_index"] = 100 * (out["recall_at_1_flat"] - out["recall_at_1_big_index"])
     del faiss

@@ -6,6 +6,7 @@ import pyarrow as pa
 
 from schemas.errors import InputError
 from stages.evaluate.metrics import SWEEP_THRESHOLDS_M, evaluate_queries, match_distances, correct_at
+from stages.evaluate.prior import prior_summary
 from stages.localize.poses_io import poses_metadata
 
 
@@ -60,6 +61,9 @@ def evaluate_table(table: pa.Table, threshold_m: float = 10.0, thresholds_m=SWEE
     if has_image_columns(table):
         # the same queries ranked by each image alone: what the descriptor does without the filter
         out["image_only"] = _per_protocol(query_arrays(table, "image_"), map_n, threshold_m, thresholds_m)
+    prior = prior_summary(table, threshold_m)
+    if prior is not None:
+        out["gnss_prior"] = prior
     return out
 
 

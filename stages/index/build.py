@@ -16,6 +16,7 @@ from schemas.map import DESCRIPTORS_NAME, INDEX_NAME, MANIFEST_NAME, MapManifest
 from stages.encoder.api import encode_batches
 from stages.index.faiss_index import build_compact, build_index, normalise, plan_index, save_index, spec_dict
 from stages.index.geometry import pose_columns
+from stages.index.georef import map_georef
 from stages.index.store import PublishResult, fingerprint, publish_version
 from stages.io.atomic import sha256_file
 from stages.shards.reader import decode_cell, iter_located_batches, read_meta
@@ -216,7 +217,7 @@ def build_map(
             preset=str(model_cfg.get("preset", "")), descriptor_dim=dim, index=spec_dict(spec),
             keyframe_count=n_total, drives=[s.drive for s in sets], world_frame=next(iter(frames)),
             fov=_shard_fov(sets, fov or {}), shard_sets={s.drive: s.manifest for s in sets},
-            shard_set_sha256=shas, fingerprint=fp,
+            shard_set_sha256=shas, fingerprint=fp, georef=map_georef({s.drive: s.manifest for s in sets}),
             sha256={DESCRIPTORS_NAME: sha256_file(tmp / DESCRIPTORS_NAME), INDEX_NAME: sha256_file(tmp / INDEX_NAME)},
         )
         (tmp / MANIFEST_NAME).write_text(json.dumps(manifest.to_dict(), indent=2, sort_keys=True) + "\n")

@@ -37,6 +37,7 @@ from schemas.shard import ROWS_PER_PART, SHARD_CONTRACT, SHARD_SET_CONTRACT, Key
 from stages.fov.transform import fov_transform
 from stages.ingest.fingerprint import log_fingerprint
 from stages.ingest.code_version import SHARD_CODE_VERSION
+from stages.ingest.gnss_track import gnss_track
 from stages.ingest.swap import drive_lock, recover_interrupted_swap, staging_dir, swap_in
 from stages.io.atomic import remove_stale_temps, write_json_atomic
 from stages.poses.keyframes import select_keyframes
@@ -287,6 +288,7 @@ def _write_shard_set(log_path: Path, shard_dir: Path, cfg: ModalinkConfig, drive
         if n_written == 0:
             raise InputError(f"{log_path}: every keyframe's LiDAR scan was empty; nothing to write")
         bytes_read = log.bytes_read()
+        track = gnss_track(index)
     finally:
         log.close()
 
@@ -304,6 +306,8 @@ def _write_shard_set(log_path: Path, shard_dir: Path, cfg: ModalinkConfig, drive
         "calibration_source": index.calibration_source,
         "parts": describe_parts(parts),
     }
+    if track is not None:
+        manifest["gnss_track"] = track  # build-map georeferences the map with it
     (shard_dir / PROGRESS).unlink(missing_ok=True)
     write_json_atomic(shard_dir / MANIFEST, manifest)
     return IngestResult(drive_id, shard_dir, n_written, manifest["skipped"], bytes_read,

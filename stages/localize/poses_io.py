@@ -7,7 +7,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from schemas.errors import InputError
-from schemas.poses import POSES_CONTRACT, IMAGE_COLS, POSES_SCHEMA, REQUIRED_COLS
+from schemas.poses import POSES_CONTRACT, IMAGE_COLS, POSES_SCHEMA, PRIOR_COLS, REQUIRED_COLS
 from schemas.versioning import read_metadata_version
 from stages.io.atomic import atomic_path
 
@@ -18,7 +18,7 @@ def poses_table(columns: dict, metadata: dict[str, str]) -> pa.Table:
     The optional ``image_*`` columns (sequence filter only) are null when not given.
     """
     n = len(next(iter(columns.values()))) if columns else 0
-    columns = {**{c: [None] * n for c in IMAGE_COLS}, **columns}
+    columns = {**{c: [None] * n for c in IMAGE_COLS + PRIOR_COLS}, **columns}
     meta = {**POSES_SCHEMA.metadata, **{f"modalink.{k}".encode(): str(v).encode() for k, v in metadata.items()}}
     return pa.table(columns, schema=POSES_SCHEMA.with_metadata(meta))
 

@@ -26,6 +26,7 @@ from stages.encoder.api import encode_batches
 from stages.index.geometry import pose_columns
 from stages.index.loaded import LoadedMap
 from stages.localize.poses_io import poses_table
+from stages.localize.prior import PriorParams, columns_with_prior, gated_index, plan_prior
 from stages.localize.sequence import SequenceParams, filter_matches, map_chains
 
 
@@ -141,6 +142,8 @@ def localize_log(
     sequence: SequenceParams | None = None,
     on_total: Callable[[int], None] | None = None,
     on_progress: Callable[[int], None] | None = None,
+    prior: str = "none",
+    prior_params: PriorParams | None = None,
 ) -> tuple[dict[str, list], list[str]]:
     """Localize one drive log's camera images; returns poses columns (see schemas/poses.py) and warnings."""
     from stages.fov.transform import crop_camera_image
@@ -154,6 +157,10 @@ def localize_log(
             raise CalibrationError(f"{log_path}: no camera intrinsics (CameraInfo or KITTI calib_cam_to_cam.txt); "
                                    "localize needs them for the FoV crop")
         plan = plan_queries(index, lmap, every, keyframes_m)
+        prior_params = prior_params or PriorParams()
+        qprior, prior_warnings = plan_prior(index, plan.stamps_ns, lmap, prior, prior_params)
+        plan.warnings.extend(prior_warnings)
+        gated_all: list[tuple[np.ndarray, np.ndarray]] = []
         if on_total is not None:
             on_total(len(plan.cam_idx))
         K = np.asarray(index.camera_calibration.K, dtype=np.float64)
@@ -178,6 +185,10 @@ def localize_log(
         # pipelined over the executor's workers when the encoder is pooled (same bits per batch)
         for n, d in encode_batches(encoder, "rgb", crops()):
             s, i = lmap.search(np.asarray(d, dtype=np.float32), k_search)
+            if qprior is not None:  # the same images, searched again inside each one's GNSS gate
+                rows = np.arange(len(s)) + sum(len(x) for x in ids_all)
+                radii = np.where(qprior.usable[rows], qprior.radius_m[rows], np.nan)
+                gated_all.append(gated_index(lmap).search(np.asarray(d, np.float32), qprior.xyz[rows], radii, k_search))
             scores_all.append(s)
             ids_all.append(i)
             if on_progress is not None:
@@ -188,7 +199,8 @@ def localize_log(
     ids = np.concatenate(ids_all) if ids_all else np.zeros((0, k_search), np.int64)
     if len(ids) != len(plan.cam_idx):
         raise InputError(f"{log_path}: read {len(ids)} of {len(plan.cam_idx)} query images; the log is truncated")
-    return result_columns(plan, lmap, scores, ids, sequence, keep=k), plan.warnings
+    gated = (np.concatenate([g[0] for g in gated_all]), np.concatenate([g[1] for g in gated_all])) if gated_all else None
+    return columns_with_prior(plan, lmap, scores, ids, gated, qprior, prior_params, sequence, k, result_columns), plan.warnings
 
 
 def sequence_filter(plan: QueryPlan, lmap: LoadedMap, scores: np.ndarray, ids: np.ndarray,

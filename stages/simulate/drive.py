@@ -22,13 +22,15 @@ from stages.simulate.appearance import lighting_for_drive
 from stages.simulate.camera import CameraModel, CameraRenderer
 from stages.simulate.geometry import MeshParts
 from stages.simulate.lidar import LidarModel, LidarScanner
+from stages.index.georef import enu_to_geodetic
+from stages.simulate.gnss import GnssError
 from stages.simulate.route import Trajectory, drive_plan, lane_path, trajectory
 from stages.simulate.scene import Scene
 from stages.simulate.town import Town, build_town, parked_cars
 
 T0_NS = 1_700_000_000_000_000_000  # 2023-11-14; drive N starts N days later
 GPS_ORIGIN_DEG = (49.0110, 8.4160)  # lat, lon of the map origin (a plausible city, KITTI's)
-EARTH_R_M = 6378137.0
+GPS_ORIGIN_ALT_M = 115.0  # ellipsoidal altitude of the map origin
 
 # Mounting, KITTI-like: LiDAR 1.73 m up, camera 1.65 m up and 0.27 m ahead of it, pitched down 1 deg.
 R_BASE_OPTICAL = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])  # z fwd, x right, y down
@@ -66,6 +68,7 @@ class SimulateConfig:
     compression: str = "zstd"  # MCAP chunk compression: none | lz4 | zstd (ROS 1 bags: none | lz4)
     shadows: bool = True
     gps: bool = True
+    gnss_noise_m: float = 0.0  # > 0: GNSS bias RMS (m) with multipath jumps (stages/simulate/gnss.py); 0: ~1 m legacy error
     camera_offset_ms: float = 4.0
 
     def validate(self) -> "SimulateConfig":
@@ -233,8 +236,7 @@ def write_drive(world: DriveWorld, sink, workers: int = 1,
     K = world.camera.model.K
     frames = iter_frames(world, workers)
     current: dict[int, tuple] = {}
-    gps_rng = np.random.default_rng([c.town, c.drive, 9])
-    gps_bias = np.zeros(2)
+    gnss = GnssError(c.gnss_noise_m, np.random.default_rng([c.town, c.drive, 9]))
 
     def put(topic: str, msgtype: str, stamp: int, msg) -> None:
         sink.write(topic, msgtype, stamp, msg)
@@ -267,12 +269,10 @@ def write_drive(world: DriveWorld, sink, workers: int = 1,
             put(TOPICS["tf"], M.TF, stamp, b.tf([b.transform(stamp, FRAMES["world"], FRAMES["base"], T)]))
         elif kind == 2:
             T = world.T_world_base(stamp)[0]
-            gps_bias = 0.98 * gps_bias + gps_rng.normal(0.0, 0.15, 2)  # slowly wandering error, ~1 m
-            x, y = T[:2, 3] + gps_bias + gps_rng.normal(0.0, 0.5, 2)
-            lat0, lon0 = GPS_ORIGIN_DEG
-            lat = lat0 + np.degrees(y / EARTH_R_M)
-            lon = lon0 + np.degrees(x / (EARTH_R_M * np.cos(np.radians(lat0))))
-            put(TOPICS["gps"], M.NAVSATFIX, stamp, b.navsat(stamp, lat, lon, 115.0, 1.5, FRAMES["gps"]))
+            err, sigma_m = gnss.step(world.t_s(stamp))
+            # the map frame's x is East, y North, about GPS_ORIGIN_DEG (exact WGS84, not a sphere)
+            lat, lon, alt = enu_to_geodetic(T[:3, 3] + err, (*GPS_ORIGIN_DEG, GPS_ORIGIN_ALT_M))
+            put(TOPICS["gps"], M.NAVSATFIX, stamp, b.navsat(stamp, float(lat[0]), float(lon[0]), float(alt[0]), sigma_m, FRAMES["gps"]))
         elif kind == 3:
             _rgb, xyz, inten = frame(i)
             put(TOPICS["lidar"], M.POINTCLOUD2, stamp, b.cloud(stamp, xyz, inten, FRAMES["lidar"]))

@@ -32,6 +32,7 @@ class IndexBuilder:
         self.camera_info = None
         self.pose_msgs: list[tuple[int, object]] = []
         self.imu_msgs: list[tuple[int, object]] = []
+        self.gnss_msgs: list[tuple[int, object]] = []
         self.skipped: dict[str, int] = {}
         self.warnings: list[str] = []
         self.stamp_policy = "error"  # source.backwards_stamps, set by finish()
@@ -41,7 +42,7 @@ class IndexBuilder:
         """Topics whose messages the reader must decode and pass to :meth:`add_light`."""
         r = self.roles
         out = set(r.tf_topics)
-        for t in (r.camera_info, r.pose, r.imu if r.pose_kind == tp.NAVSATFIX else None):
+        for t in (r.camera_info, r.pose, r.imu if r.pose_kind == tp.NAVSATFIX else None, r.gnss):
             if t:
                 out.add(t)
         return out
@@ -63,6 +64,8 @@ class IndexBuilder:
             self.pose_msgs.append((dec.header_stamp_ns(msg, log_time_ns), msg))
         if topic == r.imu and r.pose_kind == tp.NAVSATFIX:
             self.imu_msgs.append((dec.header_stamp_ns(msg, log_time_ns), msg))
+        if topic == r.gnss:
+            self.gnss_msgs.append((dec.header_stamp_ns(msg, log_time_ns), msg))
 
     def add_heavy(self, topic: str, ordinal: int, stamp_ns: int, handle, frame_id: str | None = None) -> None:
         """Feed the stamp of one heavy message not decoded (``ordinal``: its position in the topic)."""
@@ -271,11 +274,24 @@ class IndexBuilder:
                 T_w = self._lookup(wf, poses.world_frame, first)
                 poses.T_world_body = T_w[None] @ poses.T_world_body
                 poses.world_frame = wf
+        gnss = self._gnss()
         return DriveIndex(
             log_path=Path(log_path), drive_id=drive_id, camera_topic=r.camera, lidar_topic=r.lidar,
             pose_source=poses.source if poses is not None else None, camera=camera, lidar=lidar, poses=poses,
             camera_calibration=calib, T_body_cam=T_body_cam, T_cam_lidar=T_cam_lidar, skipped=dict(self.skipped),
-            warnings=list(self.warnings), calibration_source=calib_source)
+            warnings=list(self.warnings), calibration_source=calib_source, gnss=gnss)
+
+    def _gnss(self):
+        """The GNSS fixes (prior), its one warning line counted among the index's warnings."""
+        from stages.sources.gnss import navsat_fixes
+
+        if not self.roles.gnss:
+            return None
+        fixes = navsat_fixes(self.gnss_msgs, self.roles.gnss)
+        line = fixes.warning()
+        if line and self.roles.gnss != self.roles.pose:  # the pose source already warned about its own fixes
+            self.warnings.append(line)
+        return fixes
 
 
 __all__ = ["IndexBuilder"]

@@ -22,6 +22,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from schemas.errors import CalibrationError, InputError
+from stages.sources.gnss import oxts_fixes
 from stages.sources.records import CameraCalibration, DriveIndex, PoseSamples, SensorRef, TopicInfo
 from stages.sources.stamp_order import keep_in_order
 
@@ -179,7 +180,7 @@ class KittiDriveLog:
             lid_files, lid_st = self._sensor("velodyne_points", "bin")
             lidar = self._refs("velodyne_points", lid_files, lid_st, skipped, warnings, policy)
         ox = self._sensor("oxts", "txt", required=need_lidar)
-        poses = None
+        poses = gnss = None
         if ox is not None:
             ox_files, ox_st = ox
             rows = []
@@ -195,6 +196,9 @@ class KittiDriveLog:
             st, T = ox_st[keep], T[keep]
             poses = PoseSamples(stamps_ns=st[keep], T_world_body=T[keep], world_frame="kitti_oxts_first",
                                 body_frame="imu", source="oxts")
+            gnss = oxts_fixes(ox_st, rows)
+            if gnss.warning():
+                warnings.append(gnss.warning())
         calib_dir = self.path.parent if (self.path.parent / CALIB_FILES[0]).is_file() else self.path
         calib, T_cam2_velo, T_velo_imu = kitti_calibration(calib_dir)
         T_body_cam = np.linalg.inv(T_cam2_velo @ T_velo_imu)  # T_imu_cam2
@@ -204,7 +208,7 @@ class KittiDriveLog:
             camera=camera, lidar=lidar, poses=poses, camera_calibration=calib, T_body_cam=T_body_cam,
             # the calibration files are there either way: a camera-only read (localize) crops like ingest
             T_cam_lidar=T_cam2_velo, skipped=skipped, warnings=warnings,
-            calibration_source="calib_cam_to_cam.txt + calib_velo_to_cam.txt + calib_imu_to_velo.txt")
+            calibration_source="calib_cam_to_cam.txt + calib_velo_to_cam.txt + calib_imu_to_velo.txt", gnss=gnss)
 
     def read_images(self, refs: list[SensorRef]) -> Iterator[tuple[SensorRef, np.ndarray]]:
         """Yield ``(ref, rgb)`` (H, W, 3) uint8 from the PNGs."""

@@ -81,6 +81,7 @@ class DriveIndex:
     skipped: dict[str, int] = field(default_factory=dict)  # reason -> count
     warnings: list[str] = field(default_factory=list)
     calibration_source: str = ""  # e.g. '/tf_static' or 'calib_velo_to_cam.txt'
+    gnss: Any = None  # stages.sources.gnss.GnssFixes of the log's GNSS (NavSatFix, OXTS), None without one
 
 
 class DriveLog(Protocol):

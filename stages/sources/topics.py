@@ -41,6 +41,7 @@ class Roles:
     pose_kind: str | None
     tf_topics: tuple[str, ...]
     imu: str | None
+    gnss: str | None = None  # NavSatFix topic read as the GNSS prior (whatever the pose source)
 
 
 def _is_type(msgtype: str, types: str) -> bool:
@@ -137,5 +138,7 @@ def select_roles(topics: list[TopicInfo], config, log_name: str, need_lidar: boo
                 pose_kind = kind
                 break
     imus = by_type.get(IMU, [])
+    fixes = by_type.get(NAVSATFIX, [])
+    gnss = pose if pose_kind == NAVSATFIX else (fixes[0] if fixes else None)
     return Roles(camera=camera, camera_type=camera_type, camera_info=camera_info, lidar=lidar, pose=pose,
-                 pose_kind=pose_kind, tf_topics=tf_topics, imu=imus[0] if imus else None)
+                 pose_kind=pose_kind, tf_topics=tf_topics, imu=imus[0] if imus else None, gnss=gnss)

@@ -49,12 +49,13 @@ def T_at(x_m: float, y_m: float = 0.0) -> np.ndarray:
 
 
 def write_drive(shards_dir: Path, drive: str, places: list[int], world_frame: str = "map", spacing_m: float = 5.0,
-                fov: dict | None = None) -> Path:
-    """One drive's shard folder: keyframe k shows ``place_depth(places[k])`` at x = places[k] * spacing."""
+                fov: dict | None = None, shown: list[int] | None = None) -> Path:
+    """One drive's shard folder: keyframe k shows ``place_depth(places[k])`` at x = places[k] * spacing
+    (``shown``: the places the keyframes show instead, e.g. a street that repeats itself)."""
     folder = Path(shards_dir) / drive
     recs = []
     for k, p in enumerate(places):
-        depth = place_depth(p)
+        depth = place_depth(p if shown is None else shown[k])
         T = T_at(p * spacing_m)
         recs.append(KeyframeRecord(
             drive_id=drive, keyframe_index=k, frame_index=k, stamp_ns=(k + 1) * 10**9, lidar_stamp_ns=(k + 1) * 10**9,

@@ -53,7 +53,7 @@ def test_build_map_cli_then_localize_revisit(env, run_cli):
     assert np.all(np.asarray(t.column("score").to_pylist()) > 0.99)
     meta = poses_metadata(t)
     assert (meta["map_name"], meta["map_version"], meta["map_keyframes"], meta["top_k"]) == ("default", "v0001", "12", "3")
-    assert pq.ParquetFile(poses).schema_arrow.metadata[b"modalink.schema_version"] == b"1.1"
+    assert pq.ParquetFile(poses).schema_arrow.metadata[b"modalink.schema_version"] == b"1.2"
 
     code, out, err = run_cli("evaluate", str(poses), "--out", str(root / "ev"))
     assert code == 0, err
