@@ -125,11 +125,13 @@ class GatedIndex:
 
 
 def fuse(global_scores: np.ndarray, global_ids: np.ndarray, gated_scores: np.ndarray, gated_ids: np.ndarray,
-         positions: np.ndarray, prior: QueryPrior, use: np.ndarray, params: PriorParams, k: int):
+         positions: np.ndarray, prior: QueryPrior, use: np.ndarray, params: PriorParams, k: int,
+         doubted: np.ndarray | None = None):
     """Per query: the gate's and the global search's candidates ranked by score minus the prior's cost.
 
-    Rows where ``use`` is False keep the global lists unchanged. Returns (scores, ids) with ``k`` columns
-    (the fused score: what the sequence smoother takes as evidence).
+    Rows where ``use`` is False keep the global lists unchanged; ``doubted`` rows keep their gate but
+    pay no cost (a fix the smoothed path disagrees with). Returns (scores, ids) with ``k`` columns (the
+    fused score: what the sequence smoother takes as evidence).
     """
     Q = len(global_ids)
     out_s = np.full((Q, k), -np.inf, np.float32)
@@ -146,7 +148,8 @@ def fuse(global_scores: np.ndarray, global_ids: np.ndarray, gated_scores: np.nda
         ids, first = np.unique(ids, return_index=True)  # a view in both lists: same score
         s = s[first]
         d = np.linalg.norm(positions[ids, :2] - prior.xyz[n, :2], axis=1)
-        fused = s - params.weight * np.minimum((d / prior.cost_scale()[n]) ** 2, PENALTY_CAP)
+        weight = 0.0 if doubted is not None and doubted[n] else params.weight
+        fused = s - weight * np.minimum((d / prior.cost_scale()[n]) ** 2, PENALTY_CAP)
         top = np.argsort(-fused, kind="stable")[:k]
         out_s[n, :len(top)], out_i[n, :len(top)] = fused[top], ids[top]
     return out_s, out_i
@@ -159,11 +162,14 @@ def gate_rejected(global_scores: np.ndarray, gated_scores: np.ndarray, params: P
     return ~np.isfinite(best) | (best < gbest - params.fallback_margin)
 
 
-def outlier_fixes(prior: QueryPrior, estimate_xyz: np.ndarray, params: PriorParams) -> np.ndarray:
-    """(Q,) True where the fix lies further from the smoothed estimate than ``outlier_m`` (default 2 x radius)."""
+def outlier_fixes(prior: QueryPrior, estimate_xyz: np.ndarray, params: PriorParams) -> tuple[np.ndarray, np.ndarray]:
+    """(outliers, doubted) (Q,): fixes further from the smoothed estimate than ``outlier_m`` (default
+    2 x radius: the gate cannot hold the place, search globally), or than 2 x the cost scale (the gate
+    can: keep it, drop the cost -- a multipath jump must not pull the path)."""
     limit = params.outlier_m if params.outlier_m > 0 else 2.0 * prior.radius_m
     d = np.linalg.norm(prior.xyz[:, :2] - np.asarray(estimate_xyz)[:, :2], axis=1)
-    return prior.usable & (d > limit)
+    out = prior.usable & (d > limit)
+    return out, prior.usable & ~out & (d > 2.0 * prior.cost_scale())
 
 
 def prior_columns(prior: QueryPrior, used: np.ndarray, estimate_xyz: np.ndarray, gt_xyz: np.ndarray | None,
@@ -243,10 +249,10 @@ def columns_with_prior(plan, lmap, scores: np.ndarray, ids: np.ndarray, gated: t
     use = prior.usable & ~gate_rejected(scores, gated[0], params)
     cols = result_columns(plan, lmap, *fuse(scores, ids, *gated, lmap.positions, prior, use, params, k), sequence, keep=keep)
     if sequence is not None and getattr(sequence, "window", 0) > 0:
-        far = outlier_fixes(prior, _xyz(cols), params) & use
-        if far.any():  # fixes the whole drive's path disagrees with: their queries search the whole map
+        far, doubted = outlier_fixes(prior, _xyz(cols), params)
+        if (far & use).any() or (doubted & use).any():  # fixes the whole drive's path disagrees with
             use &= ~far
-            cols = result_columns(plan, lmap, *fuse(scores, ids, *gated, lmap.positions, prior, use, params, k),
+            cols = result_columns(plan, lmap, *fuse(scores, ids, *gated, lmap.positions, prior, use, params, k, doubted & use),
                                   sequence, keep=keep)
     gt = np.array([[np.nan if v is None else v for v in cols[c]] for c in ("gt_x", "gt_y", "gt_z")]).T if q else None
     if gt is not None and not np.isfinite(gt).any():

@@ -79,3 +79,31 @@ def test_kitti_oxts_fixes_and_their_accuracy():
     assert g.source == "oxts" and len(g) == len(idx.poses.stamps_ns)
     assert 49.0 < g.lat_deg.min() < g.lat_deg.max() < 49.1 and 8.4 < g.lon_deg.min() < 8.5
     assert 0.0 < np.median(g.sigma_m) < 1.0  # OXTS pos_accuracy: RTK-grade, decimetres
+
+
+@pytest.mark.skipif(not KITTI.is_dir(), reason="KITTI raw drive 0013 not present in /work/shared/data")
+def test_kitti_track_georeferences_its_own_poses_and_the_prior_lands_on_them():
+    from stages.index.georef import Georef, map_georef
+    from stages.ingest.gnss_track import gnss_track
+    from stages.localize.prior import PriorParams, query_prior
+    from stages.sources.open import open_log
+
+    log = open_log(KITTI)
+    try:
+        idx = log.index(None, need_lidar=False)
+    finally:
+        log.close()
+    track = gnss_track(idx, step_m=5.0)
+    assert track["source"] == "oxts" and track["world_frame"] == "kitti_oxts_first"
+    assert 15 <= len(track["x"]) <= len(idx.gnss)  # thinned to one fix per 5 m of travel
+    geo = map_georef({"kitti": {"gnss_track": track}})
+    g = Georef.from_dict(geo)
+    assert g.rms_m < 0.1  # OXTS poses are the fixes themselves (Mercator vs ENU differ by centimetres)
+
+    class _Map:  # what query_prior reads of a map: positions
+        positions = idx.poses.T_world_body[:, :3, 3]
+
+    prior = query_prior(idx.gnss, idx.poses.stamps_ns, g, _Map.positions, PriorParams(), "kitti", "kitti")
+    assert prior.usable.all() and prior.warnings == []
+    np.testing.assert_allclose(prior.xyz[:, :2], _Map.positions[:, :2], atol=0.15)
+    assert np.all(prior.radius_m == 50.0)  # RTK-grade sigma: the configured radius
