@@ -20,7 +20,18 @@ Version history:
     1.0 -- first version.
     1.1 -- adds the nullable ``image_*`` columns (per-image match under the sequence filter) and the
            ``modalink.sequence_window`` metadata; 1.0 files still read (the columns are then absent).
-    1.2 -- GNSS prior (``localize --prior``): ``prior_used`` (the query's search was gated to its fix),
+    1.2 -- views and headings (maps of several views per keyframe): ``view_yaw_deg`` of the matched map
+           view, ``heading_deg`` (the estimate's heading: the matched view pose's yaw about the world's up
+           axis, deg counter-clockwise from world x), ``gt_heading_deg``, ``heading_error_deg`` (absolute
+           wrapped difference of the two, [0, 180]), ``gt_heading_to_map_deg`` (true heading against the
+           nearest map keyframe's real camera: what ``evaluate`` splits by), and the same for the image's
+           own match (``image_view_yaw_deg``, ``image_heading_deg``, ``image_heading_error_deg``); all
+           nullable. Metadata ``modalink.sequence_window`` is the window used (derived from the query
+           rate by default), ``modalink.sequence_windows`` JSON per drive. ``modalink.map_keyframes``
+           counts places (distinct keyframes: recall@1 %'s M), ``modalink.map_rows`` the index rows (one
+           per keyframe and view). 1.0 and 1.1 files still read
+           (the columns are then absent; ``evaluate`` leaves their rows out of the heading figures).
+    1.3 -- GNSS prior (``localize --prior``): ``prior_used`` (the query's search was gated to its fix),
            ``prior_radius_m`` (the gate), ``gnss_x/y/z`` (the fix in the map frame), ``gnss_estimate_m``
            (horizontal distance fix -> estimate), ``gnss_error_m`` (fix -> ground truth: the GNSS-only
            baseline) and ``noprior_error_m`` (the image's global top-1 error: recall without the prior);
@@ -33,7 +44,7 @@ import pyarrow as pa
 
 from schemas.versioning import ContractVersion
 
-POSES_CONTRACT = ContractVersion("modalink.poses", 1, 2)
+POSES_CONTRACT = ContractVersion("modalink.poses", 1, 3)
 
 PROTOCOL_REVISIT = "revisit"
 PROTOCOL_SAME = "same-traversal"
@@ -73,7 +84,16 @@ POSES_SCHEMA = pa.schema(
         pa.field("image_topk_y", pa.list_(_f64), nullable=True),
         pa.field("image_topk_z", pa.list_(_f64), nullable=True),
         pa.field("image_error_m", _f64, nullable=True),
-        # 1.2: the GNSS prior
+        # 1.2: the matched view and the headings (deg, about the world's up axis; see stages/localize/heading.py)
+        pa.field("view_yaw_deg", pa.float32(), nullable=True),
+        pa.field("heading_deg", _f64, nullable=True),
+        pa.field("gt_heading_deg", _f64, nullable=True),
+        pa.field("heading_error_deg", _f64, nullable=True),
+        pa.field("gt_heading_to_map_deg", _f64, nullable=True),
+        pa.field("image_view_yaw_deg", pa.float32(), nullable=True),
+        pa.field("image_heading_deg", _f64, nullable=True),
+        pa.field("image_heading_error_deg", _f64, nullable=True),
+        # 1.3: the GNSS prior
         pa.field("prior_used", pa.bool_(), nullable=True),
         pa.field("prior_radius_m", _f64, nullable=True),
         *[pa.field(c, _f64, nullable=True) for c in ("gnss_x", "gnss_y", "gnss_z")],
@@ -88,5 +108,7 @@ IMAGE_COLS = ("image_match_id", "image_score", "image_topk_ids", "image_topk_x",
               "image_error_m")
 PRIOR_COLS = ("prior_used", "prior_radius_m", "gnss_x", "gnss_y", "gnss_z", "gnss_estimate_m", "gnss_error_m",
               "noprior_error_m")
-#: columns every readable poses file has (1.0); the 1.1 ``image_*`` and 1.2 prior columns may be absent
-REQUIRED_COLS = tuple(f.name for f in POSES_SCHEMA if f.name not in IMAGE_COLS + PRIOR_COLS)
+HEADING_COLS = ("view_yaw_deg", "heading_deg", "gt_heading_deg", "heading_error_deg", "gt_heading_to_map_deg",
+                "image_view_yaw_deg", "image_heading_deg", "image_heading_error_deg")
+#: columns every readable poses file has (1.0); the 1.1 ``image_*``, 1.2 heading and 1.3 prior columns may be absent
+REQUIRED_COLS = tuple(f.name for f in POSES_SCHEMA if f.name not in IMAGE_COLS + HEADING_COLS + PRIOR_COLS)

@@ -25,9 +25,11 @@ from stages.evaluate.metrics import one_percent_n
 from stages.encoder.api import encode_batches
 from stages.index.geometry import pose_columns
 from stages.index.loaded import LoadedMap
+from stages.localize.heading import heading_columns
 from stages.localize.poses_io import poses_table
 from stages.localize.prior import PriorParams, columns_with_prior, gated_index, plan_prior
 from stages.localize.sequence import SequenceParams, filter_matches, map_chains
+from stages.localize.window import DERIVED, WindowChoice, derived_window
 
 
 
@@ -123,9 +125,22 @@ def crop_reference(index) -> np.ndarray | None:
     return None
 
 
-def stored_k(top_k: int, map_keyframes: int) -> int:
-    """How many matches a row keeps: the asked top-k, at least 10 and recall@1 %'s N, at most the map."""
-    return int(min(map_keyframes, max(top_k, 10, one_percent_n(map_keyframes))))
+def stored_k(top_k: int, map_keyframes: int, map_rows: int | None = None) -> int:
+    """How many matches a row keeps: the asked top-k, at least 10 and recall@1 %'s N, at most the map's rows."""
+    rows = map_keyframes if map_rows is None else map_rows
+    return int(min(rows, max(top_k, 10, one_percent_n(map_keyframes))))
+
+
+def map_places(lmap: LoadedMap) -> int:
+    """Distinct keyframes (drive, keyframe index) of a map: its rows counted once per place, not per view.
+
+    recall@1 %'s N is 1 % of the places: a two-view map does not get a twice as lenient N.
+    """
+    if len(lmap.drive) == 0:
+        return 0
+    _, drive_rank = np.unique(np.asarray(lmap.drive).astype(str), return_inverse=True)
+    key = drive_rank.ravel().astype(np.int64) * (int(np.max(lmap.keyframe_index)) + 1) + lmap.keyframe_index
+    return int(len(np.unique(key)))
 
 
 def localize_log(
@@ -144,8 +159,12 @@ def localize_log(
     on_progress: Callable[[int], None] | None = None,
     prior: str = "none",
     prior_params: PriorParams | None = None,
+    on_window: Callable[[WindowChoice], None] | None = None,
 ) -> tuple[dict[str, list], list[str]]:
-    """Localize one drive log's camera images; returns poses columns (see schemas/poses.py) and warnings."""
+    """Localize one drive log's camera images; returns poses columns (see schemas/poses.py) and warnings.
+
+    ``sequence.window`` -1 is derived from this drive's query rate (``on_window`` hears the choice).
+    """
     from stages.fov.transform import crop_camera_image
     from stages.sources.open import open_log
 
@@ -161,10 +180,11 @@ def localize_log(
         qprior, prior_warnings = plan_prior(index, plan.stamps_ns, lmap, prior, prior_params)
         plan.warnings.extend(prior_warnings)
         gated_all: list[tuple[np.ndarray, np.ndarray]] = []
+        sequence = resolve_window(sequence, plan, lmap, on_window)
         if on_total is not None:
             on_total(len(plan.cam_idx))
         K = np.asarray(index.camera_calibration.K, dtype=np.float64)
-        k = stored_k(top_k, lmap.manifest.keyframe_count)
+        k = stored_k(top_k, map_places(lmap), lmap.manifest.keyframe_count)
         # the sequence filter weighs deeper per-image lists than the stored top-k
         k_search = min(lmap.manifest.keyframe_count, max(k, sequence.search_k)) if sequence and sequence.window > 0 else k
         refs = [index.camera[i] for i in plan.cam_idx]
@@ -203,12 +223,58 @@ def localize_log(
     return columns_with_prior(plan, lmap, scores, ids, gated, qprior, prior_params, sequence, k, result_columns), plan.warnings
 
 
+def resolve_window(sequence: SequenceParams | None, plan: QueryPlan, lmap: LoadedMap,
+                   on_window: Callable[[WindowChoice], None] | None = None) -> SequenceParams | None:
+    """``sequence`` for this drive: window -1 derived from its query rate (stages/localize/window.py), 0 None.
+
+    ``on_window`` hears the window used (and, when derived, the rate and spacing it came from).
+    """
+    from dataclasses import replace
+
+    if sequence is None or sequence.window == 0:
+        return None
+    if sequence.window > 0:
+        choice = WindowChoice(frames=sequence.window)
+    elif sequence.window == DERIVED:
+        spacing = map_chains(lmap.drive, lmap.keyframe_index, lmap.positions, gap=0,
+                             view_yaw_deg=lmap.view_yaw_deg).spacing_m
+        choice = derived_window(plan.stamps_ns, spacing, sequence.window_keyframes, sequence.typical_speed_mps)
+        sequence = replace(sequence, window=choice.frames)
+    else:
+        raise ConfigError(f"sequence window {sequence.window}: give -1 (derived from the frame rate) or >= 0 frames")
+    if on_window is not None:
+        on_window(choice)
+    return sequence
+
+
+def empty_view_rows(lmap: LoadedMap, max_empty: float) -> np.ndarray:
+    """(N,) bool: rows of a (drive, view) whose depth images are on average at least ``max_empty`` empty.
+
+    A LiDAR that does not see 360 deg leaves some views (nearly) empty: their descriptors are alike at
+    every keyframe, so as evidence they would hold the smoother still on one of them. From the manifest's
+    ``view_empty_fraction``; maps without it (1.x) have none.
+    """
+    frac = lmap.manifest.view_empty_fraction or {}
+    out = np.zeros(len(lmap.drive), bool)
+    for drive, views in frac.items():
+        for yaw, share in views.items():
+            try:
+                yaw_deg, share = float(yaw), float(share)
+            except (TypeError, ValueError):
+                continue  # an unreadable entry: the view stays evidence, as in a map without the figures
+            if share >= max_empty:
+                out |= (lmap.drive == drive) & np.isclose(lmap.view_yaw_deg, yaw_deg)
+    return out
+
+
 def sequence_filter(plan: QueryPlan, lmap: LoadedMap, scores: np.ndarray, ids: np.ndarray,
                     params: SequenceParams) -> tuple[np.ndarray, np.ndarray]:
     """The sequence filter's (scores, ids) for one drive's per-image search results (same shapes)."""
     band_gap = params.max_band + 1  # drives never touch: a band cannot reach across the gap
-    chains = map_chains(lmap.drive, lmap.keyframe_index, lmap.positions, gap=band_gap)
-    f_ids, f_scores = filter_matches(ids, scores, plan.stamps_ns, chains, params, k=ids.shape[1])
+    chains = map_chains(lmap.drive, lmap.keyframe_index, lmap.positions, gap=band_gap, view_yaw_deg=lmap.view_yaw_deg)
+    empty = empty_view_rows(lmap, params.max_view_empty)
+    evidence_ids = np.where((ids >= 0) & ~empty[np.maximum(ids, 0)], ids, -1) if empty.any() else ids
+    f_ids, f_scores = filter_matches(evidence_ids, scores, plan.stamps_ns, chains, params, k=ids.shape[1])
     return f_scores, f_ids
 
 
@@ -261,6 +327,7 @@ def result_columns(plan: QueryPlan, lmap: LoadedMap, scores: np.ndarray, ids: np
         for c in (*GT_COLS, "error_m", "gt_nearest_map_m"):
             cols[c] = [None] * q
     cols.update(_image_columns(lmap, image, gt, q))
+    cols.update(heading_columns(lmap.pose, lmap.view_yaw_deg, best, gt, None if image is None else image[1][:, 0]))
     return cols
 
 
@@ -294,9 +361,20 @@ def concat_columns(parts: list[dict[str, list]]) -> dict[str, list]:
 
 
 def build_poses_table(columns: dict[str, list], lmap: LoadedMap, top_k: int, sequence_window: int = 0,
-                      sequence_mode: str = ""):
-    """The poses table with file metadata (map name, version, keyframes, asked top-k, sequence window and mode)."""
+                      sequence_mode: str = "", sequence_windows: dict[str, int] | None = None):
+    """The poses table with file metadata (map name, version, keyframes, asked top-k, sequence window and mode).
+
+    ``sequence_windows``: the window each drive used (derived ones differ with the frame rate); the
+    ``sequence_window`` entry is then the largest of them.
+    """
+    import json
+
     m = lmap.manifest
-    return poses_table(columns, {"map_name": m.name, "map_version": m.version,
-                                 "map_keyframes": m.keyframe_count, "top_k": top_k,
-                                 "sequence_window": sequence_window, "sequence_mode": sequence_mode})
+    # map_keyframes: places (recall@1 %'s M); map_rows: index rows, one per (keyframe, view)
+    meta = {"map_name": m.name, "map_version": m.version, "map_keyframes": map_places(lmap), "map_rows": m.keyframe_count,
+            "top_k": top_k,
+            "sequence_window": max(sequence_windows.values()) if sequence_windows else sequence_window,
+            "sequence_mode": sequence_mode}
+    if sequence_windows:
+        meta["sequence_windows"] = json.dumps(sequence_windows, sort_keys=True)
+    return poses_table(columns, meta)

@@ -8,9 +8,12 @@ camera frames must match map keyframes that are close along a mapped drive. This
 
     a_t(m) = e_t(m) + max( gamma * max_{|j| <= J_t} (a_{t-1}(m + j) - c |j|),   gamma * max_m' a_{t-1}(m') - jump )
 
-- States m are the map keyframes, ordered along each mapped drive (keyframe index); moving j steps along
-  the same drive is free, jumping anywhere else (the car left the mapped route, or the filter was wrong)
-  costs ``jump``. Both directions are allowed, so a drive that traverses the map backwards also works.
+- States m are the map rows (one per keyframe and view), laid out as one chain per (mapped drive, view)
+  in keyframe-index order; moving j steps along a chain is free, jumping anywhere else (another drive,
+  another view of the same keyframe, the car left the mapped route, or the filter was wrong) costs
+  ``jump``. The band and both costs depend on |j| only, so moving backwards along a chain is exactly as
+  cheap as moving forwards: a car driving against the mapped direction follows the 180 deg view's chain
+  at decreasing keyframe indices.
 - ``J_t`` is how many keyframes the car can pass between two queries: ``max_speed_mps * dt / spacing``,
   from the query stamps and the map's median keyframe spacing, so no odometry is needed.
 - ``e_t(m)`` is the evidence of query t for keyframe m from its top-k list only, scaled per query to
@@ -54,7 +57,7 @@ NEG = -1e9
 class SequenceParams:
     """Filter settings: look-back window (frames), jump cost, speed bound for the motion band."""
 
-    window: int = 20
+    window: int = 20  # -1: derived per drive from its query rate and the map's spacing (stages/localize/window.py)
     jump: float = 4.0
     max_speed_mps: float = 20.0
     max_band: int = 25  # at most this many keyframes passed between two queries (slow rates, big gaps)
@@ -63,6 +66,9 @@ class SequenceParams:
     speed_cost: float = 0.0  # smooth mode: cost per keyframe of deviation from the path's own local speed
     speed_window: int = 10  # queries on each side over which that local speed is measured
     mode: Literal["causal", "smooth"] = "causal"  # "causal": each query from its past only (online); "smooth": from the whole drive
+    window_keyframes: float = 20.0  # derived window: this many map keyframe spacings of travel...
+    typical_speed_mps: float = 10.0  # ... at this speed
+    max_view_empty: float = 0.9  # map views at least this empty on average give no evidence (localize)
 
 
 @dataclass
@@ -74,17 +80,27 @@ class MapChains:
     spacing_m: float  # median distance between consecutive keyframes of a drive
 
 
-def map_chains(drive: np.ndarray, keyframe_index: np.ndarray, positions: np.ndarray, gap: int) -> MapChains:
-    """Order map keyframes by (drive, keyframe index) and leave ``gap`` empty slots between drives."""
+def map_chains(drive: np.ndarray, keyframe_index: np.ndarray, positions: np.ndarray, gap: int,
+               view_yaw_deg: np.ndarray | None = None) -> MapChains:
+    """Lay map rows out as chains, one per (drive, view), each in keyframe-index order, ``gap`` empty slots apart.
+
+    A view's chain is the mapped drive seen at that heading: a car driving the street against the mapped
+    direction matches the 180 deg view at decreasing keyframe indices, which the symmetric motion band
+    makes as natural as moving forward. ``view_yaw_deg`` None: one view per keyframe (1.x maps).
+    """
     drive = np.asarray(drive).astype(str)
-    order = np.lexsort((np.asarray(keyframe_index), drive))
-    _, rank = np.unique(drive[order], return_inverse=True)  # drive number of each keyframe, in order
-    rank = rank.ravel()
+    views = np.zeros(len(drive), np.float64) if view_yaw_deg is None else np.asarray(view_yaw_deg, np.float64)
+    _, drive_rank = np.unique(drive, return_inverse=True)
+    order = np.lexsort((np.asarray(keyframe_index), views, drive_rank.ravel()))
+    keys = np.stack([drive_rank.ravel()[order], views[order]], axis=1)
+    # chain number of each row in order: a new chain starts where (drive, view) changes
+    starts = np.concatenate([[False], (keys[1:] != keys[:-1]).any(axis=1)]) if len(order) else np.zeros(0, bool)
+    rank = np.cumsum(starts)
     slot_of = np.empty(len(order), np.int64)
     slot_of[order] = np.arange(len(order)) + gap * rank  # vectorised: maps of 1M keyframes too
     id_at = np.full(len(order) + gap * (int(rank[-1]) if len(rank) else 0), -1, np.int64)
     id_at[slot_of[order]] = order
-    same = rank[1:] == rank[:-1]  # consecutive keyframes of one drive
+    same = ~starts[1:]  # consecutive keyframes of one chain
     all_steps = np.linalg.norm(np.diff(np.asarray(positions)[order], axis=0), axis=1)[same]
     spacing = float(np.median(all_steps[all_steps > 0])) if (all_steps > 0).any() else 5.0
     return MapChains(slot_of=slot_of, id_at=id_at, spacing_m=spacing)
@@ -155,6 +171,7 @@ class _Recursion:
         self.chains, self.p = chains, params
         self.gamma = 1.0 - 1.0 / max(params.window, 1)
         self.valid = chains.id_at >= 0
+        self.gaps = np.flatnonzero(~self.valid)  # few slots (between chains): set to NEG in place
         self.L = len(chains.id_at)
         self.speed: np.ndarray | None = None  # (Q,) keyframes/s: the speed prior's, once known
 
@@ -183,8 +200,16 @@ class _Recursion:
             stay = band_max(a, band, p.step_cost, p.speed_cost, expect)
         else:
             stay = band_max(a, band, p.step_cost)
-        a = np.where(self.valid, e + self.gamma * np.maximum(stay, a.max() - p.jump / self.gamma), NEG)
-        return a - a[self.valid].max()  # keep the numbers bounded; the ranking is unchanged
+        if stay is a:
+            stay = a.copy()
+        # in place on the fresh array (no masked copies: a map of several views per keyframe has many slots)
+        np.maximum(stay, a.max() - p.jump / self.gamma, out=stay)
+        stay *= self.gamma
+        stay += e
+        stay[self.gaps] = NEG
+        stay -= stay.max()  # keep the numbers bounded; the ranking is unchanged (gaps hold NEG: max is a valid slot's)
+        stay[self.gaps] = NEG
+        return stay
 
     def run(self, order, a=None, prev=None):
         """Yield (q, a_q) along ``order``, starting from state ``a`` after query ``prev``."""
@@ -214,6 +239,8 @@ def filter_matches(topk_ids: np.ndarray, topk_scores: np.ndarray, stamps_ns: np.
     """
     Q, K = topk_ids.shape
     k = K if k is None else k
+    if params.window < 1:
+        raise ValueError(f"sequence window {params.window}: derive it first (stages.localize.window) or give >= 1 frame")
     rec = _Recursion(topk_ids, topk_scores, stamps_ns, chains, params)
     out_ids = np.full((Q, k), -1, np.int64)
     out_scores = np.zeros((Q, k), np.float32)
@@ -263,7 +290,9 @@ def _smooth(rec: _Recursion, order: np.ndarray, Q: int, emit) -> np.ndarray:
             q = int(order[pos])
             b = rec.step(b, q, b_prev)
             b_prev = q
-            score = np.where(rec.valid, fwd[pos - s] + b - rec.last_evidence, NEG)
+            score = fwd[pos - s] + b
+            score -= rec.last_evidence
+            score[rec.gaps] = NEG
             best[q] = rec.chains.id_at[int(np.argmax(score))]
             emit(q, score)
     return best
