@@ -31,6 +31,12 @@ Version history:
            counts places (distinct keyframes: recall@1 %'s M), ``modalink.map_rows`` the index rows (one
            per keyframe and view). 1.0 and 1.1 files still read
            (the columns are then absent; ``evaluate`` leaves their rows out of the heading figures).
+    1.3 -- GNSS prior (``localize --prior``): ``prior_used`` (the query's search was gated to its fix),
+           ``prior_radius_m`` (the gate), ``gnss_x/y/z`` (the fix in the map frame), ``gnss_estimate_m``
+           (horizontal distance fix -> estimate), ``gnss_error_m`` (fix -> ground truth: the GNSS-only
+           baseline) and ``noprior_error_m`` (the image's global top-1 error: recall without the prior);
+           all nullable, absent in older files. With the prior, scores are descriptor score minus the
+           prior's cost (stages/localize/prior.py).
 """
 from __future__ import annotations
 
@@ -38,7 +44,7 @@ import pyarrow as pa
 
 from schemas.versioning import ContractVersion
 
-POSES_CONTRACT = ContractVersion("modalink.poses", 1, 2)
+POSES_CONTRACT = ContractVersion("modalink.poses", 1, 3)
 
 PROTOCOL_REVISIT = "revisit"
 PROTOCOL_SAME = "same-traversal"
@@ -87,13 +93,22 @@ POSES_SCHEMA = pa.schema(
         pa.field("image_view_yaw_deg", pa.float32(), nullable=True),
         pa.field("image_heading_deg", _f64, nullable=True),
         pa.field("image_heading_error_deg", _f64, nullable=True),
+        # 1.3: the GNSS prior
+        pa.field("prior_used", pa.bool_(), nullable=True),
+        pa.field("prior_radius_m", _f64, nullable=True),
+        *[pa.field(c, _f64, nullable=True) for c in ("gnss_x", "gnss_y", "gnss_z")],
+        pa.field("gnss_estimate_m", _f64, nullable=True),
+        pa.field("gnss_error_m", _f64, nullable=True),
+        pa.field("noprior_error_m", _f64, nullable=True),
     ],
     metadata=POSES_CONTRACT.metadata(),
 )
 
 IMAGE_COLS = ("image_match_id", "image_score", "image_topk_ids", "image_topk_x", "image_topk_y", "image_topk_z",
               "image_error_m")
+PRIOR_COLS = ("prior_used", "prior_radius_m", "gnss_x", "gnss_y", "gnss_z", "gnss_estimate_m", "gnss_error_m",
+              "noprior_error_m")
 HEADING_COLS = ("view_yaw_deg", "heading_deg", "gt_heading_deg", "heading_error_deg", "gt_heading_to_map_deg",
                 "image_view_yaw_deg", "image_heading_deg", "image_heading_error_deg")
-#: columns every readable poses file has (1.0); the 1.1 ``image_*`` and 1.2 heading columns may be absent
-REQUIRED_COLS = tuple(f.name for f in POSES_SCHEMA if f.name not in IMAGE_COLS + HEADING_COLS)
+#: columns every readable poses file has (1.0); the 1.1 ``image_*``, 1.2 heading and 1.3 prior columns may be absent
+REQUIRED_COLS = tuple(f.name for f in POSES_SCHEMA if f.name not in IMAGE_COLS + HEADING_COLS + PRIOR_COLS)

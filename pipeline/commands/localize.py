@@ -60,11 +60,14 @@ def check_window(window: int, where: str) -> int:
               help="smooth: each match from the whole drive (forward-backward); causal: from past frames only, as "
                    "online (default: config localize.sequence_mode).")
 @click.option("--model", "model", default=None, metavar="NAME|FILE", help="Model (default: the one the map was built with).")
+@click.option("--prior", "prior", type=click.Choice(["gnss", "none", "auto"]), default=None,
+              help="gnss: search only map views near each image's GNSS fix (soft prior, global fallback); none: the "
+                   "whole map; default (auto, config localize.prior): gnss when the log has GNSS and the map is georeferenced.")
 @click.option("--camera-topic", default=None, help="Camera topic (default: found by message type).")
 @executor_options
 @config_options
 @click.pass_obj
-def command(ui, logs, workspace, map_ref, out, every, keyframes, top_k, sequence, sequence_mode, model, camera_topic, executor, ray_address, workers,
+def command(ui, logs, workspace, map_ref, out, every, keyframes, top_k, sequence, sequence_mode, model, prior, camera_topic, executor, ray_address, workers,
             preset, config_path, overrides) -> None:
     """Localize each LOG's camera images (no LiDAR needed) and write poses.parquet."""
     from dataclasses import replace
@@ -91,6 +94,7 @@ def command(ui, logs, workspace, map_ref, out, every, keyframes, top_k, sequence
         window = check_window(cfg.localize.sequence_window, "localize.sequence_window")
     mode = sequence_mode or cfg.localize.sequence_mode
     seq = sequence_params(cfg.localize, window, mode)
+    prior_mode, prior_params = prior_settings(cfg.localize, prior)
     ws = Workspace.resolve(workspace)
     folder, _ = resolve(ws.maps_dir, map_ref)  # CURRENT read once: later switches do not affect this run
     lmap = open_map(folder)
@@ -117,14 +121,17 @@ def command(ui, logs, workspace, map_ref, out, every, keyframes, top_k, sequence
         with ui.progress(None, f"localize {log.name}", unit="img") as update:
             cols, warnings = localize_log(log, lmap, encoder, source=source, fov=cfg.fov, every=every,
                                           keyframes_m=spacing, top_k=top_k, batch_size=cfg.localize.batch_size, sequence=seq,
+                                          prior=prior_mode, prior_params=prior_params,
                                           on_total=lambda n: state.setdefault("n", n), on_progress=update,
                                           on_window=chosen.append)
         for w in warnings:
             ui.warn(w)
         errs = [e for e in cols["error_m"] if e is not None]
         med = f", median error {sorted(errs)[len(errs) // 2]:.1f} m" if errs else ""
+        used = sum(1 for u in cols.get("prior_used", []) if u)
+        gated = f", GNSS prior on {used}/{len(cols['stamp_ns'])}" if used else ""
         ui.info(f"  {log.name}: {len(cols['stamp_ns'])} queries ({cols['protocol'][0] if cols['protocol'] else '-'}){med}"
-                f"{window_note(chosen[0]) if chosen else ''}")
+                f"{window_note(chosen[0]) if chosen else ''}{gated}")
         if chosen and cols["drive"]:
             windows[cols["drive"][0]] = chosen[0].frames
         parts.append(cols)
@@ -140,3 +147,15 @@ def window_note(choice) -> str:
         return f", sequence window {choice.frames} frames"
     return (f", sequence window {choice.frames} frames (derived: {choice.query_rate_hz:.3g} Hz queries, "
             f"{choice.spacing_m:.3g} m keyframes)")
+
+
+def prior_settings(lc, flag: str | None):
+    """(mode, PriorParams) from ``--prior`` and the config's ``localize.prior_*``."""
+    from stages.localize.prior import PriorParams
+
+    mode = flag or lc.prior  # a choice: --prior is a click.Choice, localize.prior a Literal checked at load
+    if not lc.prior_radius_m > 0:
+        raise ConfigError(f"localize.prior_radius_m must be > 0 m, got {lc.prior_radius_m}")
+    return mode, PriorParams(radius_m=lc.prior_radius_m, sigma_k=lc.prior_sigma_k, weight=lc.prior_weight,
+                             fallback_margin=lc.prior_fallback_margin, outlier_m=lc.prior_outlier_m,
+                             outside_m=lc.prior_outside_m, scale_floor_m=lc.prior_scale_floor_m)

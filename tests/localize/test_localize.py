@@ -54,7 +54,7 @@ def test_build_map_cli_then_localize_revisit(env, run_cli):
     assert np.all(np.asarray(t.column("score").to_pylist()) > 0.99)
     meta = poses_metadata(t)
     assert (meta["map_name"], meta["map_version"], meta["map_keyframes"], meta["top_k"]) == ("default", "v0001", "12", "3")
-    assert pq.ParquetFile(poses).schema_arrow.metadata[b"modalink.schema_version"] == b"1.2"
+    assert pq.ParquetFile(poses).schema_arrow.metadata[b"modalink.schema_version"] == b"1.3"
     # one view per keyframe, the real camera's: heading along +x (0 deg) for map and query alike
     assert set(t.column("view_yaw_deg").to_pylist()) == {0.0}
     np.testing.assert_allclose(t.column("heading_deg").to_pylist(), 0.0, atol=1e-6)
