@@ -48,6 +48,16 @@ class FovConfig:
     max_depth_m: float = 80.0  # depth beyond this is treated as empty
     # uint16 depth unit in shards: 2 mm keeps up to 131 m (1 mm would clip at 65.5 m < max_depth_m).
     depth_scale_m: float = 0.002
+    # Box (LiDAR frame, metres: x_min, x_max, y_min, y_max, z_min, z_max; x forward, y left, z up) holding
+    # the ego vehicle: its points are dropped before any view is rendered (the car's own roof and bonnet
+    # would otherwise fill the near pixels of views that look back over it).
+    ego_box_m: tuple[float, ...] = (-3.0, 2.0, -1.1, 1.1, -2.0, 0.3)
+
+    def __post_init__(self):
+        box = tuple(self.ego_box_m)
+        if len(box) != 6 or not all(lo < hi for lo, hi in zip(box[0::2], box[1::2])):
+            raise ConfigError(f"fov.ego_box_m: expected [x_min, x_max, y_min, y_max, z_min, z_max] with each min < max, got {list(box)}")
+        object.__setattr__(self, "ego_box_m", tuple(float(v) for v in box))  # a manifest's list reads back as a tuple
 
 
 @dataclass(frozen=True)
@@ -121,6 +131,9 @@ class TrainConfig:
     loss: Literal["lazy_triplet", "infonce"] = "lazy_triplet"
     temperature: float = 0.07  # InfoNCE
     positive_max_angle_deg: float = 0.0  # > 0: positives must also look within this angle of the query's view
+    # InfoNCE positives also from virtual views (stages/training/view_pairs.py): the depth image of a nearby
+    # keyframe turned to each of map.view_yaws_deg, when that heading is within positive_max_angle_deg
+    view_positives: bool = False
     # Share of training (of max_minutes when set, else of all steps) spent warming the trunk up through an
     # auxiliary pooled head before NMF / NetVLAD are re-initialised on it (stages/training/warmup.py); 0 = off.
     warmup_fraction: float = 0.0
@@ -134,6 +147,20 @@ class TrainConfig:
     precision: Literal["fp32", "bf16", "auto"] = "fp32"
 
 
+def check_view_yaws(yaws_deg: tuple[float, ...], where: str) -> None:
+    """A view list must be non-empty, each yaw in [-180, 360) degrees, no two the same heading (mod 360)."""
+    if len(yaws_deg) == 0:
+        raise ConfigError(f"{where}: give at least one view yaw, e.g. [0, 180]")
+    seen: dict[float, float] = {}
+    for yaw in yaws_deg:
+        if not (-180.0 <= float(yaw) < 360.0):
+            raise ConfigError(f"{where}: yaw {yaw:g} is out of range; give degrees in [-180, 360), e.g. [0, 90, 180, 270]")
+        heading = float(yaw) % 360.0
+        if heading in seen:
+            raise ConfigError(f"{where}: yaw {yaw:g} repeats yaw {seen[heading]:g} (the same heading); list each view once")
+        seen[heading] = float(yaw)
+
+
 @dataclass(frozen=True)
 class MapConfig:
     """Descriptor map index."""
@@ -141,6 +168,15 @@ class MapConfig:
     index: Literal["flat", "compact"] = "flat"  # 'flat' exact IP | 'compact' PCA-whitened + IVF/PQ
     compact_dim: int = 256
     batch_size: int = 16
+    # Headings (deg about the vehicle's up axis, 0 = the real camera, positive = turned left) each keyframe
+    # is rendered at from its 360 deg scan, so drives in the other direction or across find the place too.
+    view_yaws_deg: tuple[float, ...] = (0.0, 180.0)
+    # A view whose mean empty-pixel share exceeds the real view's by this much is reported (LiDAR not 360 deg).
+    view_empty_warn_excess: float = 0.3
+
+    def __post_init__(self):
+        check_view_yaws(self.view_yaws_deg, "map.view_yaws_deg")
+        object.__setattr__(self, "view_yaws_deg", tuple(float(v) for v in self.view_yaws_deg))
 
 
 @dataclass(frozen=True)

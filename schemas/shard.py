@@ -9,8 +9,20 @@ Matrices are row-major float64 lists: ``T_a_b`` (16 values) maps points in frame
 
 Depth mask values: 0 = empty, 1 = measured (a LiDAR return), 2 = interpolated (paper eq. 2).
 
+The full LiDAR scan is kept (``scan_u16``) so that build-map can render the depth image a camera at
+the same place would see looking any other way (virtual views). It is bounded: points beyond the FoV's
+``max_depth_m``, non-finite points and the ego vehicle's points are dropped. Encoding (LiDAR frame, polar):
+azimuth ``atan2(y, x)`` in steps of 2 pi / 65536, elevation ``atan2(z, hypot(x, y))`` in steps of
+(pi / 2) / 32767 (both two's complement), range in units of ``scan_range_unit_m``; three uint16 planes (all
+azimuths, then elevations, then ranges), each as its first value followed by successive differences modulo
+2**16 (decoding is a cumulative sum in uint16, exact). Scan order makes neighbouring points close, so the
+differences are small and compress well; angles this fine (0.003-0.006 deg) keep a rendered point in its
+pixel (x, y, z in 5 mm steps moved a tenth of the pixels of a KITTI view).
+
 Version history:
     1.0 -- first version.
+    2.0 -- ``scan_u16`` + ``scan_range_unit_m`` (the bounded full scan) replace ``cloud_xyz_f32`` (the points in
+        the camera frustum only); readers refuse 1.x shards (re-ingest).
 """
 from __future__ import annotations
 
@@ -21,7 +33,7 @@ import pyarrow as pa
 
 from schemas.versioning import ContractVersion
 
-SHARD_CONTRACT = ContractVersion("modalink.shard", 1, 0)
+SHARD_CONTRACT = ContractVersion("modalink.shard", 2, 0)
 SHARD_SET_CONTRACT = ContractVersion("modalink.shard_set", 1, 0)
 
 MASK_EMPTY = 0
@@ -49,9 +61,10 @@ SHARD_SCHEMA = pa.schema(
         pa.field("depth_png", pa.binary(), nullable=False),  # uint16, depth_m = value * depth_scale_m
         pa.field("mask_png", pa.binary(), nullable=False),
         pa.field("depth_scale_m", pa.float32(), nullable=False),
-        # Points (LiDAR frame, float32 x,y,z) that fall in the camera frustum before the crop; lets
-        # training re-project with the paper's augmentation (rotate +-5 deg, shift +-0.1 m).
-        pa.field("cloud_xyz_f32", pa.binary(), nullable=False),
+        # The bounded full scan (LiDAR frame; encoding in the module docstring): build-map renders virtual
+        # views from it, training re-projects it with the paper's augmentation (rotate +-5 deg, shift +-0.1 m).
+        pa.field("scan_u16", pa.binary(), nullable=False),
+        pa.field("scan_range_unit_m", pa.float64(), nullable=False),
         # Crop window in the original image (rows [crop_top, crop_bottom), all columns) and original K.
         pa.field("crop_top", pa.int32(), nullable=False),
         pa.field("crop_bottom", pa.int32(), nullable=False),
@@ -65,6 +78,11 @@ SHARD_SCHEMA = pa.schema(
     ],
     metadata=SHARD_CONTRACT.metadata(),
 )
+
+def scan_unit_for(max_range_m: float) -> float:
+    """The range step of a scan bounded at ``max_range_m``: the bound spread over uint16 (1.2 mm at 80 m)."""
+    return max(float(max_range_m), 1.0) / 65535.0
+
 
 # Rows per Parquet row group: ~64 keyframes (a few MB) keeps streaming reads bounded in memory.
 ROWS_PER_ROW_GROUP = 64
@@ -90,7 +108,7 @@ class KeyframeRecord:
     rgb: np.ndarray  # (H, W, 3) uint8, RGB order
     depth_m: np.ndarray  # (H, W) float32, 0 = empty
     mask: np.ndarray  # (H, W) uint8: MASK_EMPTY / MASK_MEASURED / MASK_INTERPOLATED
-    cloud_xyz: np.ndarray  # (N, 3) float32, LiDAR frame
+    scan_xyz: np.ndarray  # (N, 3) float32, LiDAR frame: the bounded full scan (ego vehicle removed)
     crop_top: int
     crop_bottom: int
     source_width: int
@@ -101,4 +119,5 @@ class KeyframeRecord:
     camera_topic: str
     lidar_topic: str
     depth_scale_m: float = 0.002
+    scan_range_unit_m: float = 80.0 / 65535  # range step of the stored scan (see scan_unit_for)
     extra: dict = field(default_factory=dict)

@@ -65,14 +65,19 @@ def command(ui, workspace, drives, model, map_name, index_kind, no_verify, execu
     kind = index_kind or cfg.map.index
     from dataclasses import asdict
 
-    with ui.progress(total, f"encode {total} keyframes", unit="kf") as update:
+    views = cfg.map.view_yaws_deg
+    with ui.progress(total * len(views), f"encode {total} keyframes x {len(views)} views", unit="view") as update:
         result = build_map(sets, encoder, ws.map_dir(map_name), map_name=map_name, model_name=model_name,
                            index_kind=kind, compact_dim=cfg.map.compact_dim, batch_size=cfg.map.batch_size,
-                           fov=asdict(cfg.fov), on_progress=update)
+                           fov=asdict(cfg.fov), on_progress=update, view_yaws_deg=views,
+                           view_empty_warn_excess=cfg.map.view_empty_warn_excess)
+    for line in result.warnings:
+        ui.warn(line)
     if not result.created and not result.switched:
         ui.info(f"map {map_name} {result.version} is up to date")
     elif not result.created:
         ui.info(f"map {map_name}: CURRENT switched to {result.version} (same inputs)")
     else:
-        ui.info(f"map {map_name} {result.version}: {total} keyframes from {len(sets)} drive(s), "
+        ui.info(f"map {map_name} {result.version}: {total} keyframes x {len(views)} view{'s' if len(views) != 1 else ''} "
+                f"({', '.join(f'{y:g}' for y in views)} deg) from {len(sets)} drive(s), "
                 f"{kind} index, model {model_name} -> {ws.map_dir(map_name) / result.version}")

@@ -9,7 +9,11 @@ output is narrower than the source: a min-pool cell that covers a single source 
 wherever the LiDAR's azimuth step skipped that column, leaving periodic empty columns that the
 column-wise completion cannot fill; the points themselves land on every output column. It also makes
 ingest and training-time re-projection (:func:`reproject_depth`) one and the same projection. Localize uses :func:`crop_camera_image` (same window rule, images only);
-training re-projects stored clouds with augmentation through :func:`reproject_depth`.
+training re-projects stored scans with augmentation through :func:`reproject_depth`.
+
+:func:`render_view` is the one projection + z-buffer + completion of every depth image: the real camera's
+(yaw 0, from :func:`fov_transform`), a virtual view's (the same camera yawed, ``stages.fov.views``) and
+training's re-projections all go through it with the cropped intrinsics.
 """
 from __future__ import annotations
 
@@ -23,6 +27,7 @@ from schemas.shard import MASK_EMPTY
 from stages.fov.complete import complete_depth
 from stages.fov.crop import crop_K, crop_resize_rgb, fov_crop_window
 from stages.fov.project import check_calibration, project_lidar
+from stages.fov.views import T_camview_cam, bounded_scan
 
 
 @dataclass
@@ -37,6 +42,8 @@ class FovResult:
     crop_bottom: int
     # (N, 3) float32, LiDAR frame: the points (within max_depth_m) whose projection lands in the crop window
     cloud_in_frustum: np.ndarray
+    # (M, 3) float32, LiDAR frame: the bounded full scan (views.bounded_scan) the depth was rendered from
+    scan_xyz: np.ndarray | None = None
 
 
 def _check_rgb(rgb: np.ndarray) -> np.ndarray:
@@ -76,13 +83,13 @@ def fov_transform(
     height, width = rgb.shape[:2]
     window = fov_crop_window(K, width, height, T_cam_lidar, cfg.lidar_max_elevation_deg)
     top, bottom = window
-    pts = _cloud(points_lidar)
     # Points beyond max_depth_m are dropped before projection so they neither win a pixel nor anchor
-    # an interpolation (the mask's "empty beyond max depth" then holds by construction); points above
-    # the window are dropped too, so `in_image` is exactly the cloud in the cropped frustum.
+    # an interpolation (the mask's "empty beyond max depth" then holds by construction); so are the ego
+    # vehicle's. Projecting into the output image drops points above the window, so `in_image` is exactly
+    # the cloud in the cropped frustum.
+    pts = bounded_scan(points_lidar, cfg)
     K_out = crop_K(K, window, width, cfg.out_width, cfg.out_height)
-    projected = project_lidar(pts, K_out, T_cam_lidar, cfg.out_width, cfg.out_height, max_range_m=cfg.max_depth_m)
-    depth, mask = _finish(projected.depth_m, cfg)
+    depth, mask, in_image = render_view(pts, K_out, T_cam_lidar, cfg.out_width, cfg.out_height, cfg)
     return FovResult(
         rgb=crop_resize_rgb(rgb, window, cfg.out_width, cfg.out_height),
         depth_m=depth,
@@ -90,8 +97,36 @@ def fov_transform(
         K=K_out,
         crop_top=int(top),
         crop_bottom=int(bottom),
-        cloud_in_frustum=np.ascontiguousarray(pts[projected.in_image], dtype=np.float32),
+        cloud_in_frustum=np.ascontiguousarray(pts[in_image], dtype=np.float32),
+        scan_xyz=pts,
     )
+
+
+def render_view(
+    points_lidar: np.ndarray, K_crop: np.ndarray, T_cam_lidar: np.ndarray, out_w: int, out_h: int,
+    cfg: FovConfig, yaw_deg: float = 0.0,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Depth image of the camera yawed by ``yaw_deg`` about the vehicle's up axis (0 = the camera itself).
+
+    Same intrinsics ``K_crop`` (of the cropped, resized image), position and resolution as the real
+    camera; projection with z-buffer (nearest range wins), completion (eq. 2) and the max-depth cut as
+    for the real view. Pixel value: range ``||p||`` in the LiDAR frame.
+
+    Returns:
+        ``(depth_m, mask, in_image)``: (out_h, out_w) float32 and uint8, and (N,) bool for the points used.
+    """
+    T_view_lidar = T_camview_cam(T_cam_lidar, yaw_deg) @ np.asarray(T_cam_lidar, dtype=np.float64)
+    projected = project_lidar(_cloud(points_lidar), K_crop, T_view_lidar, int(out_w), int(out_h), max_range_m=cfg.max_depth_m)
+    depth, mask = _finish(projected.depth_m, cfg)
+    return depth, mask, projected.in_image
+
+
+def cloud_in_view(points_lidar: np.ndarray, K_crop: np.ndarray, T_cam_lidar: np.ndarray, out_w: int, out_h: int,
+                  cfg: FovConfig) -> np.ndarray:
+    """The points of a scan that land in the real camera's cropped image (within ``max_depth_m``), float32."""
+    p = _cloud(points_lidar)
+    hit = project_lidar(p, K_crop, T_cam_lidar, int(out_w), int(out_h), max_range_m=cfg.max_depth_m).in_image
+    return np.ascontiguousarray(p[hit], dtype=np.float32)
 
 
 def crop_camera_image(
@@ -134,5 +169,5 @@ def reproject_depth(
         if t_aug is not None:
             p64 = p64 + np.asarray(t_aug, dtype=np.float64).reshape(1, 3)
         p = p64.astype(np.float32)
-    projected = project_lidar(p, K_crop, T_cam_lidar, int(out_w), int(out_h), max_range_m=cfg.max_depth_m)
-    return _finish(projected.depth_m, cfg)
+    depth, mask, _ = render_view(p, K_crop, T_cam_lidar, out_w, out_h, cfg)
+    return depth, mask

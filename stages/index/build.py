@@ -11,6 +11,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from schemas.config import FovConfig
 from schemas.errors import InputError
 from schemas.map import DESCRIPTORS_NAME, INDEX_NAME, MANIFEST_NAME, MapManifest, descriptors_schema
 from stages.encoder.api import encode_batches
@@ -18,12 +19,12 @@ from stages.index.faiss_index import build_compact, build_index, normalise, plan
 from stages.index.geometry import pose_columns
 from stages.index.georef import map_georef
 from stages.index.store import PublishResult, fingerprint, publish_version
+from stages.index.view_render import EmptyShare, empty_view_warnings, fov_config, iter_view_batches
 from stages.io.atomic import sha256_file
-from stages.shards.reader import decode_cell, iter_located_batches, read_meta
+from stages.shards.reader import read_meta
 from stages.shards.verify import verify_shard_set
 
 SHARD_SET_MANIFEST = "manifest.json"
-_DEPTH_COLUMNS = ["drive_id", "keyframe_index", "stamp_ns", "T_world_cam", "world_frame", "depth_png", "depth_scale_m"]
 
 
 class DescriptorModel(Protocol):
@@ -75,32 +76,10 @@ def _shard_fov(sets: list[ShardSet], fallback: dict[str, Any]) -> dict[str, Any]
     return fallback
 
 
-def iter_depth_batches(sets: list[ShardSet], batch_size: int) -> Iterator[tuple[dict[str, list], np.ndarray]]:
-    """Stream (metadata columns, depth_m (B,H,W) float32) batches over all drives' keyframes."""
-    meta: dict[str, list] = {k: [] for k in ("drive", "keyframe_index", "stamp_ns", "T_world_cam", "world_frame")}
-    depths: list[np.ndarray] = []
-
-    def flush():
-        out = ({k: list(v) for k, v in meta.items()}, np.stack(depths).astype(np.float32))
-        for v in meta.values():
-            v.clear()
-        depths.clear()
-        return out
-
-    for s in sets:
-        for part, group, batch in iter_located_batches(s.parts, columns=_DEPTH_COLUMNS):
-            for row in batch.to_pylist():
-                meta["drive"].append(row["drive_id"])
-                meta["keyframe_index"].append(int(row["keyframe_index"]))
-                meta["stamp_ns"].append(int(row["stamp_ns"]))
-                meta["T_world_cam"].append(row["T_world_cam"])
-                meta["world_frame"].append(row["world_frame"])
-                depth = decode_cell(row["depth_png"], part, "depth_png", group)
-                depths.append(depth.astype(np.float32) * float(row["depth_scale_m"]))
-                if len(depths) >= batch_size:
-                    yield flush()
-    if depths:
-        yield flush()
+def iter_depth_batches(sets: list[ShardSet], batch_size: int, view_yaws_deg: tuple[float, ...] = (0.0,),
+                       fov: FovConfig | None = None, empty: EmptyShare | None = None) -> Iterator[tuple[dict[str, list], np.ndarray]]:
+    """Stream (metadata columns, depth_m (B,H,W) float32) batches over all drives' (keyframe, view) rows."""
+    return iter_view_batches(sets, view_yaws_deg, fov or FovConfig(), batch_size, empty)
 
 
 class _Reservoir:
@@ -145,27 +124,34 @@ def build_map(
     batch_size: int = 16,
     fov: dict[str, Any] | None = None,
     on_progress: Callable[[int], None] | None = None,
+    view_yaws_deg: tuple[float, ...] = (0.0,),
+    view_empty_warn_excess: float = 0.3,
 ) -> PublishResult:
-    """Encode all keyframes' depth images of ``sets`` and publish ``map_dir/vNNNN`` (or reuse one).
+    """Encode the depth images of every view of every keyframe of ``sets``; publish ``map_dir/vNNNN`` (or reuse one).
 
     Args:
         sets: the drives' shard sets (from :func:`open_shard_set`).
         encoder: the trained model; its checksum is part of the version's input fingerprint.
         map_dir: ``<workspace>/maps/<name>``.
-        on_progress: called with the number of keyframes encoded in each batch.
+        on_progress: called with the number of rows (keyframe views) encoded in each batch.
+        view_yaws_deg: the headings each keyframe is rendered at (``stages.index.view_render``).
 
     Returns:
-        The version and whether it was created (False: same inputs as an existing version).
+        The version, whether it was created (False: same inputs as an existing version) and ``warnings``
+        (views a drive's LiDAR cannot fill, see ``empty_view_warnings``).
     """
     sets = sorted(sets, key=lambda s: s.drive)
     if not sets:
         raise InputError("no drives to map; ingest drives with `modalink ingest` first")
     counts = {s.drive: read_meta(s.parts).num_rows for s in sets}
-    n_total = sum(counts.values())
+    yaws = tuple(float(y) for y in view_yaws_deg)
+    n_total = sum(counts.values()) * len(yaws)  # one row (faiss id) per keyframe view
+    shard_fov = _shard_fov(sets, fov or {})
+    empty = EmptyShare()
     dim = int(encoder.descriptor_dim)
     spec = plan_index(index_kind, n_total, dim, compact_dim)
     shas = {s.drive: s.sha256 for s in sets}
-    fp = fingerprint(encoder.checksum, shas, spec.request())
+    fp = fingerprint(encoder.checksum, shas, {**spec.request(), "view_yaws_deg": list(yaws)})
     model_cfg = _config_dict(getattr(encoder, "config", {}))
 
     def write(tmp: Path, version: str) -> None:
@@ -177,7 +163,7 @@ def build_map(
         frames: set[str] = set()
         row = 0
         with pq.ParquetWriter(tmp / DESCRIPTORS_NAME, schema, compression="zstd") as writer:
-            batches = ((meta, depth_m) for meta, depth_m in iter_depth_batches(sets, batch_size))
+            batches = iter_depth_batches(sets, batch_size, yaws, fov_config(shard_fov), empty)
             for meta, d in encode_batches(encoder, "depth", batches):
                 d = normalise(np.asarray(d, dtype=np.float32))
                 n_in = len(meta["stamp_ns"])
@@ -193,7 +179,7 @@ def build_map(
                 T = np.asarray(meta["T_world_cam"], dtype=np.float64).reshape(-1, 4, 4)
                 cols = {"keyframe_id": np.arange(row, row + b, dtype=np.int64), "drive": meta["drive"],
                         "keyframe_index": np.asarray(meta["keyframe_index"], np.int32),
-                        "view_yaw_deg": np.zeros(b, np.float32),
+                        "view_yaw_deg": np.asarray(meta["view_yaw_deg"], np.float32),
                         "stamp_ns": np.asarray(meta["stamp_ns"], np.int64), **pose_columns(T),
                         "T_world_cam": pa.FixedSizeListArray.from_arrays(pa.array(T.reshape(-1)), 16),
                         "descriptor": pa.FixedSizeListArray.from_arrays(pa.array(d.reshape(-1)), dim)}
@@ -216,10 +202,14 @@ def build_map(
             model_name=model_name, model_checksum=encoder.checksum, model_config=model_cfg,
             preset=str(model_cfg.get("preset", "")), descriptor_dim=dim, index=spec_dict(spec),
             keyframe_count=n_total, drives=[s.drive for s in sets], world_frame=next(iter(frames)),
-            fov=_shard_fov(sets, fov or {}), shard_sets={s.drive: s.manifest for s in sets},
+            fov=shard_fov, shard_sets={s.drive: s.manifest for s in sets},
+            view_yaws_deg=list(yaws), view_empty_fraction=empty.fractions(),
             shard_set_sha256=shas, fingerprint=fp, georef=map_georef({s.drive: s.manifest for s in sets}),
             sha256={DESCRIPTORS_NAME: sha256_file(tmp / DESCRIPTORS_NAME), INDEX_NAME: sha256_file(tmp / INDEX_NAME)},
         )
         (tmp / MANIFEST_NAME).write_text(json.dumps(manifest.to_dict(), indent=2, sort_keys=True) + "\n")
 
-    return publish_version(Path(map_dir), fp, write)
+    result = publish_version(Path(map_dir), fp, write)
+    manifest = json.loads((Path(map_dir) / result.version / MANIFEST_NAME).read_text())
+    result.warnings = empty_view_warnings(manifest.get("view_empty_fraction", {}), view_empty_warn_excess)
+    return result

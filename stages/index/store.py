@@ -17,7 +17,7 @@ import os
 import re
 import shutil
 import tempfile
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
@@ -149,6 +149,7 @@ class PublishResult:
     version: str
     created: bool
     switched: bool  # CURRENT changed
+    warnings: list[str] = field(default_factory=list)  # for the user (e.g. views a LiDAR cannot fill)
 
 
 def publish_version(map_dir: Path, fp: str, write: Callable[[Path, str], None]) -> PublishResult:

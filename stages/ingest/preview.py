@@ -57,7 +57,7 @@ def preview_from_log(log, index, cfg, n_frames: int = 3) -> np.ndarray:
         records.append(KeyframeRecord(
             drive_id="", keyframe_index=0, frame_index=cam_ref.index, stamp_ns=cam_ref.stamp_ns, lidar_stamp_ns=0,
             travelled_m=0.0, T_world_cam=np.eye(4), T_world_lidar=np.eye(4), T_cam_lidar=index.T_cam_lidar,
-            K=fov.K, rgb=fov.rgb, depth_m=fov.depth_m, mask=fov.mask, cloud_xyz=fov.cloud_in_frustum,
+            K=fov.K, rgb=fov.rgb, depth_m=fov.depth_m, mask=fov.mask, scan_xyz=fov.scan_xyz,
             crop_top=fov.crop_top, crop_bottom=fov.crop_bottom, source_width=rgb.shape[1], source_height=rgb.shape[0],
             K_source=index.camera_calibration.K, world_frame="", source="", camera_topic="", lidar_topic=""))
     return preview_sheet(records)

@@ -33,7 +33,7 @@ import numpy as np
 
 from schemas.config import ModalinkConfig
 from schemas.errors import CalibrationError, InputError
-from schemas.shard import ROWS_PER_PART, SHARD_CONTRACT, SHARD_SET_CONTRACT, KeyframeRecord
+from schemas.shard import ROWS_PER_PART, SHARD_CONTRACT, SHARD_SET_CONTRACT, KeyframeRecord, scan_unit_for
 from stages.fov.transform import fov_transform
 from stages.ingest.fingerprint import log_fingerprint
 from stages.ingest.code_version import SHARD_CODE_VERSION
@@ -324,8 +324,8 @@ def _keyframe_row(rgb: np.ndarray, xyz: np.ndarray, K: np.ndarray, T_cam_lidar: 
     """FoV transform of one keyframe and its encoded shard row (runs on the ingest thread pool)."""
     fov = fov_transform(rgb, xyz, K, T_cam_lidar, cfg.fov)
     return record_to_row(KeyframeRecord(
-        K=fov.K, rgb=fov.rgb, depth_m=fov.depth_m, mask=fov.mask, cloud_xyz=fov.cloud_in_frustum,
-        crop_top=fov.crop_top, crop_bottom=fov.crop_bottom, **meta))
+        K=fov.K, rgb=fov.rgb, depth_m=fov.depth_m, mask=fov.mask, scan_xyz=fov.scan_xyz,
+        scan_range_unit_m=scan_unit_for(cfg.fov.max_depth_m), crop_top=fov.crop_top, crop_bottom=fov.crop_bottom, **meta))
 
 
 def _resumable_parts(shard_dir: Path, key: dict, rows_per_part: int) -> list[dict]:

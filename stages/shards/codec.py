@@ -67,3 +67,39 @@ def depth_to_u16(depth_m: np.ndarray, scale_m: float) -> np.ndarray:
 def flat(m: np.ndarray) -> list[float]:
     """Row-major list of a matrix, for a fixed-size list column."""
     return [float(v) for v in np.asarray(m, dtype=np.float64).reshape(-1)]
+
+
+def encode_scan(xyz: np.ndarray, range_unit_m: float) -> bytes:
+    """(N, 3) points -> three uint16 planes (azimuth, elevation, range), each delta-coded mod 2**16.
+
+    Azimuth ``atan2(y, x)`` in steps of 2 pi / 65536 (0.0055 deg), elevation in steps of (pi / 2) / 32767
+    (0.0027 deg, two's complement), range in ``range_unit_m``: angles this fine keep every point in its
+    pixel when a view is rendered from the decoded scan (see schemas/shard.py).
+    """
+    p = np.asarray(xyz, dtype=np.float64).reshape(-1, 3)
+    rng = np.sqrt((p * p).sum(axis=1))
+    q_rng = np.rint(rng / range_unit_m)
+    if q_rng.size and q_rng.max() > 65535:
+        raise InputError(f"a scan point lies {rng.max():.1f} m away, beyond {65535 * range_unit_m:.1f} m of the scan encoding; "
+                         "lower fov.max_depth_m or re-ingest")
+    az = np.arctan2(p[:, 1], p[:, 0])
+    el = np.arctan2(p[:, 2], np.hypot(p[:, 0], p[:, 1]))
+    planes = np.stack([np.rint(az * (32768 / np.pi)).astype(np.int64) % 65536,
+                       np.rint(el * (32767 / (np.pi / 2))).astype(np.int64) % 65536,
+                       q_rng.astype(np.int64)]).astype(np.uint16)
+    # Differences wrap around in uint16; the cumulative sum in decode_scan wraps back exactly.
+    deltas = np.diff(planes, axis=1, prepend=np.zeros((3, 1), np.uint16))
+    return deltas.astype("<u2").tobytes()
+
+
+def decode_scan(data: bytes, range_unit_m: float) -> np.ndarray:
+    """Inverse of :func:`encode_scan`: (N, 3) float32 points in metres (LiDAR frame)."""
+    deltas = np.frombuffer(data, dtype="<u2")
+    if deltas.size % 3:
+        raise InputError("a shard scan cell has a length that is not 3 planes of uint16; the shard is corrupt, re-run ingest")
+    planes = np.cumsum(deltas.reshape(3, -1), axis=1, dtype=np.uint16)
+    az = planes[0].view(np.int16).astype(np.float64) * (np.pi / 32768)
+    el = planes[1].view(np.int16).astype(np.float64) * ((np.pi / 2) / 32767)
+    rng = planes[2].astype(np.float64) * range_unit_m
+    flat = rng * np.cos(el)
+    return np.stack([flat * np.cos(az), flat * np.sin(az), rng * np.sin(el)], axis=1).astype(np.float32)

@@ -8,10 +8,10 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from schemas.errors import InputError
+from schemas.errors import InputError, SchemaVersionError
 from schemas.shard import SHARD_CONTRACT, KeyframeRecord
 from schemas.versioning import read_metadata_version
-from stages.shards.codec import decode_png
+from stages.shards.codec import decode_png, decode_scan
 
 # Columns that are cheap to load for a whole drive (poses, ids): what mining and maps need up front.
 META_COLUMNS = ["drive_id", "keyframe_index", "frame_index", "stamp_ns", "travelled_m", "T_world_cam", "world_frame"]
@@ -28,7 +28,14 @@ def open_part(path: Path) -> pq.ParquetFile:
         pf = pq.ParquetFile(path, page_checksum_verification=True)
     except (pa.ArrowException, OSError) as exc:
         raise InputError(f"{path}: not a readable Parquet shard ({exc}); re-run ingest for this drive") from None
-    read_metadata_version(pf.schema_arrow.metadata, SHARD_CONTRACT, str(path))
+    major, minor = read_metadata_version(pf.schema_arrow.metadata, SHARD_CONTRACT, str(path))
+    if major < SHARD_CONTRACT.major:
+        # Older shards lack what this modalink needs (the full scan for virtual views): never guess.
+        drive = Path(path).parent.name
+        raise SchemaVersionError(
+            f"drive {drive}: shard contract {major}.{minor} is older than {SHARD_CONTRACT} ({path}); "
+            f"re-ingest with modalink >= shard contract {SHARD_CONTRACT}: `modalink ingest LOG`"
+        )
     return pf
 
 
@@ -106,7 +113,7 @@ def row_to_record(row: dict) -> KeyframeRecord:
         rgb=decode_png(row["rgb_png"], color=True),
         depth_m=depth,
         mask=decode_png(row["mask_png"]),
-        cloud_xyz=np.frombuffer(row["cloud_xyz_f32"], dtype="<f4").reshape(-1, 3),
+        scan_xyz=decode_scan(row["scan_u16"], float(row["scan_range_unit_m"])),
         crop_top=row["crop_top"],
         crop_bottom=row["crop_bottom"],
         source_width=row["source_width"],
@@ -117,6 +124,7 @@ def row_to_record(row: dict) -> KeyframeRecord:
         camera_topic=row["camera_topic"],
         lidar_topic=row["lidar_topic"],
         depth_scale_m=scale,
+        scan_range_unit_m=float(row["scan_range_unit_m"]),
     )
 
 

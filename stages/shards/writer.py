@@ -10,7 +10,7 @@ import pyarrow.parquet as pq
 
 from schemas.shard import ROWS_PER_PART, ROWS_PER_ROW_GROUP, SHARD_SCHEMA, KeyframeRecord
 from stages.io.atomic import atomic_path
-from stages.shards.codec import depth_to_u16, encode_png, flat
+from stages.shards.codec import depth_to_u16, encode_png, encode_scan, flat
 
 
 def record_to_row(rec: KeyframeRecord) -> dict:
@@ -32,7 +32,8 @@ def record_to_row(rec: KeyframeRecord) -> dict:
         "depth_png": encode_png(depth_to_u16(rec.depth_m, rec.depth_scale_m)),
         "mask_png": encode_png(rec.mask.astype(np.uint8)),
         "depth_scale_m": float(rec.depth_scale_m),
-        "cloud_xyz_f32": np.ascontiguousarray(rec.cloud_xyz, dtype="<f4").tobytes(),
+        "scan_u16": encode_scan(rec.scan_xyz, rec.scan_range_unit_m),
+        "scan_range_unit_m": float(rec.scan_range_unit_m),
         "crop_top": int(rec.crop_top),
         "crop_bottom": int(rec.crop_bottom),
         "source_width": int(rec.source_width),

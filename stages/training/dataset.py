@@ -14,12 +14,17 @@ from typing import Sequence
 import numpy as np
 import pyarrow.parquet as pq
 
-from schemas.config import ModelConfig
+from schemas.config import FovConfig, ModelConfig
 from schemas.errors import InputError
 from stages.encoder.preprocess import resize_depth_min, resize_rgb
+from stages.fov.transform import cloud_in_view, render_view
+from stages.shards.codec import decode_scan
 from stages.shards.reader import decode_cell, open_part, read_row_group
 
-PIXEL_COLUMNS = ["rgb_png", "depth_png", "depth_scale_m", "cloud_xyz_f32", "T_cam_lidar", "K", "width", "height"]
+PIXEL_COLUMNS = ["rgb_png", "depth_png", "depth_scale_m", "scan_u16", "scan_range_unit_m", "T_cam_lidar", "K", "width", "height"]
+
+
+_NO_RANGE_BOUND = FovConfig(max_depth_m=float("inf"))
 
 
 @dataclass
@@ -28,39 +33,62 @@ class Keyframe:
 
     rgb: np.ndarray  # (h, w, 3) uint8
     depth_m: np.ndarray  # (h, w) float32, 0 = empty
-    cloud_xyz: np.ndarray  # (N, 3) float32, LiDAR frame
+    cloud_xyz: np.ndarray  # (N, 3) float32, LiDAR frame: the stored scan's points in the camera's cropped image
     T_cam_lidar: np.ndarray  # (4, 4)
     K: np.ndarray  # (3, 3) scaled to the model input size
     scale: float  # model input width / shard image width
+    # depth images at the model input size of the store's view yaws after the first (the real view)
+    view_depth_m: tuple[np.ndarray, ...] = ()
+
+
+def _scan_views(table: dict, r: int, K_shard: np.ndarray, yaws_deg: tuple[float, ...], fov: FovConfig | None,
+                size: tuple[int, int]) -> tuple[np.ndarray, tuple[np.ndarray, ...]]:
+    """The stored scan's points in the shard image's frustum (what augmentation re-projects) and the
+    depth images of the virtual views ``yaws_deg`` (rendered at the shard's resolution, then resized)."""
+    scan = decode_scan(table["scan_u16"][r], float(table["scan_range_unit_m"][r]))
+    T_cam_lidar = np.asarray(table["T_cam_lidar"][r], np.float64).reshape(4, 4)
+    w, h = int(table["width"][r]), int(table["height"][r])
+    # Range bound: the stored scan is already within the ingest's max depth.
+    cloud = cloud_in_view(scan, K_shard, T_cam_lidar, w, h, _NO_RANGE_BOUND)
+    views = tuple(resize_depth_min(render_view(scan, K_shard, T_cam_lidar, w, h, fov, yaw_deg=y)[0], *size)
+                  for y in yaws_deg)
+    return cloud, views
 
 
 class KeyframeStore:
     """Indexable view of the keyframes of some shard parts, with a bounded LRU of decoded rows."""
 
-    def __init__(self, parts: Sequence[Path], cfg: ModelConfig, cache_rows: int = 2048):
+    def __init__(self, parts: Sequence[Path], cfg: ModelConfig, cache_rows: int = 2048,
+                 view_yaws_deg: tuple[float, ...] = (0.0,), fov: FovConfig | None = None):
         self.cfg = cfg
+        self.view_yaws_deg = tuple(view_yaws_deg)  # the first is the real view (0)
+        self.fov = fov or FovConfig()
         self.cache_rows = max(int(cache_rows), 1)
         self._files: dict[Path, pq.ParquetFile] = {}
         self._rows: list[tuple[Path, int, int]] = []  # (part, row group, row within group)
-        drive_ids, kf_index, positions, views = [], [], [], []
+        drive_ids, kf_index, positions, views, poses, extrinsics = [], [], [], [], [], []
         for path in parts:
             pf = open_part(Path(path))
             self._files[Path(path)] = pf
             for g in range(pf.num_row_groups):
-                meta = read_row_group(pf, Path(path), g, ["drive_id", "keyframe_index", "T_world_cam"]).to_pydict()
-                for r, (d, k, T) in enumerate(zip(meta["drive_id"], meta["keyframe_index"], meta["T_world_cam"])):
+                meta = read_row_group(pf, Path(path), g, ["drive_id", "keyframe_index", "T_world_cam", "T_cam_lidar"]).to_pydict()
+                for r, (d, k, T, Tc) in enumerate(zip(meta["drive_id"], meta["keyframe_index"], meta["T_world_cam"], meta["T_cam_lidar"])):
                     self._rows.append((Path(path), g, r))
                     drive_ids.append(d)
                     kf_index.append(k)
                     T = np.asarray(T, np.float64).reshape(4, 4)
                     positions.append(T[:3, 3])
                     views.append(T[:3, 2])  # optical axis (camera z) in the world frame
+                    poses.append(T)
+                    extrinsics.append(np.asarray(Tc, np.float64).reshape(4, 4))
         if not self._rows:
             raise InputError("the shards hold no keyframes; ingest longer drives (a keyframe every 5 m)")
         self.drive_ids = np.asarray(drive_ids)
         self.keyframe_index = np.asarray(kf_index, np.int64)
         self.positions_m = np.asarray(positions, np.float64)  # camera centres, world frame
         self.view_dirs = np.asarray(views, np.float64)  # unit viewing directions, world frame
+        self.T_world_cam = np.asarray(poses, np.float64)  # (N, 4, 4)
+        self.T_cam_lidar = np.asarray(extrinsics, np.float64)  # (N, 4, 4)
         self._lru: OrderedDict[int, Keyframe] = OrderedDict()
         self.decoded_groups = 0  # how many row groups were read (for tests of the bound)
 
@@ -80,16 +108,19 @@ class KeyframeStore:
             depth = decode_cell(table["depth_png"][r], path, "depth_png", group).astype(np.float32) * float(table["depth_scale_m"][r])
             scale_x = w / float(table["width"][r])
             scale_y = h / float(table["height"][r])
-            K = np.asarray(table["K"][r], np.float64).reshape(3, 3).copy()
+            K_shard = np.asarray(table["K"][r], np.float64).reshape(3, 3)
+            cloud, view_depth = _scan_views(table, r, K_shard, self.view_yaws_deg[1:], self.fov, (w, h))
+            K = K_shard.copy()
             K[0] *= scale_x
             K[1] *= scale_y
             self._lru[idx] = Keyframe(
                 rgb=rgb,
                 depth_m=resize_depth_min(depth, w, h),
-                cloud_xyz=np.frombuffer(table["cloud_xyz_f32"][r], dtype="<f4").reshape(-1, 3),
+                cloud_xyz=cloud,
                 T_cam_lidar=np.asarray(table["T_cam_lidar"][r], np.float64).reshape(4, 4),
                 K=K,
                 scale=scale_x,
+                view_depth_m=view_depth,
             )
         self._lru.move_to_end(want)  # the row asked for survives the eviction below
         while len(self._lru) > self.cache_rows:

@@ -31,6 +31,7 @@ from stages.training.kmeans import init_clusters
 from stages.training.loss import info_nce_loss, lazy_triplet_loss
 from stages.training.warmup import PooledHead
 from stages.training.mining import best_positive, negative_candidates, pick_negatives, place_neighbours
+from stages.training.view_pairs import training_yaws, view_axes, view_positive_codes
 
 Callback = Callable[[dict], None]
 
@@ -115,12 +116,16 @@ class Trainer:
         # configs built in code (replace(...)) skip the loader: check them against the field types here
         revalidated(self.tc, "train")
         revalidated(self.mc, "model")
+        if self.tc.view_positives and (self.tc.loss != "infonce" or self.tc.positive_max_angle_deg <= 0):
+            raise ConfigError("train.view_positives needs train.loss = 'infonce' and train.positive_max_angle_deg > 0 "
+                              "(a view is a positive only when it looks the camera's way); use --preset tiny or set both")
         if not 0.0 <= self.tc.warmup_fraction < 1.0:
             raise ConfigError(f"train.warmup_fraction {self.tc.warmup_fraction}: must be in [0, 1)")
         self.threads = auto_threads(self.tc.num_threads)
         torch.set_num_threads(self.threads)
         self.device = pick_device(self.tc.device)
-        self.store = KeyframeStore(parts, self.mc, cache_rows=self.tc.cache_rows)
+        yaws = training_yaws(cfg.map.view_yaws_deg) if self.tc.view_positives else (0.0,)
+        self.store = KeyframeStore(parts, self.mc, cache_rows=self.tc.cache_rows, view_yaws_deg=yaws, fov=cfg.fov)
         self.train_idx, self.val_idx = split_validation(self.store, self.tc.val_fraction, self.tc.val_block)
         if len(self.train_idx) < 2:
             raise WorkspaceError(f"only {len(self.train_idx)} training keyframes; ingest more or longer drives to train")
@@ -131,6 +136,12 @@ class Trainer:
             views = self.store.view_dirs[self.train_idx]
             cos_min = math.cos(math.radians(self.tc.positive_max_angle_deg))
             self.positives = [p[(views[p] @ views[i]) >= cos_min] for i, p in enumerate(self.positives)]
+        # InfoNCE positives as codes j * len(yaws) + view (train-local j); None: real views only
+        self.view_codes = None
+        if len(yaws) > 1:
+            g = self.train_idx
+            axes = view_axes(self.store.T_world_cam[g], self.store.T_cam_lidar[g], yaws)
+            self.view_codes = view_positive_codes(pos, axes, self.tc.positive_radius_m, self.tc.positive_max_angle_deg)
         self.neg_candidates = [negative_candidates(len(pos), n) for n in self.near]
         if all(len(c) == 0 for c in self.neg_candidates):
             raise WorkspaceError(f"no keyframe lies beyond {self.tc.negative_radius_m} m of another: drives too short to mine negatives")
@@ -201,13 +212,17 @@ class Trainer:
         return torch.from_numpy(rgb_to_input(self._raw_rgb(ids), self.mc)).to(self.device)
 
     def _depth_batch(self, ids: Sequence[int], rng: np.random.Generator | None = None,
-                     flip: np.ndarray | None = None) -> torch.Tensor:
+                     flip: np.ndarray | None = None, views: Sequence[int] | None = None) -> torch.Tensor:
         """Network input of the depth images of keyframes ``ids`` (re-projected from a perturbed cloud with
-        probability ``augment_prob`` when ``rng`` is given; mirrored where ``flip`` is True)."""
+        probability ``augment_prob`` when ``rng`` is given; mirrored where ``flip`` is True). ``views``: per
+        id, the index of the store's view yaw (0 = the real view; others are the rendered virtual views)."""
         depths = []
-        for i in ids:
+        for n, i in enumerate(ids):
             kf = self.store.get(i)
             d = None
+            if views is not None and views[n] > 0:
+                depths.append(kf.view_depth_m[views[n] - 1])
+                continue
             if rng is not None and self.tc.augment_prob > 0 and rng.random() < self.tc.augment_prob:
                 d = augmented_depth(kf.cloud_xyz, kf.T_cam_lidar, kf.K, self.mc.input_width, self.mc.input_height, rng,
                                     self.tc.augment_rotation_deg, self.tc.augment_shift_m, self.cfg.fov, kf.scale)
@@ -316,14 +331,20 @@ class Trainer:
         """One step of in-batch InfoNCE (through the auxiliary head only while warming up)."""
         tc = self.tc
         B = len(local_q)
-        pos = np.array([self._positive_of(int(q), rng) for q in local_q])
+        views = None
+        if self.view_codes is not None:
+            n_views = len(self.store.view_yaws_deg)
+            codes = np.array([self.view_codes[int(q)][rng.integers(len(self.view_codes[int(q)]))] for q in local_q])
+            pos, views = codes // n_views, codes % n_views
+        else:
+            pos = np.array([self._positive_of(int(q), rng) for q in local_q])
         g = self.train_idx
         # mirrored pairs (the same mirrored place seen by both sensors): a new training place for free
         flip = flip_mask(rng, B, tc.augment_flip)
         raw = self._raw_rgb(g[local_q])
         raw[flip] = raw[flip, :, ::-1]
         rgb = augmented_camera_input(raw, rng, tc.augment_photometric, tc.augment_shadow, tc.augment_relight).to(self.device)
-        depth = self._depth_batch(g[pos], rng, flip=flip)
+        depth = self._depth_batch(g[pos], rng, flip=flip, views=views)
         P = self.store.positions_m
         dist = np.linalg.norm(P[g[local_q]][:, None] - P[g[pos]][None], axis=2)
         same = torch.from_numpy(dist <= tc.negative_radius_m).to(self.device)

@@ -12,7 +12,9 @@ def test_version_lists_schema_versions(run_cli):
     code, out, _ = run_cli("--version")
     assert code == 0
     assert out.splitlines()[0] == "modalink 0.1.0"
-    assert "modalink.shard 1.0" in out
+    from schemas.shard import SHARD_CONTRACT
+
+    assert f"modalink.shard {SHARD_CONTRACT}" in out
 
 
 def test_help_lists_every_command_without_importing_them():

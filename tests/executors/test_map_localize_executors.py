@@ -28,7 +28,7 @@ def test_build_map_and_localize_ray_equal_local(env, run_cli, ray_ex):
     for name, extra in [("local", []), ("ray", ["--executor", "ray", "--workers", "2"])]:
         code, out, err = run_cli("build-map", "--workspace", root / name, "--model", "m0", *extra)
         assert code == 0, err
-        assert "map default v0001: 21 keyframes from 1 drive(s), flat index, model m0" in out
+        assert "map default v0001: 21 keyframes x 2 views (0, 180 deg) from 1 drive(s), flat index, model m0" in out
         code, out, err = run_cli("localize", log, "--workspace", root / name, "--out", root / f"{name}.parquet", *extra)
         assert code == 0, err
     v_local, v_ray = root / "local/maps/default/v0001", root / "ray/maps/default/v0001"

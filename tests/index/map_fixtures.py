@@ -61,7 +61,7 @@ def write_drive(shards_dir: Path, drive: str, places: list[int], world_frame: st
             drive_id=drive, keyframe_index=k, frame_index=k, stamp_ns=(k + 1) * 10**9, lidar_stamp_ns=(k + 1) * 10**9,
             travelled_m=spacing_m * k, T_world_cam=T, T_world_lidar=T, T_cam_lidar=np.eye(4), K=K_TINY,
             rgb=depth_as_rgb(depth), depth_m=depth, mask=np.where(depth > 0, MASK_MEASURED, MASK_EMPTY).astype(np.uint8),
-            cloud_xyz=np.zeros((0, 3), np.float32), crop_top=0, crop_bottom=H, source_width=W, source_height=H,
+            scan_xyz=np.zeros((0, 3), np.float32), crop_top=0, crop_bottom=H, source_width=W, source_height=H,
             K_source=K_TINY, world_frame=world_frame, source=f"{drive}.mcap", camera_topic="/cam", lidar_topic="/lidar"))
     parts = write_records(folder, recs, rows_per_part=8)
     manifest = {"parts": manifest_parts(parts), "schema": SHARD_SET_CONTRACT.name, "schema_version": str(SHARD_SET_CONTRACT), "drive_id": drive,

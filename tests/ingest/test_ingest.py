@@ -13,7 +13,7 @@ import fixtures_logs as fx  # noqa: E402
 
 from pipeline.config import build_config  # noqa: E402
 from schemas.errors import InputError  # noqa: E402
-from schemas.shard import MASK_MEASURED  # noqa: E402
+from schemas.shard import MASK_MEASURED, SHARD_CONTRACT  # noqa: E402
 from stages.ingest.run import ingest_log  # noqa: E402
 from stages.ingest.swap import staging_dir  # noqa: E402
 from stages.shards.reader import iter_records, list_parts  # noqa: E402
@@ -49,7 +49,7 @@ def test_mcap_keyframes_every_5m_with_exact_poses_and_depths(tmp_path):
     assert m["counts"]["keyframes"] == 5 and m["counts"]["camera_frames"] == 23
     assert m["drive_length_m"] == pytest.approx(22.0, abs=1e-6)
     assert m["inputs"][0]["name"] == "d.mcap" and m["inputs"][0]["size"] == log.stat().st_size
-    assert m["world_frame"] == "odom" and m["shard_schema_version"] == "1.0"
+    assert m["world_frame"] == "odom" and m["shard_schema_version"] == str(SHARD_CONTRACT)
 
 
 @pytest.mark.parametrize("kind", ["ros1", "ros2-sqlite3", "ros2-mcap"])

@@ -29,10 +29,12 @@ def env(tmp_path_factory):
 
 def test_build_map_cli_then_localize_revisit(env, run_cli):
     root, ws, log = env
-    code, out, err = run_cli("build-map", "--workspace", str(ws), "--drives", "d0", "--model", "m0")
+    # The fixture's shards hold no LiDAR scan (nothing to render other headings from): the real view only.
+    one_view = ("--set", "map.view_yaws_deg=[0]")
+    code, out, err = run_cli("build-map", "--workspace", str(ws), "--drives", "d0", "--model", "m0", *one_view)
     assert code == 0, err
-    assert "map default v0001: 12 keyframes from 1 drive(s), flat index, model m0" in out
-    code, out, err = run_cli("build-map", "--workspace", str(ws), "--drives", "d0", "--model", "m0")
+    assert "map default v0001: 12 keyframes x 1 view (0 deg) from 1 drive(s), flat index, model m0" in out
+    code, out, err = run_cli("build-map", "--workspace", str(ws), "--drives", "d0", "--model", "m0", *one_view)
     assert code == 0 and "map default v0001 is up to date" in out
     code, out, err = run_cli("maps", "list", "--workspace", str(ws))
     assert code == 0 and "v0001 *" in out and "FlatIP" in out
@@ -141,7 +143,7 @@ def test_localize_every_keyframes_and_same_traversal(env, run_cli):
 def test_refusals(env, run_cli):
     root, ws, log = env
     out_p = root / "x.parquet"
-    run_cli("build-map", "--workspace", str(ws), "--drives", "d0", "--model", "m0")
+    run_cli("build-map", "--workspace", str(ws), "--drives", "d0", "--model", "m0", "--set", "map.view_yaws_deg=[0]")
     code, out, err = run_cli("localize", str(log), "--workspace", str(ws), "--map", "default", "--model", "m1", "--out", str(out_p))
     assert code == 5
     assert "map default v0001 was built with model 'm0' (sha256" in err and "pass that model with --model or rebuild the map" in err

@@ -35,7 +35,8 @@ def test_simulated_same_traversal_ground_truth_hits_the_keyframes(tmp_path, run_
     by_stamp = {int(s): i for i, s in enumerate(lmap.stamp_ns)}
     stamps = t.column("stamp_ns").to_pylist()
     hit = [j for j, s in enumerate(stamps) if s in by_stamp]
-    assert len(hit) == lmap.manifest.keyframe_count >= 5  # every keyframe is one of the query frames
+    # every keyframe is one of the query frames (the map holds each keyframe once per view)
+    assert len(hit) == lmap.manifest.keyframe_count // len(lmap.manifest.view_yaws_deg) >= 5
     gt = np.stack([np.asarray(t.column(c).to_pylist(), float) for c in ("gt_x", "gt_y", "gt_z")], 1)
     kf = lmap.positions[[by_stamp[stamps[j]] for j in hit]]
     np.testing.assert_allclose(gt[hit], kf, atol=0.01)

@@ -7,7 +7,14 @@ import pyarrow.parquet as pq
 import pytest
 
 from schemas.errors import InputError, SchemaVersionError
-from schemas.shard import MASK_INTERPOLATED, MASK_MEASURED, SHARD_SCHEMA, KeyframeRecord
+from schemas.shard import (
+    MASK_INTERPOLATED,
+    MASK_MEASURED,
+    SHARD_CONTRACT,
+    SHARD_SCHEMA,
+    KeyframeRecord,
+)
+from stages.shards.codec import decode_scan, encode_scan
 from stages.shards.reader import iter_records, list_parts, read_meta
 from stages.shards.writer import write_records
 
@@ -25,7 +32,7 @@ def make_record(i: int, w: int = 40, h: int = 16) -> KeyframeRecord:
         travelled_m=5.0 * i, T_world_cam=T, T_world_lidar=T, T_cam_lidar=np.eye(4),
         K=np.array([[100.0, 0, 20], [0, 100.0, 8], [0, 0, 1]]),
         rgb=rng.integers(0, 255, (h, w, 3), dtype=np.uint8), depth_m=depth, mask=mask,
-        cloud_xyz=rng.normal(size=(5, 3)).astype(np.float32), crop_top=3, crop_bottom=19,
+        scan_xyz=rng.normal(size=(5, 3)).astype(np.float32), crop_top=3, crop_bottom=19,
         source_width=w, source_height=19, K_source=np.eye(3), world_frame="map", source="x.mcap",
         camera_topic="/cam", lidar_topic="/lidar",
     )
@@ -41,7 +48,7 @@ def test_round_trip_exact(tmp_path):
         assert np.array_equal(a.rgb, b.rgb)
         assert np.allclose(a.depth_m, b.depth_m, atol=0.001)  # 2 mm units
         assert np.array_equal(a.mask, b.mask)
-        assert np.array_equal(a.cloud_xyz, b.cloud_xyz)
+        assert np.abs(a.scan_xyz - b.scan_xyz).max() < 0.001  # uint16 polar steps: < 1 mm within a few metres
         assert np.array_equal(a.T_world_cam, b.T_world_cam)
         assert b.stamp_ns == a.stamp_ns
     meta = read_meta(list_parts(tmp_path))
@@ -65,9 +72,10 @@ def test_newer_major_refused_and_foreign_file_rejected(tmp_path):
     import pyarrow as pa
 
     table = pa.Table.from_pylist([], schema=SHARD_SCHEMA)
-    newer = SHARD_SCHEMA.with_metadata({b"modalink.schema": b"modalink.shard", b"modalink.schema_version": b"2.0"})
+    newer_version = f"{SHARD_CONTRACT.major + 1}.0".encode()
+    newer = SHARD_SCHEMA.with_metadata({b"modalink.schema": b"modalink.shard", b"modalink.schema_version": newer_version})
     pq.write_table(table.cast(newer), tmp_path / "part-00000.parquet")
-    with pytest.raises(SchemaVersionError, match=r"modalink.shard version 2.0 is newer than this modalink supports \(1.0\)"):
+    with pytest.raises(SchemaVersionError, match=rf"modalink.shard version {SHARD_CONTRACT.major + 1}.0 is newer than this modalink supports \({SHARD_CONTRACT}\)"):
         read_meta(list_parts(tmp_path))
     other = tmp_path / "o"
     other.mkdir()
@@ -77,3 +85,36 @@ def test_newer_major_refused_and_foreign_file_rejected(tmp_path):
     (other / "part-00000.parquet").write_bytes(b"garbage")
     with pytest.raises(InputError, match="not a readable Parquet shard"):
         read_meta(list_parts(other))
+
+
+def test_older_major_refused_naming_the_drive(tmp_path):
+    import pyarrow as pa
+
+    drive = tmp_path / "shards" / "town0_drive7"
+    drive.mkdir(parents=True)
+    old_schema = pa.schema([pa.field("drive_id", pa.string()), pa.field("cloud_xyz_f32", pa.binary())],
+                           metadata={b"modalink.schema": b"modalink.shard", b"modalink.schema_version": b"1.0"})
+    pq.write_table(pa.Table.from_pylist([{"drive_id": "town0_drive7", "cloud_xyz_f32": b""}], schema=old_schema),
+                   drive / "part-00000.parquet")
+    with pytest.raises(SchemaVersionError, match=rf"^drive town0_drive7: shard contract 1.0 is older than {SHARD_CONTRACT} .*"
+                                                 rf"re-ingest with modalink >= shard contract {SHARD_CONTRACT}: `modalink ingest LOG`$"):
+        read_meta(list_parts(drive))
+
+
+def test_scan_encoding_round_trip_and_bounds():
+    rng = np.random.default_rng(3)
+    unit = 80.0 / 65535
+    # Neighbouring points far apart (azimuth +179 deg then -179 deg, ranges 80 m then 1 m): differences wrap around.
+    pts = np.concatenate([rng.uniform(-45, 45, (1000, 3)), [[-79.9, 0.5, 0.0], [-0.99, -0.01, -0.1], [0.0, 0.0, 0.0]]])
+    pts = pts.astype(np.float32)
+    back = decode_scan(encode_scan(pts, unit), unit)
+    assert back.shape == pts.shape and back.dtype == np.float32
+    rng_m = np.linalg.norm(pts.astype(np.float64), axis=1)
+    # Error bound: half an azimuth step (2 pi / 65536) and elevation step at the point's range + half a range unit.
+    bound = rng_m * (np.pi / 65536 + np.pi / 4 / 32767) + unit / 2 + 1e-5
+    assert np.all(np.linalg.norm(back - pts, axis=1) <= bound)
+    assert len(encode_scan(pts, unit)) == 6 * len(pts)  # 3 x uint16 per point
+    with pytest.raises(InputError, match=r"lies 81.0 m away, beyond 80.0 m of the scan encoding; lower fov.max_depth_m"):
+        encode_scan(np.array([[81.0, 0, 0]]), unit)
+    with pytest.raises(InputError, match="scan cell has a length that is not 3 planes"):
+        decode_scan(b"\x00" * 8, unit)

@@ -84,7 +84,7 @@ def drive_records(street: dict, drive_id: str, offset_m: float, count: int, widt
             drive_id=drive_id, keyframe_index=k, frame_index=10 * k, stamp_ns=k * 10**9, lidar_stamp_ns=k * 10**9,
             travelled_m=5.0 * k, T_world_cam=T, T_world_lidar=T, T_cam_lidar=np.eye(4), K=K,
             rgb=rgb, depth_m=depth, mask=np.where(depth > 0, MASK_MEASURED, MASK_EMPTY).astype(np.uint8),
-            cloud_xyz=cloud_from_depth(depth, K), crop_top=0, crop_bottom=height, source_width=width,
+            scan_xyz=cloud_from_depth(depth, K), crop_top=0, crop_bottom=height, source_width=width,
             source_height=height, K_source=K, world_frame="map", source="synthetic.mcap",
             camera_topic="/cam", lidar_topic="/lidar",
         ))

@@ -45,7 +45,7 @@ def test_augmentation_reprojects_the_cloud():
     rec = drive_records(street, "a", 0.0, 1, 160, 32, seed=0)[0]
     fov = preset("tiny").fov
     rng = np.random.default_rng(0)
-    same = augmented_depth(rec.cloud_xyz, rec.T_cam_lidar, rec.K, 160, 32, rng, 0.0, 0.0, fov)
+    same = augmented_depth(rec.scan_xyz, rec.T_cam_lidar, rec.K, 160, 32, rng, 0.0, 0.0, fov)
     # the synthetic cloud is the stored depth back-projected at every 2nd pixel: an unperturbed
     # re-projection lands only on valid stored pixels (every 2nd column, completed down the column) and
     # near the optical axis its range equals the stored z depth
@@ -53,6 +53,6 @@ def test_augmentation_reprojects_the_cloud():
     assert (same > 0).mean() == pytest.approx(0.375, abs=0.02)
     centre = (same[:, 78:82] > 0)
     assert np.median(np.abs(same[:, 78:82][centre] - rec.depth_m[:, 78:82][centre])) < 0.1
-    moved = augmented_depth(rec.cloud_xyz, rec.T_cam_lidar, rec.K, 160, 32, rng, 5.0, 0.1, fov)
+    moved = augmented_depth(rec.scan_xyz, rec.T_cam_lidar, rec.K, 160, 32, rng, 5.0, 0.1, fov)
     assert moved.shape == (32, 160) and not np.allclose(moved, same)
     assert augmented_depth(np.zeros((0, 3), np.float32), rec.T_cam_lidar, rec.K, 160, 32, rng, 5.0, 0.1, fov) is None
