@@ -10,6 +10,7 @@ from dataclasses import dataclass, field, asdict
 from typing import Any, Literal
 
 from schemas.config_validation import apply_values
+from schemas.errors import ConfigError
 
 
 @dataclass(frozen=True)

@@ -18,7 +18,7 @@ from stages.fov.views import T_world_view
 from stages.index.build import build_map, open_shard_set
 from stages.shards.writer import write_records
 from tests.fov.view_scene import H, K, W, camera_T_cam_lidar, street_scan
-from tests.index.map_fixtures import tiny_model
+from tests.index.map_fixtures import manifest_parts, tiny_model
 
 FOV = {"out_width": 160, "out_height": 40}
 
@@ -47,8 +47,8 @@ def _write_drive(shards: Path, drive: str, front_only: bool = False, count: int 
             crop_bottom=fov.crop_bottom, source_width=W, source_height=H, K_source=K, world_frame="map",
             source=f"{drive}.mcap", camera_topic="/cam", lidar_topic="/lidar"))
     folder = shards / drive
-    write_records(folder, recs, rows_per_part=2)
-    manifest = {"schema": SHARD_SET_CONTRACT.name, "schema_version": str(SHARD_SET_CONTRACT), "drive_id": drive,
+    parts = write_records(folder, recs, rows_per_part=2)
+    manifest = {"parts": manifest_parts(parts), "schema": SHARD_SET_CONTRACT.name, "schema_version": str(SHARD_SET_CONTRACT), "drive_id": drive,
                 "config": {"fov": {**FOV, "ego_box_m": list(cfg.ego_box_m)}}, "world_frame": "map",
                 "counts": {"keyframes": count}}
     (folder / "manifest.json").write_text(json.dumps(manifest) + "\n")
@@ -152,6 +152,9 @@ def test_cli_prints_the_warning_and_refuses_old_shards(workspace, tmp_path, run_
     table = pq.read_table(old / "part-00000.parquet")
     pq.write_table(table.replace_schema_metadata({b"modalink.schema": b"modalink.shard", b"modalink.schema_version": b"1.0"}),
                    old / "part-00000.parquet")
+    manifest = json.loads((old / "manifest.json").read_text())
+    manifest["parts"], manifest["drive_id"] = manifest_parts(sorted(old.glob("part-*.parquet"))), "dold"
+    (old / "manifest.json").write_text(json.dumps(manifest) + "\n")
     code, out, err = run_cli("build-map", "--model", "m", "--name", "o", "--drives", "dold")
     assert code != 0 and len(err.strip().splitlines()) == 1 and "Traceback" not in err
     assert f"drive dold: shard contract 1.0 is older than {SHARD_CONTRACT}" in err

@@ -107,7 +107,7 @@ def test_extra_part_is_not_read_and_is_warned_about(ws, run_cli):
 
     assert open_map(ws / "maps" / "s" / result.version).manifest.keyframe_count == 10
     code, out, err = run_cli("build-map", "--drives", "small", "--model", "m", "--name", "s2")
-    assert code == 0 and "part-00099.parquet" in err and "10 keyframes from 1 drive(s)" in out
+    assert code == 0 and "part-00099.parquet" in err and "10 keyframes x 2 views (0, 180 deg) from 1 drive(s)" in out
 
 
 def test_bit_flip_in_depth_page_names_file_column_and_row_group(ws, run_cli):
