@@ -21,6 +21,12 @@ Version history:
     modalink.map 2.1 -- ``georef``: the map frame on WGS84 (ENU origin, yaw and translation fitted to the
         mapping drives' GNSS track, RMS residual), or ``{"georeferenced": false, "reason": ...}``;
         absent in 2.0 manifests (read as not georeferenced).
+    modalink.map 2.2 -- incremental versions: ``parent_version`` (what CURRENT named when the build
+        started), ``drive_reuse_keys`` (drive -> sha256 of model + shard set + render request: rows are
+        copied while it is unchanged), ``reused_drives``, ``drive_added`` (drive -> version and time its
+        rows were encoded), ``index_trained_by`` / ``index_trained_keyframes`` (the version whose
+        descriptors trained the compact index's PCA / IVF, and the map size then). older maps read with
+        these empty; a version built from one re-encodes every drive once.
     modalink.descriptors 1.0 -- first version.
     modalink.descriptors 2.0 -- one row per (keyframe, view): ``view_yaw_deg``; the pose columns are the
         view's camera pose. 1.x files read as one view at yaw 0.
@@ -36,7 +42,7 @@ import pyarrow as pa
 from schemas.errors import InputError
 from schemas.versioning import ContractVersion
 
-MAP_CONTRACT = ContractVersion("modalink.map", 2, 1)
+MAP_CONTRACT = ContractVersion("modalink.map", 2, 2)
 DESCRIPTORS_CONTRACT = ContractVersion("modalink.descriptors", 2, 0)
 
 MANIFEST_NAME = "manifest.json"
@@ -115,6 +121,12 @@ class MapManifest:
     view_empty_fraction: dict[str, dict[str, float]] = field(default_factory=dict)
     # 2.1: the map frame on WGS84 (stages.index.georef.Georef.to_dict), or georeferenced false and why
     georef: dict[str, Any] = field(default_factory=dict)
+    parent_version: str | None = None  # the version CURRENT named when this one's build started (2.2)
+    drive_reuse_keys: dict[str, str] = field(default_factory=dict)  # drive -> reuse key of its rows (2.2)
+    reused_drives: list[str] = field(default_factory=list)  # drives whose rows were copied from the parent (2.2)
+    drive_added: dict[str, dict[str, str]] = field(default_factory=dict)  # drive -> {version, utc} encoded (2.2)
+    index_trained_by: str = ""  # version whose descriptors trained the compact index ('' before 2.2)
+    index_trained_keyframes: int = 0  # map rows when the index was trained (0 before 2.2)
     files: dict[str, str] = field(default_factory=lambda: {"descriptors": DESCRIPTORS_NAME, "index": INDEX_NAME})
     sha256: dict[str, str] = field(default_factory=dict)  # file name -> sha256
     schema: str = MAP_CONTRACT.name

@@ -40,35 +40,42 @@ def resolve_model(ws: Workspace, given: str | None) -> tuple[Path, str]:
               help="flat: exact inner product; compact: PCA-reduced + IVF/PQ as size demands (default: config map.index).")
 @click.option("--no-verify", "no_verify", is_flag=True,
               help="Check shard parts' names, row counts and sizes only, not their sha256 (huge shard sets).")
+@click.option("--add-drives", "add_drives", multiple=True, metavar="ID[,ID]", help="Next version = CURRENT's drives plus these.")
+@click.option("--remove-drives", "remove_drives", multiple=True, metavar="ID[,ID]", help="Next version = CURRENT's drives minus these.")
+@click.option("--rebuild", is_flag=True, help="Encode every drive again (no rows copied from CURRENT) and publish a new version.")
+@click.option("--retrain-index", is_flag=True, help="Train the compact index's PCA / IVF afresh instead of keeping CURRENT's.")
 @executor_options
 @config_options
 @click.pass_obj
-def command(ui, workspace, drives, model, map_name, index_kind, no_verify, executor, ray_address, workers, preset,
-            config_path, overrides) -> None:
-    """Encode the depth images of all keyframes and publish maps/NAME/vNNNN (a no-op for the same inputs)."""
+def command(ui, workspace, drives, model, map_name, index_kind, no_verify, add_drives, remove_drives, rebuild, retrain_index,
+            executor, ray_address, workers, preset, config_path, overrides) -> None:
+    """Publish maps/NAME/vNNNN: rows of drives unchanged since CURRENT are copied, others encoded (a no-op for the same inputs)."""
     from pipeline.executors.encode_tasks import executor_encoder
     from stages.index.build import build_map, open_shard_set
 
     cfg = config_from_options(preset, config_path, overrides)
     ws = Workspace.resolve(workspace)
     check_name(map_name, "map")
-    wanted = [d for item in drives for d in item.split(",") if d]
-    sets = [open_shard_set(d, ws.shard_dir(d), verify_sha256=not no_verify) for d in ws.require_drives(wanted)]
+    from pipeline.map_inputs import describe_result, map_inputs
+
+    inputs = map_inputs(ws, map_name, drives, add_drives, remove_drives, model, index_kind, rebuild)
+    sets = [open_shard_set(d, ws.shard_dir(d), verify_sha256=not no_verify) for d in inputs.drives]
     for w in (w for s in sets for w in s.warnings):
         ui.warn(w)
-    model_path, model_name = resolve_model(ws, model)
+    model_path, model_name = resolve_model(ws, inputs.model)
     # --executor: each batch runs whole on one pool worker or Ray actor (same batches: same bytes).
     encoder, _ = click.get_current_context().with_resource(executor_encoder(model_path, executor, ray_address, workers))
     from stages.shards.reader import read_meta
 
     total = sum(read_meta(s.parts).num_rows for s in sets)
-    kind = index_kind or cfg.map.index
+    kind = inputs.index_kind or cfg.map.index
     from dataclasses import asdict
 
     with ui.progress(total, f"encode {total} keyframes", unit="kf") as update:
         result = build_map(sets, encoder, ws.map_dir(map_name), map_name=map_name, model_name=model_name,
                            index_kind=kind, compact_dim=cfg.map.compact_dim, batch_size=cfg.map.batch_size,
-                           fov=asdict(cfg.fov), on_progress=update)
+                           fov=asdict(cfg.fov), on_progress=update, rebuild=rebuild, retrain_index=retrain_index,
+                           parent_version=inputs.base.version if inputs.base else None)
     if not result.created and not result.switched:
         ui.info(f"map {map_name} {result.version} is up to date")
     elif not result.created:
@@ -76,3 +83,4 @@ def command(ui, workspace, drives, model, map_name, index_kind, no_verify, execu
     else:
         ui.info(f"map {map_name} {result.version}: {total} keyframes from {len(sets)} drive(s), "
                 f"{kind} index, model {model_name} -> {ws.map_dir(map_name) / result.version}")
+        ui.info(f"map {map_name} {result.version}: {describe_result(ws.map_dir(map_name), result.version)}")

@@ -1,4 +1,4 @@
-"""`modalink maps list|show`: the workspace's versioned maps."""
+"""`modalink maps list|show|diff|prune`: the workspace's versioned maps."""
 from __future__ import annotations
 
 import json
@@ -11,7 +11,7 @@ from pipeline.workspace import Workspace
 
 @click.group(name="maps")
 def command() -> None:
-    """List and show versioned maps."""
+    """List, show, compare and prune versioned maps."""
 
 
 @command.command(name="list")
@@ -67,7 +67,14 @@ def show_cmd(ui, workspace, ref: str, as_json: bool) -> None:
         ["fingerprint", m.fingerprint[:16]],
         ["georeference", georef_line(m.georef)],
     ]
+    if m.parent_version or m.index_trained_by:
+        rows += [["built from", m.parent_version or "-"], ["index trained by", f"{m.index_trained_by or m.version} ({m.index_trained_keyframes} rows)"]]
     ui.table(["field", "value"], rows)
+    from stages.index.housekeeping import drive_rows, stamp_utc
+
+    ui.table(["drive", "keyframes", "rows", "recorded from (UTC)", "to", "encoded in"],
+             [[r.drive, r.keyframes, r.rows, stamp_utc(r.first_stamp_ns), stamp_utc(r.last_stamp_ns),
+               f"{r.added_version} {r.added_utc}".strip() or "?"] for r in drive_rows(folder, m)])
 
 
 def georef_line(georef: dict) -> str:
@@ -82,3 +89,48 @@ def georef_line(georef: dict) -> str:
             f"map yaw {g.yaw_deg:.2f} deg, offset {g.t_enu_map_m[0]:.2f}, {g.t_enu_map_m[1]:.2f}, {g.t_enu_map_m[2]:.2f} m; "
             f"fit RMS {g.rms_m:.2f} m (max {g.max_m:.2f} m) over {g.fixes} fixes"
             + (f", {g.outliers} outlier(s) left out" if g.outliers else ""))
+
+
+@command.command(name="diff")
+@workspace_option
+@click.argument("ref_a", metavar="NAME@vA")
+@click.argument("ref_b", metavar="NAME@vB")
+@click.pass_obj
+def diff_cmd(ui, workspace, ref_a: str, ref_b: str) -> None:
+    """What changed between two versions: drives and keyframes added / removed, model, index."""
+    from stages.index.housekeeping import diff_versions
+    from stages.index.store import resolve
+
+    ws = Workspace.resolve(workspace)
+    (dir_a, a), (dir_b, b) = resolve(ws.maps_dir, ref_a), resolve(ws.maps_dir, ref_b)
+    d = diff_versions(dir_a, a, dir_b, b)
+    ui.table(["", f"{a.name}@{d.a}", f"{b.name}@{d.b}"], [
+        ["rows (keyframe views)", d.rows_a, d.rows_b],
+        ["drives added", "", ", ".join(d.drives_added) or "-"],
+        ["drives removed", "", ", ".join(d.drives_removed) or "-"],
+        ["drives re-encoded", "", ", ".join(d.drives_changed) or "-"],
+        ["rows added / removed", "", f"+{d.keyframes_added} / -{d.keyframes_removed}"],
+        ["model", d.model["a"], d.model["b"] + ("" if d.model["same"] else "  (changed)")],
+        ["index", f"{d.index['a']} (trained by {d.index['trained_by_a']})",
+         f"{d.index['b']} (trained by {d.index['trained_by_b']})" + ("  (retrained)" if d.index["retrained"] else "")],
+    ])
+
+
+@command.command(name="prune")
+@workspace_option
+@click.argument("name", metavar="NAME")
+@click.option("--keep", type=int, required=True, help="Newest versions to keep (CURRENT's and versions in use are always kept).")
+@click.option("--dry-run", is_flag=True, help="Only say what would be removed.")
+@click.pass_obj
+def prune_cmd(ui, workspace, name: str, keep: int, dry_run: bool) -> None:
+    """Remove old versions of map NAME, never CURRENT's nor one a running localize has open."""
+    from schemas.errors import WorkspaceError
+    from stages.index.housekeeping import prune_versions
+
+    ws = Workspace.resolve(workspace)
+    if name not in ws.map_names():
+        raise WorkspaceError(f"no map named {name!r} in {ws.maps_dir} (have: {', '.join(ws.map_names()) or 'none'}); see `modalink maps list`")
+    r = prune_versions(ws.map_dir(name), keep, dry_run=dry_run)
+    verb = "would remove" if dry_run else "removed"
+    ui.info(f"map {name}: {verb} {', '.join(r.removed) or 'nothing'}; CURRENT {r.kept_current}"
+            + (f"; kept in use: {', '.join(r.kept_in_use)}" if r.kept_in_use else ""))

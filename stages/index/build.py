@@ -17,7 +17,10 @@ from stages.encoder.api import encode_batches
 from stages.index.faiss_index import build_compact, build_index, normalise, plan_index, save_index, spec_dict
 from stages.index.geometry import pose_columns
 from stages.index.georef import map_georef
-from stages.index.store import PublishResult, fingerprint, publish_version
+from stages.index.incremental import (
+    ReusedRows, copy_reused, drive_added, drive_reuse_key, plan_reuse, plan_trained_index, refill_compact,
+)
+from stages.index.store import ANY_PARENT, PublishResult, base_version, fingerprint, publish_version
 from stages.io.atomic import sha256_file
 from stages.shards.reader import decode_cell, iter_located_batches, read_meta
 from stages.shards.verify import verify_shard_set
@@ -145,6 +148,9 @@ def build_map(
     batch_size: int = 16,
     fov: dict[str, Any] | None = None,
     on_progress: Callable[[int], None] | None = None,
+    rebuild: bool = False,
+    retrain_index: bool = False,
+    parent_version: Any = ANY_PARENT,
 ) -> PublishResult:
     """Encode all keyframes' depth images of ``sets`` and publish ``map_dir/vNNNN`` (or reuse one).
 
@@ -153,6 +159,10 @@ def build_map(
         encoder: the trained model; its checksum is part of the version's input fingerprint.
         map_dir: ``<workspace>/maps/<name>``.
         on_progress: called with the number of keyframes encoded in each batch.
+        rebuild: encode every drive (no rows copied from CURRENT) and publish even for known inputs.
+        retrain_index: train the compact index afresh instead of keeping CURRENT's PCA / IVF.
+        parent_version: the version CURRENT named when the caller chose ``sets`` (default: read it now);
+            the publish fails with "map NAME moved to vM while this build ran; run again" once it has moved.
 
     Returns:
         The version and whether it was created (False: same inputs as an existing version).
@@ -167,6 +177,12 @@ def build_map(
     shas = {s.drive: s.sha256 for s in sets}
     fp = fingerprint(encoder.checksum, shas, spec.request())
     model_cfg = _config_dict(getattr(encoder, "config", {}))
+    # how rows are made beyond model and shards (a drive whose request is unchanged keeps its rows)
+    # (batch size too: a batch's split changes the last bits of some descriptors)
+    render = {"fov": fov or {}, "batch_size": batch_size, "precision": str(getattr(encoder, "precision", "fp32"))}
+    parent = base_version(Path(map_dir), parent_version)
+    keys = {s.drive: drive_reuse_key(encoder.checksum, s.sha256, render) for s in sets}
+    reuse = plan_reuse(*parent, keys, enabled=not rebuild)
 
     def write(tmp: Path, version: str) -> None:
         schema = descriptors_schema(dim)
@@ -177,8 +193,16 @@ def build_map(
         frames: set[str] = set()
         row = 0
         with pq.ParquetWriter(tmp / DESCRIPTORS_NAME, schema, compression="zstd") as writer:
-            batches = ((meta, depth_m) for meta, depth_m in iter_depth_batches(sets, batch_size))
-            for meta, d in encode_batches(encoder, "depth", batches):
+            def encode(todo: list[ShardSet]):  # a batch never spans two drives: reused rows = rebuilt rows
+                return encode_batches(encoder, "depth", iter_depth_batches(todo, batch_size))
+
+            for meta, d in reuse.batches(sets, encode):
+                if isinstance(meta, ReusedRows):  # every column copied from the parent version
+                    row += copy_reused(writer, meta, row, schema, flat_index if flat_index is not None else reservoir)
+                    frames.add(reuse.parent.world_frame)
+                    if on_progress is not None and meta.first:
+                        on_progress(counts[meta.drive])
+                    continue
                 d = normalise(np.asarray(d, dtype=np.float32))
                 n_in = len(meta["stamp_ns"])
                 if d.shape != (n_in, dim):
@@ -206,20 +230,31 @@ def build_map(
             raise InputError("the shards changed while the map was being built; run `modalink build-map` again")
         if len(frames) > 1:
             raise InputError(f"drives {', '.join(counts)} are in different world frames ({', '.join(sorted(frames))}); map them separately with --drives")
+        trained = plan_trained_index(spec, n_total, encoder.checksum, reuse, retrain_index)
         if flat_index is not None:
             index = flat_index
+        elif trained.index is not None:
+            index = refill_compact(trained.index, _read_descriptor_chunks(tmp / DESCRIPTORS_NAME, dim))
         else:
             index = build_compact(spec, reservoir.sample(), _read_descriptor_chunks(tmp / DESCRIPTORS_NAME, dim))
         save_index(index, tmp / INDEX_NAME)
+        created = datetime.now(timezone.utc).isoformat(timespec="seconds")
         manifest = MapManifest(
-            name=map_name, version=version, created_utc=datetime.now(timezone.utc).isoformat(timespec="seconds"),
+            name=map_name, version=version, created_utc=created,
             model_name=model_name, model_checksum=encoder.checksum, model_config=model_cfg,
-            preset=str(model_cfg.get("preset", "")), descriptor_dim=dim, index=spec_dict(spec),
+            preset=str(model_cfg.get("preset", "")), descriptor_dim=dim, index=spec_dict(trained.spec),
             keyframe_count=n_total, drives=[s.drive for s in sets], world_frame=next(iter(frames)),
             fov=_shard_fov(sets, fov or {}), shard_sets={s.drive: s.manifest for s in sets},
             shard_set_sha256=shas, fingerprint=fp, georef=map_georef({s.drive: s.manifest for s in sets}),
             sha256={DESCRIPTORS_NAME: sha256_file(tmp / DESCRIPTORS_NAME), INDEX_NAME: sha256_file(tmp / INDEX_NAME)},
+            parent_version=parent[1].version if parent[1] else None, drive_reuse_keys=keys,
+            reused_drives=sorted(reuse.drives), drive_added=drive_added(parent[1], reuse.drives, [s.drive for s in sets], version, created),
+            index_trained_by=trained.trained_by or version, index_trained_keyframes=trained.trained_keyframes,
         )
         (tmp / MANIFEST_NAME).write_text(json.dumps(manifest.to_dict(), indent=2, sort_keys=True) + "\n")
 
-    return publish_version(Path(map_dir), fp, write)
+    try:
+        return publish_version(Path(map_dir), fp, write, parent=parent[1].version if parent[1] else None,
+                               force=rebuild or retrain_index)
+    finally:
+        reuse.close()

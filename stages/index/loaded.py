@@ -11,6 +11,7 @@ from schemas.errors import InputError
 from schemas.map import DESCRIPTORS_CONTRACT, IndexSpec, MapManifest, check_member_name
 from schemas.versioning import read_metadata_version
 from stages.index.faiss_index import load_index, search
+from stages.index.locks import ReaderLease
 from stages.index.store import read_manifest
 from stages.io.atomic import sha256_file
 
@@ -30,6 +31,7 @@ class LoadedMap:
     stamp_ns: np.ndarray  # (N,) int64
     pose: np.ndarray  # (N, 7) x, y, z, qx, qy, qz, qw of the view's T_world_cam
     view_yaw_deg: np.ndarray | None = None  # (N,) float32, the view's yaw from the real camera (0 for 1.x maps)
+    lease: ReaderLease | None = None  # shared lock on the version while this object lives: prune leaves it
 
     def __post_init__(self):
         if self.view_yaw_deg is None:
@@ -64,6 +66,7 @@ def open_map(version_dir: Path, verify: bool = True) -> LoadedMap:
         verify: compare the files' sha256 with the manifest's (detects a corrupt or swapped file).
     """
     version_dir = Path(version_dir)
+    lease = ReaderLease(version_dir)
     manifest = read_manifest(version_dir)
     where = str(version_dir / "manifest.json")
     desc_path = version_dir / check_member_name(manifest.files.get("descriptors", ""), where)
@@ -88,4 +91,5 @@ def open_map(version_dir: Path, verify: bool = True) -> LoadedMap:
         stamp_ns=np.asarray(cols["stamp_ns"], np.int64),
         pose=np.stack([np.asarray(cols[c], np.float64) for c in ("x", "y", "z", "qx", "qy", "qz", "qw")], axis=1),
         view_yaw_deg=np.asarray(cols["view_yaw_deg"], np.float32) if "view_yaw_deg" in cols else None,
+        lease=lease,
     )

@@ -5,7 +5,9 @@ folder (each file fsynced, manifest last), the folder is fsynced and renamed to 
 POSIX), then ``CURRENT`` is replaced atomically (``CURRENT.tmp`` written, fsynced, renamed). A writer
 killed at any point leaves either nothing visible or a complete version; the next run removes dead
 writers' temp folders and, when a complete version with the same input fingerprint exists, only
-switches ``CURRENT`` to it. Readers resolve ``CURRENT`` once and then read an immutable folder, so a
+switches ``CURRENT`` to it. Publishing is a compare-and-swap under the map's publish lock
+(:mod:`stages.index.locks`): a build records the version CURRENT named when it read its inputs and
+publishes only if CURRENT still names it, so concurrent builds never drop each other's drives. Readers resolve ``CURRENT`` once and then read an immutable folder, so a
 concurrent build never shows them a half version.
 """
 from __future__ import annotations
@@ -25,6 +27,7 @@ from schemas.errors import ConfigError, InputError, WorkspaceError
 from schemas.map import (
     CURRENT_NAME, MANIFEST_NAME, VERSION_RE, MapManifest, version_name, version_number,
 )
+from stages.index.locks import publish_lock
 from stages.io.atomic import fsync_dir, remove_stale_temps, temp_prefix, write_bytes_atomic
 
 
@@ -57,6 +60,25 @@ def current_version(map_dir: Path) -> str | None:
     if not (Path(map_dir) / name / MANIFEST_NAME).is_file():
         raise InputError(f"{path}: names {name}, which is not a complete version; run `modalink build-map` again")
     return name
+
+
+class _Any:  # noqa: D101 - a sentinel
+    def __repr__(self):
+        return "ANY"
+
+
+ANY_PARENT = _Any()  # publish without a compare-and-swap of CURRENT (the caller did not read it)
+
+
+def base_version(map_dir: Path, expect: Any = ANY_PARENT) -> tuple[Path | None, MapManifest | None]:
+    """(folder, manifest) of the version CURRENT names now, the base a new version derives from; (None, None) if none.
+
+    ``expect`` (a version or None, unless ``ANY_PARENT``): what the caller read CURRENT as before; if it has moved since, raise.
+    """
+    ver = _check_parent(map_dir, expect)
+    if ver is None:
+        return None, None
+    return Path(map_dir) / ver, read_manifest(Path(map_dir) / ver)
 
 
 def set_current(map_dir: Path, version: str) -> None:
@@ -151,44 +173,84 @@ class PublishResult:
     switched: bool  # CURRENT changed
 
 
-def publish_version(map_dir: Path, fp: str, write: Callable[[Path, str], None]) -> PublishResult:
+def publish_version(map_dir: Path, fp: str, write: Callable[[Path, str], None], *, parent: Any = ANY_PARENT,
+                    force: bool = False) -> PublishResult:
     """Create the next version with ``write(temp_dir, version_name)`` unless inputs ``fp`` are already mapped.
 
     ``write`` fills the temp folder (manifest.json last). Same fingerprint as CURRENT: no-op. Same as an
     older complete version (e.g. a build killed after its rename): CURRENT is switched to it.
+
+    Args:
+        parent: the version CURRENT named when the caller read its inputs (None: no CURRENT yet). Under
+            the map's publish lock, CURRENT must still name it, else :class:`WorkspaceError` "map NAME
+            moved to vM while this build ran; run again" and nothing is published.
+        force: publish a new version even when one with the same fingerprint exists (a full rebuild).
     """
     map_dir = Path(map_dir)
     map_dir.mkdir(parents=True, exist_ok=True)
     remove_dead_temps(map_dir)
-    current = current_version(map_dir) if (map_dir / CURRENT_NAME).exists() else None
-    existing = find_version(map_dir, fp)
-    if existing is not None:
-        if existing == current:
-            return PublishResult(existing, created=False, switched=False)
-        set_current(map_dir, existing)
-        return PublishResult(existing, created=False, switched=True)
+    if not force:
+        with publish_lock(map_dir):
+            done = _reuse_existing(map_dir, fp, parent)
+        if done is not None:
+            return done
     have = [version_number(v, str(map_dir)) for v in list_versions(map_dir)]
-    number = (max(have) if have else 0) + 1
-    while True:
-        ver = version_name(number)
-        tmp = Path(tempfile.mkdtemp(prefix=temp_prefix(ver), dir=map_dir))
-        try:
-            write(tmp, ver)
-            if not (tmp / MANIFEST_NAME).is_file():
-                raise InputError(f"{map_dir}: the map writer produced no {MANIFEST_NAME}; nothing was published")
-            fsync_tree(tmp)
-            try:
-                os.rename(tmp, map_dir / ver)  # fails if another build took this number first
-            except OSError:
-                if (map_dir / ver).exists():
-                    shutil.rmtree(tmp, ignore_errors=True)
-                    number += 1
-                    continue
-                raise
-        except BaseException:
-            shutil.rmtree(tmp, ignore_errors=True)
-            raise
-        break
-    fsync_dir(map_dir)
-    set_current(map_dir, ver)
+    planned = version_name((max(have) if have else 0) + 1)
+    tmp = Path(tempfile.mkdtemp(prefix=temp_prefix(planned), dir=map_dir))
+    try:
+        write(tmp, planned)
+        if not (tmp / MANIFEST_NAME).is_file():
+            raise InputError(f"{map_dir}: the map writer produced no {MANIFEST_NAME}; nothing was published")
+        fsync_tree(tmp)
+        with publish_lock(map_dir):
+            done = None if force else _reuse_existing(map_dir, fp, parent)
+            if done is not None:
+                shutil.rmtree(tmp, ignore_errors=True)
+                return done
+            _check_parent(map_dir, parent)
+            have = [version_number(v, str(map_dir)) for v in list_versions(map_dir)]
+            ver = version_name((max(have) if have else 0) + 1)
+            if ver != planned:  # a killed build left a complete version under our number
+                _restamp_manifest(tmp, planned, ver)
+            os.rename(tmp, map_dir / ver)
+            fsync_dir(map_dir)
+            set_current(map_dir, ver)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
     return PublishResult(ver, created=True, switched=True)
+
+
+def _check_parent(map_dir: Path, parent: Any) -> str | None:
+    """CURRENT (under the publish lock); raises when it no longer names ``parent``."""
+    current = current_version(map_dir) if (Path(map_dir) / CURRENT_NAME).exists() else None
+    if parent is not ANY_PARENT and current != parent:
+        raise WorkspaceError(f"map {Path(map_dir).name} moved to {current} while this build ran; run again")
+    return current
+
+
+def _reuse_existing(map_dir: Path, fp: str, parent: Any) -> PublishResult | None:
+    """Same inputs as CURRENT: no-op; as an older version: switch to it (if CURRENT is still ``parent``)."""
+    current = current_version(map_dir) if (Path(map_dir) / CURRENT_NAME).exists() else None
+    existing = find_version(map_dir, fp)
+    if existing is None:
+        return None
+    if existing == current:
+        return PublishResult(existing, created=False, switched=False)
+    _check_parent(map_dir, parent)
+    set_current(map_dir, existing)
+    return PublishResult(existing, created=False, switched=True)
+
+
+def _restamp_manifest(tmp: Path, old: str, new: str) -> None:
+    """Rename a not yet published version: every manifest value naming ``old`` now names ``new``."""
+    def swap(node):
+        if isinstance(node, dict):
+            return {k: swap(v) for k, v in node.items()}
+        if isinstance(node, list):
+            return [swap(v) for v in node]
+        return new if node == old else node
+
+    path = Path(tmp) / MANIFEST_NAME
+    data = swap(json.loads(path.read_text()))
+    write_bytes_atomic(path, (json.dumps(data, indent=2, sort_keys=True) + "\n").encode())

@@ -1,0 +1,180 @@
+"""Incremental map versions: copy the descriptor rows of unchanged drives, encode only new or changed ones.
+
+A drive's rows are reusable from the version a build starts from (its *parent*, what CURRENT named) when
+the drive's *reuse key* is unchanged: sha256 over the model checksum, the drive's shard-set manifest hash
+and the render request (everything that decides how its rows are made: FoV, view yaws, batch size...).
+Reused rows are copied from the parent's descriptors.parquet as Arrow arrays, every column byte for byte,
+only ``keyframe_id`` renumbered; how rows are made (views per keyframe, poses) is not this module's concern.
+
+Rows are always laid out drive by drive in name order, and each new drive is encoded in batches of its
+own keyframes only, so a batch never spans two drives: an incremental version and a full rebuild of the
+same inputs hold the same descriptor bytes.
+
+The compact index's trained parts (PCA, IVF centroids) are kept from the parent while the map is within
+:data:`RETRAIN_GROWTH_FACTOR` of the size they were trained at (same model, same structure); the
+manifest records which version trained them. Beyond that, or on request, they are trained afresh.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Iterable, Iterator
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from schemas.map import DESCRIPTORS_NAME, INDEX_NAME, IndexSpec, MapManifest
+from stages.index.faiss_index import load_index, normalise
+from stages.index.locks import ReaderLease
+
+RETRAIN_GROWTH_FACTOR = 2.0  # retrain PCA / IVF once the map is 2x (or 1/2) the size they were trained at
+REUSE_KEY_VERSION = 1
+
+
+def drive_reuse_key(model_checksum: str, shard_set_sha256: str, render: dict[str, Any]) -> str:
+    """sha256 over everything one drive's descriptor rows depend on."""
+    doc = {"v": REUSE_KEY_VERSION, "model": model_checksum, "shards": shard_set_sha256, "render": render}
+    return hashlib.sha256(json.dumps(doc, sort_keys=True, default=str).encode()).hexdigest()
+
+
+@dataclass
+class ReusedRows:
+    """One drive's rows copied from the parent version (a batch of :meth:`Reuse.batches`)."""
+
+    drive: str
+    table: pa.Table
+    first: bool  # the drive's first chunk
+
+
+@dataclass
+class Reuse:
+    """What a new version takes from its parent: which drives' rows, and the parent itself."""
+
+    parent_dir: Path | None = None
+    parent: MapManifest | None = None
+    drives: set[str] = field(default_factory=set)  # drives whose rows are copied
+    lease: ReaderLease | None = None  # keeps the parent from being pruned while we read it
+    _ranges: dict[str, tuple[int, int]] = field(default_factory=dict)
+
+    def batches(self, drives: Iterable[Any], encode: Callable[[list[Any]], Iterator[tuple[Any, Any]]]) -> Iterator[Any]:
+        """For each shard set (sorted by drive): its reused rows (:class:`ReusedRows` chunks) or ``encode([s])``."""
+        for s in sorted(drives, key=lambda s: s.drive):
+            if s.drive in self.drives:
+                for i, table in enumerate(self._read_drive(s.drive)):
+                    yield ReusedRows(s.drive, table, i == 0), None
+            else:
+                yield from encode([s])
+
+    def _read_drive(self, drive: str) -> Iterator[pa.Table]:
+        """The parent's rows of ``drive`` in stored order, one parent row group (or part of one) at a time."""
+        pf = pq.ParquetFile(self.parent_dir / DESCRIPTORS_NAME)
+        if not self._ranges:
+            names = pf.read(columns=["drive"]).column("drive").to_pylist()
+            for i, name in enumerate(names):
+                lo, hi = self._ranges.get(name, (i, i))
+                self._ranges[name] = (min(lo, i), i + 1)
+        lo, hi = self._ranges[drive]
+        start = 0
+        for g in range(pf.num_row_groups):
+            n = pf.metadata.row_group(g).num_rows
+            a, b = max(lo, start), min(hi, start + n)
+            if a < b:
+                table = pf.read_row_group(g).slice(a - start, b - a)
+                if set(table.column("drive").unique().to_pylist()) != {drive}:
+                    raise RuntimeError(f"{self.parent_dir}: rows of drive {drive} are not contiguous")
+                yield table
+            start += n
+
+    def close(self) -> None:
+        """Release the reader lease on the parent."""
+        if self.lease is not None:
+            self.lease.close()
+
+
+def plan_reuse(parent_dir: Path | None, parent: MapManifest | None, keys: dict[str, str], *, enabled: bool = True) -> Reuse:
+    """The drives whose rows can be copied from ``parent``: same reuse key (recorded since map 2.1)."""
+    if parent_dir is None or parent is None or not enabled:
+        return Reuse()
+    lease = ReaderLease(parent_dir)
+    old = getattr(parent, "drive_reuse_keys", None) or {}
+    same = {d for d, k in keys.items() if old.get(d) == k and d in parent.drives}
+    return Reuse(parent_dir=Path(parent_dir), parent=parent, drives=same, lease=lease)
+
+
+def copy_reused(writer: pq.ParquetWriter, rows: ReusedRows, first_id: int, schema: pa.Schema, sink) -> int:
+    """Write ``rows`` with keyframe ids from ``first_id``; feed their descriptors to ``sink.add``; return the count."""
+    table = rows.table
+    n = table.num_rows
+    ids = pa.array(np.arange(first_id, first_id + n, dtype=np.int64))
+    table = table.set_column(table.schema.get_field_index("keyframe_id"), schema.field("keyframe_id"), ids)
+    table = table.cast(schema) if table.schema != schema else table
+    writer.write_table(table)
+    col = table.column("descriptor").combine_chunks()
+    dim = col.type.list_size
+    if sink is not None:
+        sink.add(np.asarray(col.values.to_numpy(zero_copy_only=False), dtype=np.float32).reshape(-1, dim))
+    return n
+
+
+@dataclass
+class TrainedIndex:
+    """The compact index's trained parts a new version uses, and where they come from."""
+
+    spec: IndexSpec
+    index: Any | None  # parent's index (emptied) to refill, or None: train afresh
+    trained_by: str  # version that trained them ('' = this version)
+    trained_keyframes: int  # map rows when they were trained
+
+
+def plan_trained_index(spec: IndexSpec, n_rows: int, model_checksum: str, reuse: Reuse, retrain: bool) -> TrainedIndex:
+    """Keep the parent's PCA / IVF when valid (same model, request and structure, growth < 2x), else retrain."""
+    fresh = TrainedIndex(spec, None, "", n_rows)
+    p = reuse.parent
+    if spec.kind != "compact" or retrain or p is None or p.model_checksum != model_checksum:
+        return fresh
+    try:
+        old = IndexSpec(**p.index)
+    except TypeError:
+        return fresh
+    trained_n = int(getattr(p, "index_trained_keyframes", 0) or p.keyframe_count)
+    same_shape = (old.request() == spec.request() and old.input_dim == spec.input_dim
+                  and bool(old.nlist) == bool(spec.nlist) and bool(old.pq_m) == bool(spec.pq_m))
+    in_range = trained_n / RETRAIN_GROWTH_FACTOR <= n_rows <= trained_n * RETRAIN_GROWTH_FACTOR
+    if not (same_shape and in_range and n_rows >= max(old.nlist, 1)):
+        return fresh
+    import faiss
+
+    index = load_index(reuse.parent_dir / INDEX_NAME, old)
+    index.reset()  # keeps the trained transform and centroids, drops the vectors
+    by = getattr(p, "index_trained_by", "") or p.version
+    return TrainedIndex(old, index, by, trained_n) if isinstance(index, faiss.IndexPreTransform) else fresh
+
+
+def refill_compact(index, chunks: Iterable[np.ndarray]):
+    """Add descriptor chunks to an emptied compact index the way :func:`build_compact` adds them."""
+    import faiss
+
+    pca = faiss.downcast_VectorTransform(index.chain.at(0))
+    inner = faiss.downcast_index(index.index)
+    for c in chunks:
+        if len(c):
+            inner.add(normalise(pca.apply(normalise(c))))
+    index.ntotal = inner.ntotal
+    return index
+
+
+def drive_added(parent: MapManifest | None, reused: set[str], drives: list[str], version: str, created_utc: str) -> dict[str, dict]:
+    """drive -> {version, utc} of the version its current rows were first encoded in."""
+    old = (getattr(parent, "drive_added", None) or {}) if parent is not None else {}
+    out = {}
+    for d in drives:
+        if d in reused and d in old:
+            out[d] = old[d]
+        elif d in reused and parent is not None:
+            out[d] = {"version": parent.version, "utc": parent.created_utc}
+        else:
+            out[d] = {"version": version, "utc": created_utc}
+    return out
