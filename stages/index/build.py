@@ -255,6 +255,6 @@ def build_map(
 
     try:
         return publish_version(Path(map_dir), fp, write, parent=parent[1].version if parent[1] else None,
-                               force=rebuild or retrain_index)
+                               force=rebuild or (retrain_index and spec.kind == "compact"))
     finally:
         reuse.close()

@@ -43,7 +43,7 @@ def drive_rows(version_dir: Path, manifest: MapManifest) -> list[DriveRows]:
     for d in manifest.drives:
         sel = drive == d
         added = (manifest.drive_added or {}).get(d, {})
-        out.append(DriveRows(d, int(sel.sum()), int(len(np.unique(kf[sel]))),
+        out.append(DriveRows(d, int(sel.sum()), len(np.unique(kf[sel])),
                              int(stamp[sel].min()) if sel.any() else 0, int(stamp[sel].max()) if sel.any() else 0,
                              added.get("version", ""), added.get("utc", "")))
     return out

@@ -62,7 +62,7 @@ def current_version(map_dir: Path) -> str | None:
     return name
 
 
-class _Any:  # noqa: D101 - a sentinel
+class _Any:  # a sentinel
     def __repr__(self):
         return "ANY"
 

@@ -21,7 +21,7 @@ from stages.index.store import current_version, list_versions, read_manifest
 from tests.index.map_fixtures import place_depth, tiny_model, write_drive
 
 REPO = Path(__file__).resolve().parents[2]
-DRIVES = {"a": list(range(0, 10)), "b": list(range(20, 26)), "c": list(range(40, 48))}
+DRIVES = {"a": list(range(10)), "b": list(range(20, 26)), "c": list(range(40, 48))}
 
 
 @pytest.fixture(scope="module")
@@ -237,6 +237,15 @@ def test_prune_keeps_current_and_versions_in_use(ws, capsys):
         prune_versions(maps, keep=0)
     with pytest.raises(InputError, match="was removed or never finished"):
         open_map(maps / "v0002")
+    from stages.index.locks import try_exclusive
+
+    fd = try_exclusive(maps / "v0003")  # what prune holds while it removes a version
+    try:
+        with pytest.raises(InputError, match=r"v0003: the map version is being pruned; use another version"):
+            open_map(maps / "v0003")
+    finally:
+        os.close(fd)
+    assert open_map(maps / "v0003").index.ntotal == 24
 
 
 def test_diff_and_show_list_drives_counts_and_dates(ws, capsys):

@@ -71,7 +71,7 @@ _PUBLISHER = textwrap.dedent("""
 @pytest.fixture(scope="module")
 def ws(tmp_path_factory):
     root = tmp_path_factory.mktemp("conc")
-    write_drive(root / "shards", "a", list(range(0, 6)))
+    write_drive(root / "shards", "a", list(range(6)))
     for i, d in enumerate(("b", "c", "d")):
         write_drive(root / "shards", d, list(range(20 + 10 * i, 24 + 10 * i)))
     tiny_model(root / "models" / "m0" / "model.pt", seed=0)
