@@ -27,6 +27,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from schemas.errors import InputError
 from schemas.map import DESCRIPTORS_NAME, INDEX_NAME, IndexSpec, MapManifest
 from stages.index.faiss_index import load_index, normalise
 from stages.index.locks import ReaderLease
@@ -59,6 +60,8 @@ class Reuse:
     drives: set[str] = field(default_factory=set)  # drives whose rows are copied
     lease: ReaderLease | None = None  # keeps the parent from being pruned while we read it
     _ranges: dict[str, tuple[int, int]] = field(default_factory=dict)
+    _pf: Any = None
+    _starts: Any = None
 
     def batches(self, drives: Iterable[Any], encode: Callable[[list[Any]], Iterator[tuple[Any, Any]]]) -> Iterator[Any]:
         """For each shard set (sorted by drive): its reused rows (:class:`ReusedRows` chunks) or ``encode([s])``."""
@@ -71,23 +74,25 @@ class Reuse:
 
     def _read_drive(self, drive: str) -> Iterator[pa.Table]:
         """The parent's rows of ``drive`` in stored order, one parent row group (or part of one) at a time."""
-        pf = pq.ParquetFile(self.parent_dir / DESCRIPTORS_NAME)
-        if not self._ranges:
-            names = pf.read(columns=["drive"]).column("drive").to_pylist()
-            for i, name in enumerate(names):
-                lo, hi = self._ranges.get(name, (i, i))
-                self._ranges[name] = (min(lo, i), i + 1)
+        if self._pf is None:  # footer, row-group starts and drive ranges read once per build
+            self._pf = pq.ParquetFile(self.parent_dir / DESCRIPTORS_NAME)
+            sizes = [self._pf.metadata.row_group(g).num_rows for g in range(self._pf.num_row_groups)]
+            self._starts = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
+            names = np.asarray(self._pf.read(columns=["drive"]).column("drive").to_pylist(), dtype=object)
+            cut = np.flatnonzero(names[1:] != names[:-1]) + 1
+            for lo, hi in zip(np.concatenate([[0], cut]), np.concatenate([cut, [len(names)]])):
+                if names[lo] in self._ranges:
+                    raise InputError(f"{self.parent_dir}: rows of drive {names[lo]} are not contiguous; the map is corrupt, rebuild it (--rebuild)")
+                self._ranges[names[lo]] = (int(lo), int(hi))
         lo, hi = self._ranges[drive]
-        start = 0
-        for g in range(pf.num_row_groups):
-            n = pf.metadata.row_group(g).num_rows
+        first = int(np.searchsorted(self._starts, lo, side="right")) - 1
+        for g in range(first, self._pf.num_row_groups):
+            start, n = int(self._starts[g]), int(self._starts[g + 1] - self._starts[g])
+            if start >= hi:
+                break
             a, b = max(lo, start), min(hi, start + n)
             if a < b:
-                table = pf.read_row_group(g).slice(a - start, b - a)
-                if set(table.column("drive").unique().to_pylist()) != {drive}:
-                    raise RuntimeError(f"{self.parent_dir}: rows of drive {drive} are not contiguous")
-                yield table
-            start += n
+                yield self._pf.read_row_group(g).slice(a - start, b - a)
 
     def close(self) -> None:
         """Release the reader lease on the parent."""
