@@ -197,11 +197,12 @@ def encode_bench(preset_name: str, batch: int, repeats: int, threads: int | None
 @click.option("--new", "n_new", type=int, default=240, show_default=True, help="Keyframes of the added drive (encoded by the tiny model).")
 @click.option("--kind", "kinds", multiple=True, type=click.Choice(["flat", "compact"]), help="Index kinds (default: both).")
 @click.option("--work-dir", type=click.Path(file_okay=False, path_type=Path), default=Path("bench-out") / "incremental", show_default=True)
+@click.option("--batch-size", type=int, default=64, show_default=True, help="build-map batch size (= descriptor row-group size).")
 @click.option("--quick", is_flag=True, help="20k existing keyframes, a 60-keyframe drive.")
 @json_option
-def incremental_bench(n_existing: int, n_new: int, kinds, work_dir: Path, quick: bool, json_path: Path | None) -> None:
+def incremental_bench(n_existing: int, n_new: int, kinds, work_dir: Path, batch_size: int, quick: bool, json_path: Path | None) -> None:
     """Add one drive to a large map (incremental version) vs a full rebuild: seconds, speed-up, search answers."""
     from stages.bench.incremental import bench_incremental
 
     emit(bench_incremental(work_dir, n_existing=n_existing, n_new=n_new, kinds=tuple(kinds) or ("flat", "compact"),
-                           quick=quick, on_progress=lambda m: click.echo(m, err=True)), json_path)
+                           batch_size=batch_size, quick=quick, on_progress=lambda m: click.echo(m, err=True)), json_path)

@@ -139,7 +139,7 @@ def _new_drive_queries(real, n_new: int, n_q: int, seed: int) -> tuple[np.ndarra
 
 def bench_incremental(work_dir: Path = Path("bench-out/incremental"), n_existing: int = 100_000, n_new: int = 240,
                       drive_len: int = 250, kinds: tuple[str, ...] = ("flat", "compact"), n_queries: int = 500,
-                      batch_size: int = 16, quick: bool = False, seed: int = 0,
+                      batch_size: int = 64, quick: bool = False, seed: int = 0,
                       on_progress: Callable[[str], None] | None = None) -> dict[str, Any]:
     """Figures for adding an ``n_new``-keyframe drive to an ``n_existing``-keyframe map vs a full rebuild."""
     from stages.bench.localize import _untrained_encoder

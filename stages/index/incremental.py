@@ -34,6 +34,7 @@ from stages.index.locks import ReaderLease
 
 RETRAIN_GROWTH_FACTOR = 2.0  # retrain PCA / IVF once the map is 2x (or 1/2) the size they were trained at
 REUSE_KEY_VERSION = 1
+COPY_ROWS = 4096  # reused rows are written in row groups of up to about this many rows
 
 
 def drive_reuse_key(model_checksum: str, shard_set_sha256: str, render: dict[str, Any]) -> str:
@@ -86,13 +87,19 @@ class Reuse:
                 self._ranges[names[lo]] = (int(lo), int(hi))
         lo, hi = self._ranges[drive]
         first = int(np.searchsorted(self._starts, lo, side="right")) - 1
+        pending: list[pa.Table] = []
         for g in range(first, self._pf.num_row_groups):
             start, n = int(self._starts[g]), int(self._starts[g + 1] - self._starts[g])
             if start >= hi:
                 break
             a, b = max(lo, start), min(hi, start + n)
             if a < b:
-                yield self._pf.read_row_group(g).slice(a - start, b - a)
+                pending.append(self._pf.read_row_group(g).slice(a - start, b - a))
+            if sum(t.num_rows for t in pending) >= COPY_ROWS:  # few large row groups: writing is per group
+                yield pa.concat_tables(pending)
+                pending = []
+        if pending:
+            yield pa.concat_tables(pending)
 
     def close(self) -> None:
         """Release the reader lease on the parent."""
