@@ -75,7 +75,9 @@ def _record(drive: str, k: int, depth: np.ndarray, y_m: float) -> KeyframeRecord
 
 
 def _manifest(folder: Path, drive: str, n: int) -> None:
-    doc = {"schema": SHARD_SET_CONTRACT.name, "schema_version": str(SHARD_SET_CONTRACT), "drive_id": drive,
+    from stages.shards.verify import describe_parts
+
+    doc = {"parts": describe_parts(sorted(folder.glob("part-*.parquet"))), "schema": SHARD_SET_CONTRACT.name, "schema_version": str(SHARD_SET_CONTRACT), "drive_id": drive,
            "config": {"fov": {"out_width": W, "out_height": H}}, "world_frame": "map", "counts": {"keyframes": n}}
     (folder / "manifest.json").write_text(json.dumps(doc, indent=2, sort_keys=True) + "\n")
 
