@@ -67,8 +67,9 @@ def show_cmd(ui, workspace, ref: str, as_json: bool) -> None:
         ["fingerprint", m.fingerprint[:16]],
         ["georeference", georef_line(m.georef)],
     ]
-    if m.parent_version or m.index_trained_by:
-        rows += [["built from", m.parent_version or "-"], ["index trained by", f"{m.index_trained_by or m.version} ({m.index_trained_keyframes} rows)"]]
+    rows.append(["built from", m.parent_version or "-"])
+    if m.index.get("kind") == "compact":
+        rows.append(["index trained by", f"{m.index_trained_by or m.version} ({m.index_trained_keyframes or m.keyframe_count} rows)"])
     ui.table(["field", "value"], rows)
     from stages.index.housekeeping import drive_rows, stamp_utc
 
@@ -111,8 +112,9 @@ def diff_cmd(ui, workspace, ref_a: str, ref_b: str) -> None:
         ["drives re-encoded", "", ", ".join(d.drives_changed) or "-"],
         ["rows added / removed", "", f"+{d.keyframes_added} / -{d.keyframes_removed}"],
         ["model", d.model["a"], d.model["b"] + ("" if d.model["same"] else "  (changed)")],
-        ["index", f"{d.index['a']} (trained by {d.index['trained_by_a']})",
-         f"{d.index['b']} (trained by {d.index['trained_by_b']})" + ("  (retrained)" if d.index["retrained"] else "")],
+        ["index", d.index["a"] + (f" (trained by {d.index['trained_by_a']})" if d.index["trained_by_a"] else ""),
+         d.index["b"] + (f" (trained by {d.index['trained_by_b']})" if d.index["trained_by_b"] else "")
+         + ("  (retrained)" if d.index["retrained"] else "")],
     ])
 
 

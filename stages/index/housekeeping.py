@@ -87,9 +87,11 @@ def diff_versions(dir_a: Path, a: MapManifest, dir_b: Path, b: MapManifest) -> M
     out.model = {"a": f"{a.model_name} ({a.model_checksum[:12]})", "b": f"{b.model_name} ({b.model_checksum[:12]})",
                  "same": a.model_checksum == b.model_checksum}
     fa, fb = a.index.get("factory", a.index.get("kind")), b.index.get("factory", b.index.get("kind"))
-    out.index = {"a": fa, "b": fb, "trained_by_a": a.index_trained_by or a.version,
-                 "trained_by_b": b.index_trained_by or b.version,
-                 "retrained": (b.index_trained_by or b.version) != (a.index_trained_by or a.version)}
+    def trained_by(m: MapManifest) -> str:  # a flat index has nothing trained
+        return (m.index_trained_by or m.version) if m.index.get("kind") == "compact" else ""
+
+    out.index = {"a": fa, "b": fb, "trained_by_a": trained_by(a), "trained_by_b": trained_by(b),
+                 "retrained": bool(trained_by(b)) and trained_by(b) != trained_by(a)}
     return out
 
 
