@@ -18,7 +18,10 @@ from stages.encoder.api import encode_batches
 from stages.index.faiss_index import build_compact, build_index, normalise, plan_index, save_index, spec_dict
 from stages.index.geometry import pose_columns
 from stages.index.georef import map_georef
-from stages.index.store import PublishResult, fingerprint, publish_version
+from stages.index.incremental import (
+    ReusedRows, copy_reused, drive_added, drive_reuse_key, plan_reuse, plan_trained_index, refill_compact,
+)
+from stages.index.store import ANY_PARENT, PublishResult, base_version, fingerprint, publish_version
 from stages.index.view_render import EmptyShare, empty_view_warnings, fov_config, iter_view_batches
 from stages.io.atomic import sha256_file
 from stages.shards.reader import read_meta
@@ -104,6 +107,14 @@ class _Reservoir:
         return self.rows[: min(self.seen, len(self.rows))]
 
 
+def _view_empty(empty: EmptyShare, reuse) -> dict[str, dict[str, float]]:
+    """The manifest's ``view_empty_fraction``: measured for encoded drives, the parent's for copied ones."""
+    parent = getattr(reuse.parent, "view_empty_fraction", None) or {}
+    out = {d: parent[d] for d in reuse.drives if d in parent}
+    out.update(empty.fractions())
+    return dict(sorted(out.items()))
+
+
 def _read_descriptor_chunks(path: Path, dim: int) -> Iterator[np.ndarray]:
     """Descriptors of a descriptors.parquet, row group by row group, in row (= faiss id) order."""
     pf = pq.ParquetFile(path)
@@ -126,6 +137,9 @@ def build_map(
     on_progress: Callable[[int], None] | None = None,
     view_yaws_deg: tuple[float, ...] = (0.0,),
     view_empty_warn_excess: float = 0.3,
+    rebuild: bool = False,
+    retrain_index: bool = False,
+    parent_version: Any = ANY_PARENT,
 ) -> PublishResult:
     """Encode the depth images of every view of every keyframe of ``sets``; publish ``map_dir/vNNNN`` (or reuse one).
 
@@ -133,8 +147,12 @@ def build_map(
         sets: the drives' shard sets (from :func:`open_shard_set`).
         encoder: the trained model; its checksum is part of the version's input fingerprint.
         map_dir: ``<workspace>/maps/<name>``.
-        on_progress: called with the number of rows (keyframe views) encoded in each batch.
+        on_progress: called with the number of rows (keyframe views) encoded or copied in each batch.
         view_yaws_deg: the headings each keyframe is rendered at (``stages.index.view_render``).
+        rebuild: encode every drive (no rows copied from CURRENT) and publish even for known inputs.
+        retrain_index: train the compact index afresh instead of keeping CURRENT's PCA / IVF.
+        parent_version: the version CURRENT named when the caller chose ``sets`` (default: read it now);
+            the publish fails with "map NAME moved to vM while this build ran; run again" once it has moved.
 
     Returns:
         The version, whether it was created (False: same inputs as an existing version) and ``warnings``
@@ -153,6 +171,13 @@ def build_map(
     shas = {s.drive: s.sha256 for s in sets}
     fp = fingerprint(encoder.checksum, shas, {**spec.request(), "view_yaws_deg": list(yaws)})
     model_cfg = _config_dict(getattr(encoder, "config", {}))
+    # how rows are made beyond model and shards (a drive whose request is unchanged keeps its rows)
+    # (batch size too: a batch's split changes the last bits of some descriptors)
+    render = {"fov": fov or {}, "batch_size": batch_size, "precision": str(getattr(encoder, "precision", "fp32")),
+              "view_yaws_deg": list(yaws)}
+    parent = base_version(Path(map_dir), parent_version)
+    keys = {s.drive: drive_reuse_key(encoder.checksum, s.sha256, render) for s in sets}
+    reuse = plan_reuse(*parent, keys, enabled=not rebuild)
 
     def write(tmp: Path, version: str) -> None:
         schema = descriptors_schema(dim)
@@ -163,8 +188,16 @@ def build_map(
         frames: set[str] = set()
         row = 0
         with pq.ParquetWriter(tmp / DESCRIPTORS_NAME, schema, compression="zstd") as writer:
-            batches = iter_depth_batches(sets, batch_size, yaws, fov_config(shard_fov), empty)
-            for meta, d in encode_batches(encoder, "depth", batches):
+            def encode(todo: list[ShardSet]):  # a batch never spans two drives: reused rows = rebuilt rows
+                return encode_batches(encoder, "depth", iter_depth_batches(todo, batch_size, yaws, fov_config(shard_fov), empty))
+
+            for meta, d in reuse.batches(sets, encode):
+                if isinstance(meta, ReusedRows):  # every column copied from the parent version
+                    row += copy_reused(writer, meta, row, schema, flat_index if flat_index is not None else reservoir)
+                    frames.add(reuse.parent.world_frame)
+                    if on_progress is not None and meta.first:
+                        on_progress(counts[meta.drive] * len(yaws))
+                    continue
                 d = normalise(np.asarray(d, dtype=np.float32))
                 n_in = len(meta["stamp_ns"])
                 if d.shape != (n_in, dim):
@@ -192,24 +225,35 @@ def build_map(
             raise InputError("the shards changed while the map was being built; run `modalink build-map` again")
         if len(frames) > 1:
             raise InputError(f"drives {', '.join(counts)} are in different world frames ({', '.join(sorted(frames))}); map them separately with --drives")
+        trained = plan_trained_index(spec, n_total, encoder.checksum, reuse, retrain_index)
         if flat_index is not None:
             index = flat_index
+        elif trained.index is not None:
+            index = refill_compact(trained.index, _read_descriptor_chunks(tmp / DESCRIPTORS_NAME, dim))
         else:
             index = build_compact(spec, reservoir.sample(), _read_descriptor_chunks(tmp / DESCRIPTORS_NAME, dim))
         save_index(index, tmp / INDEX_NAME)
+        created = datetime.now(timezone.utc).isoformat(timespec="seconds")
         manifest = MapManifest(
-            name=map_name, version=version, created_utc=datetime.now(timezone.utc).isoformat(timespec="seconds"),
+            name=map_name, version=version, created_utc=created,
             model_name=model_name, model_checksum=encoder.checksum, model_config=model_cfg,
-            preset=str(model_cfg.get("preset", "")), descriptor_dim=dim, index=spec_dict(spec),
+            preset=str(model_cfg.get("preset", "")), descriptor_dim=dim, index=spec_dict(trained.spec),
             keyframe_count=n_total, drives=[s.drive for s in sets], world_frame=next(iter(frames)),
             fov=shard_fov, shard_sets={s.drive: s.manifest for s in sets},
-            view_yaws_deg=list(yaws), view_empty_fraction=empty.fractions(),
+            view_yaws_deg=list(yaws), view_empty_fraction=_view_empty(empty, reuse),
             shard_set_sha256=shas, fingerprint=fp, georef=map_georef({s.drive: s.manifest for s in sets}),
             sha256={DESCRIPTORS_NAME: sha256_file(tmp / DESCRIPTORS_NAME), INDEX_NAME: sha256_file(tmp / INDEX_NAME)},
+            parent_version=parent[1].version if parent[1] else None, drive_reuse_keys=keys,
+            reused_drives=sorted(reuse.drives), drive_added=drive_added(parent[1], reuse.drives, [s.drive for s in sets], version, created),
+            index_trained_by=trained.trained_by or version, index_trained_keyframes=trained.trained_keyframes,
         )
         (tmp / MANIFEST_NAME).write_text(json.dumps(manifest.to_dict(), indent=2, sort_keys=True) + "\n")
 
-    result = publish_version(Path(map_dir), fp, write)
+    try:
+        result = publish_version(Path(map_dir), fp, write, parent=parent[1].version if parent[1] else None,
+                                 force=rebuild or (retrain_index and spec.kind == "compact"))
+    finally:
+        reuse.close()
     manifest = json.loads((Path(map_dir) / result.version / MANIFEST_NAME).read_text())
     result.warnings = empty_view_warnings(manifest.get("view_empty_fraction", {}), view_empty_warn_excess)
     return result
