@@ -30,37 +30,6 @@ def _stage(ui, title: str, argv: list[str]) -> float:
     return wall
 
 
-def _simulate_all(ui, town: int, todo: dict[int, list[str]]) -> float:
-    """Run the ``simulate`` stages as child processes, as many at once as there are cores.
-
-    The ray-casting simulator keeps one core busy, so drives simulated side by side on a 2-core machine
-    take about half the time of one after the other. Each child's output is shown when it ends; the logs
-    are the same bytes either way (a drive's file depends only on its arguments).
-    """
-    import os
-    import subprocess
-    import sys
-    from concurrent.futures import ThreadPoolExecutor
-
-    def run(argv: list[str]) -> tuple[int, str, float]:
-        t0 = time.perf_counter()
-        p = subprocess.run([sys.executable, "-m", "pipeline.cli", *argv], capture_output=True, text=True)
-        return p.returncode, (p.stdout + p.stderr).strip(), time.perf_counter() - t0
-
-    workers = max(1, min(len(todo), os.cpu_count() or 1))
-    ui.info(f"\n== simulate drives {', '.join(map(str, todo))} (town {town}), {workers} at a time")
-    t0 = time.perf_counter()
-    with ThreadPoolExecutor(workers) as pool:
-        done = {drive: pool.submit(run, argv) for drive, argv in todo.items()}
-        for drive, fut in done.items():
-            code, out, wall = fut.result()
-            ui.info(f"\n== simulate drive {drive} (town {town})\n$ modalink {' '.join(todo[drive])}" + (f"\n{out}" if out else "")
-                    + f"\n   ({wall:.1f} s)")
-            if code != 0:
-                raise ModalinkError(f"demo stage 'simulate drive {drive}' failed (exit {code}); see the message above, rerun to resume")
-    return time.perf_counter() - t0
-
-
 @click.command(name="demo")
 @click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path), default=Path("demo-out"),
               show_default=True, help="Folder for every artefact (logs, workspace, poses, plots).")
@@ -114,7 +83,6 @@ def command(ui, out_dir: Path, town: int, seconds: float | None, rate: float, ma
     if reversed_drive >= 0:
         plan[reversed_drive] = (rate, seconds)
     drives = {d: logs / f"town{town}_drive{d}.mcap" for d in sorted(plan)}
-    todo: dict[int, list[str]] = {}
     for drive, path in drives.items():
         if path.is_file():
             ui.info(f"\n== simulate drive {drive}: {path.name} exists, kept")
@@ -123,9 +91,7 @@ def command(ui, out_dir: Path, town: int, seconds: float | None, rate: float, ma
         argv = ["simulate", "--town", str(town), "--drive", str(drive), "--out", str(path), "--rate", str(hz)]
         if secs:
             argv += ["--seconds", str(secs)]
-        todo[drive] = argv
-    if todo:
-        walls["simulate"] = _simulate_all(ui, town, todo)
+        walls[f"simulate drive {drive}"] = _stage(ui, f"simulate drive {drive} (town {town})", argv)
     map_drive = f"town{town}_drive0"
     dense = f"{map_drive}_1m"
     query_log = drives[query_drive]
