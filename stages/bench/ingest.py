@@ -70,10 +70,11 @@ _CHILD = r"""
 import json, resource, sys, time
 from pathlib import Path
 import cv2, pyarrow.parquet, scipy.spatial.transform  # one-off imports ingest does lazily: not timed
-from pipeline.config import build_config
+from dataclasses import replace
+from schemas.config import KeyframeConfig, ModalinkConfig
 from stages.ingest.run import ingest_log
 log, out, spacing = Path(sys.argv[1]), Path(sys.argv[2]), sys.argv[3]
-cfg = build_config("paper", None, [f"keyframes.spacing_m={spacing}"])
+cfg = replace(ModalinkConfig(), keyframes=KeyframeConfig(spacing_m=float(spacing)))  # the paper preset's defaults
 t0, c0 = time.perf_counter(), time.process_time()
 res = ingest_log(log, out, cfg, "bench")
 wall, cpu = time.perf_counter() - t0, time.process_time() - c0
