@@ -1,5 +1,4 @@
-"""The FoV transform on the real KITTI raw drive 0013, frame 0 (calibration parsed here, independently)."""
-import math
+"""The FoV transform on the real KITTI raw drive 0013, frame 0 (calibration parsed independently of the product, tests/kitti_calib.py)."""
 
 import cv2
 import numpy as np
@@ -7,54 +6,18 @@ import numpy as np
 from schemas.config import FovConfig
 from schemas.shard import MASK_EMPTY, MASK_INTERPOLATED, MASK_MEASURED
 from stages.fov.transform import fov_transform
-
-
-def _calib(path):
-    out = {}
-    for line in path.read_text().splitlines():
-        key, _, value = line.partition(":")
-        try:
-            out[key.strip()] = np.array([float(x) for x in value.split()])
-        except ValueError:
-            pass  # calib_time
-    return out
-
-
-def _kitti_cam2(date_dir):
-    """K of the rectified camera 2 and T_cam2_velo = [I | K^-1 P[:, 3]] R_rect_00 T_cam0_velo."""
-    c2c = _calib(date_dir / "calib_cam_to_cam.txt")
-    v2c = _calib(date_dir / "calib_velo_to_cam.txt")
-    P = c2c["P_rect_02"].reshape(3, 4)
-    K = P[:, :3]
-    T_velo = np.eye(4)
-    T_velo[:3, :3], T_velo[:3, 3] = v2c["R"].reshape(3, 3), v2c["T"]
-    R_rect = np.eye(4)
-    R_rect[:3, :3] = c2c["R_rect_00"].reshape(3, 3)
-    T_off = np.eye(4)
-    T_off[:3, 3] = np.linalg.solve(K, P[:, 3])
-    return K, T_off @ R_rect @ T_velo
-
-
-def _top_by_sweep(K, width, T, elev_deg):
-    """ceil of the lowest image row reached by the +elev_deg cone of LiDAR directions (rotation only)."""
-    az = np.deg2rad(np.linspace(-89, 89, 200_001))
-    e = math.radians(elev_deg)
-    c = T[:3, :3] @ np.stack([math.cos(e) * np.cos(az), math.cos(e) * np.sin(az), np.full_like(az, math.sin(e))])
-    f = c[2] > 0
-    u = K[0, 0] * c[0, f] / c[2, f] + K[0, 2]
-    v = K[1, 1] * c[1, f] / c[2, f] + K[1, 2]
-    return math.ceil(v[(u >= 0) & (u <= width)].max())
+from tests.kitti_calib import kitti_cam2, top_by_sweep
 
 
 def test_kitti_frame_0(kitti_drive):
-    K, T = _kitti_cam2(kitti_drive.parent)
+    K, T = kitti_cam2(kitti_drive.parent)
     bgr = cv2.imread(str(kitti_drive / "image_02" / "data" / "0000000000.png"))
     rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
     pts = np.fromfile(kitti_drive / "velodyne_points" / "data" / "0000000000.bin", np.float32).reshape(-1, 4)[:, :3]
     assert rgb.shape == (375, 1242, 3) and len(pts) == 115267
     r = fov_transform(rgb, pts, K, T, FovConfig())
     # The horizon of the 5 deg cone is lowest at column ~521, row 117.78 -> top row 118.
-    assert _top_by_sweep(K, 1242, T, 5.0) == 118
+    assert top_by_sweep(K, 1242, T, 5.0) == 118
     assert (r.crop_top, r.crop_bottom) == (118, 375)
     assert r.rgb.shape == (128, 800, 3) and r.depth_m.shape == (128, 800)
     measured = r.mask == MASK_MEASURED

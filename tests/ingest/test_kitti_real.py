@@ -11,19 +11,9 @@ from pipeline.config import build_config
 from schemas.shard import MASK_MEASURED
 from stages.ingest.run import ingest_log
 from stages.shards.reader import iter_records, list_parts
+from tests.kitti_calib import read_calib
 
 EARTH_RADIUS_M = 6378137.0
-
-
-def _calib(path: Path) -> dict[str, np.ndarray]:
-    out = {}
-    for line in path.read_text().splitlines():
-        key, _, val = line.partition(":")
-        try:
-            out[key] = np.array([float(v) for v in val.split()])
-        except ValueError:
-            pass
-    return out
 
 
 def _rt(R: np.ndarray, t: np.ndarray) -> np.ndarray:
@@ -56,9 +46,9 @@ def independent_camera_positions(drive: Path) -> np.ndarray:
     from scipy.spatial.transform import Rotation
 
     R = Rotation.from_euler("ZYX", np.stack([yaw, pitch, roll], axis=1)).as_matrix()
-    imu2velo = _calib(root / "calib_imu_to_velo.txt")
-    velo2cam = _calib(root / "calib_velo_to_cam.txt")
-    c2c = _calib(root / "calib_cam_to_cam.txt")
+    imu2velo = read_calib(root / "calib_imu_to_velo.txt")
+    velo2cam = read_calib(root / "calib_velo_to_cam.txt")
+    c2c = read_calib(root / "calib_cam_to_cam.txt")
     T_velo_imu = _rt(imu2velo["R"], imu2velo["T"])
     T_cam0_velo = _rt(velo2cam["R"], velo2cam["T"])
     R_rect = _rt(c2c["R_rect_00"], np.zeros(3))

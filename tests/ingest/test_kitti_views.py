@@ -16,19 +16,9 @@ from stages.index.build import build_map, open_shard_set
 from stages.ingest.run import ingest_log
 from stages.shards.reader import iter_records, list_parts
 from tests.index.map_fixtures import tiny_model
+from tests.kitti_calib import kitti_cam2, top_by_sweep
 
 OUT_W, OUT_H = 800, 128
-
-
-def _calib(path: Path) -> dict[str, np.ndarray]:
-    out = {}
-    for line in path.read_text().splitlines():
-        key, _, value = line.partition(":")
-        try:
-            out[key.strip()] = np.array([float(x) for x in value.split()])
-        except ValueError:
-            pass  # calib_time
-    return out
 
 
 def _raw_scan(drive: Path, frame: int) -> np.ndarray:
@@ -44,18 +34,10 @@ def _reference_views(drive: Path, frame: int, yaw_deg: float, ego_box_m, max_ran
     keeps the rows below the +5 deg cone of Velodyne directions and is resized to 800 x 128. The yawed
     camera is the real one after rotating the scene by -yaw about the vertical line through its centre.
     """
-    c2c = _calib(drive.parent / "calib_cam_to_cam.txt")
-    v2c = _calib(drive.parent / "calib_velo_to_cam.txt")
-    P = c2c["P_rect_02"].reshape(3, 4)
-    K = P[:, :3]
-    R = c2c["R_rect_00"].reshape(3, 3) @ v2c["R"].reshape(3, 3)
-    t = c2c["R_rect_00"].reshape(3, 3) @ v2c["T"] + np.linalg.solve(K, P[:, 3])
+    K, T_cam_velo = kitti_cam2(drive.parent)
+    R, t = T_cam_velo[:3, :3], T_cam_velo[:3, 3]
     # Crop top: lowest image row any +5 deg Velodyne direction reaches (a dense sweep of azimuths).
-    az = np.deg2rad(np.linspace(-89, 89, 200_001))
-    e = math.radians(5.0)
-    c = R @ np.stack([math.cos(e) * np.cos(az), math.cos(e) * np.sin(az), np.full_like(az, math.sin(e))])
-    u = K[0, 0] * c[0] / c[2] + K[0, 2]
-    top = math.ceil((K[1, 1] * c[1] / c[2] + K[1, 2])[(c[2] > 0) & (u >= 0) & (u <= 1242)].max())
+    top = top_by_sweep(K, 1242, T_cam_velo, 5.0)
     sx, sy = OUT_W / 1242.0, OUT_H / (375.0 - top)
     scan = _raw_scan(drive, frame)
     p = scan.astype(np.float64)

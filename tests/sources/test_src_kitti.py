@@ -5,17 +5,7 @@ import calendar
 import numpy as np
 
 from stages.sources.open import open_log
-
-
-def _calib(path):
-    out = {}
-    for line in path.read_text().splitlines():
-        k, _, v = line.partition(":")
-        try:
-            out[k] = np.array(v.split(), dtype=float)
-        except ValueError:
-            pass
-    return out
+from tests.kitti_calib import read_calib
 
 
 def test_kitti_frames_and_stamps(kitti_drive):
@@ -37,7 +27,7 @@ def test_kitti_projection_matches_devkit_and_is_plausible(kitti_drive):
     log = open_log(kitti_drive)
     idx = log.index(None)
     calib_dir = kitti_drive.parent
-    c2c, v2c = _calib(calib_dir / "calib_cam_to_cam.txt"), _calib(calib_dir / "calib_velo_to_cam.txt")
+    c2c, v2c = read_calib(calib_dir / "calib_cam_to_cam.txt"), read_calib(calib_dir / "calib_velo_to_cam.txt")
     P2 = c2c["P_rect_02"].reshape(3, 4)
     R0 = np.eye(4)
     R0[:3, :3] = c2c["R_rect_00"].reshape(3, 3)
