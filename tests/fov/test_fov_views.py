@@ -76,9 +76,9 @@ def test_view_pose_turns_left_for_positive_yaw():
 
 
 def test_kitti_view_0_reproduces_the_real_depth_image(kitti_drive):
-    from tests.fov.test_fov_kitti import _kitti_cam2
+    from tests.kitti_calib import kitti_cam2
 
-    K_k, T = _kitti_cam2(kitti_drive.parent)
+    K_k, T = kitti_cam2(kitti_drive.parent)
     rgb = cv2.cvtColor(cv2.imread(str(kitti_drive / "image_02" / "data" / "0000000000.png")), cv2.COLOR_BGR2RGB)
     pts = np.fromfile(kitti_drive / "velodyne_points" / "data" / "0000000000.bin", np.float32).reshape(-1, 4)[:, :3]
     r = fov_transform(rgb, pts, K_k, T, FovConfig())
