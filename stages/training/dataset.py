@@ -22,6 +22,7 @@ from stages.shards.codec import decode_scan
 from stages.shards.reader import decode_cell, open_part, read_row_group
 
 PIXEL_COLUMNS = ["rgb_png", "depth_png", "depth_scale_m", "scan_u16", "scan_range_unit_m", "T_cam_lidar", "K", "width", "height"]
+SCAN_COLUMNS = ("scan_u16", "scan_range_unit_m")
 
 
 _NO_RANGE_BOUND = FovConfig(max_depth_m=float("inf"))
@@ -34,6 +35,7 @@ class Keyframe:
     rgb: np.ndarray  # (h, w, 3) uint8
     depth_m: np.ndarray  # (h, w) float32, 0 = empty
     cloud_xyz: np.ndarray  # (N, 3) float32, LiDAR frame: the stored scan's points in the camera's cropped image
+    # (empty when the store was opened with need_cloud=False)
     T_cam_lidar: np.ndarray  # (4, 4)
     K: np.ndarray  # (3, 3) scaled to the model input size
     scale: float  # model input width / shard image width
@@ -59,8 +61,11 @@ class KeyframeStore:
     """Indexable view of the keyframes of some shard parts, with a bounded LRU of decoded rows."""
 
     def __init__(self, parts: Sequence[Path], cfg: ModelConfig, cache_rows: int = 2048,
-                 view_yaws_deg: tuple[float, ...] = (0.0,), fov: FovConfig | None = None):
+                 view_yaws_deg: tuple[float, ...] = (0.0,), fov: FovConfig | None = None, need_cloud: bool = True):
         self.cfg = cfg
+        # The stored scan is decoded only for what uses it (depth augmentation's cloud, virtual views):
+        # ~14 ms a row, most of a small run's data loading otherwise.
+        self.need_cloud = bool(need_cloud)
         self.view_yaws_deg = tuple(view_yaws_deg)  # the first is the real view (0)
         self.fov = fov or FovConfig()
         self.cache_rows = max(int(cache_rows), 1)
@@ -96,7 +101,9 @@ class KeyframeStore:
         return len(self._rows)
 
     def _load_group(self, path: Path, group: int, want: int) -> None:
-        table = read_row_group(self._files[path], path, group, PIXEL_COLUMNS).to_pydict()
+        use_scan = self.need_cloud or len(self.view_yaws_deg) > 1
+        columns = PIXEL_COLUMNS if use_scan else [c for c in PIXEL_COLUMNS if c not in SCAN_COLUMNS]
+        table = read_row_group(self._files[path], path, group, columns).to_pydict()
         self.decoded_groups += 1
         first = want - self._rows[want][2]  # global index of row 0 of this group
         w, h = self.cfg.input_width, self.cfg.input_height
@@ -109,7 +116,10 @@ class KeyframeStore:
             scale_x = w / float(table["width"][r])
             scale_y = h / float(table["height"][r])
             K_shard = np.asarray(table["K"][r], np.float64).reshape(3, 3)
-            cloud, view_depth = _scan_views(table, r, K_shard, self.view_yaws_deg[1:], self.fov, (w, h))
+            if use_scan:
+                cloud, view_depth = _scan_views(table, r, K_shard, self.view_yaws_deg[1:], self.fov, (w, h))
+            else:
+                cloud, view_depth = np.zeros((0, 3), np.float32), ()
             K = K_shard.copy()
             K[0] *= scale_x
             K[1] *= scale_y

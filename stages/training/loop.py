@@ -125,7 +125,8 @@ class Trainer:
         torch.set_num_threads(self.threads)
         self.device = pick_device(self.tc.device)
         yaws = training_yaws(cfg.map.view_yaws_deg) if self.tc.view_positives else (0.0,)
-        self.store = KeyframeStore(parts, self.mc, cache_rows=self.tc.cache_rows, view_yaws_deg=yaws, fov=cfg.fov)
+        self.store = KeyframeStore(parts, self.mc, cache_rows=self.tc.cache_rows, view_yaws_deg=yaws, fov=cfg.fov,
+                                   need_cloud=self.tc.augment_prob > 0)
         self.train_idx, self.val_idx = split_validation(self.store, self.tc.val_fraction, self.tc.val_block)
         if len(self.train_idx) < 2:
             raise WorkspaceError(f"only {len(self.train_idx)} training keyframes; ingest more or longer drives to train")

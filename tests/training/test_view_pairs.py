@@ -66,6 +66,34 @@ def test_store_renders_the_views_from_the_stored_scan(tmp_path):
     assert 0 < len(kf.cloud_xyz) < len(rec.scan_xyz)
 
 
+def test_store_without_cloud_skips_the_scan_and_keeps_the_pixels(tmp_path):
+    from tests.index.test_map_views import FOV, _write_drive
+
+    folder = _write_drive(tmp_path, "d", count=3)
+    cfg = build_config("tiny", overrides=["model.input_width=80", "model.input_height=20"]).model
+    full = KeyframeStore(list_parts(folder), cfg, fov=FovConfig(**FOV))
+    lean = KeyframeStore(list_parts(folder), cfg, fov=FovConfig(**FOV), need_cloud=False)
+    for i in range(3):
+        a, b = full.get(i), lean.get(i)
+        np.testing.assert_array_equal(a.rgb, b.rgb)
+        np.testing.assert_array_equal(a.depth_m, b.depth_m)
+        np.testing.assert_array_equal(a.K, b.K)
+        assert len(a.cloud_xyz) > 100 and b.cloud_xyz.shape == (0, 3)
+    # Virtual views still need the scan: asked for, they are rendered whatever need_cloud says.
+    views = KeyframeStore(list_parts(folder), cfg, view_yaws_deg=(0.0, 180.0), fov=FovConfig(**FOV), need_cloud=False)
+    assert len(views.get(0).view_depth_m) == 1 and views.get(0).view_depth_m[0].max() > 0
+
+
+def test_trainer_decodes_scans_only_for_depth_augmentation(tmp_path):
+    from stages.training.loop import Trainer
+    from tests.index.test_map_views import _write_drive
+
+    folder = _write_drive(tmp_path, "d", count=4)
+    off = Trainer(list_parts(folder), build_config("tiny", overrides=["train.augment_prob=0.0"]), tmp_path / "a.pt")
+    on = Trainer(list_parts(folder), build_config("tiny", overrides=["train.augment_prob=0.5"]), tmp_path / "b.pt")
+    assert off.store.need_cloud is False and on.store.need_cloud is True
+
+
 def test_view_positives_need_infonce_and_an_angle_limit(tmp_path):
     from stages.training.loop import Trainer
     from tests.index.test_map_views import _write_drive
