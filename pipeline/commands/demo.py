@@ -100,13 +100,14 @@ def command(ui, out_dir: Path, town: int, seconds: float | None, rate: float, ma
     # the map: drive 0 at the paper's 5 m keyframes; training: every metre of drive 0 plus the extra drives
     walls["ingest"] = _stage(ui, "ingest", ["ingest", *map(str, sorted({drives[0], query_log})), "--workspace", str(ws),
                                             "--preset", "tiny"])
-    walls["ingest training pairs"] = _stage(ui, "ingest training pairs (a keyframe every metre)",
-                                            ["ingest", str(drives[0]), "--drive-id", dense, "--workspace", str(ws),
-                                             "--preset", "tiny", "--spacing-m", "1"])
-    if train_logs:
-        walls["ingest training pairs"] += _stage(ui, "ingest training drives", ["ingest", *map(str, train_logs), "--workspace",
-                                                                               str(ws), "--preset", "tiny", "--spacing-m", "1"])
-    train_ids = [dense] + [f"town{town}_drive{d}" for d in extra]
+    # every metre of drive 0 and of the training drives in one call: the process pool ingests them side by side
+    dense_logs = [drives[0], *train_logs]
+    dense_ids = [dense] + [f"town{town}_drive{d}" for d in extra]
+    walls["ingest training pairs"] = _stage(
+        ui, "ingest training pairs (a keyframe every metre of drive 0 and the training drives)",
+        ["ingest", *map(str, dense_logs), *[a for i in dense_ids for a in ("--drive-id", i)], "--workspace", str(ws),
+         "--preset", "tiny", "--spacing-m", "1"])
+    train_ids = dense_ids
     # --resume: a rerun continues (or, when every epoch is done, keeps) the demo model instead of refusing.
     train = ["train", "--workspace", str(ws), "--drives", ",".join(train_ids), "--preset", "tiny", "--name", "demo", "--resume",
              "--set", f"train.max_minutes={train_minutes}"]

@@ -33,14 +33,15 @@ def source_overrides(camera_topic, lidar_topic, pose_topic, camera_info_topic, w
 @click.command(name="ingest")
 @click.argument("logs", nargs=-1, required=True, type=click.Path(path_type=Path))
 @workspace_option
-@click.option("--drive-id", default=None, help="Drive id for a single log (default: from the file or folder name).")
+@click.option("--drive-id", "drive_ids", multiple=True,
+              help="Drive id of the log; repeat it once per log, in the logs' order (default: from the file or folder name).")
 @click.option("--spacing-m", type=float, default=None, help="Keyframe spacing in metres (default 5.0, the paper).")
 @click.option("--verify", is_flag=True, help="First read and check every record and CRC of each MCAP file.")
 @source_options
 @executor_options
 @config_options
 @click.pass_obj
-def command(ui, logs, workspace, drive_id, spacing_m, verify, camera_topic, lidar_topic, pose_topic, camera_info_topic,
+def command(ui, logs, workspace, drive_ids, spacing_m, verify, camera_topic, lidar_topic, pose_topic, camera_info_topic,
             world_frame, executor, ray_address, workers, preset, config_path, overrides) -> None:
     """Stream drive logs (MCAP, ROS 1 .bag, ROS 2 bag folder, KITTI raw folder) into 5 m keyframe shards.
 
@@ -51,6 +52,7 @@ def command(ui, logs, workspace, drive_id, spacing_m, verify, camera_topic, lida
       modalink ingest 2011_09_26/2011_09_26_drive_0013_sync     # an unpacked KITTI raw drive
       modalink ingest logs/*.mcap --executor ray --ray-address auto
       modalink ingest drive.mcap --verify
+      modalink ingest a.mcap b.mcap --drive-id north_loop --drive-id south_loop
     """
     from pipeline.executors import get_executor
     from pipeline.executors.ingest_tasks import run_ingest
@@ -59,10 +61,11 @@ def command(ui, logs, workspace, drive_id, spacing_m, verify, camera_topic, lida
     cfg = config_from_options(preset, config_path, overrides)
     cfg = with_section(cfg, "source", **source_overrides(camera_topic, lidar_topic, pose_topic, camera_info_topic, world_frame))
     cfg = with_section(cfg, "keyframes", spacing_m=spacing_m)
-    if drive_id and len(logs) > 1:
-        raise ConfigError("--drive-id names one drive; give one log with it, or let ids come from file names")
+    if drive_ids and len(drive_ids) != len(logs):
+        raise ConfigError(f"{len(drive_ids)} --drive-id for {len(logs)} logs: give one per log, in the logs' order, "
+                          "or none to take ids from the file names")
     ws = Workspace.resolve(workspace)
-    ids = [check_name(drive_id, "drive") if drive_id else drive_id_for(Path(p)) for p in logs]
+    ids = [check_name(d, "drive") for d in drive_ids] if drive_ids else [drive_id_for(Path(p)) for p in logs]
     dupes = sorted({i for i in ids if ids.count(i) > 1})
     if dupes:
         raise ConfigError(f"several logs map to drive id {', '.join(dupes)}; ingest them in separate calls with --drive-id")

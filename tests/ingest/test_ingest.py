@@ -139,3 +139,21 @@ def test_cli_ingest_summary_and_bad_input(run_cli, tmp_path):
     assert code == 2 and err.count("\n") == 1 and err.startswith("modalink: error: ") and "junk.mcap" in err
     code, _, err = run_cli("ingest", tmp_path / "nope.mcap")
     assert code == 2 and "nope.mcap" in err and err.count("\n") == 1
+
+
+def test_cli_ingest_names_each_log_with_its_own_drive_id(run_cli, tmp_path):
+    small = ["--set", "fov.out_width=16", "--set", "fov.out_height=8", "--set", "fov.lidar_max_elevation_deg=60"]
+    log = fx.write_mcap_drive(tmp_path / "town.mcap", n_frames=12)
+    # The same log twice under two ids (as the demo ingests its map drive for the map and for training).
+    code, out, err = run_cli("ingest", log, log, "--drive-id", "north", "--drive-id", "north_again", *small)
+    assert code == 0, err
+    lines = sorted(out.splitlines()[:2])
+    assert lines[0].startswith("north: 3 keyframes, 11.0 m") and lines[1].startswith("north_again: 3 keyframes, 11.0 m")
+    shards = tmp_path / "ws" / "shards"
+    a = [r.depth_m for r in iter_records(list_parts(shards / "north"))]
+    b = [r.depth_m for r in iter_records(list_parts(shards / "north_again"))]
+    assert len(a) == len(b) == 3 and all(np.array_equal(x, y) for x, y in zip(a, b))
+    assert a[1].max() > 0
+    code, _, err = run_cli("ingest", log, log, "--drive-id", "only_one", *small)
+    assert code == 5 and err.count("\n") == 1  # a ConfigError
+    assert "1 --drive-id for 2 logs: give one per log, in the logs' order" in err
