@@ -48,7 +48,7 @@ def _tiny() -> ModalinkConfig:
                           augment_flip=0.5, augment_photometric=1.0, augment_shadow=0.6, augment_prob=0.0,
                           # facades in sun / shade (50 epochs, same seed: drive-1 recall@1 per image 0.382 -> 0.458)
                           augment_relight=0.6,
-                          val_every_epochs=5,
+                          val_every_epochs=10,  # each validation encodes every keyframe: ~0.2 epoch of the budget
                           # bf16 trunk where the CPU has AMX/AVX512-BF16: 1.9x the steps in the same 5 minutes,
                           # revisit recall@1 0.36 -> 0.44 (same data, same seed)
                           precision="auto"),
