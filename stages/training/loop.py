@@ -8,7 +8,6 @@ at its start, so a run resumed from an epoch checkpoint continues exactly as an 
 from __future__ import annotations
 
 import math
-import os
 import time
 from pathlib import Path
 from typing import Any, Callable, Sequence
@@ -19,88 +18,25 @@ import torch
 from schemas.config import ModalinkConfig, TrainConfig
 from schemas.config_validation import revalidated
 from schemas.errors import ConfigError, InputError, WorkspaceError
-from schemas.model import MANIFEST_FILE, MODEL_CONTRACT
-from stages.encoder.api import cpu_has_bf16, pick_device, read_checkpoint, save_checkpoint
+from schemas.model import MODEL_CONTRACT
+from stages.encoder.api import cpu_has_bf16, pick_device, read_checkpoint
 from stages.encoder.model import DEPTH, RGB, ModaLinkNet, config_to_dict, model_config_from_dict
 from stages.encoder.preprocess import depth_to_input, rgb_to_input
 from stages.encoder.resnet import load_backbone_weights
-from stages.io.atomic import write_json_atomic
+from stages.training.checkpointing import save_model
 from stages.training.augment import augmented_camera_input, augmented_depth, flip_mask
 from stages.training.dataset import KeyframeStore
 from stages.training.kmeans import init_clusters
 from stages.training.loss import info_nce_loss, lazy_triplet_loss
 from stages.training.warmup import PooledHead
 from stages.training.mining import best_positive, negative_candidates, pick_negatives, place_neighbours
+from stages.training.threads import auto_threads
+from stages.training.validation import recall_at_1, split_validation
 from stages.training.view_pairs import training_yaws, view_axes, view_positive_codes
 
+__all__ = ["Trainer", "recall_at_1", "split_validation", "train_encoder"]
+
 Callback = Callable[[dict], None]
-
-
-def split_validation(store: KeyframeStore, fraction: float, block: int) -> tuple[np.ndarray, np.ndarray]:
-    """(train, val) indices: per drive, runs of ``block`` consecutive keyframes, every ~1/fraction-th run held out."""
-    if fraction <= 0:
-        return np.arange(len(store)), np.zeros(0, np.int64)
-    every = max(2, int(round(1.0 / fraction)))
-    val = []
-    for drive in np.unique(store.drive_ids):
-        idx = np.flatnonzero(store.drive_ids == drive)
-        idx = idx[np.argsort(store.keyframe_index[idx], kind="stable")]
-        runs = np.arange(len(idx)) // max(1, block)
-        if len(idx) == 0 or runs[-1] < 1:
-            continue  # a drive of one run keeps all its keyframes for training
-        # Offset so the held-out runs sit inside the drive, not always at its start.
-        val.extend(idx[(runs % every) == min(every // 2, runs[-1])].tolist())
-    val = np.asarray(sorted(val), np.int64)
-    train = np.setdiff1d(np.arange(len(store)), val)
-    return train, val
-
-
-def recall_at_1(query_desc: np.ndarray, query_pos: np.ndarray, db_desc: np.ndarray, db_pos: np.ndarray, threshold_m: float) -> float:
-    """Share of queries whose nearest database descriptor (L2) lies within ``threshold_m`` of the query."""
-    if len(query_desc) == 0:
-        return float("nan")
-    sims = query_desc @ db_desc.T  # unit vectors: max inner product = min L2
-    top = np.argmax(sims, axis=1)
-    err = np.linalg.norm(db_pos[top] - query_pos, axis=1)
-    return float(np.mean(err <= threshold_m))
-
-
-def busy_cores(sample_s: float = 0.3) -> float:
-    """Cores busy right now, from two /proc/stat samples ``sample_s`` apart (Linux); else the 1-min load.
-
-    Why not the load average alone: it lags by a minute, so a stage that starts right after another
-    (the demo: ingest, then train) would see the finished stage's load and take one thread of two.
-    """
-    def snap():
-        with open("/proc/stat") as fh:
-            vals = [float(v) for v in fh.readline().split()[1:]]
-        idle = vals[3] + (vals[4] if len(vals) > 4 else 0.0)  # idle + iowait
-        return sum(vals), idle
-
-    try:
-        t0, i0 = snap()
-        time.sleep(sample_s)
-        t1, i1 = snap()
-        return (os.cpu_count() or 1) * (1.0 - (i1 - i0) / max(t1 - t0, 1e-9))
-    except (OSError, ValueError, IndexError):
-        try:
-            return float(os.getloadavg()[0])
-        except OSError:  # pragma: no cover - no load average on this platform
-            return 0.0
-
-
-def auto_threads(requested: int) -> int:
-    """torch threads for training: ``requested`` if > 0, else the cores not busy with other work now.
-
-    Why: on a small shared machine, two OpenMP threads on a CPU that other processes also load spin at
-    every barrier; measured on 2 busy cores, 1 thread encoded 571 images/s and 2 threads 39. On an idle
-    machine all cores are used.
-    """
-    if requested > 0:
-        return requested
-    cores = os.cpu_count() or 1
-    busy = int(busy_cores() + 0.5)
-    return max(1, min(cores, cores - busy))
 
 
 class Trainer:
@@ -388,13 +324,8 @@ class Trainer:
 
     def save(self) -> str:
         """Write model.pt and manifest.json (both atomic); returns the checkpoint sha256."""
-        ckpt = self.checkpoint()
-        checksum = save_checkpoint(self.out_path, ckpt)
-        manifest = {k: ckpt[k] for k in ("format", "version", "model_config", "train_config", "epoch", "step", "metrics", "shard_sets")}
-        manifest.update(checksum=checksum, file=self.out_path.name, descriptor_dim=int(self.net.descriptor_dim),
-                        keyframes={"train": int(len(self.train_idx)), "val": int(len(self.val_idx))})
-        write_json_atomic(self.out_path.parent / MANIFEST_FILE, _json_safe(manifest))
-        return checksum
+        return save_model(self.out_path, self.checkpoint(), int(self.net.descriptor_dim),
+                          {"train": int(len(self.train_idx)), "val": int(len(self.val_idx))})
 
     # --- the run ------------------------------------------------------------------------------------
     def run(self, epochs: int | None = None, on_step: Callback | None = None, on_epoch: Callback | None = None) -> dict:
@@ -462,16 +393,6 @@ class Trainer:
         return {"epochs": self.epoch, "history": self.history, "path": str(self.out_path),
                 "train_keyframes": int(len(self.train_idx)), "val_keyframes": int(len(self.val_idx)),
                 "resumed": self.resumed, "seconds": time.perf_counter() - t_start}
-
-
-def _json_safe(obj: Any) -> Any:
-    if isinstance(obj, dict):
-        return {str(k): _json_safe(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_json_safe(v) for v in obj]
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return None
-    return obj
 
 
 def train_encoder(parts: Sequence[Path], cfg: ModalinkConfig, out_path: Path, *, resume: bool = False,
