@@ -97,7 +97,7 @@ def fov_transform(
         K=K_out,
         crop_top=int(top),
         crop_bottom=int(bottom),
-        cloud_in_frustum=np.ascontiguousarray(pts[in_image], dtype=np.float32),
+        cloud_in_frustum=np.compress(in_image, pts, axis=0),  # pts is contiguous float32 already
         scan_xyz=pts,
     )
 

@@ -56,8 +56,25 @@ def bounded_scan(points_lidar: np.ndarray, cfg: FovConfig) -> np.ndarray:
     if p.ndim != 2 or p.shape[1] < 3:
         raise InputError(f"point cloud must be (N, 3), got shape {p.shape}")
     p = p[:, :3]
+    keep = within_range(p, cfg.max_depth_m)
+    keep &= ~ego_points(p, cfg.ego_box_m)
+    # np.compress: the same rows as boolean indexing, several times faster on (N, 3) rows.
+    return np.ascontiguousarray(np.compress(keep, p, axis=0), dtype=np.float32)
+
+
+def within_range(points_lidar: np.ndarray, max_range_m: float) -> np.ndarray:
+    """(N,) bool: finite points whose range ``sqrt(x^2 + y^2 + z^2)`` (float64) is at most ``max_range_m``.
+
+    One float64 column at a time, summed as ``(x*x + y*y) + z*z``. A NaN or infinite coordinate makes the
+    range NaN or infinite, so a finite bound rejects it without a separate finiteness pass.
+    """
+    p = np.asarray(points_lidar)
+    x, y, z = (np.asarray(p[:, i], dtype=np.float64) for i in range(3))
     with np.errstate(invalid="ignore"):
-        p64 = p.astype(np.float64)
-        keep = np.isfinite(p64).all(axis=1) & (np.sqrt((p64 * p64).sum(axis=1)) <= cfg.max_depth_m)
-    keep[keep] = ~ego_points(p[keep], cfg.ego_box_m)
-    return np.ascontiguousarray(p[keep], dtype=np.float32)
+        r2 = x * x
+        r2 += y * y
+        r2 += z * z
+        keep = np.sqrt(r2) <= max_range_m
+    if not np.isfinite(max_range_m):
+        keep &= np.isfinite(x) & np.isfinite(y) & np.isfinite(z)
+    return keep

@@ -11,13 +11,26 @@ from schemas.errors import InputError
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
 
+# One fixed PNG row filter per kind of image instead of libpng's per-row adaptive choice, which tries
+# every filter on every row and was ~85% of the encoding time. The filters that the Parquet column's
+# zstd then compresses best (measured on KITTI 0013 and simulated 800x128 crops): "sub" for camera
+# images, "up" for uint16 depth, none for the mask. Same pixels; cells within 3% of the adaptive size.
+_PNG_FILTER_RGB = cv2.IMWRITE_PNG_FILTER_SUB
+_PNG_FILTER_U16 = cv2.IMWRITE_PNG_FILTER_UP
+_PNG_FILTER_U8 = cv2.IMWRITE_PNG_FILTER_NONE
+
+
 def encode_png(image: np.ndarray) -> bytes:
     """PNG bytes of an (H,W) uint8/uint16 or (H,W,3) uint8 RGB image (stored as RGB, not BGR)."""
     if image.ndim == 3:
         image = cv2.cvtColor(image, cv2.COLOR_RGB2BGR)  # cv2 writes BGR; PNG then holds RGB
+        png_filter = _PNG_FILTER_RGB
+    else:
+        png_filter = _PNG_FILTER_U16 if image.dtype == np.uint16 else _PNG_FILTER_U8
     # Level 0 (stored): 3-4x faster than deflate, and the Parquet column's zstd then compresses the cell
     # smaller than deflate level 1 would (measured on KITTI crops).
-    ok, buf = cv2.imencode(".png", np.ascontiguousarray(image), [cv2.IMWRITE_PNG_COMPRESSION, 0])
+    ok, buf = cv2.imencode(".png", np.ascontiguousarray(image),
+                           [cv2.IMWRITE_PNG_COMPRESSION, 0, cv2.IMWRITE_PNG_FILTER, png_filter])
     if not ok:  # pragma: no cover - cv2 failing on a valid array
         raise InputError("could not PNG-encode an image for the shard")
     return buf.tobytes()
@@ -76,20 +89,31 @@ def encode_scan(xyz: np.ndarray, range_unit_m: float) -> bytes:
     (0.0027 deg, two's complement), range in ``range_unit_m``: angles this fine keep every point in its
     pixel when a view is rendered from the decoded scan (see schemas/shard.py).
     """
-    p = np.asarray(xyz, dtype=np.float64).reshape(-1, 3)
-    rng = np.sqrt((p * p).sum(axis=1))
+    p = np.asarray(xyz).reshape(-1, 3)
+    # One float64 column at a time (no (N, 3) temporaries); the same values as the row-wise formulas.
+    x, y, z = (np.asarray(p[:, i], dtype=np.float64) for i in range(3))
+    r2 = x * x
+    r2 += y * y
+    r2 += z * z
+    rng = np.sqrt(r2)
     q_rng = np.rint(rng / range_unit_m)
     if q_rng.size and q_rng.max() > 65535:
         raise InputError(f"a scan point lies {rng.max():.1f} m away, beyond {65535 * range_unit_m:.1f} m of the scan encoding; "
                          "lower fov.max_depth_m or re-ingest")
-    az = np.arctan2(p[:, 1], p[:, 0])
-    el = np.arctan2(p[:, 2], np.hypot(p[:, 0], p[:, 1]))
-    planes = np.stack([np.rint(az * (32768 / np.pi)).astype(np.int64) % 65536,
-                       np.rint(el * (32767 / (np.pi / 2))).astype(np.int64) % 65536,
-                       q_rng.astype(np.int64)]).astype(np.uint16)
+    az = np.arctan2(y, x)
+    az *= 32768 / np.pi
+    el = np.arctan2(z, np.hypot(x, y))
+    el *= 32767 / (np.pi / 2)
+    planes = np.empty((3, len(x)), dtype=np.uint16)
+    # int64 -> uint16 keeps the low 16 bits: the value mod 2**16, two's complement for negative angles.
+    planes[0] = np.rint(az, out=az).astype(np.int64)
+    planes[1] = np.rint(el, out=el).astype(np.int64)
+    planes[2] = q_rng.astype(np.int64)
     # Differences wrap around in uint16; the cumulative sum in decode_scan wraps back exactly.
-    deltas = np.diff(planes, axis=1, prepend=np.zeros((3, 1), np.uint16))
-    return deltas.astype("<u2").tobytes()
+    deltas = np.empty_like(planes)
+    deltas[:, :1] = planes[:, :1]
+    np.subtract(planes[:, 1:], planes[:, :-1], out=deltas[:, 1:])
+    return deltas.astype("<u2", copy=False).tobytes()
 
 
 def decode_scan(data: bytes, range_unit_m: float) -> np.ndarray:

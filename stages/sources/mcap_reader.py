@@ -181,7 +181,9 @@ class McapDriveLog(McapTypes):
             raise InputError(f"{self.name}: {where} is missing where the index points: the file is corrupt; "
                              f"re-record it or repair it with `mcap recover {self.name} -o fixed.mcap`")
         try:
-            chunk = Chunk.read(ReadDataStream(io.BytesIO(memoryview(raw)[9:])))
+            stream = ReadDataStream(io.BytesIO(raw))  # a BytesIO over bytes shares them: no copy
+            stream.read(9)  # opcode and record length, checked above
+            chunk = Chunk.read(stream)
             stream, n = get_chunk_data_stream(chunk, validate_crc=True)
             data = stream.read(n)
         except CRCValidationError:
@@ -208,7 +210,9 @@ class McapDriveLog(McapTypes):
         (length,) = struct.unpack_from("<Q", data, off + 1)
         if off + 9 + length > len(data) or length < _MSG_HEAD - 9:
             raise self._corrupt("MCAP message record runs past its chunk", self.chunks[ci].chunk_start_offset)
-        return Message.read(ReadDataStream(io.BytesIO(data[off + 9:off + 9 + length])), length)
+        stream = io.BytesIO(data)  # shares ``data``; only the message's own bytes are copied, once
+        stream.seek(off + 9)
+        return Message.read(ReadDataStream(stream), length)
 
     # ---- topics ---------------------------------------------------------------------------------
 
