@@ -70,6 +70,12 @@ _CHILD = r"""
 import json, resource, sys, time
 from pathlib import Path
 import cv2, pyarrow.parquet, scipy.spatial.transform  # one-off imports ingest does lazily: not timed
+from rosbags.typesys import Stores, get_typestore
+get_typestore(Stores.ROS2_HUMBLE)  # the MCAP reader's base typestore (imports every ROS 2 store module)
+try:
+    import pandas  # noqa: F401 - pyarrow imports it when it builds its first table, if installed
+except ImportError:
+    pass
 from dataclasses import replace
 from schemas.config import KeyframeConfig, ModalinkConfig
 from stages.ingest.run import ingest_log

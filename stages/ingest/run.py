@@ -38,6 +38,7 @@ from stages.fov.transform import fov_transform
 from stages.ingest.fingerprint import log_fingerprint
 from stages.ingest.code_version import SHARD_CODE_VERSION
 from stages.ingest.gnss_track import gnss_track
+from stages.ingest.prefetch import Prefetch
 from stages.ingest.swap import drive_lock, recover_interrupted_swap, staging_dir, swap_in
 from stages.io.atomic import remove_stale_temps, write_json_atomic
 from stages.poses.keyframes import select_keyframes
@@ -213,6 +214,7 @@ def _write_shard_set(log_path: Path, shard_dir: Path, cfg: ModalinkConfig, drive
     done = _resumable_parts(shard_dir, key, rows_per_part)
 
     log = open_log(log_path)
+    frames = None
     try:
         index = log.index(cfg.source, need_lidar=True)
         plan = plan_keyframes(index, cfg)
@@ -235,8 +237,11 @@ def _write_shard_set(log_path: Path, shard_dir: Path, cfg: ModalinkConfig, drive
         calib = index.camera_calibration
         images = log.read_images(cam_refs)
         clouds = log.read_clouds(lidar_refs)
-        # Reading stays on this thread (in log order); the FoV transform and PNG encoding of each keyframe
-        # run on a small thread pool (numpy and cv2 release the GIL), at most 2 per worker in flight so
+        # A reader whose reads may run on another thread than its index pass reads ahead on its own thread.
+        frames = Prefetch(zip(images, clouds), 2 * _workers()) if getattr(log, "reads_off_thread", False) \
+            else zip(images, clouds)
+        # Reading runs in log order (on the prefetch thread where the reader allows); the FoV transform and
+        # PNG encoding of each keyframe run on a small thread pool (numpy and cv2 release the GIL), at most 2 per worker in flight so
         # memory stays bounded. Rows are consumed in order, so the output bytes do not depend on timing.
         in_flight: deque = deque()
         with ThreadPoolExecutor(max_workers=_workers()) as pool:
@@ -252,7 +257,7 @@ def _write_shard_set(log_path: Path, shard_dir: Path, cfg: ModalinkConfig, drive
                         write_json_atomic(shard_dir / PROGRESS, progress)
 
             try:
-                for k, ((cam_ref, rgb), (lidar_ref, xyz)) in enumerate(zip(images, clouds), start=start):
+                for k, ((cam_ref, rgb), (lidar_ref, xyz)) in enumerate(frames, start=start):
                     if on_keyframe:
                         on_keyframe()
                     if xyz.shape[0] == 0:
@@ -291,6 +296,8 @@ def _write_shard_set(log_path: Path, shard_dir: Path, cfg: ModalinkConfig, drive
         bytes_read = log.bytes_read()
         track = gnss_track(index)
     finally:
+        if isinstance(frames, Prefetch):
+            frames.close()
         log.close()
 
     parts = sorted(shard_dir.glob("part-*.parquet"))

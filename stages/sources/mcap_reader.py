@@ -83,6 +83,10 @@ def _messages_in(data: bytes) -> Iterator[tuple[int, Message | Schema | Channel]
 class McapDriveLog(McapTypes):
     """A drive log in one ``.mcap`` file. See the module docstring for what is read and checked when."""
 
+    # read_images / read_clouds may run on another thread than index() (positional reads, no
+    # thread-bound handles), one thread at a time: ingest reads ahead on a thread of its own.
+    reads_off_thread = True
+
     def __init__(self, path: Path, drive_id: str | None = None) -> None:
         from stages.sources.open import drive_id_for
 
