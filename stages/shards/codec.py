@@ -15,9 +15,11 @@ _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 # every filter on every row and was ~85% of the encoding time. The filters that the Parquet column's
 # zstd then compresses best (measured on KITTI 0013 and simulated 800x128 crops): "sub" for camera
 # images, "up" for uint16 depth, none for the mask. Same pixels; cells within 3% of the adaptive size.
-_PNG_FILTER_RGB = cv2.IMWRITE_PNG_FILTER_SUB
-_PNG_FILTER_U16 = cv2.IMWRITE_PNG_FILTER_UP
-_PNG_FILTER_U8 = cv2.IMWRITE_PNG_FILTER_NONE
+# An OpenCV without the IMWRITE_PNG_FILTER option (older releases) keeps the adaptive choice: same pixels.
+_HAS_PNG_FILTER = hasattr(cv2, "IMWRITE_PNG_FILTER")
+_PNG_FILTER_RGB = getattr(cv2, "IMWRITE_PNG_FILTER_SUB", 16)
+_PNG_FILTER_U16 = getattr(cv2, "IMWRITE_PNG_FILTER_UP", 32)
+_PNG_FILTER_U8 = getattr(cv2, "IMWRITE_PNG_FILTER_NONE", 8)
 
 
 def encode_png(image: np.ndarray) -> bytes:
@@ -29,8 +31,8 @@ def encode_png(image: np.ndarray) -> bytes:
         png_filter = _PNG_FILTER_U16 if image.dtype == np.uint16 else _PNG_FILTER_U8
     # Level 0 (stored): 3-4x faster than deflate, and the Parquet column's zstd then compresses the cell
     # smaller than deflate level 1 would (measured on KITTI crops).
-    ok, buf = cv2.imencode(".png", np.ascontiguousarray(image),
-                           [cv2.IMWRITE_PNG_COMPRESSION, 0, cv2.IMWRITE_PNG_FILTER, png_filter])
+    params = [cv2.IMWRITE_PNG_COMPRESSION, 0] + ([cv2.IMWRITE_PNG_FILTER, png_filter] if _HAS_PNG_FILTER else [])
+    ok, buf = cv2.imencode(".png", np.ascontiguousarray(image), params)
     if not ok:  # pragma: no cover - cv2 failing on a valid array
         raise InputError("could not PNG-encode an image for the shard")
     return buf.tobytes()
