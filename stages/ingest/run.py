@@ -25,7 +25,7 @@ import os
 import time
 from collections import deque
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Callable
 
@@ -47,7 +47,7 @@ from stages.poses.trajectory import Trajectory, travelled_m
 from stages.shards.verify import describe_parts, verify_shard_set
 from stages.shards.writer import ShardSink, part_name, record_to_row
 from stages.sources.open import open_log
-from stages.sources.records import DriveIndex
+from stages.sources.records import DriveIndex, PlannedStampMismatch
 
 MANIFEST = "manifest.json"
 PROGRESS = ".progress.json"
@@ -209,9 +209,33 @@ def ingest_log(
 def _write_shard_set(log_path: Path, shard_dir: Path, cfg: ModalinkConfig, drive_id: str, key: dict,
                      on_plan: Callable[[int], None] | None, on_keyframe: Callable[[], None] | None,
                      rows_per_part: int) -> IngestResult:
-    """Write (or resume) the complete shard set of ``log_path`` in ``shard_dir``, manifest last."""
+    """Write (or resume) the complete shard set of ``log_path`` in ``shard_dir``, manifest last.
+
+    Planning stamps the images and clouds of unread compressed chunks from their log times; reading a
+    keyframe confirms its header stamp. Where one disagrees (the log-time-to-stamp offset drifts inside
+    the log) the log is planned again from every message header, so the shards are those a full read
+    gives; what the first plan wrote is discarded.
+    """
+    try:
+        return _write_planned(log_path, shard_dir, cfg, drive_id, key, on_plan, on_keyframe, rows_per_part, key)
+    except PlannedStampMismatch as exc:
+        if cfg.source.heavy_stamps == "header":
+            raise
+        first = str(exc)
+    header_cfg = replace(cfg, source=replace(cfg.source, heavy_stamps="header"))
+    # Resume state of the header plan is its own: a run killed during it never continues the first plan's parts.
+    res = _write_planned(log_path, shard_dir, header_cfg, drive_id, key, on_plan, on_keyframe, rows_per_part,
+                         {**key, "heavy_stamps": "header"})
+    res.warnings.append(f"planned again from the message headers (every image and cloud chunk decompressed): {first}")
+    return res
+
+
+def _write_planned(log_path: Path, shard_dir: Path, cfg: ModalinkConfig, drive_id: str, key: dict,
+                   on_plan: Callable[[int], None] | None, on_keyframe: Callable[[], None] | None,
+                   rows_per_part: int, progress_key: dict) -> IngestResult:
+    """One plan of ``log_path`` written into ``shard_dir`` (resuming parts recorded under ``progress_key``)."""
     t0 = time.perf_counter()
-    done = _resumable_parts(shard_dir, key, rows_per_part)
+    done = _resumable_parts(shard_dir, progress_key, rows_per_part)
 
     log = open_log(log_path)
     frames = None
@@ -223,7 +247,7 @@ def _write_shard_set(log_path: Path, shard_dir: Path, cfg: ModalinkConfig, drive
         skipped = dict(index.skipped)
         skipped.update({k: v for k, v in plan.counts.items() if k in ("unpaired_camera", "outside_poses") and v})
         warnings = list(index.warnings)
-        progress = {"inputs_key": key, "rows_per_part": rows_per_part, "parts": done}
+        progress = {"inputs_key": progress_key, "rows_per_part": rows_per_part, "parts": done}
         write_json_atomic(shard_dir / PROGRESS, progress)
 
         # Resume after the last finished part: `plan_end` is the plan position it covered.

@@ -17,7 +17,8 @@ What is read when (indexed files):
   forces that for all topics).
 * ``read_images / read_clouds`` read each keyframe's chunk whole, decompress it once (chunks are kept
   until their last registered use), check its CRC and confirm the message's header stamp against the
-  stamp it was planned with.
+  stamp it was planned with (a log-time estimate that was wrong raises ``PlannedStampMismatch``, and
+  ingest plans the log again from the headers).
 
 Without a summary the reader streams the file (every chunk CRC-checked, one chunk in memory at a time).
 """
@@ -42,7 +43,7 @@ from stages.sources import topics as tp
 from stages.sources.assemble import IndexBuilder
 from stages.sources.counting_file import CountingFile, RawCounting
 from stages.sources.mcap_store import McapTypes
-from stages.sources.records import DriveIndex, SensorRef, TopicInfo
+from stages.sources.records import DriveIndex, PlannedStampMismatch, SensorRef, TopicInfo
 
 MAGIC = b"\x89MCAP0\r\n"
 _FOOTER_LEN = 1 + 8 + 8 + 8 + 4
@@ -336,7 +337,7 @@ class McapDriveLog(McapTypes):
         if stamp == r.stamp_ns:
             return
         if loc.estimated:
-            raise InputError(
+            raise PlannedStampMismatch(
                 f"{self.name}: {r.topic} at log time {loc.log_time} ns has header stamp {stamp} ns, not the "
                 f"{r.stamp_ns} ns its log time gave in planning (this log's log-time-to-stamp offset is not "
                 f"constant); run again with --set source.heavy_stamps=header")

@@ -12,6 +12,14 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from schemas.errors import InputError
+
+
+class PlannedStampMismatch(InputError):
+    """An image or cloud read for a keyframe has another header stamp than the one planning gave it from its
+    log time (the log's log-time-to-stamp offset is not constant). Ingest then plans the log again from the
+    message headers."""
+
 
 @dataclass(frozen=True)
 class TopicInfo:

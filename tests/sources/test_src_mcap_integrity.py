@@ -3,6 +3,7 @@ message stop ingest with one clear line and no shard set; the shards equal those
 from __future__ import annotations
 
 import json
+import re
 import sys
 from pathlib import Path
 
@@ -16,6 +17,7 @@ from schemas.errors import InputError
 from stages.ingest.run import ingest_log
 from stages.shards.reader import iter_records, list_parts
 from stages.sources.mcap_reader import McapDriveLog
+from stages.sources.records import PlannedStampMismatch
 from stages.sources.mcap_verify import verify_mcap
 
 CFG = build_config("tiny", None, ["fov.out_width=16", "fov.out_height=8", "fov.lidar_max_elevation_deg=60"])
@@ -115,19 +117,36 @@ def test_shards_equal_a_full_header_read(tmp_path, layout):
     assert fast.bytes_read < full.bytes_read or not layout.get("heavy_chunks", True)
 
 
-def test_log_time_offset_that_changes_is_caught_when_the_keyframe_is_read(tmp_path):
+def test_log_time_offset_that_changes_is_caught_when_the_keyframe_is_read_and_planned_again(tmp_path):
     msgs = fx.drive_messages(n_frames=16)
     frame5 = fx.T0_NS + 5 * 100_000_000
     # image 5 logged 7 ns after its stamp, the others 3 ns: its log time plans it at the wrong stamp
     msgs = [(t, mt, lt + 4 if t == fx.CAMERA_TOPIC and lt == frame5 + 3 else lt, m) for t, mt, lt, m in msgs]
     log = fx.write_messages_mcap(tmp_path / "drift.mcap", msgs, compression="zstd", heavy_chunks=True)
-    with pytest.raises(InputError, match=rf"drift.mcap: {fx.CAMERA_TOPIC} at log time {frame5 + 7} ns has header "
-                                         rf"stamp {frame5} ns, not the {frame5 + 4} ns its log time gave in planning "
-                                         r"\(this log's log-time-to-stamp offset is not constant\); run again with "
-                                         r"--set source.heavy_stamps=header"):
-        ingest_log(log, tmp_path / "s", CFG, "d")
-    got = _records(ingest_log(log, tmp_path / "h", HEADER, "d").shard_dir)
+    mismatch = (rf"drift.mcap: {fx.CAMERA_TOPIC} at log time {frame5 + 7} ns has header stamp {frame5} ns, not the "
+                rf"{frame5 + 4} ns its log time gave in planning \(this log's log-time-to-stamp offset is not constant\)")
+    # The reader catches it where the keyframe is read ...
+    reader = McapDriveLog(log)
+    try:
+        index = reader.index(CFG.source)
+        with pytest.raises(PlannedStampMismatch, match=mismatch + r"; run again with --set source.heavy_stamps=header"):
+            list(reader.read_images([index.camera[5]]))
+    finally:
+        reader.close()
+    # ... and ingest plans the log again from the headers: the shards of a full header read, one warning line.
+    # One keyframe a part, so the first plan has written a part before it meets frame 5: it is discarded.
+    res = ingest_log(log, tmp_path / "s", CFG, "d", rows_per_part=1)
+    full = ingest_log(log, tmp_path / "h", HEADER, "d", rows_per_part=1)
+    got, want = _records(res.shard_dir), _records(full.shard_dir)
     assert [r.frame_index for r in got] == [0, 5, 10, 15] and got[1].stamp_ns == frame5
+    for x, y in zip(got, want, strict=True):
+        assert x.stamp_ns == y.stamp_ns and np.array_equal(x.rgb, y.rgb) and np.array_equal(x.depth_m, y.depth_m)
+        assert np.array_equal(x.T_world_cam, y.T_world_cam)
+    assert [p.name for p in list_parts(res.shard_dir)] == [f"part-0000{i}.parquet" for i in range(4)]
+    [warning] = res.warnings
+    assert re.match(r"planned again from the message headers \(every image and cloud chunk decompressed\): " + mismatch,
+                    warning)
+    assert res.bytes_read > 0 and ingest_log(log, tmp_path / "s", CFG, "d", rows_per_part=1).up_to_date
 
 
 def test_verify_reads_every_record(tmp_path):
