@@ -16,6 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
+from stages.poses.frames import R_BASE_OPTICAL
+
 T0_NS = 1_700_000_000_000_000_000
 CAMERA_TOPIC = "/camera/image_raw"
 CAMERA_INFO_TOPIC = "/camera/camera_info"
@@ -23,9 +25,8 @@ LIDAR_TOPIC = "/lidar/points"
 ODOM_TOPIC = "/odom"
 K_DEFAULT = np.array([[20.0, 0.0, 8.0], [0.0, 20.0, 4.0], [0.0, 0.0, 1.0]])
 # base_link -> camera: camera 1.5 m up, optical axes (z forward = base x, x right = base -y, y down = base -z)
-R_BASE_CAM = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
 T_BASE_CAM = np.eye(4)
-T_BASE_CAM[:3, :3] = R_BASE_CAM
+T_BASE_CAM[:3, :3] = R_BASE_OPTICAL
 T_BASE_CAM[:3, 3] = [0.5, 0.0, 1.5]
 T_BASE_LIDAR = np.eye(4)
 T_BASE_LIDAR[:3, 3] = [0.0, 0.0, 1.8]

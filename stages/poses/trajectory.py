@@ -2,9 +2,9 @@
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial.transform import Rotation, Slerp
 
 from schemas.errors import InputError
+from stages.poses.interpolate import PoseInterpolator, sorted_unique_stamps
 
 
 class Trajectory:
@@ -42,7 +42,7 @@ class Trajectory:
                 f"{source}: pose stamps go backwards at sample {bad} "
                 f"({int(stamps[bad - 1])} ns -> {int(stamps[bad])} ns); sort the poses by time"
             )
-        keep = np.concatenate([[True], steps > 0])  # robust to duplicates the reader missed
+        keep = sorted_unique_stamps(stamps)  # robust to duplicates the reader missed
         stamps, poses = stamps[keep], poses[keep]
         if len(stamps) < 2:
             raise InputError(
@@ -53,16 +53,10 @@ class Trajectory:
         self.T_world_body = poses
         self.period_ns = float(np.median(np.diff(stamps)))
         self.tolerance_ns = 0.5 * self.period_ns
-        self._t0 = int(stamps[0])
-        self._slerp = Slerp(self._seconds(stamps), Rotation.from_matrix(poses[:, :3, :3]))
+        self._interpolate = PoseInterpolator(stamps, poses)
 
     def __len__(self) -> int:
         return len(self.stamps_ns)
-
-    def _seconds(self, stamps_ns: np.ndarray) -> np.ndarray:
-        # Subtract the first stamp in int64 before going to float: epoch nanoseconds (~1.7e18) lose
-        # ~256 ns of precision in float64, relative ones do not.
-        return (np.asarray(stamps_ns, dtype=np.int64) - self._t0).astype(np.float64) * 1e-9
 
     def covers(self, stamps_ns: np.ndarray) -> np.ndarray:
         """Bool mask: which stamps lie in ``[first, last]`` widened by half the median sample period."""
@@ -80,17 +74,7 @@ class Trajectory:
                 f"[{int(self.stamps_ns[0])}, {int(self.stamps_ns[-1])}] ns; skip frames where covers() is False"
             )
         # Within the tolerance past either end the end pose is held (no extrapolation).
-        s = np.clip(s, self.stamps_ns[0], self.stamps_ns[-1])
-        t = self._seconds(s)
-        hi = np.clip(np.searchsorted(self.stamps_ns, s, side="right"), 1, len(self.stamps_ns) - 1)
-        lo = hi - 1
-        span = (self.stamps_ns[hi] - self.stamps_ns[lo]).astype(np.float64)
-        w = ((s - self.stamps_ns[lo]).astype(np.float64) / span)[:, None]
-        out = np.zeros((len(s), 4, 4))
-        out[:, :3, 3] = (1.0 - w) * self.T_world_body[lo, :3, 3] + w * self.T_world_body[hi, :3, 3]
-        out[:, :3, :3] = self._slerp(t).as_matrix()
-        out[:, 3, 3] = 1.0
-        return out
+        return self._interpolate(s)
 
 
 def travelled_m(T_world: np.ndarray) -> np.ndarray:

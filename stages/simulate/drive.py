@@ -17,6 +17,7 @@ from typing import Callable, Iterator
 import numpy as np
 
 from schemas.errors import ConfigError
+from stages.poses.frames import R_BASE_OPTICAL
 from stages.simulate import messages as M
 from stages.simulate.appearance import lighting_for_drive
 from stages.simulate.camera import CameraModel, CameraRenderer
@@ -33,7 +34,6 @@ GPS_ORIGIN_DEG = (49.0110, 8.4160)  # lat, lon of the map origin (a plausible ci
 GPS_ORIGIN_ALT_M = 115.0  # ellipsoidal altitude of the map origin
 
 # Mounting, KITTI-like: LiDAR 1.73 m up, camera 1.65 m up and 0.27 m ahead of it, pitched down 1 deg.
-R_BASE_OPTICAL = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])  # z fwd, x right, y down
 T_BASE_LIDAR = np.eye(4)
 T_BASE_LIDAR[:3, 3] = [0.80, 0.0, 1.73]
 T_BASE_CAM = np.eye(4)

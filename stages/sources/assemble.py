@@ -9,9 +9,10 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-from scipy.spatial.transform import Rotation, Slerp
+from scipy.spatial.transform import Rotation
 
 from schemas.errors import CalibrationError, InputError
+from stages.poses.interpolate import PoseInterpolator, sorted_unique_stamps
 from stages.sources import decode as dec
 from stages.sources import topics as tp
 from stages.sources.navsat_smooth import smooth_fix_track
@@ -171,15 +172,10 @@ class IndexBuilder:
             imu_st = np.asarray([s for s, _ in self.imu_msgs], dtype=np.int64)
             q = np.asarray([[m.orientation.x, m.orientation.y, m.orientation.z, m.orientation.w]
                             for _, m in self.imu_msgs])
-            o = np.argsort(imu_st, kind="stable")
-            imu_st, q = imu_st[o], q[o]
-            keep = np.concatenate([[True], np.diff(imu_st) > 0])
-            imu_st, q = imu_st[keep], q[keep]
-            if imu_st.size > 1:
-                R = Slerp(imu_st.astype(float), Rotation.from_quat(q))(
-                    np.clip(st.astype(float), imu_st[0], imu_st[-1])).as_matrix()
-            else:
-                R = np.repeat(Rotation.from_quat(q[0]).as_matrix()[None], st.size, axis=0)
+            keep = sorted_unique_stamps(imu_st)
+            T_enu_imu = np.repeat(np.eye(4)[None], keep.size, axis=0)
+            T_enu_imu[:, :3, :3] = Rotation.from_quat(q[keep]).as_matrix()
+            R = PoseInterpolator(imu_st[keep], T_enu_imu)(st)[:, :3, :3]
             source = f"{self.roles.pose} + {self.roles.imu}"
         else:
             # Heading from motion (REP-103: body x forward, ENU yaw from east, counter-clockwise).

@@ -9,6 +9,7 @@ import math
 import struct
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from schemas.errors import InputError
 from stages.sources.records import CameraCalibration
@@ -214,23 +215,22 @@ def decode_pointcloud2(msg, topic: str = "", stamp_ns: int = 0) -> np.ndarray:
 
 
 def quat_to_matrix(qx: float, qy: float, qz: float, qw: float) -> np.ndarray:
-    """Unit quaternion (normalised here) -> 3x3 rotation matrix."""
+    """Quaternion (normalised by scipy) -> 3x3 rotation matrix; all-NaN for a zero or non-finite one.
+
+    NaN instead of an exception: the caller drops non-finite poses and counts them (a recorder that
+    wrote an uninitialised orientation should not stop the read).
+    """
     q = np.array([qx, qy, qz, qw], dtype=np.float64)
     n = np.linalg.norm(q)
     if not np.isfinite(n) or n < 1e-12:
         return np.full((3, 3), np.nan)
-    x, y, z, w = q / n
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-    ])
+    return Rotation.from_quat(q).as_matrix()
 
 
 def make_T(R: np.ndarray, t) -> np.ndarray:
-    """4x4 homogeneous transform from a 3x3 rotation and a translation."""
+    """4x4 homogeneous transform from a rotation (3x3 or its 9 values row-major) and a translation."""
     T = np.eye(4)
-    T[:3, :3] = R
+    T[:3, :3] = np.asarray(R, dtype=np.float64).reshape(3, 3)
     T[:3, 3] = np.asarray(t, dtype=np.float64).reshape(3)
     return T
 

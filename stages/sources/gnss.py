@@ -11,6 +11,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from stages.poses.interpolate import sorted_unique_stamps
+
 # OXTS record columns (KITTI raw devkit dataformat.txt)
 OXTS_POS_ACCURACY = 23  # position accuracy, north/east, metres
 OXTS_NAVSTAT = 25
@@ -69,11 +71,11 @@ def clean_fixes(stamps_ns, lat, lon, alt, sigma, status_ok, source: str) -> Gnss
     keep = status_ok & wgs84
     count(keep & ~(np.isfinite(sigma) & (sigma > 0)), "kept with an unknown, NaN or zero covariance")
     alt = np.where(np.isfinite(alt), alt, 0.0)
-    order = np.argsort(st[keep], kind="stable")
-    cols = [v[keep][order] for v in (st, lat, lon, alt, sigma)]
-    uniq = np.concatenate([[True], np.diff(cols[0]) > 0]) if len(cols[0]) else np.zeros(0, bool)
-    count(~uniq, "with a duplicate stamp")
-    st, lat, lon, alt, sigma = (v[uniq] for v in cols)
+    order = sorted_unique_stamps(st[keep])
+    duplicate = np.ones(int(keep.sum()), bool)
+    duplicate[order] = False
+    count(duplicate, "with a duplicate stamp")
+    st, lat, lon, alt, sigma = (v[keep][order] for v in (st, lat, lon, alt, sigma))
     return GnssFixes(st, lat, lon, alt, sigma, source, dropped)
 
 

@@ -22,6 +22,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from schemas.errors import CalibrationError, InputError
+from stages.sources.decode import make_T
 from stages.sources.gnss import oxts_fixes
 from stages.sources.records import CameraCalibration, DriveIndex, PoseSamples, SensorRef, TopicInfo
 from stages.sources.stamp_order import keep_in_order
@@ -89,26 +90,17 @@ def kitti_calibration(calib_dir: Path) -> tuple[CameraCalibration, np.ndarray, n
         P2 = c2c["P_rect_02"].reshape(3, 4)
         R0 = c2c["R_rect_00"].reshape(3, 3)
         size = c2c["S_rect_02"]
-        T_cam0_velo = _rt(v2c["R"], v2c["T"])
-        T_velo_imu = _rt(i2v["R"], i2v["T"])
+        T_cam0_velo = make_T(v2c["R"], v2c["T"])
+        T_velo_imu = make_T(i2v["R"], i2v["T"])
     except (KeyError, ValueError) as exc:
         raise CalibrationError(f"{calib_dir}: KITTI calibration entry {exc} missing or malformed "
                                "(need P_rect_02, R_rect_00, S_rect_02, and R/T in the velo and imu files)") from None
     K = P2[:, :3].copy()
-    T_cam2_rect0 = np.eye(4)
-    T_cam2_rect0[:3, 3] = np.linalg.solve(K, P2[:, 3])
-    R_rect = np.eye(4)
-    R_rect[:3, :3] = R0
+    T_cam2_rect0 = make_T(np.eye(3), np.linalg.solve(K, P2[:, 3]))
+    R_rect = make_T(R0, np.zeros(3))
     T_cam2_velo = T_cam2_rect0 @ R_rect @ T_cam0_velo
     calib = CameraCalibration(K=K, width=int(round(size[0])), height=int(round(size[1])), frame_id="camera_02")
     return calib, T_cam2_velo, T_velo_imu
-
-
-def _rt(R: np.ndarray, t: np.ndarray) -> np.ndarray:
-    T = np.eye(4)
-    T[:3, :3] = R.reshape(3, 3)
-    T[:3, 3] = t.reshape(3)
-    return T
 
 
 class KittiDriveLog:

@@ -10,9 +10,9 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.spatial.transform import Rotation, Slerp
 
 from schemas.errors import CalibrationError
+from stages.poses.interpolate import PoseInterpolator
 from stages.sources.stamp_order import stamp_order
 
 
@@ -23,7 +23,8 @@ class _DynamicEdge:
     Ts: list = field(default_factory=list)
     _cache: tuple | None = None
 
-    def freeze(self) -> tuple[np.ndarray, np.ndarray, Slerp | None, np.ndarray]:
+    def freeze(self) -> tuple[np.ndarray, PoseInterpolator]:
+        """(kept stamps, their interpolator), built once per set of samples."""
         if self._cache is None:
             st = np.asarray(self.stamps, dtype=np.int64)
             Ts = np.asarray(self.Ts, dtype=np.float64)
@@ -31,8 +32,7 @@ class _DynamicEdge:
             # the pose source built from TF reports them (IndexBuilder._tf_poses).
             keep = stamp_order(st)[0]
             st, Ts = st[keep], Ts[keep]
-            slerp = Slerp(st.astype(np.float64), Rotation.from_matrix(Ts[:, :3, :3])) if st.size > 1 else None
-            self._cache = (st, Ts, slerp, Ts[:, :3, 3])
+            self._cache = (st, PoseInterpolator(st, Ts))
         return self._cache
 
 
@@ -81,10 +81,6 @@ class TfBuffer:
         """Every stamp of a dynamic edge as the log held them (order and duplicates kept)."""
         return np.asarray(self._dynamic[child].stamps, dtype=np.int64)
 
-    def dynamic_children(self) -> list[str]:
-        """Child frames of all dynamic edges."""
-        return sorted(self._dynamic)
-
     def path_to_root(self, frame: str) -> list[str]:
         """[frame, parent, grandparent, ..., root]."""
         path = [frame]
@@ -100,15 +96,7 @@ class TfBuffer:
         """(N, 4, 4) T_parent_child of the edge ending at ``child`` at each stamp."""
         n = stamps_ns.shape[0]
         if child in self._dynamic:
-            st, Ts, slerp, trans = self._dynamic[child].freeze()
-            if slerp is None:
-                return np.repeat(Ts[:1], n, axis=0)
-            q = np.clip(stamps_ns.astype(np.float64), float(st[0]), float(st[-1]))
-            out = np.repeat(np.eye(4)[None], n, axis=0)
-            out[:, :3, :3] = slerp(q).as_matrix()
-            for k in range(3):
-                out[:, k, 3] = np.interp(q, st.astype(np.float64), trans[:, k])
-            return out
+            return self._dynamic[child].freeze()[1](stamps_ns)
         return np.repeat(self._static[child][1][None], n, axis=0)
 
     def _chain(self, frame: str, ancestor: str, stamps_ns: np.ndarray) -> np.ndarray:

@@ -37,7 +37,7 @@ def test_mcap_keyframes_every_5m_with_exact_poses_and_depths(tmp_path):
     for r in recs:
         t_s = (r.stamp_ns - fx.T0_NS) * 1e-9
         assert np.allclose(r.T_world_cam[:3, 3], [10.0 * t_s + 0.5, 0.0, 1.5], atol=1e-6)
-        assert np.allclose(r.T_world_cam[:3, :3], fx.R_BASE_CAM, atol=1e-9)
+        assert np.allclose(r.T_world_cam[:3, :3], fx.T_BASE_CAM[:3, :3], atol=1e-9)
         assert np.allclose(r.T_cam_lidar, np.linalg.inv(fx.T_BASE_CAM) @ fx.T_BASE_LIDAR, atol=1e-9)
     # Every measured depth is the LiDAR-frame range of one of that scan's points (2 mm storage unit).
     r = recs[2]
