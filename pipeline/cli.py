@@ -36,27 +36,12 @@ class LazyGroup(click.Group):
     def get_command(self, ctx: click.Context, name: str) -> click.Command | None:
         if name not in COMMANDS:
             return None
-        module_name, help_text = COMMANDS[name]
-        try:
-            module = importlib.import_module(f"pipeline.commands.{module_name}")
-        except ModuleNotFoundError as exc:
-            if exc.name == f"pipeline.commands.{module_name}":
-                return _missing(name, help_text)
-            raise
-        return module.command
+        return importlib.import_module(f"pipeline.commands.{COMMANDS[name][0]}").command
 
     def format_commands(self, ctx: click.Context, formatter: click.HelpFormatter) -> None:
         # Short help from the table so --help never imports the commands.
         with formatter.section("Commands"):
             formatter.write_dl([(n, COMMANDS[n][1]) for n in self.list_commands(ctx)])
-
-
-def _missing(name: str, help_text: str) -> click.Command:
-    @click.command(name=name, help=help_text + " (not available in this build)")
-    def _cmd() -> None:
-        raise click.UsageError(f"`modalink {name}` is not available in this build")
-
-    return _cmd
 
 
 def _versions_text() -> str:
