@@ -17,13 +17,10 @@ from __future__ import annotations
 
 import numpy as np
 
+from schemas.recall import one_percent_n
+
 RECALL_NS = (1, 5, 10)
 SWEEP_THRESHOLDS_M = tuple(float(t) for t in range(5, 55, 5))
-
-
-def one_percent_n(map_keyframes: int) -> int:
-    """N of recall@1 %: ``max(1, floor(M / 100 + 0.5))``."""
-    return max(1, int(np.floor(map_keyframes / 100.0 + 0.5)))
 
 
 def match_distances(gt_xyz: np.ndarray, topk_xyz: np.ndarray) -> np.ndarray:

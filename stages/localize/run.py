@@ -21,7 +21,7 @@ from scipy.spatial import cKDTree
 from schemas.config import FovConfig, SourceConfig
 from schemas.errors import CalibrationError, ConfigError, InputError
 from schemas.poses import GT_COLS, IMAGE_COLS, POSE_COLS, PROTOCOL_REVISIT, PROTOCOL_SAME
-from stages.evaluate.metrics import one_percent_n
+from schemas.recall import one_percent_n
 from stages.encoder.api import encode_batches
 from stages.index.geometry import pose_columns
 from stages.index.loaded import LoadedMap

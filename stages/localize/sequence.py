@@ -50,25 +50,32 @@ from typing import Literal
 import numpy as np
 from scipy.ndimage import maximum_filter1d
 
+from schemas.config import LocalizeConfig
+
 NEG = -1e9
+_CONFIG = LocalizeConfig()
 
 
 @dataclass(frozen=True)
 class SequenceParams:
-    """Filter settings: look-back window (frames), jump cost, speed bound for the motion band."""
+    """Filter settings: look-back window (frames), jump cost, speed bound for the motion band.
 
-    window: int = 20  # -1: derived per drive from its query rate and the map's spacing (stages/localize/window.py)
-    jump: float = 4.0
-    max_speed_mps: float = 20.0
+    Each field but ``max_band`` is ``localize.sequence_<field>`` of the config and takes its default from
+    there (one set of defaults); :func:`stages.localize.window.sequence_params` builds one from a config.
+    """
+
+    window: int = _CONFIG.sequence_window  # -1: derived per drive from its query rate and the map's spacing (stages/localize/window.py)
+    jump: float = _CONFIG.sequence_jump
+    max_speed_mps: float = _CONFIG.sequence_max_speed_mps
     max_band: int = 25  # at most this many keyframes passed between two queries (slow rates, big gaps)
-    search_k: int = 50  # per-image matches the filter takes as evidence (more than the stored top-k)
-    step_cost: float = 0.0  # cost per keyframe moved between two queries (prefers smooth paths)
-    speed_cost: float = 0.0  # smooth mode: cost per keyframe of deviation from the path's own local speed
-    speed_window: int = 10  # queries on each side over which that local speed is measured
-    mode: Literal["causal", "smooth"] = "causal"  # "causal": each query from its past only (online); "smooth": from the whole drive
-    window_keyframes: float = 20.0  # derived window: this many map keyframe spacings of travel...
-    typical_speed_mps: float = 10.0  # ... at this speed
-    max_view_empty: float = 0.9  # map views at least this empty on average give no evidence (localize)
+    search_k: int = _CONFIG.sequence_search_k  # per-image matches the filter takes as evidence (more than the stored top-k)
+    step_cost: float = _CONFIG.sequence_step_cost  # cost per keyframe moved between two queries (prefers smooth paths)
+    speed_cost: float = _CONFIG.sequence_speed_cost  # smooth mode: cost per keyframe of deviation from the path's own local speed
+    speed_window: int = _CONFIG.sequence_speed_window  # queries on each side over which that local speed is measured
+    mode: Literal["causal", "smooth"] = _CONFIG.sequence_mode  # "causal": each query from its past only (online); "smooth": from the whole drive
+    window_keyframes: float = _CONFIG.sequence_window_keyframes  # derived window: this many map keyframe spacings of travel...
+    typical_speed_mps: float = _CONFIG.sequence_typical_speed_mps  # ... at this speed
+    max_view_empty: float = _CONFIG.sequence_max_view_empty  # map views at least this empty on average give no evidence (localize)
 
 
 @dataclass
@@ -228,7 +235,7 @@ def _top(score: np.ndarray, valid: np.ndarray, id_at: np.ndarray, k: int) -> tup
 
 
 def filter_matches(topk_ids: np.ndarray, topk_scores: np.ndarray, stamps_ns: np.ndarray, chains: MapChains,
-                   params: SequenceParams = SequenceParams(), k: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+                   params: SequenceParams, k: int | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Run the filter (or smoother, ``params.mode``) over one drive's queries -> (Q, k) keyframe ids and scores.
 
     Args:

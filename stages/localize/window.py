@@ -56,15 +56,17 @@ def derived_window(stamps_ns: np.ndarray, spacing_m: float, keyframes: float = 2
 
 
 def sequence_params(localize_cfg, window: int | None = None, mode: str | None = None):
-    """SequenceParams from a LocalizeConfig (``window``/``mode`` override its sequence_window/_mode); None for 0."""
+    """SequenceParams from a LocalizeConfig (``window``/``mode`` override its sequence_window/_mode); None for 0.
+
+    Each field ``f`` of SequenceParams that the config has as ``sequence_<f>`` is taken from the config.
+    """
+    from dataclasses import fields
+
     from stages.localize.sequence import SequenceParams
 
     lc = localize_cfg
     window = lc.sequence_window if window is None else window
     if window == 0:
         return None
-    return SequenceParams(window=window, jump=lc.sequence_jump, max_speed_mps=lc.sequence_max_speed_mps,
-                          search_k=lc.sequence_search_k, step_cost=lc.sequence_step_cost, mode=mode or lc.sequence_mode,
-                          speed_cost=lc.sequence_speed_cost, speed_window=lc.sequence_speed_window,
-                          window_keyframes=lc.sequence_window_keyframes, typical_speed_mps=lc.sequence_typical_speed_mps,
-                          max_view_empty=lc.sequence_max_view_empty)
+    values = {f.name: getattr(lc, f"sequence_{f.name}") for f in fields(SequenceParams) if hasattr(lc, f"sequence_{f.name}")}
+    return SequenceParams(**{**values, "window": window, "mode": mode or lc.sequence_mode})

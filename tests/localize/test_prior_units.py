@@ -80,7 +80,7 @@ def test_multipath_jump_does_not_throw_the_smoothed_path_away():
     T[:, :3, 3] = lmap.positions[truth]
     plan = QueryPlan(drive="q", cam_idx=np.arange(len(truth)), stamps_ns=np.arange(len(truth)) * 500_000_000,
                      T_world_cam_gt=T)
-    seq = SequenceParams(window=20, jump=4.0, search_k=k, step_cost=0.05, mode="smooth")
+    seq = SequenceParams(window=20, jump=4.0, search_k=k, step_cost=0.05, speed_cost=0.0, speed_window=10, mode="smooth")
     cols = columns_with_prior(plan, lmap, g_s, g_i, gated, prior, PriorParams(), seq, 10, result_columns)
     err = np.asarray(cols["error_m"])
     image_err = np.asarray(cols["image_error_m"])

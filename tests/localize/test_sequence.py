@@ -6,6 +6,12 @@ import numpy as np
 from stages.localize.sequence import SequenceParams, band_max, evidence, filter_matches, map_chains, path_speed
 
 
+def _params(**given) -> SequenceParams:
+    """The filter as these cases were measured: causal, no step or speed cost, 50 matches as evidence."""
+    return SequenceParams(**{"search_k": 50, "step_cost": 0.0, "speed_cost": 0.0, "speed_window": 10, "mode": "causal",
+                             **given})
+
+
 def _map(n_per_drive: int = 40, spacing_m: float = 5.0):
     # two mapped drives along parallel streets 100 m apart, keyframe ids interleaved to test the ordering
     drive = np.array(["a", "b"] * n_per_drive)
@@ -56,7 +62,7 @@ def test_filter_recovers_confused_frames_along_a_drive():
     ids, scores = _queries(truth, decoys, confuse)
     stamps = (np.arange(30) * 0.5e9).astype(np.int64)
     assert (ids[:, 0] == truth).sum() == 24  # each image alone: 24 / 30
-    out, out_scores = filter_matches(ids, scores, stamps, ch, SequenceParams(window=8, jump=1.0))
+    out, out_scores = filter_matches(ids, scores, stamps, ch, _params(window=8, jump=1.0))
     assert out.shape == (30, 3)
     assert (out[:, 0] == truth).sum() == 30  # with the filter: every frame on drive a's chain
     assert np.all(np.diff(out_scores, axis=1) <= 0)  # ranked best first
@@ -69,7 +75,7 @@ def test_filter_follows_a_jump_to_another_drive():
     truth = np.concatenate([2 * np.arange(15), 2 * np.arange(10, 25) + 1])
     ids, scores = _queries(truth, (truth + 2) % 80, np.zeros(30, bool))
     stamps = (np.arange(30) * 0.5e9).astype(np.int64)
-    out, _ = filter_matches(ids, scores, stamps, ch, SequenceParams(window=8, jump=1.0))
+    out, _ = filter_matches(ids, scores, stamps, ch, _params(window=8, jump=1.0))
     wrong = np.flatnonzero(out[:, 0] != truth)
     assert wrong.tolist() in ([], [15], [15, 16])  # re-localised within two frames of the turn
     assert (out[17:, 0] == truth[17:]).all()
@@ -81,7 +87,7 @@ def test_motion_band_comes_from_stamps():
     # frame 1 comes 0.05 s after frame 0: at 30 m/s at most 1.5 m, so one keyframe (5 m) at most
     ids = np.array([[0, 1, 3], [10, 2, 5]], np.int64)  # keyframe id 10 is 25 m along drive a from id 0
     scores = np.array([[0.9, 0.5, 0.4], [0.9, 0.85, 0.4]], np.float32)
-    params = SequenceParams(window=10, jump=5.0)
+    params = _params(window=10, jump=5.0)
     fast = filter_matches(ids, scores, np.array([0, 50_000_000]), ch, params)[0]
     assert fast[1, 0] == 2  # id 2 (5 m on) is reachable, id 10 (25 m) is not worth the jump
     slow = filter_matches(ids, scores, np.array([0, 2_000_000_000]), ch, params)[0]
@@ -125,9 +131,9 @@ def test_smoother_sees_the_future_where_the_causal_filter_cannot():
     confuse[[0, 9, 17]] = True  # the first frame has no past to correct it
     ids, scores = _queries(truth, decoys, confuse)
     stamps = (np.arange(30) * 0.5e9).astype(np.int64)
-    causal = filter_matches(ids, scores, stamps, ch, SequenceParams(window=8, jump=1.0, mode="causal"))[0]
+    causal = filter_matches(ids, scores, stamps, ch, _params(window=8, jump=1.0, mode="causal"))[0]
     assert causal[0, 0] == decoys[0]  # frame 0 alone: the decoy wins
-    smooth = filter_matches(ids, scores, stamps, ch, SequenceParams(window=8, jump=1.0, mode="smooth"))[0]
+    smooth = filter_matches(ids, scores, stamps, ch, _params(window=8, jump=1.0, mode="smooth"))[0]
     assert (smooth[:, 0] == truth).sum() == 30
 
 
@@ -139,7 +145,7 @@ def test_smoother_blocks_match_a_full_forward_backward_pass():
         ids = np.stack([rng.permutation(24)[:5] for _ in range(q_count)])
         scores = np.sort(rng.random((q_count, 5)).astype(np.float32), axis=1)[:, ::-1]
         stamps = np.sort(rng.integers(0, 20_000_000_000, q_count))
-        p = SequenceParams(window=6, jump=2.0, max_speed_mps=12.0, max_band=3, step_cost=0.1, mode="smooth")
+        p = _params(window=6, jump=2.0, max_speed_mps=12.0, max_band=3, step_cost=0.1, mode="smooth")
         got = filter_matches(ids, scores, stamps, ch, p, k=1)[0]
         M = _brute_smooth(ids, scores, stamps, ch, p)
         # the chosen keyframe is a best one of the reference's (ties: either)
@@ -184,7 +190,7 @@ def test_speed_prior_keeps_the_path_off_look_alike_neighbours():
         ids[t] = [2 * (t + 3 + o) for o in off]
         scores[t] = [0.9, 0.88 if off[0] else 0.85, 0.8, 0.7, 0.6]
     stamps = (np.arange(40) * 0.5e9).astype(np.int64)
-    plain = filter_matches(ids, scores, stamps, ch, SequenceParams(window=8, mode="smooth"))[0][:, 0]
-    prior = filter_matches(ids, scores, stamps, ch, SequenceParams(window=8, mode="smooth", speed_cost=0.4,
+    plain = filter_matches(ids, scores, stamps, ch, _params(window=8, mode="smooth"))[0][:, 0]
+    prior = filter_matches(ids, scores, stamps, ch, _params(window=8, mode="smooth", speed_cost=0.4,
                                                                    speed_window=10))[0][:, 0]
     assert (plain == truth).sum() == 28 and (prior == truth).sum() == 38
