@@ -77,6 +77,14 @@ class Executor(abc.ABC):
         """Whether ``n_items`` would run in this process (then payloads may carry callbacks)."""
         return False
 
+    def start_encoders(self, model_path: str, device: str = "auto", workers: int | None = None):
+        """Workers that each load the model once, for :class:`~pipeline.executors.encode_tasks.PooledEncoder`.
+
+        The returned pool has ``workers``, ``submit(modality, batch) -> handle``, ``result(handle)`` (results
+        in submission order), ``checksums()`` and ``close()``; None means: encode in this process.
+        """
+        return None
+
     def close(self) -> None:
         """Release the workers (a no-op where there is nothing to release)."""
 
@@ -97,6 +105,63 @@ def check_items(items: Sequence[Item], retries: int) -> list[Item]:
     if retries < 0:
         raise ConfigError(f"retries must be >= 0, got {retries}")
     return items
+
+
+# (exception reported or None, its one-line error, whether another attempt could succeed)
+Failure = tuple["BaseException | None", str, bool]
+
+
+def plain_failure(exc: BaseException) -> Failure:
+    """How a failed attempt is reported and whether it is retried (see :func:`worth_retrying`)."""
+    return exc, error_line(exc), worth_retrying(exc)
+
+
+def run_items(items: Sequence[Item], retries: int, submit: Callable[[Any], Any],
+              wait_any: Callable[[list], Sequence], value_of: Callable[[Any], Any],
+              on_result: ResultCallback | None = None, failure: Callable[[BaseException], Failure] = plain_failure,
+              limit: int | None = None) -> list[TaskResult]:
+    """The submit / wait / retry loop every executor runs; results in item order.
+
+    Args:
+        items: checked ``(name, payload)`` pairs (see :func:`check_items`).
+        retries: extra attempts for an item whose failure is worth retrying.
+        submit: starts one attempt of a payload, returns its handle (a future, a Ray object ref).
+        wait_any: blocks until some of the pending handles are done, returns those.
+        value_of: the result of a done handle (raises the attempt's error).
+        failure: maps an attempt's error to what is reported (see :func:`plain_failure`).
+        limit: at most this many attempts pending at once (None: every item at once; 1: one after another).
+    """
+    payloads = dict(items)
+    attempts = {name: 0 for name, _ in items}
+    waiting = [name for name, _ in items][::-1]
+    pending: dict[Any, str] = {}
+    results: dict[str, TaskResult] = {}
+
+    def start(name: str) -> None:
+        attempts[name] += 1
+        pending[submit(payloads[name])] = name
+
+    def fill() -> None:
+        while waiting and (limit is None or len(pending) < limit):
+            start(waiting.pop())
+
+    fill()
+    while pending:
+        for handle in wait_any(list(pending)):
+            name = pending.pop(handle)
+            try:
+                res = TaskResult(name, True, value_of(handle), attempts=attempts[name])
+            except Exception as exc:  # noqa: BLE001 -- any failure of one item is reported, not raised
+                reported, line, retry = failure(exc)
+                if retry and attempts[name] <= retries:
+                    start(name)
+                    continue
+                res = TaskResult(name, False, error=line, attempts=attempts[name], exc=reported)
+            results[name] = res
+            if on_result:
+                on_result(res)
+        fill()
+    return [results[name] for name, _ in items]
 
 
 def default_workers(n_items: int) -> int:

@@ -16,13 +16,13 @@ from __future__ import annotations
 
 import contextlib
 import multiprocessing
-from collections import deque
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import Future, ProcessPoolExecutor
 from typing import Iterable, Iterator
 
 import numpy as np
 
 from schemas.errors import ConfigError
+from stages.io.in_order import in_order
 
 MODALITIES = ("depth", "rgb")
 
@@ -83,6 +83,35 @@ def _check(modality: str) -> None:
         raise ConfigError(f"unknown modality {modality!r}; choose one of: {', '.join(MODALITIES)}")
 
 
+class EncodeProcesses:
+    """Encoder workers in a local process pool: ``submit`` a batch, ``result`` waits for its future."""
+
+    def __init__(self, model_path: str, workers: int) -> None:
+        import torch
+
+        self.workers = workers
+        # This process's thread count, as on Ray's CPU actors: the same float bits as in-process.
+        threads = torch.get_num_threads()
+        self._pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),
+                                         initializer=_init_worker, initargs=(model_path, "cpu", threads))
+
+    def checksums(self) -> set[str]:
+        """Workers load the driver's own file: nothing to compare."""
+        return set()
+
+    def submit(self, modality: str, batch: np.ndarray) -> Future:
+        """Start one batch on a free worker process."""
+        return self._pool.submit(_encode_in_worker, (modality, batch))
+
+    def result(self, handle: Future) -> np.ndarray:
+        """Wait for one batch's descriptors."""
+        return handle.result()
+
+    def close(self) -> None:
+        """Stop the worker processes."""
+        self._pool.shutdown()
+
+
 class PooledEncoder:
     """An encoder whose forward passes run on the executor's workers (see module docstring)."""
 
@@ -100,34 +129,17 @@ class PooledEncoder:
         self.descriptor_dim = self._local.descriptor_dim
         self.checksum = self._local.checksum
         self.manifest = self._local.manifest
-        self.executor_name = executor.name
-        self._pool = None
-        self._actors: list = []
-        self._ex = executor
-        if executor.name == "ray":
-            from ray.util import ActorPool
-
-            self._actors = executor.encoder_actors(model_path, device, workers)
-            import ray
-
-            sums = set(ray.get([a.checksum.remote() for a in self._actors]))
-            if sums != {self.checksum}:
-                raise ConfigError(f"Ray workers loaded a different model than {model_path} "
+        # The executor's encoder workers (None: encode in this process).
+        self._workers = executor.start_encoders(model_path, device, workers)
+        self.workers = self._workers.workers if self._workers is not None else 1
+        if self._workers is not None:
+            sums = self._workers.checksums()
+            if sums - {self.checksum}:
+                self.close()
+                raise ConfigError(f"the {executor.name} encoder workers loaded a different model than {model_path} "
                                   f"(checksums {', '.join(sorted(sums))}); give a path every node sees the same")
-            self._actor_pool = ActorPool(self._actors)
-            self.workers = len(self._actors)
-        else:
-            n = workers or getattr(executor, "_workers", None) or 1
-            self.workers = n
-            if n > 1:
-                import torch
-
-                # This process's thread count, as on Ray's CPU actors: the same float bits as in-process.
-                threads = torch.get_num_threads()
-                self._pool = ProcessPoolExecutor(n, mp_context=multiprocessing.get_context("spawn"),
-                                                 initializer=_init_worker, initargs=(model_path, "cpu", threads))
-            elif device not in ("auto", "cpu"):
-                self._local = load_encoder(model_path, device=device)
+        elif device not in ("auto", "cpu"):
+            self._local = load_encoder(model_path, device=device)
 
     def encode_depth(self, depth_m: np.ndarray) -> np.ndarray:
         """(B, H, W) float32 depth in metres -> (B, D) descriptors, the batch split across workers."""
@@ -150,38 +162,18 @@ class PooledEncoder:
     def map(self, modality: str, batches: Iterable[np.ndarray]) -> Iterator[np.ndarray]:
         """Encode many batches, at most two in flight per worker; yields (B, D) arrays in order."""
         _check(modality)
-        if self._actors:
-            pool, in_flight = self._actor_pool, 0
-            for b in batches:
-                if in_flight >= 2 * self.workers:
-                    yield pool.get_next()
-                    in_flight -= 1
-                pool.submit(lambda a, v: a.encode.remote(modality, v), b)
-                in_flight += 1
-            while in_flight:
-                yield pool.get_next()
-                in_flight -= 1
-            return
-        if self._pool is None:
+        if self._workers is None:
             for b in batches:
                 yield self._local.encode_depth(b) if modality == "depth" else self._local.encode_rgb(b)
             return
-        pending: deque = deque()
-        for b in batches:
-            if len(pending) >= 2 * self.workers:
-                yield pending.popleft().result()
-            pending.append(self._pool.submit(_encode_in_worker, (modality, b)))
-        while pending:
-            yield pending.popleft().result()
+        pool = self._workers
+        yield from in_order(batches, lambda b: pool.submit(modality, b), pool.result, 2 * self.workers)
 
     def close(self) -> None:
         """Stop the workers (actors or processes)."""
-        if self._actors:
-            self._ex.kill(self._actors)
-            self._actors = []
-        if self._pool is not None:
-            self._pool.shutdown()
-            self._pool = None
+        if self._workers is not None:
+            self._workers.close()
+            self._workers = None
 
     def __enter__(self) -> "PooledEncoder":
         return self

@@ -11,7 +11,8 @@ from concurrent.futures.process import BrokenProcessPool
 from typing import Any, Callable, Sequence
 
 from pipeline.executors.base import (
-    Executor, Item, ResultCallback, TaskResult, check_items, default_workers, error_line, worth_retrying,
+    Executor, Failure, Item, ResultCallback, TaskResult, check_items, default_workers, error_line, plain_failure,
+    run_items,
 )
 
 
@@ -37,51 +38,36 @@ class LocalExecutor(Executor):
         items = check_items(items, retries)
         if not items:
             return []
-        n = min(len(items), self._workers or default_workers(len(items)))
         if self.runs_inline(len(items)):
-            return [self._run_inline(fn, name, payload, retries, on_result) for name, payload in items]
-        results: dict[str, TaskResult] = {}
-        attempts = {name: 0 for name, _ in items}
-        payloads = dict(items)
+            # One attempt at a time in this process: each handle is already done when submit returns.
+            return run_items(items, retries, lambda payload: _run_here(fn, payload), lambda done: done,
+                             Future.result, on_result, limit=1)
+        n = min(len(items), self._workers or default_workers(len(items)))
         with ProcessPoolExecutor(max_workers=n, mp_context=multiprocessing.get_context("spawn")) as pool:
-            pending: dict[Future, str] = {}
+            return run_items(items, retries, lambda payload: pool.submit(fn, payload),
+                             lambda pending: wait(pending, return_when=FIRST_COMPLETED)[0], Future.result,
+                             on_result, failure=_pool_failure)
 
-            def submit(name: str) -> None:
-                attempts[name] += 1
-                pending[pool.submit(fn, payloads[name])] = name
+    def start_encoders(self, model_path: str, device: str = "auto", workers: int | None = None):
+        """A process pool of encoder workers (see :class:`EncodeProcesses`), or None for in-process encoding."""
+        from pipeline.executors.encode_tasks import EncodeProcesses
 
-            for name, _ in items:
-                submit(name)
-            while pending:
-                done, _ = wait(list(pending), return_when=FIRST_COMPLETED)
-                for fut in done:
-                    name = pending.pop(fut)
-                    try:
-                        res = TaskResult(name, True, fut.result(), attempts=attempts[name])
-                    except BrokenProcessPool as exc:
-                        # A worker died (killed, out of memory): the pool is unusable, no retry possible.
-                        res = TaskResult(name, False, error=f"worker process died ({error_line(exc)})",
-                                         attempts=attempts[name])
-                    except Exception as exc:  # noqa: BLE001 -- any failure of one item is reported, not raised
-                        if attempts[name] <= retries and worth_retrying(exc):
-                            submit(name)
-                            continue
-                        res = TaskResult(name, False, error=error_line(exc), attempts=attempts[name], exc=exc)
-                    results[name] = res
-                    if on_result:
-                        on_result(res)
-        return [results[name] for name, _ in items]
+        n = workers or self._workers or 1
+        return EncodeProcesses(model_path, n) if n > 1 else None
 
-    @staticmethod
-    def _run_inline(fn, name, payload, retries, on_result) -> TaskResult:
-        for attempt in range(1, retries + 2):
-            try:
-                res = TaskResult(name, True, fn(payload), attempts=attempt)
-                break
-            except Exception as exc:  # noqa: BLE001
-                res = TaskResult(name, False, error=error_line(exc), attempts=attempt, exc=exc)
-                if not worth_retrying(exc):
-                    break
-        if on_result:
-            on_result(res)
-        return res
+
+def _run_here(fn: Callable[[Any], Any], payload: Any) -> Future:
+    """``fn(payload)`` run now, as a done future (its value or its exception)."""
+    fut: Future = Future()
+    try:
+        fut.set_result(fn(payload))
+    except Exception as exc:  # noqa: BLE001 -- reported by run_items like a worker's failure
+        fut.set_exception(exc)
+    return fut
+
+
+def _pool_failure(exc: BaseException) -> Failure:
+    if isinstance(exc, BrokenProcessPool):
+        # A worker died (killed, out of memory): the pool is unusable, no retry possible.
+        return None, f"worker process died ({error_line(exc)})", False
+    return plain_failure(exc)

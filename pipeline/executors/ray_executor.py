@@ -13,7 +13,7 @@ import os
 import sys
 from typing import Any, Callable, Sequence
 
-from pipeline.executors.base import Executor, Item, ResultCallback, TaskResult, check_items, error_line, worth_retrying
+from pipeline.executors.base import Executor, Item, ResultCallback, TaskResult, check_items, error_line, plain_failure, run_items
 from schemas.errors import ConfigError
 
 
@@ -71,32 +71,12 @@ class RayExecutor(Executor):
         items = check_items(items, retries)
         # Retries are counted here, not by Ray, so each failure is reported with its attempts and cause.
         remote = ray.remote(num_cpus=1, max_retries=0)(fn)
-        payloads = dict(items)
-        attempts = {name: 0 for name, _ in items}
-        pending: dict[Any, str] = {}
-        results: dict[str, TaskResult] = {}
+        return run_items(items, retries, remote.remote, lambda pending: ray.wait(pending, num_returns=1)[0], ray.get,
+                         on_result, failure=lambda exc: plain_failure(_cause(exc)))
 
-        def submit(name: str) -> None:
-            attempts[name] += 1
-            pending[remote.remote(payloads[name])] = name
-
-        for name, _ in items:
-            submit(name)
-        while pending:
-            done, _ = ray.wait(list(pending), num_returns=1)
-            for ref in done:
-                name = pending.pop(ref)
-                try:
-                    res = TaskResult(name, True, ray.get(ref), attempts=attempts[name])
-                except Exception as exc:  # noqa: BLE001 -- task errors and worker deaths alike
-                    if attempts[name] <= retries and worth_retrying(_cause(exc)):
-                        submit(name)
-                        continue
-                    res = TaskResult(name, False, error=error_line(_cause(exc)), attempts=attempts[name], exc=_cause(exc))
-                results[name] = res
-                if on_result:
-                    on_result(res)
-        return [results[name] for name, _ in items]
+    def start_encoders(self, model_path: str, device: str = "auto", workers: int | None = None):
+        """Encoder actors behind an ActorPool (see :meth:`encoder_actors`), their checksums checked."""
+        return EncodeActors(self, model_path, device, workers)
 
     def encoder_actors(self, model_path: str, device: str = "auto", actors: int | None = None) -> list:
         """Start encoder actors that each load the model once.
@@ -132,3 +112,32 @@ class RayExecutor(Executor):
         if self._owns_cluster and self._ray.is_initialized():
             self._ray.shutdown()
         self._owns_cluster = False
+
+
+class EncodeActors:
+    """Encoder actors of a :class:`RayExecutor` as one pool: ``submit`` a batch, ``result`` in submission order."""
+
+    def __init__(self, executor: RayExecutor, model_path: str, device: str, workers: int | None) -> None:
+        from ray.util import ActorPool
+
+        self._ex = executor
+        self._actors = executor.encoder_actors(model_path, device, workers)
+        self.workers = len(self._actors)
+        self._pool = ActorPool(self._actors)
+
+    def checksums(self) -> set[str]:
+        """The checkpoint sha256 each actor loaded."""
+        return set(_ray().get([a.checksum.remote() for a in self._actors]))
+
+    def submit(self, modality: str, batch) -> None:
+        """Queue one batch on the next free actor."""
+        self._pool.submit(lambda actor, b: actor.encode.remote(modality, b), batch)
+
+    def result(self, _handle=None):
+        """The next result in submission order (ActorPool keeps the order)."""
+        return self._pool.get_next()
+
+    def close(self) -> None:
+        """Stop the actors."""
+        self._ex.kill(self._actors)
+        self._actors = []
