@@ -23,6 +23,9 @@ IMAGE_ENCODINGS: dict[str, tuple[int, str]] = {
     "mono8": (1, "mono"),
 }
 
+# the image type decoded with cv2 (jpeg / png) instead of from raw pixels
+COMPRESSED_IMAGE = "sensor_msgs/msg/CompressedImage"
+
 # sensor_msgs/PointField datatype -> numpy base type
 _POINTFIELD_DTYPES = {1: "i1", 2: "u1", 3: "i2", 4: "u2", 5: "i4", 6: "u4", 7: "f4", 8: "f8"}
 
@@ -81,6 +84,22 @@ def parse_header_prefix(raw: bytes | memoryview, ros1: bool) -> tuple[int, str] 
         start = 16
     name = raw[start:start + n].split(b"\0", 1)[0].decode("utf-8", "replace") if n < 4096 else ""
     return int(sec) * 1_000_000_000 + int(nsec), name
+
+
+def prefix_stamp(raw: bytes | memoryview, log_time_ns: int, ros1: bool) -> tuple[int, str]:
+    """(stamp_ns, frame_id) of a heavy message from its first bytes: the header stamp, or the log time
+    when the header's stamp is unset (0) or the prefix too short; frame_id '' when unknown."""
+    hdr = parse_header_prefix(raw, ros1=ros1)
+    if hdr is None:
+        return int(log_time_ns), ""
+    return (hdr[0] if hdr[0] > 0 else int(log_time_ns)), hdr[1]
+
+
+def decode_any_image(msg, msgtype: str, topic: str = "", stamp_ns: int = 0) -> np.ndarray:
+    """sensor_msgs/Image or sensor_msgs/CompressedImage (by ``msgtype``, ROS 1 or ROS 2 spelling) -> RGB."""
+    if normalize_msgtype(msgtype) == COMPRESSED_IMAGE:
+        return decode_compressed_image(msg, topic, stamp_ns)
+    return decode_image(msg, topic, stamp_ns)
 
 
 def _where(topic: str, stamp_ns: int) -> str:

@@ -118,10 +118,8 @@ class IndexPass:
                                     self.log.chunks[ci].chunk_start_offset) from None
 
     def _from_prefix(self, cid: int, ci: int, off: int, log_time: int, prefix: bytes) -> _Heavy:
-        ros1 = self.log.channels[cid].message_encoding == "ros1"
-        hdr = dec.parse_header_prefix(prefix, ros1=ros1)
-        stamp = hdr[0] if hdr and hdr[0] > 0 else log_time
-        return _Heavy(self.log.channels[cid].topic, ci, off, log_time, stamp, hdr[1] if hdr else "")
+        stamp, frame = dec.prefix_stamp(prefix, log_time, ros1=self.log.channels[cid].message_encoding == "ros1")
+        return _Heavy(self.log.channels[cid].topic, ci, off, log_time, stamp, frame)
 
     def _stamp_unread(self, ci: int, idx: dict[int, list[tuple[int, int]]]) -> None:
         """Heavy messages of a chunk not read whole: header prefix (uncompressed) or log time only."""

@@ -6,6 +6,7 @@ over just the heavy topics and deserialise only the requested messages.
 """
 from __future__ import annotations
 
+import functools
 from pathlib import Path
 from typing import Iterator
 
@@ -16,6 +17,39 @@ from stages.sources import decode as dec
 from stages.sources import topics as tp
 from stages.sources.assemble import IndexBuilder
 from stages.sources.records import DriveIndex, SensorRef, TopicInfo
+
+
+@functools.cache
+def bag_errors() -> tuple[type[BaseException], ...]:
+    """What reading a damaged bag raises: rosbags' own error classes, and what its parsers let through.
+
+    rosbags wraps most damage in ReaderError / AnyReaderError, but on truncated and bit-flipped bags its
+    parsers were seen to raise KeyError (a mangled type name), UnicodeDecodeError, OSError, a corrupt
+    sqlite page (apsw / sqlite3), MemoryError (a length field asking for exabytes), TypeError (a mangled
+    QoS profile), AssertionError (an index entry that disagrees with its record) and SyntaxError (a mangled
+    message definition, which rosbags compiles into Python); its binary parsers and decompressors can also
+    raise struct.error, IndexError, EOFError, ValueError (bz2) and RuntimeError (lz4). Only rosbags calls
+    run inside the ``try`` blocks that catch these, so an error in modalink's own code is not mistaken
+    for a bad bag.
+    """
+    import sqlite3
+    import struct
+
+    from rosbags.highlevel import AnyReaderError
+    from rosbags.rosbag1 import ReaderError as Ros1ReaderError
+    from rosbags.rosbag2 import ReaderError as Ros2ReaderError
+    from rosbags.serde import SerdeError
+    from rosbags.typesys import TypesysError
+
+    errors: tuple[type[BaseException], ...] = (
+        AnyReaderError, Ros1ReaderError, Ros2ReaderError, SerdeError, TypesysError, sqlite3.Error, struct.error,
+        KeyError, IndexError, ValueError, TypeError, AssertionError, SyntaxError, EOFError, OSError, RuntimeError,
+        MemoryError)
+    try:
+        import apsw  # rosbags' sqlite3 storage in recent versions
+    except ImportError:
+        return errors
+    return errors + (apsw.Error,)
 
 
 class RosbagDriveLog:
@@ -38,7 +72,7 @@ class RosbagDriveLog:
         try:
             self._reader = AnyReader([self.path], default_typestore=store)
             self._reader.open()
-        except Exception as exc:  # noqa: BLE001 - rosbags raises ReaderError/AnyReaderError/others
+        except bag_errors() as exc:
             raise InputError(f"{self.name}: cannot read this {kind} ({exc}); the file is corrupt or not a "
                              f"{kind}: re-record it, or repair it with `rosbag reindex` (ROS 1) / "
                              "`ros2 bag reindex` (ROS 2)") from None
@@ -53,16 +87,14 @@ class RosbagDriveLog:
             for conn, t, raw in self._reader.messages(connections=self._conns(topics)):
                 self._bytes += len(raw)
                 yield conn, t, raw
-        except InputError:
-            raise
-        except Exception as exc:  # noqa: BLE001
+        except bag_errors() as exc:
             raise InputError(f"{self.name}: error while reading messages ({type(exc).__name__}: {exc}); "
                              "the bag is corrupt or truncated: re-record or reindex it") from None
 
     def _deserialize(self, raw: bytes, conn, stamp: int):
         try:
             return self._reader.deserialize(raw, conn.msgtype)
-        except Exception as exc:  # noqa: BLE001
+        except bag_errors() as exc:
             raise InputError(f"{self.name}: cannot deserialise {conn.msgtype} on {conn.topic} at {stamp} ns "
                              f"({exc}); the message is corrupt") from None
 
@@ -92,9 +124,8 @@ class RosbagDriveLog:
             else:
                 k = ordinal.get(conn.topic, 0)
                 ordinal[conn.topic] = k + 1
-                hdr = dec.parse_header_prefix(raw[:128], ros1=self.ros1)
-                stamp = hdr[0] if hdr and hdr[0] > 0 else t
-                b.add_heavy(conn.topic, k, stamp, k, hdr[1] if hdr else None)
+                stamp, frame = dec.prefix_stamp(raw[:128], t, ros1=self.ros1)
+                b.add_heavy(conn.topic, k, stamp, k, frame)
         return b.finish(self.path, self.drive_id, config, need_lidar)
 
     def _read(self, refs: list[SensorRef]) -> Iterator[tuple[SensorRef, object, object]]:
@@ -116,10 +147,7 @@ class RosbagDriveLog:
     def read_images(self, refs: list[SensorRef]) -> Iterator[tuple[SensorRef, np.ndarray]]:
         """Yield ``(ref, rgb)`` for these refs, in log order."""
         for r, conn, msg in self._read(refs):
-            if dec.normalize_msgtype(conn.msgtype) == tp.COMPRESSED_IMAGE:
-                yield r, dec.decode_compressed_image(msg, r.topic, r.stamp_ns)
-            else:
-                yield r, dec.decode_image(msg, r.topic, r.stamp_ns)
+            yield r, dec.decode_any_image(msg, conn.msgtype, r.topic, r.stamp_ns)
 
     def read_clouds(self, refs: list[SensorRef]) -> Iterator[tuple[SensorRef, np.ndarray]]:
         """Yield ``(ref, xyz)`` for these refs, in log order; an all-NaN cloud gives a (0, 3) array."""
@@ -134,5 +162,5 @@ class RosbagDriveLog:
         """Close the bag."""
         try:
             self._reader.close()
-        except Exception:  # noqa: BLE001 - closing twice is harmless
+        except bag_errors():  # closing twice, or a bag that failed half-way: nothing left to release
             pass

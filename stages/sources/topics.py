@@ -8,11 +8,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from schemas.errors import InputError
-from stages.sources.decode import normalize_msgtype
+from stages.sources.decode import COMPRESSED_IMAGE, normalize_msgtype
 from stages.sources.records import TopicInfo
 
 IMAGE = "sensor_msgs/msg/Image"
-COMPRESSED_IMAGE = "sensor_msgs/msg/CompressedImage"
 CAMERA_INFO = "sensor_msgs/msg/CameraInfo"
 POINTCLOUD2 = "sensor_msgs/msg/PointCloud2"
 TF = "tf2_msgs/msg/TFMessage"
