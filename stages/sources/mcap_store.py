@@ -17,7 +17,7 @@ class McapTypes:
 
     def _store(self):
         if self._typestore is None:
-            from rosbags.typesys import Stores, get_typestore, get_types_from_idl, get_types_from_msg
+            from rosbags.typesys import Stores, TypesysError, get_typestore, get_types_from_idl, get_types_from_msg
 
             store = get_typestore(Stores.ROS2_HUMBLE)
             for s in self.schemas.values():
@@ -32,7 +32,9 @@ class McapTypes:
                         sep = "=" * 80 + "\n"
                         for part in (text.split(sep)[1:] if text.startswith(sep + "IDL: ") else [text]):
                             store.register(get_types_from_idl(part.split("\n", 1)[1] if part.startswith("IDL: ") else part))
-                except Exception:  # noqa: BLE001 - an exotic schema only matters if its topic is used
+                # rosbags compiles a schema into Python: a mangled one also gives SyntaxError. An exotic or
+                # broken schema only matters if its topic is used (then deserialising it names the topic).
+                except (TypesysError, SyntaxError, UnicodeDecodeError, IndexError):
                     pass
             self._typestore = store
         return self._typestore
@@ -49,6 +51,8 @@ class McapTypes:
         return "light" if mt in tp.LIGHT_TYPES else "heavy" if mt in tp.HEAVY_TYPES else None
 
     def _deserialize(self, channel_id: int, data: bytes, log_time: int):
+        from rosbags.serde import SerdeError
+
         ch = self.channels[channel_id]
         mt = self.msgtype(channel_id)
         try:
@@ -58,8 +62,6 @@ class McapTypes:
                 raise InputError(f"{self.name}: topic {ch.topic} has message encoding {ch.message_encoding!r}; "
                                  "modalink reads ROS 2 CDR (and ROS 1) encoded MCAP channels")
             return self._store().deserialize_cdr(data, mt)
-        except InputError:
-            raise
-        except Exception as exc:  # noqa: BLE001 - rosbags raises several types for bad bytes
+        except (SerdeError, KeyError) as exc:  # bad bytes; KeyError: a type no schema in the file defines
             raise InputError(f"{self.name}: cannot deserialise {mt} on {ch.topic} at log time {log_time} ns "
                              f"({type(exc).__name__}: {exc}); the message or its schema is corrupt") from None

@@ -61,3 +61,35 @@ def test_a_ros2_bag_cut_at_any_length(tmp_path, storage):
         (bad_dir / data_file.name).write_bytes(data[:cut])
         outcomes.append(_outcome(bad_dir))
     assert outcomes.count("error") >= 20
+
+
+def test_an_mcap_message_cut_short_names_its_topic_and_time(tmp_path):
+    from mcap.writer import Writer
+
+    from fixtures_logs import ODOM_TOPIC, drive_messages, store_for
+    from stages.sources.mcap_reader import McapDriveLog
+
+    store = store_for(False)
+    path = tmp_path / "cut.mcap"
+    with open(path, "wb") as f:
+        w = Writer(f)
+        w.start(profile="ros2", library="modalink-tests")
+        schemas, channels, cut_ns = {}, {}, None
+        for topic, msgtype, stamp, msg in drive_messages(ros1=False, n_frames=3):
+            if msgtype not in schemas:
+                text = store.generate_msgdef(msgtype, ros_version=2)[0]
+                schemas[msgtype] = w.register_schema(name=msgtype, encoding="ros2msg", data=text.encode())
+            if topic not in channels:
+                channels[topic] = w.register_channel(topic=topic, message_encoding="cdr", schema_id=schemas[msgtype])
+            data = bytes(store.serialize_cdr(msg, msgtype))
+            if topic == ODOM_TOPIC and cut_ns is None:
+                data, cut_ns = data[:40], stamp  # the first odometry message loses its pose
+            w.add_message(channel_id=channels[topic], log_time=stamp, publish_time=stamp, data=data)
+        w.finish()
+    log = McapDriveLog(path)
+    try:
+        with pytest.raises(InputError, match=rf"^cut.mcap: cannot deserialise nav_msgs/msg/Odometry on /odom at log time "
+                                             rf"{cut_ns} ns \(SerdeError: .*\); the message or its schema is corrupt$"):
+            log.index(build_config().source)
+    finally:
+        log.close()
