@@ -3,7 +3,10 @@
 The drive: a body moving along +x at ``speed_mps``; TF static base_link->camera and base_link->lidar;
 nav_msgs/Odometry odom->base_link; a CameraInfo; Images whose pixels are :func:`expected_image` and
 PointCloud2 clouds whose points are :func:`expected_cloud`. All numbers are deterministic, so a test
-can assert exactly what a reader returns. Everything goes through the real writers (mcap, rosbags).
+can assert exactly what a reader returns. Messages come from the simulator's own builder and MCAP /
+ROS 1 files from its own sinks (stages/simulate: the product's writers); ROS 2 bag folders, which the
+simulator does not write, and message variants it never writes (other encodings, padded rows, GPS
+without covariance, PoseStamped, Imu) are made here with rosbags.
 
     write_mcap_drive(path, n_frames=10)                 # one .mcap (uncompressed chunks by default)
     write_ros1_bag_drive(path, n_frames=10)             # a ROS 1 .bag
@@ -12,11 +15,14 @@ can assert exactly what a reader returns. Everything goes through the real write
 """
 from __future__ import annotations
 
+import functools
 from pathlib import Path
 
 import numpy as np
 
 from stages.poses.frames import R_BASE_OPTICAL
+from stages.simulate.messages import MessageBuilder
+from stages.simulate.writer import McapSink, Ros1BagSink
 
 T0_NS = 1_700_000_000_000_000_000
 CAMERA_TOPIC = "/camera/image_raw"
@@ -33,15 +39,14 @@ T_BASE_LIDAR[:3, 3] = [0.0, 0.0, 1.8]
 
 
 def store_for(ros1: bool):
-    """The rosbags typestore the writers use (ROS 1 Noetic or ROS 2 Humble)."""
-    from rosbags.typesys import Stores, get_typestore
+    """The rosbags typestore the writers use (ROS 1 Noetic or ROS 2 Humble), the product builder's own."""
+    return _builder(ros1).store
 
-    store = get_typestore(Stores.ROS1_NOETIC if ros1 else Stores.ROS2_HUMBLE)
-    if "tf2_msgs/msg/TFMessage" not in store.fielddefs:  # the Noetic store lacks tf2_msgs
-        from rosbags.typesys import get_types_from_msg
 
-        store.register(get_types_from_msg("geometry_msgs/TransformStamped[] transforms", "tf2_msgs/msg/TFMessage"))
-    return store
+@functools.cache
+def _builder(ros1: bool) -> MessageBuilder:
+    """The simulator's message builder: the messages the tests write are the product's own."""
+    return MessageBuilder(ros1)
 
 
 def expected_image(k: int, width: int = 16, height: int = 8) -> np.ndarray:
@@ -61,15 +66,18 @@ def expected_cloud(k: int, n_points: int = 40) -> np.ndarray:
 
 
 def _header(store, ros1: bool, stamp_ns: int, frame: str):
-    Time = store.types["builtin_interfaces/msg/Time"]
-    Header = store.types["std_msgs/msg/Header"]
-    t = Time(sec=stamp_ns // 1_000_000_000, nanosec=stamp_ns % 1_000_000_000)
-    return Header(seq=0, stamp=t, frame_id=frame) if ros1 else Header(stamp=t, frame_id=frame)
+    return _builder(ros1).header(stamp_ns, frame)
 
 
 def image_msg(store, ros1: bool, stamp_ns: int, rgb: np.ndarray, encoding: str = "rgb8", pad: int = 0,
               frame: str = "camera"):
-    """sensor_msgs/Image of ``rgb`` in ``encoding`` with ``pad`` bytes of row padding."""
+    """sensor_msgs/Image of ``rgb`` in ``encoding`` with ``pad`` bytes of row padding.
+
+    rgb8 without padding is the simulator's own message; the other encodings and padded rows, which the
+    simulator never writes, are built here to test the decoder.
+    """
+    if encoding == "rgb8" and pad == 0:
+        return _builder(ros1).image(stamp_ns, rgb, frame)
     h, w, _ = rgb.shape
     if encoding == "rgb8":
         px = rgb
@@ -93,30 +101,13 @@ def image_msg(store, ros1: bool, stamp_ns: int, rgb: np.ndarray, encoding: str =
 
 
 def cloud_msg(store, ros1: bool, stamp_ns: int, xyz: np.ndarray, frame: str = "lidar"):
-    """sensor_msgs/PointCloud2 with x, y, z, intensity float32 (point_step 16)."""
-    PointField = store.types["sensor_msgs/msg/PointField"]
-    PC2 = store.types["sensor_msgs/msg/PointCloud2"]
-    n = xyz.shape[0]
-    arr = np.zeros((n, 4), np.float32)
-    arr[:, :3] = xyz
-    arr[:, 3] = 1.0
-    fields = [PointField(name=nm, offset=4 * i, datatype=7, count=1) for i, nm in enumerate("xyz")]
-    fields.append(PointField(name="intensity", offset=12, datatype=7, count=1))
-    return PC2(header=_header(store, ros1, stamp_ns, frame), height=1, width=n, fields=fields, is_bigendian=False,
-               point_step=16, row_step=16 * n, data=arr.view(np.uint8).reshape(-1), is_dense=True)
+    """sensor_msgs/PointCloud2 with x, y, z, intensity float32 (point_step 16), intensity 1."""
+    return _builder(ros1).cloud(stamp_ns, xyz, np.ones(len(xyz), np.float32), frame)
 
 
 def camera_info_msg(store, ros1: bool, stamp_ns: int, K: np.ndarray, width: int, height: int, frame: str = "camera"):
     """sensor_msgs/CameraInfo with K and P = [K | 0]."""
-    Info = store.types["sensor_msgs/msg/CameraInfo"]
-    ROI = store.types["sensor_msgs/msg/RegionOfInterest"]
-    P = np.zeros(12)
-    P.reshape(3, 4)[:, :3] = K
-    kw = {"d": np.zeros(5), "k": K.reshape(-1).astype(np.float64), "r": np.eye(3).reshape(-1), "p": P}
-    if ros1:
-        kw = {k.upper(): v for k, v in kw.items()}
-    return Info(header=_header(store, ros1, stamp_ns, frame), height=height, width=width, distortion_model="plumb_bob",
-                binning_x=0, binning_y=0, roi=ROI(x_offset=0, y_offset=0, height=0, width=0, do_rectify=False), **kw)
+    return _builder(ros1).camera_info(stamp_ns, K, width, height, frame)
 
 
 def _quat(R: np.ndarray) -> np.ndarray:
@@ -127,13 +118,7 @@ def _quat(R: np.ndarray) -> np.ndarray:
 
 def transform_stamped(store, ros1: bool, stamp_ns: int, parent: str, child: str, T: np.ndarray):
     """geometry_msgs/TransformStamped of T_parent_child."""
-    g = store.types
-    q = _quat(T[:3, :3])
-    return g["geometry_msgs/msg/TransformStamped"](
-        header=_header(store, ros1, stamp_ns, parent), child_frame_id=child,
-        transform=g["geometry_msgs/msg/Transform"](
-            translation=g["geometry_msgs/msg/Vector3"](x=T[0, 3], y=T[1, 3], z=T[2, 3]),
-            rotation=g["geometry_msgs/msg/Quaternion"](x=q[0], y=q[1], z=q[2], w=q[3])))
+    return _builder(ros1).transform(stamp_ns, parent, child, T)
 
 
 def tf_msg(store, transforms: list):
@@ -142,17 +127,8 @@ def tf_msg(store, transforms: list):
 
 
 def odometry_msg(store, ros1: bool, stamp_ns: int, T: np.ndarray, parent: str = "odom", child: str = "base_link"):
-    """nav_msgs/Odometry with pose T_parent_child and zero covariance/twist."""
-    g = store.types
-    q = _quat(T[:3, :3])
-    pose = g["geometry_msgs/msg/Pose"](position=g["geometry_msgs/msg/Point"](x=T[0, 3], y=T[1, 3], z=T[2, 3]),
-                                       orientation=g["geometry_msgs/msg/Quaternion"](x=q[0], y=q[1], z=q[2], w=q[3]))
-    v0 = g["geometry_msgs/msg/Vector3"](x=0.0, y=0.0, z=0.0)
-    twist = g["geometry_msgs/msg/Twist"](linear=v0, angular=v0)
-    return g["nav_msgs/msg/Odometry"](
-        header=_header(store, ros1, stamp_ns, parent), child_frame_id=child,
-        pose=g["geometry_msgs/msg/PoseWithCovariance"](pose=pose, covariance=np.zeros(36)),
-        twist=g["geometry_msgs/msg/TwistWithCovariance"](twist=twist, covariance=np.zeros(36)))
+    """nav_msgs/Odometry with pose T_parent_child and a zero twist."""
+    return _builder(ros1).odometry(stamp_ns, T, np.zeros(3), np.zeros(3), parent, child)
 
 
 def body_pose(t_s: float, speed_mps: float) -> np.ndarray:
@@ -202,37 +178,21 @@ def drive_messages(ros1: bool = False, n_frames: int = 10, rate_hz: float = 10.0
 
 
 def _serialize(store, msg, msgtype: str, ros1: bool) -> bytes:
-    return bytes(store.serialize_ros1(msg, msgtype) if ros1 else store.serialize_cdr(msg, msgtype))
+    return _builder(ros1).serialize(msg, msgtype)
 
 
 def write_messages_mcap(path: Path, messages, compression: str = "none", chunk_size: int = 1 << 20,
                         index: bool = True, heavy_chunks: bool = False, crcs: bool = True) -> Path:
-    """Write (topic, msgtype, log_time_ns, msg) ROS 2 messages into an MCAP with the mcap writer."""
-    from mcap.writer import CompressionType, IndexType, Writer
+    """Write (topic, msgtype, log_time_ns, msg) ROS 2 messages into an MCAP with the simulator's sink.
 
-    store = store_for(False)
-    comp = {"none": CompressionType.NONE, "zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4}[compression]
+    ``index=False``: the footer then points at no summary (a file read by streaming, like a live recording).
+    """
     path = Path(path)
     with open(path, "wb") as f:
-        kw = {} if index else {"index_types": IndexType.NONE, "use_summary_offsets": False,
-                               "repeat_channels": False, "repeat_schemas": False, "use_statistics": False}
-        w = Writer(f, chunk_size=chunk_size, compression=comp, enable_crcs=crcs, **kw)
-        w.start(profile="ros2", library="modalink-tests")
-        schemas, channels = {}, {}
+        sink = McapSink(f, compression=compression, chunk_size=chunk_size, heavy_chunks=heavy_chunks, crcs=crcs)
         for topic, msgtype, stamp, msg in messages:
-            if msgtype not in schemas:
-                text = store.generate_msgdef(msgtype, ros_version=2)[0]
-                schemas[msgtype] = w.register_schema(name=msgtype, encoding="ros2msg", data=text.encode())
-            if topic not in channels:
-                channels[topic] = w.register_channel(topic=topic, message_encoding="cdr", schema_id=schemas[msgtype])
-            heavy = heavy_chunks and msgtype in ("sensor_msgs/msg/Image", "sensor_msgs/msg/PointCloud2")
-            if heavy:  # images and clouds in chunks of their own (the simulator's layout)
-                w.flush()
-            w.add_message(channel_id=channels[topic], log_time=stamp, publish_time=stamp,
-                          data=_serialize(store, msg, msgtype, False))
-            if heavy:
-                w.flush()
-        w.finish()
+            sink.write(topic, msgtype, stamp, msg)
+        sink.finish()
     if not index:
         _strip_summary(path)
     return path
@@ -255,19 +215,19 @@ def write_mcap_drive(path: Path, n_frames: int = 10, compression: str = "none", 
                                chunk_size, index, heavy_chunks, crcs)
 
 
-def write_ros1_bag_drive(path: Path, n_frames: int = 10, **kw) -> Path:
-    """A tiny drive as a ROS 1 bag (rosbags' rosbag1 writer)."""
-    from rosbags.rosbag1 import Writer
-
-    store = store_for(True)
+def write_messages_ros1(path: Path, messages) -> Path:
+    """Write (topic, msgtype, log_time_ns, msg) ROS 1 messages into a .bag with the simulator's sink."""
     path = Path(path)
-    with Writer(path) as w:
-        conns = {}
-        for topic, msgtype, stamp, msg in drive_messages(ros1=True, n_frames=n_frames, **kw):
-            if topic not in conns:
-                conns[topic] = w.add_connection(topic, msgtype, typestore=store)
-            w.write(conns[topic], stamp, _serialize(store, msg, msgtype, True))
+    sink = Ros1BagSink(path)
+    for topic, msgtype, stamp, msg in messages:
+        sink.write(topic, msgtype, stamp, msg)
+    sink.finish()
     return path
+
+
+def write_ros1_bag_drive(path: Path, n_frames: int = 10, **kw) -> Path:
+    """A tiny drive as a ROS 1 bag (the simulator's sink: rosbags' rosbag1 writer)."""
+    return write_messages_ros1(path, drive_messages(ros1=True, n_frames=n_frames, **kw))
 
 
 def write_ros2_bag_drive(path: Path, n_frames: int = 10, storage: str = "sqlite3", **kw) -> Path:

@@ -64,32 +64,26 @@ def test_a_ros2_bag_cut_at_any_length(tmp_path, storage):
 
 
 def test_an_mcap_message_cut_short_names_its_topic_and_time(tmp_path):
-    from mcap.writer import Writer
-
-    from fixtures_logs import ODOM_TOPIC, drive_messages, store_for
+    from fixtures_logs import ODOM_TOPIC, drive_messages
+    from stages.simulate.writer import McapSink
     from stages.sources.mcap_reader import McapDriveLog
 
-    store = store_for(False)
     path = tmp_path / "cut.mcap"
+    cut_ns = []
     with open(path, "wb") as f:
-        w = Writer(f)
-        w.start(profile="ros2", library="modalink-tests")
-        schemas, channels, cut_ns = {}, {}, None
+        sink = McapSink(f, compression="none")
+        serialize = sink.builder.serialize
         for topic, msgtype, stamp, msg in drive_messages(ros1=False, n_frames=3):
-            if msgtype not in schemas:
-                text = store.generate_msgdef(msgtype, ros_version=2)[0]
-                schemas[msgtype] = w.register_schema(name=msgtype, encoding="ros2msg", data=text.encode())
-            if topic not in channels:
-                channels[topic] = w.register_channel(topic=topic, message_encoding="cdr", schema_id=schemas[msgtype])
-            data = bytes(store.serialize_cdr(msg, msgtype))
-            if topic == ODOM_TOPIC and cut_ns is None:
-                data, cut_ns = data[:40], stamp  # the first odometry message loses its pose
-            w.add_message(channel_id=channels[topic], log_time=stamp, publish_time=stamp, data=data)
-        w.finish()
+            # the first odometry message loses its pose: its bytes end 40 bytes in
+            cut = topic == ODOM_TOPIC and not cut_ns
+            sink.builder.serialize = (lambda m, t: serialize(m, t)[:40]) if cut else serialize
+            cut_ns += [stamp] if cut else []
+            sink.write(topic, msgtype, stamp, msg)
+        sink.finish()
     log = McapDriveLog(path)
     try:
         with pytest.raises(InputError, match=rf"^cut.mcap: cannot deserialise nav_msgs/msg/Odometry on /odom at log time "
-                                             rf"{cut_ns} ns \(SerdeError: .*\); the message or its schema is corrupt$"):
+                                             rf"{cut_ns[0]} ns \(SerdeError: .*\); the message or its schema is corrupt$"):
             log.index(build_config().source)
     finally:
         log.close()

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from fixtures_logs import T0_NS, _header, _serialize, drive_messages, index_log, store_for, write_messages_mcap
+from fixtures_logs import T0_NS, _header, drive_messages, index_log, store_for, write_messages_mcap, write_messages_ros1
 
 KITTI = Path("/work/shared/data/kitti-raw-0013/2011_09_26/2011_09_26_drive_0013_sync")
 
@@ -46,17 +46,7 @@ def test_navsatfix_beside_odometry_in_mcap(tmp_path):
 
 
 def test_navsatfix_in_a_ros1_bag(tmp_path):
-    from rosbags.rosbag1 import Writer
-
-    store = store_for(True)
-    path = tmp_path / "d.bag"
-    with Writer(path) as w:
-        conns = {}
-        for topic, msgtype, stamp, msg in messages_with_fixes(True):
-            if topic not in conns:
-                conns[topic] = w.add_connection(topic, msgtype, typestore=store)
-            w.write(conns[topic], stamp, _serialize(store, msg, msgtype, True))
-    idx = index_log(path)
+    idx = index_log(write_messages_ros1(tmp_path / "d.bag", messages_with_fixes(True)))
     assert idx.pose_source == "/odom" and len(idx.gnss) == 9
     assert sum(idx.gnss.dropped.values()) == 4
 
