@@ -1,11 +1,12 @@
 """`modalink bench all`: every stage's figure function in one run, one JSON report.
 
-Each entry names a ``stages.bench.<module>`` and the function names it may have (the areas land at
-different times); the first that exists is called with the keyword arguments it accepts out of the
-entry's quick or full set. A module or function that does not exist is recorded as
-``{"status": "not available", "reason": ...}``, one that raises as ``{"status": "failed", "error": ...}``;
-neither stops the run. The report carries the machine (CPU count, torch threads, GPU) and the versions,
-so two reports can be compared run against run.
+The stages are an explicit table (:func:`entries`): each names its function (``module`` and ``function``)
+and the keyword options of its quick and full runs. A module that does not import (an optional extra
+missing) is recorded as ``{"status": "not available", "reason": ...}``, a function that raises as
+``{"status": "failed", "error": ...}``; neither stops the run. An option the function does not take is
+an error of the table: the entry fails with a line naming it (nothing is dropped silently). The report
+carries the machine (CPU count, torch threads, GPU) and the versions, so two reports can be compared
+run against run.
 """
 from __future__ import annotations
 
@@ -25,11 +26,11 @@ REPORT_VERSION = "1.0"
 
 @dataclass
 class Entry:
-    """One figure in the report: where its function lives and the arguments for --quick / full runs."""
+    """One figure in the report: its function and the keyword options for --quick / full runs."""
 
     key: str
     module: str
-    functions: tuple[str, ...]
+    function: str
     quick: dict[str, Any] = field(default_factory=dict)
     full: dict[str, Any] = field(default_factory=dict)
     what: str = ""
@@ -37,60 +38,61 @@ class Entry:
 
 def entries(work_dir: Path, workspace: Path | None) -> list[Entry]:
     """The figures `bench all` collects, in report order."""
-    w = str(work_dir)
+    w = Path(work_dir)
     ws = {"workspace": str(workspace)} if workspace else {}
     return [
-        Entry("ingest_vs_cat", "stages.bench.ingest", ("bench_ingest",),
-              {"work_dir": Path(w) / "ingest", "size_gb": 0.1}, {"work_dir": Path(w) / "ingest", "size_gb": 1.0},
+        Entry("ingest_vs_cat", "stages.bench.ingest", "bench_ingest",
+              {"work_dir": w / "ingest", "size_gb": 0.1}, {"work_dir": w / "ingest", "size_gb": 1.0},
               "ingest of an uncompressed MCAP vs cat: MB/s, bytes read, keyframes/s, peak RSS"),
-        Entry("completion_per_crop", "stages.bench.completion", ("time_completion",),
+        Entry("completion_per_crop", "stages.bench.completion", "time_completion",
               {"repeats": 10}, {"repeats": 50}, "eq. 2 depth completion ms per 800x128 crop, projection, FoV transform"),
-        Entry("simulate_fps", "stages.bench.simulate", ("bench_simulate", "simulate_figures", "time_simulate"),
-              {"work_dir": Path(w) / "simulate", "quick": True}, {"work_dir": Path(w) / "simulate"},
-              "simulator frames/s"),
-        Entry("encode", "stages.bench.encode", ("bench_encode", "encode_figures", "time_encode"),
+        Entry("simulate_fps", "stages.bench.simulate", "bench_simulate",
+              {"work_dir": w / "simulate", "quick": True}, {"work_dir": w / "simulate"}, "simulator frames/s"),
+        Entry("encode", "stages.bench.encode", "bench_encode",
               {"quick": True}, {}, "encoder images/s, eager vs optimised, paper and tiny presets"),
-        Entry("search", "stages.bench.search", ("bench_search", "search_figures", "time_search"),
-              {"quick": True, "n_keyframes": (10_000,), **ws}, {**ws}, "map search latency / RAM, flat vs compact"),
-        Entry("localize", "stages.bench.localize", ("bench_localize", "localize_figures", "time_localize"),
-              {"quick": True, "work_dir": Path(w) / "localize", **ws}, {"work_dir": Path(w) / "localize", **ws},
+        Entry("search", "stages.bench.search", "bench_search",
+              {"quick": True, "n_keyframes": (10_000,)}, {}, "map search latency / RAM, flat vs compact"),
+        Entry("localize", "stages.bench.localize", "bench_localize",
+              {"quick": True, "work_dir": w / "localize", **ws}, {"work_dir": w / "localize", **ws},
               "end-to-end localize images/s"),
-        Entry("ray_scaling", "pipeline.bench_suite", ("ray_scaling",),
-              {"work_dir": Path(w) / "ray", "n_logs": 2, "seconds": 2.0}, {"work_dir": Path(w) / "ray", "n_logs": 4, "seconds": 4.0},
+        Entry("ray_scaling", "pipeline.bench_suite", "ray_scaling",
+              {"work_dir": w / "ray", "n_logs": 2, "seconds": 2.0}, {"work_dir": w / "ray", "n_logs": 4, "seconds": 4.0},
               "ingest of simulated logs on Ray and the local pool, 1 vs 2 workers"),
-        Entry("incremental_map", "stages.bench.incremental", ("bench_incremental",),
-              {"work_dir": Path(w) / "incremental", "quick": True}, {"work_dir": Path(w) / "incremental"},
+        Entry("incremental_map", "stages.bench.incremental", "bench_incremental",
+              {"work_dir": w / "incremental", "quick": True}, {"work_dir": w / "incremental"},
               "add a 240-keyframe drive to a 100k-keyframe map vs a full rebuild: s, speed-up, search answers"),
-        Entry("large_map", "pipeline.bench_suite", ("large_map",),
+        Entry("large_map", "pipeline.bench_suite", "large_map",
               {"n_keyframes": 100_000, **ws}, {"n_keyframes": 1_000_000, **ws},
               "compact index at 1M keyframes: memory, latency, ANN recall; recall loss on a real map"),
     ]
 
 
-def _call(fn: Callable, kwargs: dict[str, Any]) -> Any:
+def unknown_options(fn: Callable, options: dict[str, Any]) -> list[str]:
+    """The option names ``fn`` does not take (none when it takes ``**kwargs``)."""
     params = inspect.signature(fn).parameters
     if any(p.kind is p.VAR_KEYWORD for p in params.values()):
-        return fn(**kwargs)
-    return fn(**{k: v for k, v in kwargs.items() if k in params})
+        return []
+    return sorted(set(options) - set(params))
 
 
 def run_entry(entry: Entry, quick: bool) -> dict[str, Any]:
-    """Run one figure function; never raises (missing -> not available, error -> failed)."""
+    """Run one figure function; never raises (no module -> not available; error, unknown option -> failed)."""
     try:
         mod = importlib.import_module(entry.module)
     except ImportError as exc:
         return {"status": "not available", "reason": f"{entry.module}: {exc}"}
-    fn = next((getattr(mod, n) for n in entry.functions if callable(getattr(mod, n, None))), None)
-    if fn is None:
-        # An area that named its function otherwise: its one public ``bench_*`` function, if it has one.
-        own = [v for k, v in vars(mod).items() if k.startswith("bench_") and inspect.isfunction(v)
-               and v.__module__ == mod.__name__]
-        fn = own[0] if len(own) == 1 else None
-    if fn is None:
-        return {"status": "not available", "reason": f"{entry.module} has none of {', '.join(entry.functions)}"}
+    fn = getattr(mod, entry.function, None)
+    if not callable(fn):
+        return {"status": "not available", "reason": f"{entry.module} has no function {entry.function}"}
+    options = entry.quick if quick else entry.full
+    unknown = unknown_options(fn, options)
+    if unknown:
+        takes = ", ".join(inspect.signature(fn).parameters)
+        return {"status": "failed", "error": f"{entry.module}.{entry.function} takes no option(s) {', '.join(unknown)} "
+                                             f"(it takes: {takes}); fix the entry {entry.key!r} in pipeline/bench_suite.py"}
     t = time.perf_counter()
     try:
-        figures = _call(fn, entry.quick if quick else entry.full)
+        figures = fn(**options)
     except Exception as exc:  # noqa: BLE001 -- one stage's failure is recorded, the report goes on
         last = traceback.extract_tb(exc.__traceback__)[-1]
         return {"status": "failed", "error": f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}",
