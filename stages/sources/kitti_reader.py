@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
-from typing import Iterator
+from typing import Iterator, NamedTuple
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -24,7 +24,7 @@ from scipy.spatial.transform import Rotation
 from schemas.errors import CalibrationError, InputError
 from stages.sources.decode import make_T
 from stages.sources.gnss import oxts_fixes
-from stages.sources.records import CameraCalibration, DriveIndex, PoseSamples, SensorRef, TopicInfo
+from stages.sources.records import CameraCalibration, ClosingReader, DriveIndex, PoseSamples, SensorRef, TopicInfo
 from stages.sources.stamp_order import keep_in_order
 
 SENSOR_DIRS = ("image_02", "velodyne_points", "oxts")
@@ -103,8 +103,15 @@ def kitti_calibration(calib_dir: Path) -> tuple[CameraCalibration, np.ndarray, n
     return calib, T_cam2_velo, T_velo_imu
 
 
-class KittiDriveLog:
-    """A KITTI raw drive folder read as a drive log."""
+class KittiFile(NamedTuple):
+    """A KITTI frame's handle: the number in its file name and the file."""
+
+    number: int
+    path: str
+
+
+class KittiDriveLog(ClosingReader):
+    """A KITTI raw drive folder read as a drive log (a context manager)."""
 
     def __init__(self, path: Path, drive_id: str | None = None) -> None:
         from stages.sources.open import drive_id_for
@@ -153,7 +160,7 @@ class KittiDriveLog:
 
     def _refs(self, topic: str, files: list[Path], stamps: np.ndarray, skipped: dict, warnings: list,
               policy: str = "error") -> list[SensorRef]:
-        refs = [SensorRef(topic=topic, index=k, stamp_ns=int(s), handle=(int(f.stem), str(f)))
+        refs = [SensorRef(topic=topic, index=k, stamp_ns=int(s), handle=KittiFile(int(f.stem), str(f)))
                 for k, (f, s) in enumerate(zip(files, stamps))]
         role = "camera" if topic == "image_02" else "lidar"
         keep = keep_in_order(np.asarray(stamps, dtype=np.int64), f"{topic}/timestamps.txt", policy, skipped, warnings,
@@ -207,7 +214,7 @@ class KittiDriveLog:
         import cv2
 
         for r in refs:
-            path = Path(r.handle[1])
+            path = Path(r.handle.path)
             buf = np.fromfile(path, dtype=np.uint8)
             self._bytes += buf.size
             img = cv2.imdecode(buf, cv2.IMREAD_COLOR) if buf.size else None
@@ -218,7 +225,7 @@ class KittiDriveLog:
     def read_clouds(self, refs: list[SensorRef]) -> Iterator[tuple[SensorRef, np.ndarray]]:
         """Yield ``(ref, xyz)`` (N, 3) float32 from the Velodyne .bin scans (x, y, z, reflectance)."""
         for r in refs:
-            path = Path(r.handle[1])
+            path = Path(r.handle.path)
             raw = np.fromfile(path, dtype=np.float32)
             self._bytes += raw.nbytes
             if raw.size % 4:

@@ -106,3 +106,16 @@ class DriveLog(Protocol):
 
     def close(self) -> None:
         """Release file handles."""
+
+
+class ClosingReader:
+    """Makes a reader a context manager: ``with open_log(path) as log: ...`` closes it on the way out."""
+
+    def close(self) -> None:  # overridden by each reader
+        """Release file handles."""
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

@@ -16,7 +16,7 @@ from schemas.errors import InputError
 from stages.sources import decode as dec
 from stages.sources import topics as tp
 from stages.sources.assemble import IndexBuilder
-from stages.sources.records import DriveIndex, SensorRef, TopicInfo
+from stages.sources.records import ClosingReader, DriveIndex, SensorRef, TopicInfo
 
 
 @functools.cache
@@ -52,8 +52,8 @@ def bag_errors() -> tuple[type[BaseException], ...]:
     return errors + (apsw.Error,)
 
 
-class RosbagDriveLog:
-    """A ROS 1 bag file or a ROS 2 bag directory."""
+class RosbagDriveLog(ClosingReader):
+    """A ROS 1 bag file or a ROS 2 bag directory (a context manager); a ref's handle is its position in its topic."""
 
     def __init__(self, path: Path, drive_id: str | None = None) -> None:
         from rosbags.highlevel import AnyReader

@@ -18,13 +18,10 @@ from stages.sources.rosbag_reader import RosbagDriveLog  # noqa: E402
 
 
 def _read_all(path: Path) -> None:
-    log = RosbagDriveLog(path)
-    try:
+    with RosbagDriveLog(path) as log:
         idx = log.index(build_config().source)
         list(log.read_images(idx.camera))
         list(log.read_clouds(idx.lidar))
-    finally:
-        log.close()
 
 
 def _outcome(path: Path) -> str:
