@@ -151,11 +151,7 @@ def window_note(choice) -> str:
 
 def prior_settings(lc, flag: str | None):
     """(mode, PriorParams) from ``--prior`` and the config's ``localize.prior_*``."""
-    from stages.localize.prior import PriorParams
+    from stages.localize.prior import prior_params
 
-    mode = flag or lc.prior  # a choice: --prior is a click.Choice, localize.prior a Literal checked at load
-    if not lc.prior_radius_m > 0:
-        raise ConfigError(f"localize.prior_radius_m must be > 0 m, got {lc.prior_radius_m}")
-    return mode, PriorParams(radius_m=lc.prior_radius_m, sigma_k=lc.prior_sigma_k, weight=lc.prior_weight,
-                             fallback_margin=lc.prior_fallback_margin, outlier_m=lc.prior_outlier_m,
-                             outside_m=lc.prior_outside_m, scale_floor_m=lc.prior_scale_floor_m)
+    # a choice: --prior is a click.Choice, localize.prior a Literal checked at load
+    return flag or lc.prior, prior_params(lc)

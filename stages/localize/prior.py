@@ -22,10 +22,12 @@ Pure functions of arrays, except :class:`GatedIndex`, which holds the grid and t
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 
 import numpy as np
 
+from schemas.config import LocalizeConfig
+from schemas.errors import ConfigError
 from stages.index.georef import Georef
 from stages.index.spatial import SpatialGrid, ViewScorer
 
@@ -34,19 +36,32 @@ from stages.index.spatial import SpatialGrid, ViewScorer
 # list (the smoother can still reach them) without stretching the per-query evidence scale
 # ``(s - s_k) / (s_1 - s_k)`` so far that the differences inside the gate vanish.
 PENALTY_CAP = 4.0
+_CONFIG = LocalizeConfig()
 
 
 @dataclass(frozen=True)
 class PriorParams:
-    """GNSS prior settings (``schemas.config.LocalizeConfig.prior_*``)."""
+    """GNSS prior settings: each field ``f`` is ``localize.prior_<f>`` of the config, its default from there."""
 
-    radius_m: float = 50.0  # smallest gate radius
-    sigma_k: float = 3.0  # gate radius >= sigma_k x the fix's horizontal sigma
-    weight: float = 0.1  # score units charged at d = radius (grows with (d / radius)^2)
-    fallback_margin: float = 0.2  # gate best below global best by more than this: global search
-    outlier_m: float = 0.0  # fix further than this from the smoothed path: global search (0: 2 x radius)
-    outside_m: float = 300.0  # no fix within this of any map view: the drive is outside the map
-    scale_floor_m: float = 10.0  # the prior's cost scale: sigma_k x the fix's sigma, at least this
+    radius_m: float = _CONFIG.prior_radius_m  # smallest gate radius
+    sigma_k: float = _CONFIG.prior_sigma_k  # gate radius >= sigma_k x the fix's horizontal sigma
+    weight: float = _CONFIG.prior_weight  # score units charged at d = radius (grows with (d / radius)^2)
+    fallback_margin: float = _CONFIG.prior_fallback_margin  # gate best below global best by more than this: global search
+    outlier_m: float = _CONFIG.prior_outlier_m  # fix further than this from the smoothed path: global search (0: 2 x radius)
+    outside_m: float = _CONFIG.prior_outside_m  # no fix within this of any map view: the drive is outside the map
+    scale_floor_m: float = _CONFIG.prior_scale_floor_m  # the prior's cost scale: sigma_k x the fix's sigma, at least this
+
+
+def prior_params(localize_cfg) -> PriorParams:
+    """PriorParams from a LocalizeConfig (``localize.prior_<field>`` for each field).
+
+    Raises:
+        ConfigError: ``localize.prior_radius_m`` is not > 0.
+    """
+    lc = localize_cfg
+    if not lc.prior_radius_m > 0:
+        raise ConfigError(f"localize.prior_radius_m must be > 0 m, got {lc.prior_radius_m}")
+    return PriorParams(**{f.name: getattr(lc, f"prior_{f.name}") for f in fields(PriorParams)})
 
 
 @dataclass
