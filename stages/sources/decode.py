@@ -9,6 +9,7 @@ import math
 import struct
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from schemas.errors import InputError
 from stages.sources.records import CameraCalibration
@@ -21,6 +22,9 @@ IMAGE_ENCODINGS: dict[str, tuple[int, str]] = {
     "bgra8": (4, "bgra"),
     "mono8": (1, "mono"),
 }
+
+# the image type decoded with cv2 (jpeg / png) instead of from raw pixels
+COMPRESSED_IMAGE = "sensor_msgs/msg/CompressedImage"
 
 # sensor_msgs/PointField datatype -> numpy base type
 _POINTFIELD_DTYPES = {1: "i1", 2: "u1", 3: "i2", 4: "u2", 5: "i4", 6: "u4", 7: "f4", 8: "f8"}
@@ -80,6 +84,22 @@ def parse_header_prefix(raw: bytes | memoryview, ros1: bool) -> tuple[int, str] 
         start = 16
     name = raw[start:start + n].split(b"\0", 1)[0].decode("utf-8", "replace") if n < 4096 else ""
     return int(sec) * 1_000_000_000 + int(nsec), name
+
+
+def prefix_stamp(raw: bytes | memoryview, log_time_ns: int, ros1: bool) -> tuple[int, str]:
+    """(stamp_ns, frame_id) of a heavy message from its first bytes: the header stamp, or the log time
+    when the header's stamp is unset (0) or the prefix too short; frame_id '' when unknown."""
+    hdr = parse_header_prefix(raw, ros1=ros1)
+    if hdr is None:
+        return int(log_time_ns), ""
+    return (hdr[0] if hdr[0] > 0 else int(log_time_ns)), hdr[1]
+
+
+def decode_any_image(msg, msgtype: str, topic: str = "", stamp_ns: int = 0) -> np.ndarray:
+    """sensor_msgs/Image or sensor_msgs/CompressedImage (by ``msgtype``, ROS 1 or ROS 2 spelling) -> RGB."""
+    if normalize_msgtype(msgtype) == COMPRESSED_IMAGE:
+        return decode_compressed_image(msg, topic, stamp_ns)
+    return decode_image(msg, topic, stamp_ns)
 
 
 def _where(topic: str, stamp_ns: int) -> str:
@@ -216,23 +236,22 @@ def decode_pointcloud2(msg, topic: str = "", stamp_ns: int = 0) -> np.ndarray:
 
 
 def quat_to_matrix(qx: float, qy: float, qz: float, qw: float) -> np.ndarray:
-    """Unit quaternion (normalised here) -> 3x3 rotation matrix."""
+    """Quaternion (normalised by scipy) -> 3x3 rotation matrix; all-NaN for a zero or non-finite one.
+
+    NaN instead of an exception: the caller drops non-finite poses and counts them (a recorder that
+    wrote an uninitialised orientation should not stop the read).
+    """
     q = np.array([qx, qy, qz, qw], dtype=np.float64)
     n = np.linalg.norm(q)
     if not np.isfinite(n) or n < 1e-12:
         return np.full((3, 3), np.nan)
-    x, y, z, w = q / n
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-    ])
+    return Rotation.from_quat(q).as_matrix()
 
 
 def make_T(R: np.ndarray, t) -> np.ndarray:
-    """4x4 homogeneous transform from a 3x3 rotation and a translation."""
+    """4x4 homogeneous transform from a rotation (3x3 or its 9 values row-major) and a translation."""
     T = np.eye(4)
-    T[:3, :3] = R
+    T[:3, :3] = np.asarray(R, dtype=np.float64).reshape(3, 3)
     T[:3, 3] = np.asarray(t, dtype=np.float64).reshape(3)
     return T
 

@@ -16,14 +16,15 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
-from typing import Iterator
+from typing import Iterator, NamedTuple
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
 from schemas.errors import CalibrationError, InputError
+from stages.sources.decode import make_T
 from stages.sources.gnss import oxts_fixes
-from stages.sources.records import CameraCalibration, DriveIndex, PoseSamples, SensorRef, TopicInfo
+from stages.sources.records import CameraCalibration, ClosingReader, DriveIndex, PoseSamples, SensorRef, TopicInfo
 from stages.sources.stamp_order import keep_in_order
 
 SENSOR_DIRS = ("image_02", "velodyne_points", "oxts")
@@ -89,30 +90,28 @@ def kitti_calibration(calib_dir: Path) -> tuple[CameraCalibration, np.ndarray, n
         P2 = c2c["P_rect_02"].reshape(3, 4)
         R0 = c2c["R_rect_00"].reshape(3, 3)
         size = c2c["S_rect_02"]
-        T_cam0_velo = _rt(v2c["R"], v2c["T"])
-        T_velo_imu = _rt(i2v["R"], i2v["T"])
+        T_cam0_velo = make_T(v2c["R"], v2c["T"])
+        T_velo_imu = make_T(i2v["R"], i2v["T"])
     except (KeyError, ValueError) as exc:
         raise CalibrationError(f"{calib_dir}: KITTI calibration entry {exc} missing or malformed "
                                "(need P_rect_02, R_rect_00, S_rect_02, and R/T in the velo and imu files)") from None
     K = P2[:, :3].copy()
-    T_cam2_rect0 = np.eye(4)
-    T_cam2_rect0[:3, 3] = np.linalg.solve(K, P2[:, 3])
-    R_rect = np.eye(4)
-    R_rect[:3, :3] = R0
+    T_cam2_rect0 = make_T(np.eye(3), np.linalg.solve(K, P2[:, 3]))
+    R_rect = make_T(R0, np.zeros(3))
     T_cam2_velo = T_cam2_rect0 @ R_rect @ T_cam0_velo
     calib = CameraCalibration(K=K, width=int(round(size[0])), height=int(round(size[1])), frame_id="camera_02")
     return calib, T_cam2_velo, T_velo_imu
 
 
-def _rt(R: np.ndarray, t: np.ndarray) -> np.ndarray:
-    T = np.eye(4)
-    T[:3, :3] = R.reshape(3, 3)
-    T[:3, 3] = t.reshape(3)
-    return T
+class KittiFile(NamedTuple):
+    """A KITTI frame's handle: the number in its file name and the file."""
+
+    number: int
+    path: str
 
 
-class KittiDriveLog:
-    """A KITTI raw drive folder read as a drive log."""
+class KittiDriveLog(ClosingReader):
+    """A KITTI raw drive folder read as a drive log (a context manager)."""
 
     def __init__(self, path: Path, drive_id: str | None = None) -> None:
         from stages.sources.open import drive_id_for
@@ -161,7 +160,7 @@ class KittiDriveLog:
 
     def _refs(self, topic: str, files: list[Path], stamps: np.ndarray, skipped: dict, warnings: list,
               policy: str = "error") -> list[SensorRef]:
-        refs = [SensorRef(topic=topic, index=k, stamp_ns=int(s), handle=(int(f.stem), str(f)))
+        refs = [SensorRef(topic=topic, index=k, stamp_ns=int(s), handle=KittiFile(int(f.stem), str(f)))
                 for k, (f, s) in enumerate(zip(files, stamps))]
         role = "camera" if topic == "image_02" else "lidar"
         keep = keep_in_order(np.asarray(stamps, dtype=np.int64), f"{topic}/timestamps.txt", policy, skipped, warnings,
@@ -215,7 +214,7 @@ class KittiDriveLog:
         import cv2
 
         for r in refs:
-            path = Path(r.handle[1])
+            path = Path(r.handle.path)
             buf = np.fromfile(path, dtype=np.uint8)
             self._bytes += buf.size
             img = cv2.imdecode(buf, cv2.IMREAD_COLOR) if buf.size else None
@@ -226,7 +225,7 @@ class KittiDriveLog:
     def read_clouds(self, refs: list[SensorRef]) -> Iterator[tuple[SensorRef, np.ndarray]]:
         """Yield ``(ref, xyz)`` (N, 3) float32 from the Velodyne .bin scans (x, y, z, reflectance)."""
         for r in refs:
-            path = Path(r.handle[1])
+            path = Path(r.handle.path)
             raw = np.fromfile(path, dtype=np.float32)
             self._bytes += raw.nbytes
             if raw.size % 4:
