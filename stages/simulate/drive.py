@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Callable, Iterator
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from schemas.errors import ConfigError
 from stages.poses.frames import R_BASE_OPTICAL
@@ -226,6 +227,23 @@ def _events(world: DriveWorld) -> list[tuple[int, int, int]]:
     return ev
 
 
+@dataclass
+class _OdometrySamples:
+    T: np.ndarray  # (N, 4, 4) T_world_base
+    quat_xyzw: np.ndarray  # (N, 4) its rotations
+    speed_mps: np.ndarray  # (N,)
+    yaw_rate: np.ndarray  # (N,) rad/s, a 10 ms central difference
+
+
+def _odometry_samples(world: DriveWorld, stamps_ns: np.ndarray) -> _OdometrySamples:
+    """Poses, quaternions, speeds and yaw rates at the odometry stamps, in one batch (100 Hz: most of the
+    messages of a drive; per-message scipy and interpolation calls cost more than writing them)."""
+    T = world.T_world_base(stamps_ns)
+    t = world.t_s(stamps_ns)
+    yaw_rate = (np.interp(t + 0.005, world.traj.t_s, world.traj.yaw) - np.interp(t - 0.005, world.traj.t_s, world.traj.yaw)) / 0.01
+    return _OdometrySamples(T, Rotation.from_matrix(T[:, :3, :3]).as_quat(), world.traj.speed_at(t), yaw_rate)
+
+
 def write_drive(world: DriveWorld, sink, workers: int = 1,
                 on_frame: Callable[[int, np.ndarray, np.ndarray, np.ndarray], None] | None = None,
                 progress: Callable[..., None] | None = None) -> dict[str, int]:
@@ -253,20 +271,23 @@ def write_drive(world: DriveWorld, sink, workers: int = 1,
                 on_frame(j, *current[j])
         return current[k]
 
-    for stamp, kind, i in _events(world):
+    events = _events(world)
+    odom_ns = np.zeros(sum(1 for _, kind, _ in events if kind == 1), np.int64)
+    for stamp, kind, i in events:
+        if kind == 1:
+            odom_ns[i] = stamp
+    odom = _odometry_samples(world, odom_ns)
+    for stamp, kind, i in events:
         if kind == 0:
             put(TOPICS["tf_static"], M.TF, stamp, b.tf([
                 b.transform(stamp, FRAMES["base"], FRAMES["lidar"], T_BASE_LIDAR),
                 b.transform(stamp, FRAMES["base"], FRAMES["camera"], T_BASE_CAM)]))
         elif kind == 1:
-            T = world.T_world_base(stamp)[0]
-            t = world.t_s(stamp)
-            yaw_rate = float((np.interp(t + 0.005, world.traj.t_s, world.traj.yaw)
-                              - np.interp(t - 0.005, world.traj.t_s, world.traj.yaw)) / 0.01)
-            v = float(world.traj.speed_at(t))
+            T, q, v, yaw_rate = odom.T[i], odom.quat_xyzw[i], float(odom.speed_mps[i]), float(odom.yaw_rate[i])
             put(TOPICS["odom"], M.ODOMETRY, stamp,
-                b.odometry(stamp, T, np.array([v, 0.0, 0.0]), np.array([0.0, 0.0, yaw_rate]), FRAMES["world"], FRAMES["base"]))
-            put(TOPICS["tf"], M.TF, stamp, b.tf([b.transform(stamp, FRAMES["world"], FRAMES["base"], T)]))
+                b.odometry(stamp, T, np.array([v, 0.0, 0.0]), np.array([0.0, 0.0, yaw_rate]), FRAMES["world"], FRAMES["base"],
+                           quat_xyzw=q))
+            put(TOPICS["tf"], M.TF, stamp, b.tf([b.transform(stamp, FRAMES["world"], FRAMES["base"], T, quat_xyzw=q)]))
         elif kind == 2:
             T = world.T_world_base(stamp)[0]
             err, sigma_m = gnss.step(world.t_s(stamp))

@@ -92,27 +92,31 @@ class MessageBuilder:
                                    is_bigendian=False, point_step=16, row_step=16 * n,
                                    data=arr.view(np.uint8).reshape(-1), is_dense=True)
 
-    def _pose(self, T: np.ndarray):
-        q = Rotation.from_matrix(T[:3, :3]).as_quat()
+    def _pose(self, T: np.ndarray, q: np.ndarray | None = None):
+        q = Rotation.from_matrix(T[:3, :3]).as_quat() if q is None else q
         return self.t["geometry_msgs/msg/Pose"](
             position=self.t["geometry_msgs/msg/Point"](x=float(T[0, 3]), y=float(T[1, 3]), z=float(T[2, 3])),
             orientation=self.t["geometry_msgs/msg/Quaternion"](x=q[0], y=q[1], z=q[2], w=q[3]))
 
     def odometry(self, stamp_ns: int, T_parent_child: np.ndarray, v_body: np.ndarray, w_body: np.ndarray,
-                 parent: str, child: str):
-        """nav_msgs/Odometry: pose T_parent_child, twist in the child frame (ground truth, tiny covariance)."""
+                 parent: str, child: str, quat_xyzw: np.ndarray | None = None):
+        """nav_msgs/Odometry: pose T_parent_child, twist in the child frame (ground truth, tiny covariance).
+
+        ``quat_xyzw``: the rotation's quaternion when the caller has it (a drive's poses are converted in
+        one batch: scipy's per-matrix call costs more than building the message)."""
         V = self.t["geometry_msgs/msg/Vector3"]
         twist = self.t["geometry_msgs/msg/Twist"](linear=V(x=float(v_body[0]), y=float(v_body[1]), z=float(v_body[2])),
                                                   angular=V(x=float(w_body[0]), y=float(w_body[1]), z=float(w_body[2])))
         cov = np.diag([1e-4] * 6).reshape(-1)
         return self.t[ODOMETRY](
             header=self.header(stamp_ns, parent), child_frame_id=child,
-            pose=self.t["geometry_msgs/msg/PoseWithCovariance"](pose=self._pose(T_parent_child), covariance=cov),
+            pose=self.t["geometry_msgs/msg/PoseWithCovariance"](pose=self._pose(T_parent_child, quat_xyzw), covariance=cov),
             twist=self.t["geometry_msgs/msg/TwistWithCovariance"](twist=twist, covariance=cov))
 
-    def transform(self, stamp_ns: int, parent: str, child: str, T_parent_child: np.ndarray):
+    def transform(self, stamp_ns: int, parent: str, child: str, T_parent_child: np.ndarray,
+                  quat_xyzw: np.ndarray | None = None):
         """geometry_msgs/TransformStamped of ``T_parent_child`` (maps child points into parent)."""
-        q = Rotation.from_matrix(T_parent_child[:3, :3]).as_quat()
+        q = Rotation.from_matrix(T_parent_child[:3, :3]).as_quat() if quat_xyzw is None else quat_xyzw
         T = T_parent_child
         return self.t["geometry_msgs/msg/TransformStamped"](
             header=self.header(stamp_ns, parent), child_frame_id=child,
