@@ -11,7 +11,7 @@ from mcap.records import Channel, Message, Schema
 
 from stages.sources import decode as dec
 from stages.sources.assemble import IndexBuilder
-from stages.sources.mcap_reader import _MSG_HEAD, _PREFIX, McapDriveLog, _Loc, _messages_in
+from stages.sources.mcap_reader import _MSG_HEAD, _PREFIX, ChunkMessage, McapDriveLog, _messages_in
 
 
 @dataclass
@@ -54,8 +54,7 @@ class IndexPass:
         ordinal: dict[str, int] = {}
         for h in sorted(self.heavy, key=lambda h: (h.ci, h.offset)):
             k = ordinal[h.topic] = ordinal.get(h.topic, -1) + 1
-            loc = _Loc(h.ci, h.offset, h.log_time, h.estimated)
-            self.b.add_heavy(h.topic, k, h.stamp_ns, ("chunk", loc), h.frame_id)
+            self.b.add_heavy(h.topic, k, h.stamp_ns, ChunkMessage(h.ci, h.offset, h.log_time, h.estimated), h.frame_id)
 
     def _chunks_read_whole(self, idxs) -> dict[int, tuple[str, int]]:
         """Chunk -> (topic, log time) of the used message it is read for."""

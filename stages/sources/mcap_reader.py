@@ -43,7 +43,7 @@ from stages.sources import topics as tp
 from stages.sources.assemble import IndexBuilder
 from stages.sources.counting_file import CountingFile, RawCounting
 from stages.sources.mcap_store import McapTypes
-from stages.sources.records import DriveIndex, PlannedStampMismatch, SensorRef, TopicInfo
+from stages.sources.records import ClosingReader, DriveIndex, PlannedStampMismatch, SensorRef, TopicInfo
 
 MAGIC = b"\x89MCAP0\r\n"
 _FOOTER_LEN = 1 + 8 + 8 + 8 + 4
@@ -53,14 +53,21 @@ _CACHE_MAX = 8  # decompressed chunks held at most, whatever the registered uses
 
 
 @dataclass(frozen=True)
-class _Loc:
-    """Where a heavy message is: chunk ``ci``, record offset in its records, its log time, and whether
-    the stamp it was indexed with is a log-time estimate (confirmed against the header when read)."""
+class ChunkMessage:
+    """Handle of a heavy message of an indexed file: chunk ``ci``, record offset in its records, its log
+    time, and whether the stamp it was indexed with is a log-time estimate (confirmed when read)."""
 
     ci: int
     offset: int
     log_time: int
     estimated: bool
+
+
+@dataclass(frozen=True)
+class StreamMessage:
+    """Handle of a heavy message of a file read as a stream (no summary): its position in the file's messages."""
+
+    seq: int
 
 
 def _messages_in(data: bytes) -> Iterator[tuple[int, Message | Schema | Channel]]:
@@ -81,7 +88,7 @@ def _messages_in(data: bytes) -> Iterator[tuple[int, Message | Schema | Channel]
             stream.read(length)
 
 
-class McapDriveLog(McapTypes):
+class McapDriveLog(McapTypes, ClosingReader):
     """A drive log in one ``.mcap`` file. See the module docstring for what is read and checked when."""
 
     # read_images / read_clouds may run on another thread than index() (positional reads, no
@@ -300,7 +307,7 @@ class McapDriveLog(McapTypes):
                 elif topic in heavy:
                     k = ordinal[topic] = ordinal.get(topic, -1) + 1
                     hdr = dec.parse_header_prefix(data, ros1=self.channels[cid].message_encoding == "ros1")
-                    b.add_heavy(topic, k, hdr[0] if hdr and hdr[0] > 0 else lt, ("stream", seq), hdr[1] if hdr else None)
+                    b.add_heavy(topic, k, hdr[0] if hdr and hdr[0] > 0 else lt, StreamMessage(seq), hdr[1] if hdr else None)
             return b.finish(self.path, self.drive_id, config, need_lidar)
         IndexPass(self, b, getattr(config, "heavy_stamps", "auto")).run()
         if self.unverified_chunks:
@@ -312,8 +319,8 @@ class McapDriveLog(McapTypes):
 
     def _read_refs(self, refs: list[SensorRef]) -> Iterator[tuple[SensorRef, int, bytes]]:
         """(ref, channel_id, payload) for each ref, in the order given (file order for sorted refs)."""
-        if refs and refs[0].handle[0] == "stream":
-            want = {r.handle[1]: r for r in refs}
+        if refs and isinstance(refs[0].handle, StreamMessage):
+            want = {r.handle.seq: r for r in refs}
             for seq, m in enumerate(self._stream_messages()):
                 if seq in want:
                     yield want.pop(seq), m.channel_id, m.data
@@ -321,7 +328,7 @@ class McapDriveLog(McapTypes):
                         return
             return
         for r in refs:
-            loc: _Loc = r.handle[1]
+            loc: ChunkMessage = r.handle
             data = self._chunk(loc.ci, r.topic, loc.log_time)
             msg = self._record(data, loc.offset, loc.ci)
             self._used(loc.ci)
@@ -331,7 +338,7 @@ class McapDriveLog(McapTypes):
             self._confirm_stamp(r, loc, msg)
             yield r, msg.channel_id, msg.data
 
-    def _confirm_stamp(self, r: SensorRef, loc: _Loc, msg: Message) -> None:
+    def _confirm_stamp(self, r: SensorRef, loc: ChunkMessage, msg: Message) -> None:
         hdr = dec.parse_header_prefix(msg.data[:_PREFIX], ros1=self.channels[msg.channel_id].message_encoding == "ros1")
         stamp = hdr[0] if hdr and hdr[0] > 0 else msg.log_time
         if stamp == r.stamp_ns:
@@ -346,8 +353,8 @@ class McapDriveLog(McapTypes):
 
     def _register(self, refs: list[SensorRef]) -> list[SensorRef]:
         for r in refs:
-            if r.handle[0] == "chunk":
-                self._uses[r.handle[1].ci] = self._uses.get(r.handle[1].ci, 0) + 1
+            if isinstance(r.handle, ChunkMessage):
+                self._uses[r.handle.ci] = self._uses.get(r.handle.ci, 0) + 1
         return list(refs)
 
     def read_images(self, refs: list[SensorRef]) -> Iterator[tuple[SensorRef, object]]:

@@ -14,7 +14,7 @@ def test_bench_drive_layout_and_measurement(tmp_path):
     log = McapDriveLog(tmp_path / "z.mcap")
     idx = log.index(SourceConfig())
     assert len(idx.camera) == len(idx.lidar) == 12
-    heavy = {r.handle[1].ci for r in idx.camera + idx.lidar}
+    heavy = {r.handle.ci for r in idx.camera + idx.lidar}
     per_chunk = [sum(len(e) for e in log._message_indexes()[ci].values()) for ci in sorted(heavy)]
     assert len(heavy) == 24 and per_chunk == [1] * 24 and {log.chunks[ci].compression for ci in heavy} == {"zstd"}
     log.close()

@@ -31,7 +31,7 @@ def test_bit_flipped_chunk_crc(tmp_path):
     p = write_mcap_drive(tmp_path / "drive.mcap", n_frames=6, heavy_chunks=True)
     log = McapDriveLog(p)
     ref = log.index(SourceConfig()).camera[2]
-    chunk = log.chunks[ref.handle[1].ci]
+    chunk = log.chunks[ref.handle.ci]
     log.close()
     data = bytearray(p.read_bytes())
     data[chunk.chunk_start_offset + chunk.chunk_length - 10] ^= 0x10  # inside image 2's pixels
@@ -39,7 +39,7 @@ def test_bit_flipped_chunk_crc(tmp_path):
     log = McapDriveLog(p)
     idx = log.index(SourceConfig())  # the index pass reads no image chunk but the first
     with pytest.raises(InputError, match=rf"drive.mcap: CRC mismatch in the MCAP chunk at offset {chunk.chunk_start_offset} "
-                                         rf"\(holding /camera/image_raw at log time {ref.handle[1].log_time} ns\): the "
+                                         rf"\(holding /camera/image_raw at log time {ref.handle.log_time} ns\): the "
                                          r"file is corrupt; re-record it or repair it with `mcap recover drive.mcap -o fixed.mcap`"):
         list(log.read_images(idx.camera))
     log.close()

@@ -35,7 +35,7 @@ def _chunk_of(path: Path, role: str, frame: int):
     log = McapDriveLog(path)
     try:
         ref = getattr(log.index(CFG.source), role)[frame]
-        return log.chunks[ref.handle[1].ci], ref.handle[1].log_time
+        return log.chunks[ref.handle.ci], ref.handle.log_time
     finally:
         log.close()
 
@@ -206,7 +206,7 @@ def test_drifting_log_time_offset_falls_back_to_header_stamps(tmp_path):
     log = McapDriveLog(path)
     idx = log.index(CFG.source)
     assert [r.stamp_ns - fx.T0_NS for r in idx.lidar] == [k * 100_000_000 for k in range(10)]
-    assert not any(r.handle[1].estimated for r in idx.lidar)
+    assert not any(r.handle.estimated for r in idx.lidar)
     log.close()
 
 
