@@ -339,8 +339,7 @@ class McapDriveLog(McapTypes, ClosingReader):
             yield r, msg.channel_id, msg.data
 
     def _confirm_stamp(self, r: SensorRef, loc: ChunkMessage, msg: Message) -> None:
-        hdr = dec.parse_header_prefix(msg.data[:_PREFIX], ros1=self.channels[msg.channel_id].message_encoding == "ros1")
-        stamp = hdr[0] if hdr and hdr[0] > 0 else msg.log_time
+        stamp, _ = dec.prefix_stamp(msg.data[:_PREFIX], msg.log_time, ros1=self.channels[msg.channel_id].message_encoding == "ros1")
         if stamp == r.stamp_ns:
             return
         if loc.estimated:
@@ -363,11 +362,7 @@ class McapDriveLog(McapTypes, ClosingReader):
 
         def gen():
             for r, cid, payload in self._read_refs(refs):
-                msg = self._deserialize(cid, payload, r.stamp_ns)
-                if self.msgtype(cid) == tp.COMPRESSED_IMAGE:
-                    yield r, dec.decode_compressed_image(msg, r.topic, r.stamp_ns)
-                else:
-                    yield r, dec.decode_image(msg, r.topic, r.stamp_ns)
+                yield r, dec.decode_any_image(self._deserialize(cid, payload, r.stamp_ns), self.msgtype(cid), r.topic, r.stamp_ns)
         return gen()
 
     def read_clouds(self, refs: list[SensorRef]) -> Iterator[tuple[SensorRef, object]]:
