@@ -62,20 +62,6 @@ def _photometric_draw(rng: np.random.Generator, b: int, strength: float) -> tupl
     return gamma, gain, wb
 
 
-def photometric(rgb, rng: np.random.Generator, strength: float):
-    """Random exposure, gamma and white balance per camera image (normalised (B, 3, H, W) tensor).
-
-    Why: a map drive is recorded under one light; the car that localizes later drives under another. With
-    ``strength`` 1: gamma in exp(+-0.4), gain in [0.7, 1.3], per-channel gain in [0.9, 1.1].
-    """
-    import torch
-
-    if strength <= 0:
-        return rgb
-    gamma, gain, wb = (torch.from_numpy(v).to(rgb) for v in _photometric_draw(rng, rgb.shape[0], strength))
-    return _in_unit_range(rgb, lambda u: u.clamp(0, 1) ** gamma.view(-1, 1, 1, 1) * gain.view(-1, 1, 1, 1) * wb.view(-1, 3, 1, 1))
-
-
 def flip_mask(rng: np.random.Generator, b: int, prob: float) -> np.ndarray:
     """(b,) bool: which of b (camera, depth) pairs to mirror, each with probability ``prob``."""
     if prob <= 0:
@@ -83,39 +69,8 @@ def flip_mask(rng: np.random.Generator, b: int, prob: float) -> np.ndarray:
     return rng.random(b) < prob
 
 
-def flip_pairs(rgb, depth, rng: np.random.Generator, prob: float):
-    """Mirror (camera image, depth image) pairs left-right together with probability ``prob``.
-
-    A mirrored pair is still a consistent pair (the same mirrored place seen by both sensors), so it is
-    a new training place for free.
-    """
-    import torch
-
-    if prob <= 0:
-        return rgb, depth
-    f = torch.from_numpy(flip_mask(rng, len(rgb), prob)).to(rgb.device)
-    return (torch.where(f.view(-1, 1, 1, 1), rgb.flip(3), rgb), torch.where(f.view(-1, 1, 1, 1), depth.flip(3), depth))
-
-
-def cast_shadows(rgb, rng: np.random.Generator, prob: float):
-    """Darken 1-3 random slanted bands of a camera image with probability ``prob`` (cast shadows).
-
-    Why: the sun moves between the map drive and the drive that localizes, and with it every shadow
-    on the road and the facades; global exposure jitter cannot teach that. Each band: a random
-    position and slant, 5-50 % of the width, from a random height down to the bottom, 0.35-0.7 x dark.
-    Measured (tiny, 5 min, bf16): drive-1 revisit recall@1 0.443 -> 0.546 with prob 0.6.
-    """
-    import torch
-
-    b, _c, h, w = rgb.shape
-    gain = _shadow_gain(rng, b, h, w, prob)
-    if gain is None:
-        return rgb
-    return _in_unit_range(rgb, lambda u: u * torch.from_numpy(gain).to(rgb))
-
-
 def _shadow_gain(rng: np.random.Generator, b: int, h: int, w: int, prob: float) -> np.ndarray | None:
-    """(b, 1, h, w) gains of ``cast_shadows`` (1 outside the bands); None when no image is shadowed."""
+    """(b, 1, h, w) gains of the cast shadows (1 outside the bands); None when no image is shadowed."""
     if prob <= 0:
         return None
     sel = np.flatnonzero(rng.random(b) < prob)
@@ -145,26 +100,8 @@ def _shadow_gain(rng: np.random.Generator, b: int, h: int, w: int, prob: float) 
     return np.exp(np.cumsum(diff, axis=2))[:, None]
 
 
-def relight_facades(rgb, rng: np.random.Generator, prob: float):
-    """Scale 2-6 random vertical segments of a camera image by gains in [0.55, 1.45] with probability ``prob``.
-
-    Why: when the sun moves, facades that faced it fall into shade and shaded ones light up; a street
-    seen under another sun is mostly that, column by column (buildings stand side by side). Segment
-    edges are softened over ~4 % of the width so the network cannot key on the seams. Measured (tiny,
-    50 epochs, same seed, with the shadows): drive-1 revisit recall@1 per image 0.382 -> 0.458 with prob 0.6.
-    """
-    import torch
-
-    b, _c, _h, w = rgb.shape
-    gains = _relight_gain(rng, b, w, prob)
-    if gains is None:
-        return rgb
-    gain = torch.from_numpy(gains).to(rgb).view(b, 1, 1, w)
-    return _in_unit_range(rgb, lambda u: u * gain)
-
-
 def _relight_gain(rng: np.random.Generator, b: int, w: int, prob: float) -> np.ndarray | None:
-    """(b, w) per-column gains of ``relight_facades``; None when ``prob`` is 0."""
+    """(b, w) per-column gains of the relit facades; None when ``prob`` is 0."""
     if prob <= 0:
         return None
     gains = np.ones((b, w), np.float32)
@@ -184,14 +121,23 @@ def _relight_gain(rng: np.random.Generator, b: int, w: int, prob: float) -> np.n
 
 def augmented_camera_input(rgb_u8: np.ndarray, rng: np.random.Generator, photometric_strength: float,
                            shadow_prob: float, relight_prob: float):
-    """(B, H, W, 3) uint8 camera images -> normalised (B, 3, H, W) float tensor with ``photometric``,
-    ``cast_shadows`` and ``relight_facades`` applied, in that order (same draws from ``rng``).
+    """(B, H, W, 3) uint8 camera images -> normalised (B, 3, H, W) float tensor, augmented in one pass:
 
-    The same result as the three functions one after another (up to float rounding), in one pass:
-    exposure, gamma and white balance become a 256-entry lookup table per image and channel (the input
-    is 8-bit), the shadow and relight gains one gain map, and [0, 1] pixels are normalised once.
-    Measured with the depth input and mirroring (tiny preset, 32 pairs, 2 threads): 25-28 ms -> 12.6 ms
-    per training step of ~100 ms.
+    - photometric (``photometric_strength``): exposure, gamma and white balance per image (gamma in
+      exp(+-0.4), gain in [0.7, 1.3], per-channel gain in [0.9, 1.1] at strength 1). A map drive is
+      recorded under one light; the car that localizes later drives under another.
+    - cast shadows (``shadow_prob``): 1-3 random slanted bands per image, 5-50 % of the width, from a
+      random height down, 0.35-0.7 x dark. The sun moves between drives, and every shadow with it;
+      global exposure jitter cannot teach that (tiny, 5 min, bf16: drive-1 recall@1 0.443 -> 0.546 at 0.6).
+    - relit facades (``relight_prob``): 2-6 vertical segments scaled by 0.55-1.45, edges softened over
+      ~4 % of the width. Facades in sun on one drive are in shade on another, column by column (50 epochs,
+      same seed: drive-1 recall@1 per image 0.382 -> 0.458 at 0.6).
+
+    Exposure, gamma and white balance become a 256-entry lookup table per image and channel (the input is
+    8-bit), the shadow and relight gains one gain map, and [0, 1] pixels are normalised once. The tests
+    hold the step-by-step definitions (tests/training/augment_reference.py) that this must equal, draw for
+    draw. Measured with the depth input and mirroring (tiny preset, 32 pairs, 2 threads): 25-28 ms ->
+    12.6 ms per training step of ~100 ms.
     """
     import torch
 

@@ -94,7 +94,7 @@ def test_info_nce_on_hand_made_descriptors():
 def test_flip_pairs_mirrors_both_images_together():
     import torch
 
-    from stages.training.augment import flip_pairs, photometric
+    from tests.training.augment_reference import flip_pairs, photometric
 
     rgb = torch.arange(2 * 3 * 2 * 4, dtype=torch.float32).reshape(2, 3, 2, 4)
     depth = torch.arange(2 * 1 * 2 * 4, dtype=torch.float32).reshape(2, 1, 2, 4)
@@ -110,7 +110,8 @@ def test_flip_pairs_mirrors_both_images_together():
 def test_cast_shadows_darkens_bands_only():
     import torch
 
-    from stages.training.augment import _MEAN, _STD, cast_shadows
+    from stages.training.augment import _MEAN, _STD
+    from tests.training.augment_reference import cast_shadows
 
     grey = torch.from_numpy(((np.full((3, 1, 1), 0.8, np.float32) - _MEAN[0]) / _STD[0]))
     rgb = grey.expand(6, 3, 16, 32).clone()
@@ -127,7 +128,8 @@ def test_cast_shadows_darkens_bands_only():
 def test_relight_scales_whole_columns_within_bounds():
     import torch
 
-    from stages.training.augment import _MEAN, _STD, relight_facades
+    from stages.training.augment import _MEAN, _STD
+    from tests.training.augment_reference import relight_facades
 
     grey = torch.from_numpy(((np.full((3, 1, 1), 0.5, np.float32) - _MEAN[0]) / _STD[0]))
     rgb = grey.expand(8, 3, 16, 64).clone()
@@ -145,7 +147,8 @@ def test_augmented_camera_input_equals_the_three_augmentations_in_a_row():
 
     from pipeline.config import preset
     from stages.encoder.preprocess import rgb_to_input
-    from stages.training.augment import augmented_camera_input, cast_shadows, photometric, relight_facades
+    from stages.training.augment import augmented_camera_input
+    from tests.training.augment_reference import cast_shadows, photometric, relight_facades
 
     mc = replace(preset("tiny").model, input_width=48, input_height=16)
     raw = np.random.default_rng(5).integers(0, 256, (6, 16, 48, 3), dtype=np.uint8)
