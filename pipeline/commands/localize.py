@@ -73,32 +73,34 @@ def command(ui, logs, workspace, map_ref, out, every, keyframes, top_k, sequence
     from dataclasses import replace
 
     from pipeline.commands.build_map import resolve_model
+    from pipeline.config import with_section
     from pipeline.executors.encode_tasks import executor_encoder
-    from stages.index.loaded import open_map
     from stages.index.store import resolve
-    from stages.localize.poses_io import write_poses
-    from stages.localize.run import build_poses_table, check_compatible, concat_columns, localize_log
-    from stages.localize.window import sequence_params
+    from stages.localize.api import LocalizePaths, localize
+    from stages.localize.run import map_places
 
     if every is not None and keyframes is not None:
         raise ConfigError("--every and --keyframes exclude each other; give one")
     cfg = config_from_options(preset, config_path, overrides)
-    every = every if every is not None else cfg.localize.every
-    spacing = parse_metres(keyframes) if keyframes is not None else (cfg.localize.keyframes_m if every == 1 else 0.0)
-    top_k = top_k if top_k is not None else cfg.localize.top_k
+    lc = cfg.localize
+    if keyframes is not None:
+        every, spacing = 1, parse_metres(keyframes)
+    else:
+        every = every if every is not None else lc.every
+        spacing = lc.keyframes_m
+    top_k = top_k if top_k is not None else lc.top_k
     if top_k < 1:
         raise ConfigError(f"--top-k must be >= 1, got {top_k}")
     if sequence is not None:
         window = check_window(parse_window(sequence), "--sequence")
     else:
-        window = check_window(cfg.localize.sequence_window, "localize.sequence_window")
-    mode = sequence_mode or cfg.localize.sequence_mode
-    seq = sequence_params(cfg.localize, window, mode)
-    prior_mode, prior_params = prior_settings(cfg.localize, prior)
+        window = check_window(lc.sequence_window, "localize.sequence_window")
+    cfg = with_section(cfg, "localize", every=every, keyframes_m=spacing, top_k=top_k, sequence_window=window,
+                       sequence_mode=sequence_mode or lc.sequence_mode, prior=prior or lc.prior)
+    if camera_topic:
+        cfg = replace(cfg, source=replace(cfg.source, camera_topic=camera_topic))
     ws = Workspace.resolve(workspace)
-    folder, _ = resolve(ws.maps_dir, map_ref)  # CURRENT read once: later switches do not affect this run
-    lmap = open_map(folder)
-    m = lmap.manifest
+    folder, m = resolve(ws.maps_dir, map_ref)  # CURRENT read once: later switches do not affect this run
     if model is None:
         if not (ws.model_dir(m.model_name) / "model.pt").is_file():
             raise WorkspaceError(f"map {m.name} {m.version} was built with model {m.model_name!r}, not in {ws.models_dir}; pass it with --model FILE")
@@ -106,39 +108,38 @@ def command(ui, logs, workspace, map_ref, out, every, keyframes, top_k, sequence
     model_path, _ = resolve_model(ws, model)
     # --executor: each batch runs whole on one pool worker or Ray actor (same batches: same bytes).
     encoder, _ = click.get_current_context().with_resource(executor_encoder(model_path, executor, ray_address, workers))
-    check_compatible(lmap, encoder, preset)
-    source = replace(cfg.source, camera_topic=camera_topic) if camera_topic else cfg.source
-    span = "a window derived from each log's frame rate" if window < 0 else f"~{window} frames"
-    how = f", sequence {'smoothing' if mode == 'smooth' else 'filter'} over {span}" if seq else ""
-    from stages.localize.run import map_places
+    lc = cfg.localize
+    span = "a window derived from each log's frame rate" if lc.sequence_window < 0 else f"~{lc.sequence_window} frames"
+    how = f", sequence {'smoothing' if lc.sequence_mode == 'smooth' else 'filter'} over {span}" if lc.sequence_window else ""
 
-    views = len(set(lmap.view_yaw_deg.tolist()))
-    size = f"{map_places(lmap)} keyframes" + (f" x {views} views" if views > 1 else "")
-    ui.info(f"localizing {len(logs)} log(s) against map {m.name} {m.version} ({size}){how}")
-    parts, windows = [], {}
-    for log in logs:
-        state, chosen = {}, []
-        with ui.progress(None, f"localize {log.name}", unit="img") as update:
-            cols, warnings = localize_log(log, lmap, encoder, source=source, fov=cfg.fov, every=every,
-                                          keyframes_m=spacing, top_k=top_k, batch_size=cfg.localize.batch_size, sequence=seq,
-                                          prior=prior_mode, prior_params=prior_params,
-                                          on_total=lambda n: state.setdefault("n", n), on_progress=update,
-                                          on_window=chosen.append)
-        for w in warnings:
+    def on_map(lmap) -> None:
+        views = len(set(lmap.view_yaw_deg.tolist()))
+        size = f"{map_places(lmap)} keyframes" + (f" x {views} views" if views > 1 else "")
+        ui.info(f"localizing {len(logs)} log(s) against map {m.name} {m.version} ({size}){how}")
+
+    bars = []
+
+    def on_log_start(log: Path):
+        bar = ui.progress(None, f"localize {log.name}", unit="img")
+        bars.append(bar)
+        return bar.__enter__()
+
+    def on_log_done(s) -> None:
+        bars.pop().__exit__(None, None, None)
+        for w in s.warnings:
             ui.warn(w)
-        errs = [e for e in cols["error_m"] if e is not None]
-        med = f", median error {sorted(errs)[len(errs) // 2]:.1f} m" if errs else ""
-        used = sum(1 for u in cols.get("prior_used", []) if u)
-        gated = f", GNSS prior on {used}/{len(cols['stamp_ns'])}" if used else ""
-        ui.info(f"  {log.name}: {len(cols['stamp_ns'])} queries ({cols['protocol'][0] if cols['protocol'] else '-'}){med}"
-                f"{window_note(chosen[0]) if chosen else ''}{gated}")
-        if chosen and cols["drive"]:
-            windows[cols["drive"][0]] = chosen[0].frames
-        parts.append(cols)
-    table = build_poses_table(concat_columns(parts), lmap, top_k, max(window, 0), mode if seq else "",
-                              sequence_windows=windows or None)
-    write_poses(table, out)
-    ui.info(f"wrote {out} ({table.num_rows} rows)")
+        med = f", median error {s.median_error_m:.1f} m" if s.median_error_m is not None else ""
+        gated = f", GNSS prior on {s.prior_used}/{s.queries}" if s.prior_used else ""
+        ui.info(f"  {s.log.name}: {s.queries} queries ({s.protocol or '-'}){med}"
+                f"{window_note(s.window) if s.window else ''}{gated}")
+
+    try:
+        res = localize(cfg, LocalizePaths(tuple(logs), folder, model_path, out), encoder=encoder,
+                       check_preset=preset is not None, on_map=on_map, on_log_start=on_log_start, on_log_done=on_log_done)
+    finally:
+        while bars:
+            bars.pop().__exit__(None, None, None)
+    ui.info(f"wrote {res.out} ({res.rows} rows)")
 
 
 def window_note(choice) -> str:
@@ -147,11 +148,3 @@ def window_note(choice) -> str:
         return f", sequence window {choice.frames} frames"
     return (f", sequence window {choice.frames} frames (derived: {choice.query_rate_hz:.3g} Hz queries, "
             f"{choice.spacing_m:.3g} m keyframes)")
-
-
-def prior_settings(lc, flag: str | None):
-    """(mode, PriorParams) from ``--prior`` and the config's ``localize.prior_*``."""
-    from stages.localize.prior import prior_params
-
-    # a choice: --prior is a click.Choice, localize.prior a Literal checked at load
-    return flag or lc.prior, prior_params(lc)

@@ -41,3 +41,33 @@ def test_simulated_same_traversal_ground_truth_hits_the_keyframes(tmp_path, run_
     kf = lmap.positions[[by_stamp[stamps[j]] for j in hit]]
     np.testing.assert_allclose(gt[hit], kf, atol=0.01)
     assert np.nanmax(np.asarray(t.column("gt_nearest_map_m").to_pylist(), float)) <= 5.0 + 0.01
+
+
+def test_localize_from_python_writes_what_the_cli_writes(tmp_path, run_cli):
+    """The stage API (stages.localize.api.localize: config and paths in, a result naming what it wrote) is
+    the CLI's path: the same table, row for row, and a summary per log."""
+    from pipeline.config import build_config
+    from stages.localize.api import LocalizePaths, localize
+
+    log, ws = tmp_path / "sim0.mcap", tmp_path / "ws"
+    assert run_cli("simulate", "--town", "0", "--drive", "0", "--seconds", "6", "--rate", "2", "--width", "320",
+                   "--height", "100", "--no-shadows", "--out", str(log))[0] == 0
+    assert run_cli("ingest", str(log), "--workspace", str(ws), "--preset", "tiny")[0] == 0
+    tiny_model(ws / "models" / "m0" / "model.pt")
+    assert run_cli("build-map", "--workspace", str(ws), "--model", "m0")[0] == 0
+    cli_out = tmp_path / "cli.parquet"
+    code, _, err = run_cli("localize", str(log), "--workspace", str(ws), "--out", str(cli_out), "--sequence", "4")
+    assert code == 0, err
+    folder, _ = resolve(ws / "maps", None)
+    seen = []
+    cfg = build_config("paper", overrides=["localize.sequence_window=4"])
+    res = localize(cfg, LocalizePaths((log,), folder, ws / "models" / "m0" / "model.pt", tmp_path / "api.parquet"),
+                   on_map=lambda lmap: seen.append(lmap.manifest.keyframe_count))
+    assert res.out == tmp_path / "api.parquet" and res.rows == 12 and seen == [open_map(folder).manifest.keyframe_count]
+    [s] = res.logs
+    assert (s.drive, s.queries, s.protocol, s.window.frames) == ("sim0", 12, "same-traversal", 4)
+    assert s.median_error_m is not None and s.median_error_m >= 0
+    a, b = read_poses(cli_out), read_poses(res.out)
+    assert a.column_names == b.column_names and a.num_rows == b.num_rows and a.schema.metadata == b.schema.metadata
+    for c in ("stamp_ns", "match_id", "x", "y", "score", "topk_ids", "image_match_id", "view_yaw_deg"):
+        assert a.column(c).to_pylist() == b.column(c).to_pylist(), c
