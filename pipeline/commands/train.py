@@ -11,20 +11,6 @@ from pipeline.workspace import Workspace, check_name
 from schemas.errors import ConfigError, WorkspaceError
 
 
-def _shard_sets(ws: Workspace, drives: list[str], verify_sha256: bool = True, warn=None) -> tuple[list[Path], list[dict]]:
-    """The verified parts of ``drives`` (exactly those their manifests list) and their provenance."""
-    from stages.shards.verify import verify_shard_set
-
-    parts, sets = [], []
-    for d in drives:
-        v = verify_shard_set(ws.shard_dir(d), d, check_sha256=verify_sha256)
-        for w in v.warnings if warn else ():
-            warn(w)
-        parts.extend(v.parts)
-        sets.append({"drive_id": d, "parts": len(v.parts), "manifest_sha256": v.manifest_sha256})
-    return parts, sets
-
-
 @click.command(name="train")
 @workspace_option
 @click.option("--drives", "drives", multiple=True, metavar="ID", help="Drives to train on (repeatable or comma-separated; default: all).")
@@ -58,41 +44,50 @@ def command(ui, workspace, drives, name, out_path, epochs, resume, backbone_weig
     out_path = Path(out_path).expanduser().resolve()
     if out_path.exists() and not resume:
         raise WorkspaceError(f"{out_path} exists; pass --resume to continue training it, or --name/--out for a new model")
-    parts, sets = _shard_sets(ws, drive_ids, verify_sha256=not no_verify, warn=ui.warn)
+    from stages.training.api import TrainPaths, train
 
-    from stages.training.loop import Trainer
-
-    trainer = Trainer(parts, cfg, out_path, resume=resume, backbone_weights=backbone_weights, shard_sets=sets)
     total_epochs = cfg.train.epochs
-    if trainer.epoch >= total_epochs:
-        ui.info(f"{out_path}: already trained for {trainer.epoch} epochs (asked {total_epochs}); nothing to do")
+    last = {"recall": float("nan")}
+    bar = {}
+
+    def on_start(s) -> None:
+        for w in s.warnings:
+            ui.warn(w)
+        ui.info(f"training {cfg.preset} on {len(drive_ids)} drive(s): {s.train_keyframes} train / "
+                f"{s.val_keyframes} validation keyframes, device {s.device}"
+                + (f", resuming at epoch {s.resumed_at_epoch}" if s.resumed_at_epoch is not None else ""))
+        bar["cm"] = ui.progress(s.steps, "train", unit="step")
+        bar["update"] = bar["cm"].__enter__()
+
+    def on_step(s: dict) -> None:
+        if s.get("event") == "warmup_done":
+            ui.detail(f"step {s['step']}: trunk warm-up done; NMF and NetVLADs re-initialised on it ({s['init']})")
+            return
+        if s["loss"] == s["loss"]:  # the progress bar is the only per-step output
+            bar["update"](1, epoch=s["epoch"] + 1, loss=s["loss"], recall=last["recall"], img_s=s["images_per_s"])
+
+    def on_epoch(e: dict) -> None:
+        if e["recall_at_1"] == e["recall_at_1"]:  # not validated this epoch (warm-up, val_every_epochs): keep the last
+            last["recall"] = e["recall_at_1"]
+        ui.detail(f"epoch {e['epoch']}/{total_epochs}: loss {e['loss']:.4f}, recall@1 {e['recall_at_1']:.3f}, "
+                  f"{e['images_per_s']:.1f} images/s")
+
+    paths = TrainPaths(tuple((d, ws.shard_dir(d)) for d in drive_ids), out_path, backbone_weights)
+    try:
+        result = train(cfg, paths, resume=resume, verify_sha256=not no_verify, on_start=on_start, on_step=on_step,
+                       on_epoch=on_epoch)
+    finally:
+        if "cm" in bar:
+            bar["cm"].__exit__(None, None, None)
+    for w in result.warnings if result.nothing_to_do else ():
+        ui.warn(w)
+    if result.nothing_to_do == "trained":
+        ui.info(f"{out_path}: already trained for {result.epochs} epochs (asked {total_epochs}); nothing to do")
         return
-    if trainer.budget_spent:
-        ui.info(f"{out_path}: its {cfg.train.max_minutes:g}-minute budget is spent ({trainer.epoch} epochs); nothing to do "
+    if result.nothing_to_do == "budget":
+        ui.info(f"{out_path}: its {cfg.train.max_minutes:g}-minute budget is spent ({result.epochs} epochs); nothing to do "
                 "(raise train.max_minutes to train on)")
         return
-    ui.info(f"training {cfg.preset} on {len(drive_ids)} drive(s): {len(trainer.train_idx)} train / "
-            f"{len(trainer.val_idx)} validation keyframes, device {trainer.device}"
-            + (f", resuming at epoch {trainer.epoch}" if trainer.resumed else ""))
-    steps = (total_epochs - trainer.epoch) * trainer.steps_per_epoch
-    last = {"recall": float("nan")}
-    with ui.progress(steps, "train", unit="step") as update:
-        def on_step(s: dict) -> None:
-            if s.get("event") == "warmup_done":
-                ui.detail(f"step {s['step']}: trunk warm-up done; NMF and NetVLADs re-initialised on it ({s['init']})")
-                return
-            if s["loss"] == s["loss"]:  # the progress bar is the only per-step output
-                update(1, epoch=s["epoch"] + 1, loss=s["loss"], recall=last["recall"], img_s=s["images_per_s"])
-
-        def on_epoch(e: dict) -> None:
-            if e["recall_at_1"] == e["recall_at_1"]:  # not validated this epoch (warm-up, val_every_epochs): keep the last
-                last["recall"] = e["recall_at_1"]
-            ui.detail(f"epoch {e['epoch']}/{total_epochs}: loss {e['loss']:.4f}, recall@1 {e['recall_at_1']:.3f}, "
-                      f"{e['images_per_s']:.1f} images/s")
-
-        result = trainer.run(on_step=on_step, on_epoch=on_epoch)
-    h = result["history"][-1]
-    if h["recall_at_1"] != h["recall_at_1"]:
-        h = dict(h, recall_at_1=last["recall"])
+    h = result.history[-1]
     ui.info(f"epoch {h['epoch']}: loss {h['loss']:.4f}, validation recall@1 ({cfg.train.val_threshold_m:g} m) "
-            f"{h['recall_at_1']:.3f}, {h['images_per_s']:.1f} images/s -> {out_path}")
+            f"{result.last_recall_at_1:.3f}, {h['images_per_s']:.1f} images/s -> {out_path}")

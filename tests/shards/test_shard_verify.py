@@ -14,7 +14,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import fixtures_logs as fx  # noqa: E402
 from index.map_fixtures import tiny_model, write_drive  # noqa: E402
 
-from pipeline.commands.train import _shard_sets  # noqa: E402
 from pipeline.config import build_config, preset  # noqa: E402
 from pipeline.workspace import Workspace  # noqa: E402
 from schemas.errors import InputError  # noqa: E402
@@ -22,6 +21,7 @@ from stages.index.build import build_map, open_shard_set  # noqa: E402
 from stages.ingest.run import ingest_log  # noqa: E402
 from stages.shards.reader import iter_records, list_parts  # noqa: E402
 from stages.shards.writer import write_part  # noqa: E402
+from stages.training.api import TrainPaths, train  # noqa: E402
 from stages.training.dataset import KeyframeStore  # noqa: E402
 
 REINGEST = r"; re-ingest the drive: `modalink ingest LOG --drive-id small`$"
@@ -67,7 +67,8 @@ def test_part_copied_from_another_drive_is_refused_by_every_reader(ws, run_cli):
         with pytest.raises(InputError, match=msg):
             open_shard_set("small", small, verify_sha256=sha)
         with pytest.raises(InputError, match=msg):
-            _shard_sets(Workspace(ws), ["small"], verify_sha256=sha)
+            train(preset("tiny"), TrainPaths((("small", Workspace(ws).shard_dir("small")),), ws / "models" / "t" / "model.pt"),
+                  verify_sha256=sha)
     # The existing map is not "up to date" any more, and no new map is built from the other drive's rows.
     code, out, err = run_cli("build-map", "--drives", "small", "--model", "m", "--name", "s")
     assert code == 2 and out == "" and err.count("\n") == 1

@@ -40,6 +40,26 @@ def test_train_command_writes_model_and_resumes(run_cli, tmp_path):
     assert code == 5 and "give either --name or --out, not both" in err
 
 
+def test_train_from_python_names_what_it_wrote(tmp_path):
+    """The stage API: config and paths in, a result naming the model, the manifest and the epochs."""
+    from pipeline.config import build_config
+    from stages.training.api import TrainPaths, train
+
+    write_drives(tmp_path / "shards", {"a": 0.0, "b": 2.5}, count=12, width=64, height=32)
+    cfg = build_config("tiny", overrides=[*SMALL[3::2], "train.epochs=1"])  # SMALL's --set values
+    paths = TrainPaths((("a", tmp_path / "shards" / "a"), ("b", tmp_path / "shards" / "b")), tmp_path / "m" / "model.pt")
+    starts = []
+    res = train(cfg, paths, on_start=starts.append)
+    assert res.model == tmp_path / "m" / "model.pt" and res.manifest == tmp_path / "m" / "manifest.json"
+    assert (res.epochs, res.train_keyframes, res.val_keyframes, res.nothing_to_do) == (1, 16, 8, None)
+    assert [s.steps for s in starts] == [2] and starts[0].resumed_at_epoch is None  # 16 keyframes, batches of 8
+    manifest = json.loads(res.manifest.read_text())
+    assert manifest["epoch"] == 1 and load_encoder(res.model).checksum == manifest["checksum"]
+    assert len(res.history) == 1 and res.last_recall_at_1 == res.history[0]["recall_at_1"]
+    again = train(cfg, paths, resume=True, on_start=starts.append)
+    assert again.nothing_to_do == "trained" and again.epochs == 1 and len(starts) == 1
+
+
 def test_augmentation_reprojects_the_cloud():
     street = make_street(3, 60)
     rec = drive_records(street, "a", 0.0, 1, 160, 32, seed=0)[0]
