@@ -5,7 +5,6 @@ from pathlib import Path
 
 import click
 
-from schemas.errors import ConfigError
 
 
 def _pct(v) -> str:
@@ -20,19 +19,10 @@ def _pct(v) -> str:
 @click.pass_obj
 def command(ui, poses: Path, out_dir: Path | None, threshold_m: float) -> None:
     """recall@1/5/10/1% within --threshold-m, a 5-50 m sweep, metrics.json, recall curve and trajectory PNGs."""
-    import numpy as np
+    from stages.evaluate.api import EvaluatePaths, evaluate
 
-    from stages.evaluate.plots import plot_recall_curve, plot_trajectory
-    from stages.evaluate.run import correct_mask, evaluate_table, query_arrays
-    from stages.io.atomic import write_json_atomic
-    from stages.localize.poses_io import read_poses
-
-    if not threshold_m > 0:
-        raise ConfigError(f"--threshold-m must be > 0, got {threshold_m}")
-    table = read_poses(poses)
-    metrics = evaluate_table(table, threshold_m, where=str(poses))
-    out_dir = out_dir or poses.with_name(poses.stem + "-eval")
-    out_dir.mkdir(parents=True, exist_ok=True)
+    res = evaluate(EvaluatePaths(poses, out_dir or poses.with_name(poses.stem + "-eval")), threshold_m)
+    metrics = res.metrics
     ui.info(f"map {metrics['map_name']} {metrics['map_version']} ({metrics['map_keyframes']} keyframes), "
             f"threshold {threshold_m:g} m")
     rows = []
@@ -58,13 +48,7 @@ def command(ui, poses: Path, out_dir: Path | None, threshold_m: float) -> None:
         ui.table(["threshold_m", "evaluable", "R@1", "R@5", "R@1%"],
                  [[f"{s['threshold_m']:g}", s["evaluable"], _pct(s["recall@1"]), _pct(s["recall@5"]), _pct(s["recall@1%"])] for s in r["sweep"]])
     _print_prior(ui, metrics.get("gnss_prior"), threshold_m)
-    write_json_atomic(out_dir / "metrics.json", metrics)
-    plot_recall_curve(metrics, out_dir / "recall_at_n.png")
-    a = query_arrays(table)
-    correct, evaluable = correct_mask(table, threshold_m)
-    have = np.isfinite(a["gt"][:, 0])
-    plot_trajectory(a["gt"][have][:, :2], correct[have], evaluable[have], a["est"][:, :2], out_dir / "trajectory.png", threshold_m)
-    ui.info(f"\nwrote {out_dir / 'metrics.json'}, recall_at_n.png, trajectory.png")
+    ui.info(f"\nwrote {res.metrics_json}, {res.recall_plot.name}, {res.trajectory_plot.name}")
 
 
 def _print_prior(ui, p: dict | None, threshold_m: float) -> None:

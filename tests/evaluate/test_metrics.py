@@ -7,7 +7,7 @@ import matplotlib.image as mpimg
 import numpy as np
 import pytest
 
-from schemas.errors import InputError
+from schemas.errors import ConfigError, InputError
 from stages.evaluate.metrics import one_percent_n
 from stages.evaluate.run import evaluate_table
 from stages.localize.poses_io import read_poses, write_poses
@@ -84,3 +84,17 @@ def test_cli_table_json_and_plots(tmp_path, run_cli):
     pq.write_table(pa.table({"a": [1]}), bad)
     code, out, err = run_cli("evaluate", str(bad))
     assert code == 2 and "not a modalink.poses file" in err
+
+
+def test_evaluate_from_python_names_what_it_wrote(tmp_path):
+    from stages.evaluate.api import EvaluatePaths, evaluate
+
+    path = tmp_path / "poses.parquet"
+    write_poses(make_table(HAND_MADE, map_keyframes=150), path)
+    res = evaluate(EvaluatePaths(path, tmp_path / "ev"), threshold_m=10.0)
+    assert res.metrics_json == tmp_path / "ev" / "metrics.json" and json.loads(res.metrics_json.read_text()) == res.metrics
+    assert res.metrics["protocols"]["revisit"]["recall@1"] == pytest.approx(1 / 3)
+    assert res.recall_plot.is_file() and res.trajectory_plot.is_file()
+    with pytest.raises(ConfigError, match=r"--threshold-m must be > 0, got 0"):
+        evaluate(EvaluatePaths(path, tmp_path / "ev2"), threshold_m=0)
+    assert not (tmp_path / "ev2").exists()
