@@ -19,11 +19,9 @@ made by other code is re-made, and the result says why.
 """
 from __future__ import annotations
 
-import contextlib
 import json
 import os
 import time
-from collections import deque
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -41,6 +39,7 @@ from stages.ingest.gnss_track import gnss_track
 from stages.ingest.prefetch import Prefetch
 from stages.ingest.swap import drive_lock, recover_interrupted_swap, staging_dir, swap_in
 from stages.io.atomic import remove_stale_temps, write_json_atomic
+from stages.io.in_order import in_order
 from stages.poses.keyframes import select_keyframes
 from stages.poses.sync import pair_nearest
 from stages.poses.trajectory import Trajectory, travelled_m
@@ -230,13 +229,79 @@ def _write_shard_set(log_path: Path, shard_dir: Path, cfg: ModalinkConfig, drive
     return res
 
 
+class _Parts:
+    """The shard parts of one plan, flushed every ``rows_per_part`` rows and each flush recorded for resume."""
+
+    def __init__(self, shard_dir: Path, progress: dict, rows_per_part: int):
+        done = progress["parts"]
+        self.shard_dir, self.progress, self.rows_per_part = shard_dir, progress, rows_per_part
+        self.written = len(done) * rows_per_part
+        self.empty_clouds = done[-1]["empty_clouds"] if done else 0  # cumulative at each flush
+        # Parts are flushed here (not by the sink) so each flush can be recorded for resume.
+        self.sink = ShardSink(shard_dir, rows_per_part=1 << 30, first_part=len(done))
+
+    def add(self, k: int, row: dict | None) -> None:
+        """Plan position ``k``'s row, or None: its scan was empty (skipped and counted)."""
+        if row is None:
+            self.empty_clouds += 1
+            return
+        self.sink.add_row(row)
+        self.written += 1
+        if len(self.sink.rows) >= self.rows_per_part:
+            self.sink.flush()
+            self.progress["parts"].append({"plan_end": k + 1, "empty_clouds": self.empty_clouds})
+            write_json_atomic(self.shard_dir / PROGRESS, self.progress)
+
+
+def _keyframe_rows(frames, start: int, plan, index, cfg: ModalinkConfig, drive_id: str, log_path: Path,
+                   first_row: int, on_keyframe: Callable[[], None] | None):
+    """(plan position, shard row or None for an empty scan) of each keyframe, in plan order.
+
+    Reading runs in log order (on the prefetch thread where the reader allows); the FoV transform and PNG
+    encoding of each keyframe run on a small thread pool (numpy and cv2 release the GIL), at most 2 per
+    worker in flight so memory stays bounded. Rows come out in order, so the output bytes do not depend on
+    timing; a read error or an interrupt first hands out the rows already transformed (kept for resume).
+    """
+    calib = index.camera_calibration
+    rows = {"next": first_row}  # keyframe_index of the next non-empty keyframe
+
+    def inputs():
+        for k, ((cam_ref, rgb), (lidar_ref, xyz)) in enumerate(frames, start=start):
+            if on_keyframe:
+                on_keyframe()
+            yield k, cam_ref, rgb, lidar_ref, xyz
+
+    with ThreadPoolExecutor(max_workers=_workers()) as pool:
+        def submit(item):
+            k, cam_ref, rgb, lidar_ref, xyz = item
+            if xyz.shape[0] == 0:  # an empty or all-NaN scan cannot make a depth image: skip it, count it
+                return k, None
+            meta = dict(
+                drive_id=drive_id, keyframe_index=rows["next"], frame_index=int(cam_ref.index),
+                stamp_ns=int(cam_ref.stamp_ns), lidar_stamp_ns=int(lidar_ref.stamp_ns),
+                travelled_m=float(plan.travelled_m[k]), T_world_cam=plan.T_world_cam[k],
+                T_world_lidar=plan.T_world_cam[k] @ index.T_cam_lidar, T_cam_lidar=index.T_cam_lidar,
+                source_width=int(rgb.shape[1]), source_height=int(rgb.shape[0]), K_source=calib.K,
+                world_frame=index.poses.world_frame, source=log_path.name,
+                camera_topic=index.camera_topic, lidar_topic=index.lidar_topic or "",
+                depth_scale_m=cfg.fov.depth_scale_m,
+            )
+            rows["next"] += 1
+            return k, pool.submit(_keyframe_row, rgb, xyz, calib.K, index.T_cam_lidar, cfg, meta)
+
+        def result(handle):
+            k, fut = handle
+            return k, None if fut is None else fut.result()
+
+        yield from in_order(inputs(), submit, result, 2 * _workers(), drain_on_error=True)
+
+
 def _write_planned(log_path: Path, shard_dir: Path, cfg: ModalinkConfig, drive_id: str, key: dict,
                    on_plan: Callable[[int], None] | None, on_keyframe: Callable[[], None] | None,
                    rows_per_part: int, progress_key: dict) -> IngestResult:
     """One plan of ``log_path`` written into ``shard_dir`` (resuming parts recorded under ``progress_key``)."""
     t0 = time.perf_counter()
     done = _resumable_parts(shard_dir, progress_key, rows_per_part)
-
     log = open_log(log_path)
     frames = None
     try:
@@ -249,73 +314,25 @@ def _write_planned(log_path: Path, shard_dir: Path, cfg: ModalinkConfig, drive_i
         warnings = list(index.warnings)
         progress = {"inputs_key": progress_key, "rows_per_part": rows_per_part, "parts": done}
         write_json_atomic(shard_dir / PROGRESS, progress)
-
-        # Resume after the last finished part: `plan_end` is the plan position it covered.
-        start = done[-1]["plan_end"] if done else 0
-        n_written = len(done) * rows_per_part
-        empty_clouds = done[-1]["empty_clouds"] if done else 0  # cumulative at each flush
-        # Parts are flushed here (not by the sink) so each flush can be recorded for resume.
-        sink = ShardSink(shard_dir, rows_per_part=1 << 30, first_part=len(done))
-        cam_refs = [index.camera[i] for i in plan.cam_idx[start:]]
-        lidar_refs = [index.lidar[i] for i in plan.lidar_idx[start:]]
-        calib = index.camera_calibration
-        images = log.read_images(cam_refs)
-        clouds = log.read_clouds(lidar_refs)
+        parts = _Parts(shard_dir, progress, rows_per_part)
+        start = done[-1]["plan_end"] if done else 0  # resume after the last finished part
+        images = log.read_images([index.camera[i] for i in plan.cam_idx[start:]])
+        clouds = log.read_clouds([index.lidar[i] for i in plan.lidar_idx[start:]])
         # A reader whose reads may run on another thread than its index pass reads ahead on its own thread.
         frames = Prefetch(zip(images, clouds), 2 * _workers()) if getattr(log, "reads_off_thread", False) \
             else zip(images, clouds)
-        # Reading runs in log order (on the prefetch thread where the reader allows); the FoV transform and
-        # PNG encoding of each keyframe run on a small thread pool (numpy and cv2 release the GIL), at most 2 per worker in flight so
-        # memory stays bounded. Rows are consumed in order, so the output bytes do not depend on timing.
-        in_flight: deque = deque()
-        with ThreadPoolExecutor(max_workers=_workers()) as pool:
-            def drain(limit: int) -> None:
-                nonlocal n_written
-                while len(in_flight) > limit:
-                    k_done, fut = in_flight.popleft()
-                    sink.add_row(fut.result())
-                    n_written += 1
-                    if len(sink.rows) >= rows_per_part:
-                        sink.flush()
-                        progress["parts"].append({"plan_end": k_done + 1, "empty_clouds": empty_clouds})
-                        write_json_atomic(shard_dir / PROGRESS, progress)
-
-            try:
-                for k, ((cam_ref, rgb), (lidar_ref, xyz)) in enumerate(frames, start=start):
-                    if on_keyframe:
-                        on_keyframe()
-                    if xyz.shape[0] == 0:
-                        # An empty or all-NaN scan cannot make a depth image: skip the keyframe, count it.
-                        drain(0)  # earlier keyframes first, so the skip count recorded per part stays exact
-                        empty_clouds += 1
-                        continue
-                    meta = dict(
-                        drive_id=drive_id, keyframe_index=n_written + len(in_flight), frame_index=int(cam_ref.index),
-                        stamp_ns=int(cam_ref.stamp_ns), lidar_stamp_ns=int(lidar_ref.stamp_ns),
-                        travelled_m=float(plan.travelled_m[k]), T_world_cam=plan.T_world_cam[k],
-                        T_world_lidar=plan.T_world_cam[k] @ index.T_cam_lidar, T_cam_lidar=index.T_cam_lidar,
-                        source_width=int(rgb.shape[1]), source_height=int(rgb.shape[0]), K_source=calib.K,
-                        world_frame=index.poses.world_frame, source=log_path.name,
-                        camera_topic=index.camera_topic, lidar_topic=index.lidar_topic or "",
-                        depth_scale_m=cfg.fov.depth_scale_m,
-                    )
-                    in_flight.append((k, pool.submit(_keyframe_row, rgb, xyz, calib.K, index.T_cam_lidar, cfg, meta)))
-                    drain(2 * _workers())
-            except BaseException as exc:
-                # Interrupted (Ctrl-C, a bad frame): keep the keyframes already transformed so a rerun
-                # resumes after the last full part, then re-raise.
-                with contextlib.suppress(Exception):
-                    drain(0)
-                if isinstance(exc, InputError) and str(log_path) not in str(exc) \
-                        and not str(exc).startswith(f"{log_path.name}: "):  # a reader's own error names the file
-                    raise type(exc)(f"{log_path}: {exc}") from None  # a frame's error names its topic and time only
-                raise
-            drain(0)
-        sink.close()
-        if empty_clouds:
-            skipped["empty_cloud"] = skipped.get("empty_cloud", 0) + empty_clouds
-            warnings.append(f"{empty_clouds} keyframe(s) skipped: empty or all-NaN LiDAR scan")
-        if n_written == 0:
+        try:
+            for k, row in _keyframe_rows(frames, start, plan, index, cfg, drive_id, log_path, parts.written, on_keyframe):
+                parts.add(k, row)
+        except InputError as exc:
+            if str(log_path) not in str(exc) and not str(exc).startswith(f"{log_path.name}: "):  # a reader's own error names the file
+                raise type(exc)(f"{log_path}: {exc}") from None  # a frame's error names its topic and time only
+            raise
+        parts.sink.close()
+        if parts.empty_clouds:
+            skipped["empty_cloud"] = skipped.get("empty_cloud", 0) + parts.empty_clouds
+            warnings.append(f"{parts.empty_clouds} keyframe(s) skipped: empty or all-NaN LiDAR scan")
+        if parts.written == 0:
             raise InputError(f"{log_path}: every keyframe's LiDAR scan was empty; nothing to write")
         bytes_read = log.bytes_read()
         track = gnss_track(index)
@@ -323,27 +340,32 @@ def _write_planned(log_path: Path, shard_dir: Path, cfg: ModalinkConfig, drive_i
         if isinstance(frames, Prefetch):
             frames.close()
         log.close()
+    manifest = _set_manifest(shard_dir, cfg, drive_id, key, plan, index, parts.written, skipped, track)
+    (shard_dir / PROGRESS).unlink(missing_ok=True)
+    write_json_atomic(shard_dir / MANIFEST, manifest)
+    return IngestResult(drive_id, shard_dir, parts.written, manifest["skipped"], bytes_read,
+                        time.perf_counter() - t0, warnings=warnings, manifest=manifest)
 
-    parts = sorted(shard_dir.glob("part-*.parquet"))
+
+def _set_manifest(shard_dir: Path, cfg: ModalinkConfig, drive_id: str, key: dict, plan, index, keyframes: int,
+                  skipped: dict, track) -> dict:
+    """The shard set's manifest (written last: its presence means the set is complete)."""
     manifest = {
         "schema": SHARD_SET_CONTRACT.name, "schema_version": str(SHARD_SET_CONTRACT),
         "shard_schema": SHARD_CONTRACT.name, "shard_schema_version": str(SHARD_CONTRACT),
         "drive_id": drive_id, "inputs_key": key,
         "inputs": [key["input"]], "config": cfg.to_dict(),
-        "counts": {**{k: int(v) for k, v in plan.counts.items()}, "keyframes": n_written},
+        "counts": {**{k: int(v) for k, v in plan.counts.items()}, "keyframes": keyframes},
         "skipped": {k: int(v) for k, v in skipped.items()},
         "drive_length_m": round(plan.drive_length_m, 3),
         "world_frame": index.poses.world_frame, "pose_source": index.pose_source,
         "camera_topic": index.camera_topic, "lidar_topic": index.lidar_topic,
         "calibration_source": index.calibration_source,
-        "parts": describe_parts(parts),
+        "parts": describe_parts(sorted(shard_dir.glob("part-*.parquet"))),
     }
     if track is not None:
         manifest["gnss_track"] = track  # build-map georeferences the map with it
-    (shard_dir / PROGRESS).unlink(missing_ok=True)
-    write_json_atomic(shard_dir / MANIFEST, manifest)
-    return IngestResult(drive_id, shard_dir, n_written, manifest["skipped"], bytes_read,
-                        time.perf_counter() - t0, warnings=warnings, manifest=manifest)
+    return manifest
 
 
 def _workers() -> int:
