@@ -43,7 +43,7 @@ def _stage(ui, title: str, argv: list[str]) -> float:
               help="Extra simulated drives (comma-separated numbers, '' for none) whose camera+LiDAR pairs the model "
                    "also trains on: other routes, other light. Never the query drive.")
 @click.option("--train-seconds", type=float, default=120.0, show_default=True, help="Length of each extra training drive.")
-@click.option("--train-minutes", type=float, default=5.0, show_default=True, help="Training time budget.")
+@click.option("--train-minutes", type=float, default=4.5, show_default=True, help="Training time budget.")
 @click.option("--epochs", type=int, default=None, help="Training epochs (default: the tiny preset's).")
 @click.option("--sequence", default=None,
               help="localize --sequence N|auto|0 (default: none given, localize's own default: smoothed, window "
