@@ -113,22 +113,26 @@ class Trainer:
         self.sched = torch.optim.lr_scheduler.StepLR(self.opt, step_size=max(1, self.tc.lr_step_epochs), gamma=self.tc.lr_gamma)
         self.init_info: dict = {}
         if resumed:
-            self.opt.load_state_dict(ckpt["optimizer"])
-            self.sched.load_state_dict(ckpt["scheduler"])
-            self.epoch = int(ckpt["epoch"])
-            self.step = int(ckpt.get("step", 0))
-            self.history = list(ckpt.get("metrics", {}).get("history", []))
-            warm = ckpt.get("warmup") or {}
-            if self.aux is not None and warm.get("aux_state"):
-                self.aux.load_state_dict(warm["aux_state"])
-            self.warm_done = bool(warm.get("done", self.aux is None))
-            self.train_s = float(warm.get("train_s", 0.0))
-            self.elapsed_s = float(warm.get("elapsed_s", 0.0))
+            self._restore(ckpt)
         else:
             self._init_clusters()
         self.resumed = resumed
         self.cache_rgb: np.ndarray | None = None
         self.cache_depth: np.ndarray | None = None
+
+    def _restore(self, ckpt: dict) -> None:
+        """Optimiser, schedule, counters, history and warm-up state of the checkpoint being resumed."""
+        self.opt.load_state_dict(ckpt["optimizer"])
+        self.sched.load_state_dict(ckpt["scheduler"])
+        self.epoch = int(ckpt["epoch"])
+        self.step = int(ckpt.get("step", 0))
+        self.history = list(ckpt.get("metrics", {}).get("history", []))
+        warm = ckpt.get("warmup") or {}
+        if self.aux is not None and warm.get("aux_state"):
+            self.aux.load_state_dict(warm["aux_state"])
+        self.warm_done = bool(warm.get("done", self.aux is None))
+        self.train_s = float(warm.get("train_s", 0.0))
+        self.elapsed_s = float(warm.get("elapsed_s", 0.0))
 
     @property
     def budget_spent(self) -> bool:
