@@ -1,9 +1,18 @@
-"""The descriptor-map contract: ``<workspace>/maps/<name>/vNNNN/`` holding three files, plus ``CURRENT``.
+"""The descriptor-map contract: ``<workspace>/maps/<name>/vNNNN/`` holding one file per drive, plus ``CURRENT``.
 
-    vNNNN/manifest.json        MapManifest (written last inside the version's temp folder)
-    vNNNN/descriptors.parquet  one row per keyframe (DESCRIPTORS_CONTRACT), row ``i`` = faiss id ``i``
-    vNNNN/index.faiss          the faiss index (read with ``faiss.read_index`` only)
-    CURRENT                    one line ``vNNNN``: the version readers use by default
+    vNNNN/manifest.json           MapManifest (written last inside the version's temp folder)
+    vNNNN/rows-<drive>.parquet    the drive's rows (DESCRIPTORS_CONTRACT), ``keyframe_id`` = row in the file
+    vNNNN/index.faiss             compact maps only: the trained PCA / IVF, holding no vectors
+    vNNNN/codes-<drive>.parquet   compact maps only: the drive's rows reduced by that index (CODES_CONTRACT)
+    CURRENT                       one line ``vNNNN``: the version readers use by default
+
+Rows (faiss ids) are laid out drive by drive in the manifest's ``drives`` order: drive ``d``'s row ``i``
+is map row ``sum(drive_rows[e] for e before d) + i``. A drive file depends on that drive alone (model,
+shard set, render request), so a new version takes an unchanged drive's file from its parent as a hard
+link (the same bytes, nothing written) and records the parent's sha256 for it; a flat index is built
+from the drive files when the map is opened, a compact one from ``index.faiss`` and the code files.
+Maps before 3.0 hold ``descriptors.parquet`` (all rows, ``keyframe_id`` = faiss id) and ``index.faiss``
+(the whole index); they are read as before, and a version built from one writes the 3.0 layout.
 
 A version folder is immutable: it appears under its final name only once complete (rename of a temp
 folder), so a reader never sees a half version. The manifest names its files by bare file name only;
@@ -27,9 +36,14 @@ Version history:
         rows were encoded), ``index_trained_by`` / ``index_trained_keyframes`` (the version whose
         descriptors trained the compact index's PCA / IVF, and the map size then). older maps read with
         these empty; a version built from one re-encodes every drive once.
+    modalink.map 3.0 -- one rows file per drive (``drive_files``, ``drive_rows``), ``index.faiss`` only for
+        compact maps and without vectors, one code file per drive (``code_files``); ``files`` names only
+        ``index``. A 2.x reader cannot find the rows, hence the major version. 1.x and 2.x maps still read.
     modalink.descriptors 1.0 -- first version.
     modalink.descriptors 2.0 -- one row per (keyframe, view): ``view_yaw_deg``; the pose columns are the
         view's camera pose. 1.x files read as one view at yaw 0.
+    modalink.descriptors 2.1 -- a file of a 3.0 map holds one drive; ``keyframe_id`` is the row in the file.
+    modalink.codes 1.0 -- first version: ``ivf_list`` (-1 without IVF) and ``vector`` (PCA-reduced, unit norm).
 """
 from __future__ import annotations
 
@@ -42,8 +56,9 @@ import pyarrow as pa
 from schemas.errors import InputError
 from schemas.versioning import ContractVersion
 
-MAP_CONTRACT = ContractVersion("modalink.map", 2, 2)
-DESCRIPTORS_CONTRACT = ContractVersion("modalink.descriptors", 2, 0)
+MAP_CONTRACT = ContractVersion("modalink.map", 3, 0)
+DESCRIPTORS_CONTRACT = ContractVersion("modalink.descriptors", 2, 1)
+CODES_CONTRACT = ContractVersion("modalink.codes", 1, 0)
 
 MANIFEST_NAME = "manifest.json"
 DESCRIPTORS_NAME = "descriptors.parquet"
@@ -51,7 +66,7 @@ INDEX_NAME = "index.faiss"
 CURRENT_NAME = "CURRENT"
 
 VERSION_RE = re.compile(r"^v(\d{4})$")
-_MEMBER_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")
+_MEMBER_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,191}$")  # room for rows-<128-char drive>.parquet
 
 
 def version_name(number: int) -> str:
@@ -65,6 +80,16 @@ def version_number(name: str, where: str) -> int:
     if not m:
         raise InputError(f"{where}: {name!r} is not a map version (expected vNNNN, e.g. v0001)")
     return int(m.group(1))
+
+
+def drive_file_name(drive: str) -> str:
+    """The rows file of ``drive`` in a 3.0 map version."""
+    return f"rows-{drive}.parquet"
+
+
+def codes_file_name(drive: str) -> str:
+    """The compact-index code file of ``drive`` in a 3.0 map version."""
+    return f"codes-{drive}.parquet"
 
 
 def check_member_name(name: str, where: str) -> str:
@@ -127,6 +152,9 @@ class MapManifest:
     drive_added: dict[str, dict[str, str]] = field(default_factory=dict)  # drive -> {version, utc} encoded (2.2)
     index_trained_by: str = ""  # version whose descriptors trained the compact index ('' before 2.2)
     index_trained_keyframes: int = 0  # map rows when the index was trained (0 before 2.2)
+    drive_files: dict[str, str] = field(default_factory=dict)  # drive -> its rows file (3.0; empty: descriptors.parquet)
+    drive_rows: dict[str, int] = field(default_factory=dict)  # drive -> rows in its file (3.0)
+    code_files: dict[str, str] = field(default_factory=dict)  # drive -> its compact-index code file (3.0, compact)
     files: dict[str, str] = field(default_factory=lambda: {"descriptors": DESCRIPTORS_NAME, "index": INDEX_NAME})
     sha256: dict[str, str] = field(default_factory=dict)  # file name -> sha256
     schema: str = MAP_CONTRACT.name
@@ -155,7 +183,10 @@ class MapManifest:
         version_number(m.version, where)
         if not isinstance(m.files, dict):
             raise InputError(f"{where}: 'files' must be a table of file names; rebuild the map")
-        for name in list(m.files.values()) + list(m.sha256.keys()):
+        for table in (m.files, m.drive_files, m.code_files, m.drive_rows, m.sha256):
+            if not isinstance(table, dict):
+                raise InputError(f"{where}: file tables must be tables of names; rebuild the map")
+        for name in [*m.files.values(), *m.drive_files.values(), *m.code_files.values(), *m.sha256.keys()]:
             check_member_name(name, where)
         return m
 
@@ -175,4 +206,15 @@ def descriptors_schema(dim: int) -> pa.Schema:
             pa.field("descriptor", pa.list_(pa.float32(), dim), nullable=False),
         ],
         metadata={**DESCRIPTORS_CONTRACT.metadata(), b"modalink.descriptor_dim": str(dim).encode()},
+    )
+
+
+def codes_schema(dim: int) -> pa.Schema:
+    """Arrow schema of a compact map's code file: one drive's rows as the trained index reduces them."""
+    return pa.schema(
+        [
+            pa.field("ivf_list", pa.int64(), nullable=False),  # the row's IVF list (-1: the index has no IVF)
+            pa.field("vector", pa.list_(pa.float32(), dim), nullable=False),  # PCA-reduced, L2-normalised
+        ],
+        metadata={**CODES_CONTRACT.metadata(), b"modalink.code_dim": str(dim).encode()},
     )

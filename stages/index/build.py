@@ -8,22 +8,17 @@ from pathlib import Path
 from typing import Any, Callable, Iterator, Protocol
 
 import numpy as np
-import pyarrow as pa
-import pyarrow.parquet as pq
 
 from schemas.config import FovConfig
 from schemas.errors import InputError
-from schemas.map import DESCRIPTORS_NAME, INDEX_NAME, MANIFEST_NAME, MapManifest, descriptors_schema
+from schemas.map import MANIFEST_NAME, MapManifest
 from stages.encoder.api import encode_batches
-from stages.index.faiss_index import build_compact, build_index, normalise, plan_index, save_index, spec_dict
-from stages.index.geometry import pose_columns
+from stages.index.faiss_index import plan_index, spec_dict
 from stages.index.georef import map_georef
-from stages.index.incremental import (
-    ReusedRows, copy_reused, drive_added, drive_reuse_key, plan_reuse, plan_trained_index, refill_compact,
-)
+from stages.index.incremental import drive_added, drive_reuse_key, plan_reuse, plan_trained_index
+from stages.index.version_writer import Reservoir, write_compact, write_rows
 from stages.index.store import ANY_PARENT, PublishResult, base_version, fingerprint, publish_version
 from stages.index.view_render import EmptyShare, empty_view_warnings, fov_config, iter_view_batches
-from stages.io.atomic import sha256_file
 from stages.shards.reader import read_meta
 from stages.shards.verify import verify_shard_set
 
@@ -85,42 +80,12 @@ def iter_depth_batches(sets: list[ShardSet], batch_size: int, view_yaws_deg: tup
     return iter_view_batches(sets, view_yaws_deg, fov or FovConfig(), batch_size, empty)
 
 
-class _Reservoir:
-    """A uniform random sample of ``size`` rows out of a stream (Algorithm R, fixed seed: reproducible)."""
-
-    def __init__(self, size: int, dim: int, seed: int = 0):
-        self.rows = np.empty((size, dim), np.float32)
-        self.seen = 0
-        self.rng = np.random.default_rng(seed)
-
-    def add(self, x: np.ndarray) -> None:
-        for v in x:
-            if self.seen < len(self.rows):
-                self.rows[self.seen] = v
-            else:
-                j = int(self.rng.integers(0, self.seen + 1))
-                if j < len(self.rows):
-                    self.rows[j] = v
-            self.seen += 1
-
-    def sample(self) -> np.ndarray:
-        return self.rows[: min(self.seen, len(self.rows))]
-
-
 def _view_empty(empty: EmptyShare, reuse) -> dict[str, dict[str, float]]:
     """The manifest's ``view_empty_fraction``: measured for encoded drives, the parent's for copied ones."""
     parent = getattr(reuse.parent, "view_empty_fraction", None) or {}
     out = {d: parent[d] for d in reuse.drives if d in parent}
     out.update(empty.fractions())
     return dict(sorted(out.items()))
-
-
-def _read_descriptor_chunks(path: Path, dim: int) -> Iterator[np.ndarray]:
-    """Descriptors of a descriptors.parquet, row group by row group, in row (= faiss id) order."""
-    pf = pq.ParquetFile(path)
-    for i in range(pf.num_row_groups):
-        col = pf.read_row_group(i, columns=["descriptor"]).column("descriptor").combine_chunks()
-        yield np.asarray(col.values.to_numpy(zero_copy_only=False), dtype=np.float32).reshape(-1, dim)
 
 
 def build_map(
@@ -180,69 +145,30 @@ def build_map(
     reuse = plan_reuse(*parent, keys, enabled=not rebuild)
 
     def write(tmp: Path, version: str) -> None:
-        schema = descriptors_schema(dim)
-        # Bounded memory: a flat index is the descriptors' only copy; a compact one keeps a uniform
-        # reservoir sample (PCA training) and re-reads the written Parquet for its reduced vectors.
-        flat_index = build_index(spec) if spec.kind == "flat" else None
-        reservoir = _Reservoir(spec.pca_train_samples, dim) if flat_index is None else None
-        frames: set[str] = set()
-        row = 0
-        with pq.ParquetWriter(tmp / DESCRIPTORS_NAME, schema, compression="zstd") as writer:
-            def encode(todo: list[ShardSet]):  # a batch never spans two drives: reused rows = rebuilt rows
-                return encode_batches(encoder, "depth", iter_depth_batches(todo, batch_size, yaws, fov_config(shard_fov), empty))
+        # Bounded memory and cost of what changed: drives' rows files are linked from the parent or
+        # written as encoded (stages.index.version_writer); a compact index keeps a uniform reservoir
+        # sample for its PCA when it is trained afresh.
+        trained = plan_trained_index(spec, n_total, encoder.checksum, reuse, retrain_index)
+        reservoir = Reservoir(spec.pca_train_samples, dim) if spec.kind == "compact" and trained.index is None else None
 
-            for meta, d in reuse.batches(sets, encode):
-                if isinstance(meta, ReusedRows):  # every column copied from the parent version
-                    row += copy_reused(writer, meta, row, schema, flat_index if flat_index is not None else reservoir)
-                    frames.add(reuse.parent.world_frame)
-                    if on_progress is not None and meta.first:
-                        on_progress(counts[meta.drive] * len(yaws))
-                    continue
-                d = normalise(np.asarray(d, dtype=np.float32))
-                n_in = len(meta["stamp_ns"])
-                if d.shape != (n_in, dim):
-                    raise InputError(f"encoder returned descriptors of shape {d.shape}, expected ({n_in}, {dim}); the model file is inconsistent")
-                b = len(d)
-                if row + b > n_total:
-                    raise InputError("the shards changed while the map was being built; run `modalink build-map` again")
-                if flat_index is not None:
-                    flat_index.add(d)
-                else:
-                    reservoir.add(d)
-                T = np.asarray(meta["T_world_cam"], dtype=np.float64).reshape(-1, 4, 4)
-                cols = {"keyframe_id": np.arange(row, row + b, dtype=np.int64), "drive": meta["drive"],
-                        "keyframe_index": np.asarray(meta["keyframe_index"], np.int32),
-                        "view_yaw_deg": np.asarray(meta["view_yaw_deg"], np.float32),
-                        "stamp_ns": np.asarray(meta["stamp_ns"], np.int64), **pose_columns(T),
-                        "T_world_cam": pa.FixedSizeListArray.from_arrays(pa.array(T.reshape(-1)), 16),
-                        "descriptor": pa.FixedSizeListArray.from_arrays(pa.array(d.reshape(-1)), dim)}
-                writer.write_table(pa.table(cols, schema=schema))
-                frames.update(meta["world_frame"])
-                row += b
-                if on_progress is not None:
-                    on_progress(b)
-        if row != n_total:
-            raise InputError("the shards changed while the map was being built; run `modalink build-map` again")
+        def encode(todo: list[ShardSet]):  # a batch never spans two drives: reused rows = rebuilt rows
+            return encode_batches(encoder, "depth", iter_depth_batches(todo, batch_size, yaws, fov_config(shard_fov), empty))
+
+        files = write_rows(tmp, sets, reuse, encode, dim, {d: c * len(yaws) for d, c in counts.items()}, reservoir, on_progress)
+        frames = files.frames
         if len(frames) > 1:
             raise InputError(f"drives {', '.join(counts)} are in different world frames ({', '.join(sorted(frames))}); map them separately with --drives")
-        trained = plan_trained_index(spec, n_total, encoder.checksum, reuse, retrain_index)
-        if flat_index is not None:
-            index = flat_index
-        elif trained.index is not None:
-            index = refill_compact(trained.index, _read_descriptor_chunks(tmp / DESCRIPTORS_NAME, dim))
-        else:
-            index = build_compact(spec, reservoir.sample(), _read_descriptor_chunks(tmp / DESCRIPTORS_NAME, dim))
-        save_index(index, tmp / INDEX_NAME)
+        index_spec = write_compact(files, spec, trained, reuse, reservoir.sample() if reservoir else None) if spec.kind == "compact" else spec
         created = datetime.now(timezone.utc).isoformat(timespec="seconds")
         manifest = MapManifest(
             name=map_name, version=version, created_utc=created,
             model_name=model_name, model_checksum=encoder.checksum, model_config=model_cfg,
-            preset=str(model_cfg.get("preset", "")), descriptor_dim=dim, index=spec_dict(trained.spec),
+            preset=str(model_cfg.get("preset", "")), descriptor_dim=dim, index=spec_dict(index_spec),
             keyframe_count=n_total, drives=[s.drive for s in sets], world_frame=next(iter(frames)),
             fov=shard_fov, shard_sets={s.drive: s.manifest for s in sets},
             view_yaws_deg=list(yaws), view_empty_fraction=_view_empty(empty, reuse),
             shard_set_sha256=shas, fingerprint=fp, georef=map_georef({s.drive: s.manifest for s in sets}),
-            sha256={DESCRIPTORS_NAME: sha256_file(tmp / DESCRIPTORS_NAME), INDEX_NAME: sha256_file(tmp / INDEX_NAME)},
+            **files.manifest_fields(),
             parent_version=parent[1].version if parent[1] else None, drive_reuse_keys=keys,
             reused_drives=sorted(reuse.drives), drive_added=drive_added(parent[1], reuse.drives, [s.drive for s in sets], version, created),
             index_trained_by=trained.trained_by or version, index_trained_keyframes=trained.trained_keyframes,

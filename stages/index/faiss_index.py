@@ -152,28 +152,44 @@ def train_pca(spec: IndexSpec, sample: np.ndarray, seed: int = 0):
 def build_compact(spec: IndexSpec, sample: np.ndarray, chunks, seed: int = 0):
     """Compact index from a PCA training sample and an iterable of descriptor chunks (bounded memory:
     only the reduced ``spec.dim`` vectors of all chunks are held, e.g. 100 MB for 100k x 256)."""
-    faiss = _faiss()
     pca = train_pca(spec, sample, seed)
-    reduced = [normalise(pca.apply(normalise(c))) for c in chunks if c is not None and len(c)]
+    reduced = [reduce_descriptors(pca, c) for c in chunks if c is not None and len(c)]
     reduced = np.concatenate(reduced) if reduced else np.zeros((0, spec.dim), np.float32)
-    if spec.nlist:
-        quantizer = faiss.IndexFlatIP(spec.dim)
-        if spec.pq_m:
-            inner = faiss.IndexIVFPQ(quantizer, spec.dim, spec.nlist, spec.pq_m, 8, faiss.METRIC_INNER_PRODUCT)
-        else:
-            inner = faiss.IndexIVFFlat(quantizer, spec.dim, spec.nlist, faiss.METRIC_INNER_PRODUCT)
-        inner.own_fields = True
-        quantizer.this.disown()
-        inner.nprobe = spec.nprobe
-        if len(reduced) < spec.nlist:
-            raise InputError(f"an IVF index with {spec.nlist} lists needs at least that many descriptors, got {len(reduced)}")
-        rng = np.random.default_rng(seed)
-        take = min(len(reduced), 50 * spec.nlist)  # k-means wants ~39+ points per list; more adds little
-        inner.train(reduced[np.sort(rng.choice(len(reduced), take, replace=False))])
-    else:
-        inner = faiss.IndexFlatIP(spec.dim)
+    inner = train_inner(spec, reduced, seed)
     if len(reduced):
         inner.add(reduced)
+    return assemble_compact(spec, pca, inner)
+
+
+def reduce_descriptors(pca, descriptors: np.ndarray) -> np.ndarray:
+    """What a compact index stores of ``descriptors``: the PCA-reduced, L2-normalised rows."""
+    return normalise(pca.apply(normalise(descriptors)))
+
+
+def train_inner(spec: IndexSpec, reduced: np.ndarray, seed: int = 0):
+    """The inner index of a compact ``spec`` (IVF lists trained on ``reduced`` when it has any), empty."""
+    faiss = _faiss()
+    if not spec.nlist:
+        return faiss.IndexFlatIP(spec.dim)
+    quantizer = faiss.IndexFlatIP(spec.dim)
+    if spec.pq_m:
+        inner = faiss.IndexIVFPQ(quantizer, spec.dim, spec.nlist, spec.pq_m, 8, faiss.METRIC_INNER_PRODUCT)
+    else:
+        inner = faiss.IndexIVFFlat(quantizer, spec.dim, spec.nlist, faiss.METRIC_INNER_PRODUCT)
+    inner.own_fields = True
+    quantizer.this.disown()
+    inner.nprobe = spec.nprobe
+    if len(reduced) < spec.nlist:
+        raise InputError(f"an IVF index with {spec.nlist} lists needs at least that many descriptors, got {len(reduced)}")
+    rng = np.random.default_rng(seed)
+    take = min(len(reduced), 50 * spec.nlist)  # k-means wants ~39+ points per list; more adds little
+    inner.train(reduced[np.sort(rng.choice(len(reduced), take, replace=False))])
+    return inner
+
+
+def assemble_compact(spec: IndexSpec, pca, inner):
+    """``IndexPreTransform(pca -> L2 normalisation -> inner)`` owning its parts."""
+    faiss = _faiss()
     norm = faiss.NormalizationTransform(spec.dim, 2.0)
     index = faiss.IndexPreTransform(inner)
     index.prepend_transform(norm)

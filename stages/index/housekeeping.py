@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 
 from schemas.errors import InputError
-from schemas.map import DESCRIPTORS_NAME, MapManifest
+from schemas.map import MapManifest
 from stages.index.locks import publish_lock, try_exclusive
 from stages.index.store import current_version, list_versions, read_manifest
 from stages.io.atomic import fsync_dir, temp_prefix
@@ -32,10 +32,9 @@ class DriveRows:
 
 def drive_rows(version_dir: Path, manifest: MapManifest) -> list[DriveRows]:
     """Per-drive counts and stamp ranges read from the version's descriptors (drive, keyframe, stamp)."""
-    from stages.index.loaded import read_descriptors_meta
+    from stages.index.layout import read_rows
 
-    t = read_descriptors_meta(Path(version_dir) / manifest.files.get("descriptors", DESCRIPTORS_NAME),
-                              ["drive", "keyframe_index", "stamp_ns"]).to_pydict()
+    t = read_rows(Path(version_dir), manifest, ["drive", "keyframe_index", "stamp_ns"]).to_pydict()
     drive = np.asarray(t["drive"], dtype=object)
     kf = np.asarray(t["keyframe_index"], np.int64)
     stamp = np.asarray(t["stamp_ns"], np.int64)

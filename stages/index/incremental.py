@@ -3,8 +3,8 @@
 A drive's rows are reusable from the version a build starts from (its *parent*, what CURRENT named) when
 the drive's *reuse key* is unchanged: sha256 over the model checksum, the drive's shard-set manifest hash
 and the render request (everything that decides how its rows are made: FoV, view yaws, batch size...).
-Reused rows are copied from the parent's descriptors.parquet as Arrow arrays, every column byte for byte,
-only ``keyframe_id`` renumbered; how rows are made (views per keyframe, poses) is not this module's concern.
+A reused drive's rows file is the parent's (a hard link, :mod:`stages.index.version_writer`); from a
+pre-3.0 parent its rows are read here (:meth:`Reuse._read_drive`) and copied, every column as stored.
 
 Rows are always laid out drive by drive in name order, and each new drive is encoded in batches of its
 own keyframes only, so a batch never spans two drives: an incremental version and a full rebuild of the
@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import hashlib
 import json
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -28,28 +28,19 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from schemas.errors import InputError
-from schemas.map import DESCRIPTORS_NAME, INDEX_NAME, IndexSpec, MapManifest
-from stages.index.faiss_index import load_index, normalise
+from schemas.map import DESCRIPTORS_NAME, INDEX_NAME, IndexSpec, MapManifest, check_member_name
+from stages.index.faiss_index import load_index
 from stages.index.locks import ReaderLease
 
 RETRAIN_GROWTH_FACTOR = 2.0  # retrain PCA / IVF once the map is 2x (or 1/2) the size they were trained at
 REUSE_KEY_VERSION = 1
-COPY_ROWS = 4096  # reused rows are written in row groups of up to about this many rows
+COPY_ROWS = 4096  # rows copied from a pre-3.0 parent are written in row groups of up to about this many rows
 
 
 def drive_reuse_key(model_checksum: str, shard_set_sha256: str, render: dict[str, Any]) -> str:
     """sha256 over everything one drive's descriptor rows depend on."""
     doc = {"v": REUSE_KEY_VERSION, "model": model_checksum, "shards": shard_set_sha256, "render": render}
     return hashlib.sha256(json.dumps(doc, sort_keys=True, default=str).encode()).hexdigest()
-
-
-@dataclass
-class ReusedRows:
-    """One drive's rows copied from the parent version (a batch of :meth:`Reuse.batches`)."""
-
-    drive: str
-    table: pa.Table
-    first: bool  # the drive's first chunk
 
 
 @dataclass
@@ -64,19 +55,10 @@ class Reuse:
     _pf: Any = None
     _starts: Any = None
 
-    def batches(self, drives: Iterable[Any], encode: Callable[[list[Any]], Iterator[tuple[Any, Any]]]) -> Iterator[Any]:
-        """For each shard set (sorted by drive): its reused rows (:class:`ReusedRows` chunks) or ``encode([s])``."""
-        for s in sorted(drives, key=lambda s: s.drive):
-            if s.drive in self.drives:
-                for i, table in enumerate(self._read_drive(s.drive)):
-                    yield ReusedRows(s.drive, table, i == 0), None
-            else:
-                yield from encode([s])
-
     def _read_drive(self, drive: str) -> Iterator[pa.Table]:
-        """The parent's rows of ``drive`` in stored order, one parent row group (or part of one) at a time."""
+        """A pre-3.0 parent's rows of ``drive`` in stored order, one parent row group (or part of one) at a time."""
         if self._pf is None:  # footer, row-group starts and drive ranges read once per build
-            self._pf = pq.ParquetFile(self.parent_dir / DESCRIPTORS_NAME)
+            self._pf = pq.ParquetFile(self.parent_dir / self.parent.files.get("descriptors", DESCRIPTORS_NAME))
             sizes = [self._pf.metadata.row_group(g).num_rows for g in range(self._pf.num_row_groups)]
             self._starts = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
             names = np.asarray(self._pf.read(columns=["drive"]).column("drive").to_pylist(), dtype=object)
@@ -117,21 +99,6 @@ def plan_reuse(parent_dir: Path | None, parent: MapManifest | None, keys: dict[s
     return Reuse(parent_dir=Path(parent_dir), parent=parent, drives=same, lease=lease)
 
 
-def copy_reused(writer: pq.ParquetWriter, rows: ReusedRows, first_id: int, schema: pa.Schema, sink) -> int:
-    """Write ``rows`` with keyframe ids from ``first_id``; feed their descriptors to ``sink.add``; return the count."""
-    table = rows.table
-    n = table.num_rows
-    ids = pa.array(np.arange(first_id, first_id + n, dtype=np.int64))
-    table = table.set_column(table.schema.get_field_index("keyframe_id"), schema.field("keyframe_id"), ids)
-    table = table.cast(schema) if table.schema != schema else table
-    writer.write_table(table)
-    col = table.column("descriptor").combine_chunks()
-    dim = col.type.list_size
-    if sink is not None:
-        sink.add(np.asarray(col.values.to_numpy(zero_copy_only=False), dtype=np.float32).reshape(-1, dim))
-    return n
-
-
 @dataclass
 class TrainedIndex:
     """The compact index's trained parts a new version uses, and where they come from."""
@@ -160,23 +127,10 @@ def plan_trained_index(spec: IndexSpec, n_rows: int, model_checksum: str, reuse:
         return fresh
     import faiss
 
-    index = load_index(reuse.parent_dir / INDEX_NAME, old)
-    index.reset()  # keeps the trained transform and centroids, drops the vectors
+    index = load_index(reuse.parent_dir / check_member_name(p.files.get("index", INDEX_NAME), str(reuse.parent_dir)), old)
+    index.reset()  # keeps the trained transform and centroids, drops the vectors (a 3.0 one holds none)
     by = getattr(p, "index_trained_by", "") or p.version
     return TrainedIndex(old, index, by, trained_n) if isinstance(index, faiss.IndexPreTransform) else fresh
-
-
-def refill_compact(index, chunks: Iterable[np.ndarray]):
-    """Add descriptor chunks to an emptied compact index the way :func:`build_compact` adds them."""
-    import faiss
-
-    pca = faiss.downcast_VectorTransform(index.chain.at(0))
-    inner = faiss.downcast_index(index.index)
-    for c in chunks:
-        if len(c):
-            inner.add(normalise(pca.apply(normalise(c))))
-    index.ntotal = inner.ntotal
-    return index
 
 
 def drive_added(parent: MapManifest | None, reused: set[str], drives: list[str], version: str, created_utc: str) -> dict[str, dict]:

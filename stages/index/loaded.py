@@ -5,15 +5,13 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import pyarrow.parquet as pq
 
 from schemas.errors import InputError
-from schemas.map import DESCRIPTORS_CONTRACT, IndexSpec, MapManifest, check_member_name
-from schemas.versioning import read_metadata_version
-from stages.index.faiss_index import load_index, search
+from schemas.map import IndexSpec, MapManifest
+from stages.index.faiss_index import search
+from stages.index.layout import open_index, read_rows, read_table, verify_files
 from stages.index.locks import ReaderLease
 from stages.index.store import read_manifest
-from stages.io.atomic import sha256_file
 
 _META = ["keyframe_id", "drive", "keyframe_index", "stamp_ns", "x", "y", "z", "qx", "qy", "qz", "qw"]
 
@@ -48,15 +46,8 @@ class LoadedMap:
 
 
 def read_descriptors_meta(path: Path, columns: list[str] | None = None):
-    """Read descriptors.parquet (checked contract); ``columns`` None reads descriptors too."""
-    try:
-        pf = pq.ParquetFile(path)
-    except (OSError, Exception) as exc:  # pyarrow raises ArrowInvalid / OSError
-        raise InputError(f"{path}: not a readable descriptors Parquet ({type(exc).__name__}); rebuild the map") from None
-    read_metadata_version(pf.schema_arrow.metadata, DESCRIPTORS_CONTRACT, str(path))
-    if columns is not None:  # columns a 1.x file predates (view_yaw_deg) are left out; LoadedMap defaults them
-        columns = [c for c in columns if c in pf.schema_arrow.names]
-    return pf.read(columns=columns)
+    """Read one descriptors Parquet (checked contract); ``columns`` None reads descriptors too."""
+    return read_table(path, columns)
 
 
 def open_map(version_dir: Path, verify: bool = True) -> LoadedMap:
@@ -69,19 +60,14 @@ def open_map(version_dir: Path, verify: bool = True) -> LoadedMap:
     lease = ReaderLease(version_dir)
     manifest = read_manifest(version_dir)
     where = str(version_dir / "manifest.json")
-    desc_path = version_dir / check_member_name(manifest.files.get("descriptors", ""), where)
-    index_path = version_dir / check_member_name(manifest.files.get("index", ""), where)
     if verify:
-        for p in (desc_path, index_path):
-            want = manifest.sha256.get(p.name)
-            if want and (not p.is_file() or sha256_file(p) != want):
-                raise InputError(f"{p}: content does not match the map manifest (sha256); the map is corrupt, rebuild it")
+        verify_files(version_dir, manifest)
     try:
         spec = IndexSpec(**manifest.index)
     except TypeError:
         raise InputError(f"{where}: unreadable index spec {manifest.index!r}; rebuild the map") from None
-    index = load_index(index_path, spec)
-    table = read_descriptors_meta(desc_path, _META + ["view_yaw_deg"])
+    index = open_index(version_dir, manifest, spec)
+    table = read_rows(version_dir, manifest, _META + ["view_yaw_deg"])
     if table.num_rows != manifest.keyframe_count or index.ntotal != manifest.keyframe_count:
         raise InputError(f"{version_dir}: {table.num_rows} descriptor rows / {index.ntotal} indexed vs {manifest.keyframe_count} in the manifest; rebuild the map")
     cols = table.to_pydict()

@@ -32,7 +32,9 @@ def test_build_map_and_localize_ray_equal_local(env, run_cli, ray_ex):
         code, out, err = run_cli("localize", log, "--workspace", root / name, "--out", root / f"{name}.parquet", *extra)
         assert code == 0, err
     v_local, v_ray = root / "local/maps/default/v0001", root / "ray/maps/default/v0001"
-    for f in ("descriptors.parquet", "index.faiss"):
+    files = sorted(p.name for p in v_local.iterdir() if p.name != "manifest.json")
+    assert files == sorted(p.name for p in v_ray.iterdir() if p.name != "manifest.json") and files
+    for f in files:
         assert sha256_file(v_local / f) == sha256_file(v_ray / f), f
     t_local, t_ray = pq.read_table(root / "local.parquet"), pq.read_table(root / "ray.parquet")
     assert t_local.num_rows == 21

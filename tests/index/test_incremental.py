@@ -10,12 +10,12 @@ import textwrap
 from pathlib import Path
 
 import numpy as np
-import pyarrow.parquet as pq
 import pytest
 
 from schemas.errors import ConfigError, InputError, WorkspaceError
 from stages.index.build import build_map, open_shard_set
 from stages.index.housekeeping import prune_versions
+from stages.index.layout import read_rows
 from stages.index.loaded import open_map
 from stages.index.store import current_version, list_versions, read_manifest
 from tests.index.map_fixtures import place_depth, tiny_model, write_drive
@@ -45,8 +45,8 @@ def _cli(root: Path, *args: str, capsys=None):
 
 
 def _rows(version_dir: Path) -> dict[str, object]:
-    """descriptors.parquet as {drive: table without keyframe_id}."""
-    t = pq.read_table(version_dir / "descriptors.parquet")
+    """The version's rows as {drive: table without keyframe_id}."""
+    t = read_rows(version_dir, read_manifest(version_dir))
     drives = np.asarray(t.column("drive").to_pylist())
     return {d: t.filter(drives == d).drop(["keyframe_id"]) for d in sorted(set(drives))}
 
@@ -90,8 +90,14 @@ def test_add_copies_rows_byte_for_byte_and_rebuild_gives_the_same_bytes(ws, caps
     r1, r2 = _rows(v1), _rows(v2)
     for d in ("a", "b"):  # every column but the renumbered keyframe_id is the same bytes
         assert r2[d].equals(r1[d])
-    ids = pq.read_table(v2 / "descriptors.parquet").column("keyframe_id").to_pylist()
+    ids = read_rows(v2, m2).column("keyframe_id").to_pylist()
     assert ids == list(range(2 * 24))
+    # a reused drive's rows file is the parent's file itself (a hard link): nothing of it was written
+    for d in ("a", "b"):
+        assert os.stat(v2 / f"rows-{d}.parquet").st_ino == os.stat(v1 / f"rows-{d}.parquet").st_ino
+        assert m2.sha256[f"rows-{d}.parquet"] == read_manifest(v1).sha256[f"rows-{d}.parquet"]
+    assert os.stat(v2 / "rows-c.parquet").st_nlink == 1
+    assert sorted(p.name for p in v2.iterdir()) == ["manifest.json", "rows-a.parquet", "rows-b.parquet", "rows-c.parquet"]
     # a full rebuild of the same inputs publishes a new version holding identical descriptor bytes
     code, out, err = _cli(ws, "--name", "city", "--rebuild", capsys=capsys)
     assert code == 0, err
@@ -102,7 +108,9 @@ def test_add_copies_rows_byte_for_byte_and_rebuild_gives_the_same_bytes(ws, caps
         assert r3[d].equals(r2[d])
         assert r3[d].column("descriptor").combine_chunks().values.to_numpy().tobytes() == \
             r2[d].column("descriptor").combine_chunks().values.to_numpy().tobytes()
-    assert (maps / "v0003" / "index.faiss").read_bytes() == (v2 / "index.faiss").read_bytes()
+    for d in ("a", "b", "c"):  # the rebuild's files (encoded afresh, not linked) hold the incremental's bytes
+        assert os.stat(maps / "v0003" / f"rows-{d}.parquet").st_nlink == 1
+        assert (maps / "v0003" / f"rows-{d}.parquet").read_bytes() == (v2 / f"rows-{d}.parquet").read_bytes()
     lm = open_map(maps / "v0003")
     q = _enc(ws).encode_depth(np.stack([place_depth(p) for p in (3, 22, 45)]))
     # two views a keyframe (rows 2k: yaw 0, 2k + 1: yaw 180): a rows 0-19, b 20-31, c 32-47

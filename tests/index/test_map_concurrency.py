@@ -176,8 +176,11 @@ class _Builder:
         self.p.wait(timeout=60)
 
 
-def _files(version_dir: Path) -> tuple[bytes, bytes]:
-    return (version_dir / "descriptors.parquet").read_bytes(), (version_dir / "index.faiss").read_bytes()
+def _files(version_dir: Path) -> dict[str, bytes]:
+    """Every file of a version but its manifest (which carries the time it was made): rows, index, codes."""
+    files = {p.name: p.read_bytes() for p in version_dir.iterdir() if p.name != "manifest.json"}
+    assert set(files) == {"index.faiss", *(f"{kind}-{d}.parquet" for kind in ("rows", "codes") for d in "abcd")}
+    return files
 
 
 @pytest.mark.slow

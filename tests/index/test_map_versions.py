@@ -15,6 +15,7 @@ import pytest
 
 from schemas.errors import InputError, WorkspaceError
 from stages.index.build import build_map, open_shard_set
+from stages.index.layout import read_rows
 from stages.index.loaded import open_map, read_descriptors_meta
 from stages.index.store import current_version, list_versions, resolve
 from tests.index.map_fixtures import place_depth, tiny_model, write_drive
@@ -61,12 +62,13 @@ def test_versions_fingerprint_and_contents(ws):
     assert m.index["kind"] == "flat" and m.world_frame == "map"
     lm = open_map(folder)
     np.testing.assert_allclose(lm.positions[:, 0], [5.0 * p for p in list(range(12)) + list(range(20, 26))])
-    table = read_descriptors_meta(folder / "descriptors.parquet")
+    table = read_rows(folder, m)
     d = np.asarray(table.column("descriptor").to_pylist(), np.float32)
+    assert read_descriptors_meta(folder / "rows-d1.parquet").num_rows == 6 == m.drive_rows["d1"]
     np.testing.assert_allclose(np.linalg.norm(d, axis=1), 1.0, atol=1e-5)
     scores, ids = lm.search(d, 1)
     assert np.array_equal(ids[:, 0], np.arange(18))  # each keyframe finds itself
-    assert pq.ParquetFile(folder / "descriptors.parquet").schema_arrow.metadata[b"modalink.schema"] == b"modalink.descriptors"
+    assert pq.ParquetFile(folder / "rows-d0.parquet").schema_arrow.metadata[b"modalink.schema"] == b"modalink.descriptors"
     # an explicit older version resolves too; the switch back to old inputs reuses v0001
     assert resolve(ws / "maps", "default@v0001")[1].model_name == "m0"
     back = _build(ws)
@@ -159,7 +161,7 @@ def test_manifests_cannot_point_outside_their_folder(ws, tmp_path):
     shutil.copytree(src, evil / "v0001")
     (evil / "CURRENT").write_text("v0001\n")
     m = json.loads((evil / "v0001" / "manifest.json").read_text())
-    m["files"]["index"] = "../../../etc/passwd"
+    m["drive_files"]["d0"] = "../../../etc/passwd"
     (evil / "v0001" / "manifest.json").write_text(json.dumps(m))
     with pytest.raises(InputError, match=r"file name '\.\./\.\./\.\./etc/passwd' in the manifest points outside the map folder"):
         open_map(evil / "v0001")
@@ -175,6 +177,6 @@ def test_manifests_cannot_point_outside_their_folder(ws, tmp_path):
     # a swapped file is caught by the manifest's sha256
     good = tmp_path / "maps" / "good"
     shutil.copytree(src, good / "v0001")
-    (good / "v0001" / "index.faiss").write_bytes((good / "v0001" / "index.faiss").read_bytes()[:-8] + b"\0" * 8)
+    (good / "v0001" / "rows-d0.parquet").write_bytes((good / "v0001" / "rows-d0.parquet").read_bytes()[:-8] + b"\0" * 8)
     with pytest.raises(InputError, match=r"content does not match the map manifest \(sha256\)"):
         open_map(good / "v0001")

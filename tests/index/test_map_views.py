@@ -65,7 +65,10 @@ def workspace(tmp_path_factory):
 
 def _table(root: Path, name: str, version: str):
     folder = root / "maps" / name / version
-    return pq.read_table(folder / "descriptors.parquet").to_pydict(), json.loads((folder / "manifest.json").read_text())
+    from stages.index.layout import read_rows
+    from stages.index.store import read_manifest
+
+    return read_rows(folder, read_manifest(folder)).to_pydict(), json.loads((folder / "manifest.json").read_text())
 
 
 def test_every_view_is_a_row_with_its_own_pose_and_descriptor(workspace):

@@ -7,7 +7,6 @@ import math
 from pathlib import Path
 
 import numpy as np
-import pyarrow.parquet as pq
 
 from pipeline.config import build_config
 from schemas.shard import MASK_MEASURED
@@ -102,7 +101,10 @@ def test_kitti_180_view_equals_an_independent_projection(kitti_drive, tmp_path):
     out = build_map([open_shard_set("k", res.shard_dir)], load_encoder(model), tmp_path / "maps" / "kv", map_name="kv",
                     model_name="m", view_yaws_deg=(0.0, 180.0))
     version = tmp_path / "maps" / "kv" / out.version
-    table = pq.read_table(version / "descriptors.parquet").to_pydict()
+    from stages.index.layout import read_rows
+    from stages.index.store import read_manifest
+
+    table = read_rows(version, read_manifest(version)).to_pydict()
     manifest = json.loads((version / "manifest.json").read_text())
     assert len(table["keyframe_id"]) == 2 * len(recs) and manifest["keyframe_count"] == 2 * len(recs)
     assert table["view_yaw_deg"][:4] == [0.0, 180.0, 0.0, 180.0]
