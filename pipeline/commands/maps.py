@@ -1,4 +1,4 @@
-"""`modalink maps list|show|diff|prune`: the workspace's versioned maps."""
+"""`modalink maps list|show|diff|prune|verify`: the workspace's versioned maps."""
 from __future__ import annotations
 
 import json
@@ -11,7 +11,7 @@ from pipeline.workspace import Workspace
 
 @click.group(name="maps")
 def command() -> None:
-    """List, show, compare and prune versioned maps."""
+    """List, show, compare, prune and verify versioned maps."""
 
 
 @command.command(name="list")
@@ -136,3 +136,21 @@ def prune_cmd(ui, workspace, name: str, keep: int, dry_run: bool) -> None:
     verb = "would remove" if dry_run else "removed"
     ui.info(f"map {name}: {verb} {', '.join(r.removed) or 'nothing'}; CURRENT {r.kept_current}"
             + (f"; kept in use: {', '.join(r.kept_in_use)}" if r.kept_in_use else ""))
+
+
+@command.command(name="verify")
+@workspace_option
+@click.argument("ref", metavar="NAME[@vNNNN]")
+@click.pass_obj
+def verify_cmd(ui, workspace, ref: str) -> None:
+    """Check every file of a map version (default: CURRENT) against its manifest's sha256, and open it."""
+    from stages.index.layout import verify_files
+    from stages.index.loaded import open_map
+    from stages.index.store import resolve
+
+    ws = Workspace.resolve(workspace)
+    folder, m = resolve(ws.maps_dir, ref)
+    checked = verify_files(folder, m)
+    lm = open_map(folder, verify=False)  # rows and index agree with the manifest's counts
+    ui.info(f"map {m.name} {m.version}: {checked} files match the manifest's sha256; {lm.index.ntotal} rows of "
+            f"{len(m.drives)} drive(s) indexed ({m.index.get('factory', m.index.get('kind'))})")

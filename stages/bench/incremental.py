@@ -215,5 +215,8 @@ def _compare(inc_dir: Path, reb_dir: Path, q_fleet, fleet_ids, q_new, k_new, n_f
 
 
 def _descriptor_bytes(version_dir: Path) -> bytes:
-    col = pq.read_table(version_dir / "descriptors.parquet", columns=["descriptor"]).column("descriptor").combine_chunks()
-    return col.values.to_numpy(zero_copy_only=False).tobytes()
+    from stages.index.layout import read_rows
+    from stages.index.store import read_manifest
+
+    col = read_rows(version_dir, read_manifest(version_dir), ["descriptor"]).column("descriptor").combine_chunks()
+    return col.flatten().to_numpy(zero_copy_only=False).tobytes()

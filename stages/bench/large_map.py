@@ -326,12 +326,12 @@ def load_real_map(version_dir: Path, query_shard_dirs: list[Path], model_path: P
     (the paper's same-traversal protocol: each keyframe's camera image against the depth map).
     """
     from stages.encoder.api import load_encoder
-    from stages.index.loaded import read_descriptors_meta
+    from stages.index.layout import read_rows
+    from stages.index.store import read_manifest
     from stages.shards.codec import decode_png
     from stages.shards.reader import iter_batches, list_parts
-    from schemas.map import DESCRIPTORS_NAME
 
-    t = read_descriptors_meta(Path(version_dir) / DESCRIPTORS_NAME, ["x", "y", "z", "descriptor", "drive"])
+    t = read_rows(Path(version_dir), read_manifest(Path(version_dir)), ["x", "y", "z", "descriptor", "drive"])
     dim = t.schema.field("descriptor").type.list_size
     map_desc = t.column("descriptor").combine_chunks().flatten().to_numpy().reshape(-1, dim).astype(np.float32)
     map_xyz = np.stack([t.column(c).to_numpy() for c in ("x", "y", "z")], axis=1)
