@@ -59,6 +59,26 @@ def map_inputs(ws: Workspace, map_name: str, drives: tuple[str, ...], add: tuple
     return MapInputs(out, model, index_kind, base)
 
 
+def open_input_sets(ws: Workspace, inputs: MapInputs, model_path: Path, verify_sha256: bool, rebuild: bool) -> list:
+    """The drives' shard sets; parts' sha256 are checked only for drives whose rows will be encoded.
+
+    A drive whose shard-set manifest and model are CURRENT's keeps its rows without reading a part, so
+    hashing its (image-heavy) parts would make adding one drive cost as much as reading the whole fleet.
+    """
+    from stages.index.build import open_shard_set
+    from stages.io.atomic import sha256_file
+
+    base = inputs.base
+    same_model = base is not None and not rebuild and sha256_file(model_path) == base.model_checksum
+    sets = []
+    for d in inputs.drives:
+        s = open_shard_set(d, ws.shard_dir(d), verify_sha256=False)
+        if verify_sha256 and not (same_model and base.shard_set_sha256.get(d) == s.sha256):
+            s = open_shard_set(d, ws.shard_dir(d), verify_sha256=True)
+        sets.append(s)
+    return sets
+
+
 def describe_result(map_dir: Path, version: str) -> str:
     """'3 drives, encoded: a (240 kf); reused: b, c; index trained by v0001' for the CLI's last line."""
     from stages.index.store import read_manifest

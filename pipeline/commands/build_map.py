@@ -51,23 +51,23 @@ def command(ui, workspace, drives, model, map_name, index_kind, no_verify, add_d
             executor, ray_address, workers, preset, config_path, overrides) -> None:
     """Publish maps/NAME/vNNNN: rows of drives unchanged since CURRENT are copied, others encoded (a no-op for the same inputs)."""
     from pipeline.executors.encode_tasks import executor_encoder
-    from stages.index.build import build_map, open_shard_set
+    from stages.index.build import build_map
 
     cfg = config_from_options(preset, config_path, overrides)
     ws = Workspace.resolve(workspace)
     check_name(map_name, "map")
-    from pipeline.map_inputs import describe_result, map_inputs
+    from pipeline.map_inputs import describe_result, map_inputs, open_input_sets
 
     inputs = map_inputs(ws, map_name, drives, add_drives, remove_drives, model, index_kind, rebuild)
-    sets = [open_shard_set(d, ws.shard_dir(d), verify_sha256=not no_verify) for d in inputs.drives]
+    model_path, model_name = resolve_model(ws, inputs.model)
+    sets = open_input_sets(ws, inputs, model_path, not no_verify, rebuild)
     for w in (w for s in sets for w in s.warnings):
         ui.warn(w)
-    model_path, model_name = resolve_model(ws, inputs.model)
     # --executor: each batch runs whole on one pool worker or Ray actor (same batches: same bytes).
     encoder, _ = click.get_current_context().with_resource(executor_encoder(model_path, executor, ray_address, workers))
-    from stages.shards.reader import read_meta
+    from stages.index.build import shard_rows
 
-    total = sum(read_meta(s.parts).num_rows for s in sets)
+    total = sum(shard_rows(s.parts) for s in sets)
     kind = inputs.index_kind or cfg.map.index
     from dataclasses import asdict
 

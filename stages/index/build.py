@@ -19,7 +19,7 @@ from stages.index.incremental import drive_added, drive_reuse_key, plan_reuse, p
 from stages.index.version_writer import Reservoir, write_compact, write_rows
 from stages.index.store import ANY_PARENT, PublishResult, base_version, fingerprint, publish_version
 from stages.index.view_render import EmptyShare, empty_view_warnings, fov_config, iter_view_batches
-from stages.shards.reader import read_meta
+from stages.shards.reader import open_part
 from stages.shards.verify import verify_shard_set
 
 SHARD_SET_MANIFEST = "manifest.json"
@@ -57,6 +57,13 @@ def open_shard_set(drive: str, folder: Path, verify_sha256: bool = True) -> Shar
     v = verify_shard_set(Path(folder), drive, check_sha256=verify_sha256)
     return ShardSet(drive=drive, folder=Path(folder), manifest=v.manifest, sha256=v.manifest_sha256,
                     parts=v.parts, warnings=v.warnings)
+
+
+def shard_rows(parts: list[Path]) -> int:
+    """Keyframes of a drive's shard parts, from their Parquet footers (no column is read)."""
+    if not parts:
+        raise InputError("no shard parts to read; run `modalink ingest` first")
+    return sum(open_part(p).metadata.num_rows for p in parts)
 
 
 def _config_dict(cfg: Any) -> dict[str, Any]:
@@ -126,7 +133,7 @@ def build_map(
     sets = sorted(sets, key=lambda s: s.drive)
     if not sets:
         raise InputError("no drives to map; ingest drives with `modalink ingest` first")
-    counts = {s.drive: read_meta(s.parts).num_rows for s in sets}
+    counts = {s.drive: shard_rows(s.parts) for s in sets}
     yaws = tuple(float(y) for y in view_yaws_deg)
     n_total = sum(counts.values()) * len(yaws)  # one row (faiss id) per keyframe view
     shard_fov = _shard_fov(sets, fov or {})

@@ -18,6 +18,7 @@ import json
 import os
 import re
 import shutil
+import stat
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -156,9 +157,14 @@ def find_version(map_dir: Path, fp: str) -> str | None:
 
 
 def fsync_tree(folder: Path) -> None:
-    """fsync every file in ``folder`` and the folder itself."""
+    """fsync every file in ``folder`` and the folder itself.
+
+    A file with several links is a published version's file linked into this one: its data was made
+    durable when that version was published, and the folder's fsync makes the new name durable, so it is
+    not fsynced again (hundreds of reused drives would cost seconds on a busy disk)."""
     for p in Path(folder).iterdir():
-        if p.is_file():
+        st = p.lstat()
+        if stat.S_ISREG(st.st_mode) and st.st_nlink == 1:
             with open(p, "rb") as fh:
                 os.fsync(fh.fileno())
     fsync_dir(Path(folder))

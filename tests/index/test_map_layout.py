@@ -209,3 +209,23 @@ def test_verify_catches_a_tampered_linked_file_and_missing_pieces(ws, capsys):
     with pytest.raises(InputError, match=r"rows-n\.parquet: missing; the map version is incomplete or damaged"):
         open_map(bad / "v0002", verify=False)
     assert v1.name == "v0001" and v2.name == "v0002"
+
+
+def test_add_drives_hashes_only_the_parts_it_encodes(ws, tmp_path, capsys):
+    root, _enc = ws
+    from pipeline.cli import main
+
+    w = tmp_path / "w"
+    shutil.copytree(root / "shards", w / "shards")
+    shutil.copytree(root / "models", w / "models")
+    run = ["build-map", "--workspace", str(w), "--name", "t", "--model", "m0"]
+    assert main([*run, "--drives", "a,b"]) == 0
+    part = sorted((w / "shards" / "a").glob("part-*.parquet"))[0]
+    data = bytearray(part.read_bytes())
+    data[len(data) // 3] ^= 0xFF  # same size: only the sha256 can tell
+    part.write_bytes(bytes(data))
+    capsys.readouterr()
+    assert main([*run, "--add-drives", "n"]) == 0  # a's rows are reused: its parts are not read
+    assert "encoded: n; reused: a, b" in capsys.readouterr().out
+    assert main([*run, "--rebuild"]) != 0  # re-encoding a reads its parts: the sha256 check refuses them
+    assert f"{part.name} has sha256 " in capsys.readouterr().err
