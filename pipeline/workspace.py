@@ -2,7 +2,7 @@
 
     <workspace>/shards/<drive_id>/part-NNNNN.parquet + manifest.json
     <workspace>/models/<name>/model.pt + manifest.json
-    <workspace>/maps/<name>/vNNNN/ (manifest.json, descriptors.parquet, index.faiss) + CURRENT
+    <workspace>/maps/<name>/vNNNN/ (manifest.json, rows-<drive>.parquet, compact: index.faiss + codes-<drive>.parquet) + CURRENT
     <workspace>/runs/                                    run manifests
 
 Chosen by ``--workspace DIR``, else ``$MODALINK_WORKSPACE``, else ``./modalink-workspace``.

@@ -7,11 +7,13 @@ images would take hours here. The synthetic encoder carries the real model's che
 version's build treats those drives as encoded by that model and copies their rows. The new drive
 (``n_new`` keyframes of 320x64 depth images with facade blocks) is encoded by the real tiny encoder.
 
-incremental_s   the real ``build_map`` of the next version (copy n_existing rows, encode n_new, index)
+incremental_s   the real ``build_map`` of the next version (link n_existing rows' drive files, encode n_new);
+                ``incremental_encode_s`` is the encoder's share of it
 rebuild_s       a real ``build_map(rebuild=True)`` of the same inputs with the existing drives' rows
                 produced by the synthetic encoder (its generation time subtracted), plus those rows'
                 encoding at the real encoder's rate measured in the same run on the new drive's
                 images. Placeholder images decode faster than real ones: the figure favours the rebuild.
+open_incremental_s  opening the incremental version for search (sha256 of every file, index built / filled).
 Search answers: flat -- the two maps' top-1 ids for every query (identical expected); compact -- recall@1
 of each (the incremental one keeps the parent's PCA / IVF, the rebuild trains afresh).
 """
@@ -120,6 +122,24 @@ class _SyntheticEncoder:
         return self.real.encode_rgb(rgb)
 
 
+class _TimedEncoder:
+    """The real encoder, timing its depth encoding (the part of an add that does not depend on the map)."""
+
+    def __init__(self, real):
+        self.real, self.encode_s = real, 0.0
+        self.checksum, self.descriptor_dim, self.config = real.checksum, real.descriptor_dim, real.config
+        self.precision = getattr(real, "precision", "fp32")
+
+    def encode_depth(self, depth_m: np.ndarray) -> np.ndarray:
+        t0 = time.perf_counter()
+        out = self.real.encode_depth(depth_m)
+        self.encode_s += time.perf_counter() - t0
+        return out
+
+    def encode_rgb(self, rgb: np.ndarray) -> np.ndarray:
+        return self.real.encode_rgb(rgb)
+
+
 def _workspace(work: Path, n_existing: int, n_new: int, drive_len: int):
     shards = work / "shards"
     write_records(shards / "new", [_record("new", k, _facades(k), 1e4) for k in range(n_new)], rows_per_part=64)
@@ -177,8 +197,9 @@ def bench_incremental(work_dir: Path = Path("bench-out/incremental"), n_existing
         common = {"map_name": kind, "model_name": "tiny", "index_kind": kind, "batch_size": batch_size}
         build_map(fleet, _SyntheticEncoder(real, places, n_fleet), maps / kind, **common)
         say(f"{kind}: adding the {n_new}-keyframe drive")
+        timed = _TimedEncoder(real)
         t0 = time.perf_counter()
-        inc = build_map(fleet + [new], real, maps / kind, **common)
+        inc = build_map(fleet + [new], timed, maps / kind, **common)
         inc_s = time.perf_counter() - t0
         say(f"{kind}: full rebuild of the same inputs")
         synth = _SyntheticEncoder(real, places, n_fleet)
@@ -187,7 +208,8 @@ def bench_incremental(work_dir: Path = Path("bench-out/incremental"), n_existing
         rebuild_pipeline_s = time.perf_counter() - t0 - synth.gen_s
         rebuild_s = rebuild_pipeline_s + n_fleet / rate
         out[kind] = _compare(maps / kind / inc.version, maps / kind / reb.version, q_fleet, fleet_ids, q_new, k_new, n_fleet, drive_len)
-        out[kind].update({"incremental_s": round(inc_s, 2), "rebuild_s": round(rebuild_s, 1),
+        out[kind].update({"incremental_s": round(inc_s, 2), "incremental_encode_s": round(timed.encode_s, 2),
+                          "rebuild_s": round(rebuild_s, 1),
                           "rebuild_measured_part_s": round(rebuild_pipeline_s, 2),
                           "rebuild_existing_encode_s": round(n_fleet / rate, 1), "speedup": round(rebuild_s / inc_s, 1)})
     shutil.rmtree(work, ignore_errors=True)
@@ -196,11 +218,14 @@ def bench_incremental(work_dir: Path = Path("bench-out/incremental"), n_existing
 
 def _compare(inc_dir: Path, reb_dir: Path, q_fleet, fleet_ids, q_new, k_new, n_fleet: int, drive_len: int) -> dict[str, Any]:
     """Search answers of the incremental and the rebuilt version on the same queries."""
-    a, b = open_map(inc_dir), open_map(reb_dir)
+    t0 = time.perf_counter()
+    a = open_map(inc_dir)  # what localize pays: verify every file's sha256, build / fill the index
+    open_s = time.perf_counter() - t0
+    b = open_map(reb_dir)
     same_rows = _descriptor_bytes(inc_dir) == _descriptor_bytes(reb_dir)
     res = {"version_incremental": inc_dir.name, "version_rebuild": reb_dir.name, "descriptors_identical": same_rows,
            "index_trained_by": {"incremental": a.manifest.index_trained_by, "rebuild": b.manifest.index_trained_by},
-           "factory": a.spec.factory}
+           "factory": a.spec.factory, "open_incremental_s": round(open_s, 2)}
     q = np.concatenate([q_fleet, q_new])
     truth = np.concatenate([fleet_ids, n_fleet + k_new])
     ids_a, ids_b = a.search(q, 1)[1][:, 0], b.search(q, 1)[1][:, 0]
