@@ -229,3 +229,23 @@ def test_add_drives_hashes_only_the_parts_it_encodes(ws, tmp_path, capsys):
     assert "encoded: n; reused: a, b" in capsys.readouterr().out
     assert main([*run, "--rebuild"]) != 0  # re-encoding a reads its parts: the sha256 check refuses them
     assert f"{part.name} has sha256 " in capsys.readouterr().err
+
+
+def test_without_hard_links_the_parents_files_are_copied(ws, monkeypatch):
+    root, enc = ws
+    import errno
+
+    import stages.index.version_writer as vw
+
+    v1 = _build(root, enc, "nolink", ["a", "b"], index_kind="compact", compact_dim=8)
+
+    def refuse(src, dst):
+        raise OSError(errno.EXDEV, "Invalid cross-device link")
+
+    monkeypatch.setattr(vw.os, "link", refuse)
+    v2 = _build(root, enc, "nolink", ["a", "b", "n"], index_kind="compact", compact_dim=8)
+    for name in ("rows-a.parquet", "rows-b.parquet", "codes-a.parquet", "index.faiss"):
+        assert os.stat(v2 / name).st_ino != os.stat(v1 / name).st_ino
+        assert (v2 / name).read_bytes() == (v1 / name).read_bytes()
+    lm = open_map(v2)  # the copies verify against the parent's sha256
+    assert lm.index.ntotal == 28 and lm.manifest.reused_drives == ["a", "b"]

@@ -19,6 +19,7 @@ from stages.index.faiss_index import (
     spec_dict,
 )
 from stages.index.geometry import pose_columns
+from stages.index.layout import read_rows
 from stages.index.store import publish_version, read_manifest
 from stages.io.atomic import sha256_file
 
@@ -35,7 +36,7 @@ def add_back_views(version_dir: Path, encoder, back_depth_m: list[np.ndarray] | 
     """
     version_dir = Path(version_dir)
     m = read_manifest(version_dir)
-    table = pq.read_table(version_dir / DESCRIPTORS_NAME)
+    table = read_rows(version_dir, m)
     if "view_yaw_deg" in table.column_names:
         table = table.filter(pc.equal(table.column("view_yaw_deg"), 0.0))
     src = table.to_pydict()
@@ -70,6 +71,9 @@ def add_back_views(version_dir: Path, encoder, back_depth_m: list[np.ndarray] | 
         doc = {**m.to_dict(), "version": version, "keyframe_count": rows, "view_yaws_deg": yaws,
                "index": spec_dict(spec), "fingerprint": f"{m.fingerprint}-{tag}",
                "view_empty_fraction": empty_fraction or {},
+               # the pre-3.0 layout (one descriptors file, the whole index): localize reads both layouts
+               "drive_files": {}, "drive_rows": {}, "code_files": {},
+               "files": {"descriptors": DESCRIPTORS_NAME, "index": INDEX_NAME},
                "sha256": {DESCRIPTORS_NAME: sha256_file(tmp / DESCRIPTORS_NAME), INDEX_NAME: sha256_file(tmp / INDEX_NAME)}}
         (tmp / MANIFEST_NAME).write_text(json.dumps(doc, indent=2, sort_keys=True) + "\n")
 
