@@ -98,3 +98,12 @@ def manifest_parts(paths: list[Path]) -> list[dict]:
 
     return [{"name": p.name, "rows": pq.read_metadata(p).num_rows, "size": p.stat().st_size,
              "sha256": hashlib.sha256(p.read_bytes()).hexdigest()} for p in paths]
+
+
+def workspace_of_drives(root: Path, drives: dict[str, list[int]], model_seeds: tuple[int, ...] = (0,)) -> Path:
+    """A workspace with one shard set per drive (its keyframes at ``places``) and untrained models m0, m1, ..."""
+    for d, places in drives.items():
+        write_drive(root / "shards", d, places)
+    for n, seed in enumerate(model_seeds):
+        tiny_model(root / "models" / f"m{n}" / "model.pt", seed=seed)
+    return root

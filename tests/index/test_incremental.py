@@ -18,7 +18,7 @@ from stages.index.housekeeping import prune_versions
 from stages.index.layout import read_rows
 from stages.index.loaded import open_map
 from stages.index.store import current_version, list_versions, read_manifest
-from tests.index.map_fixtures import place_depth, tiny_model, write_drive
+from tests.index.map_fixtures import place_depth, workspace_of_drives, write_drive
 
 REPO = Path(__file__).resolve().parents[2]
 DRIVES = {"a": list(range(10)), "b": list(range(20, 26)), "c": list(range(40, 48))}
@@ -26,12 +26,7 @@ DRIVES = {"a": list(range(10)), "b": list(range(20, 26)), "c": list(range(40, 48
 
 @pytest.fixture(scope="module")
 def ws(tmp_path_factory):
-    root = tmp_path_factory.mktemp("inc")
-    for d, places in DRIVES.items():
-        write_drive(root / "shards", d, places)
-    tiny_model(root / "models" / "m0" / "model.pt", seed=0)
-    tiny_model(root / "models" / "m1" / "model.pt", seed=1)
-    return root
+    return workspace_of_drives(tmp_path_factory.mktemp("inc"), DRIVES, model_seeds=(0, 1))
 
 
 def _cli(root: Path, *args: str, capsys=None):

@@ -20,17 +20,14 @@ from stages.index.loaded import open_map
 from stages.index.store import read_manifest
 from stages.index.version_writer import drive_codes
 from stages.io.atomic import sha256_file
-from tests.index.map_fixtures import place_depth, tiny_model, write_drive
+from tests.index.map_fixtures import place_depth, workspace_of_drives
 
 DRIVES = {"a": list(range(12)), "b": list(range(20, 32)), "c": list(range(40, 52)), "n": list(range(60, 64))}
 
 
 @pytest.fixture(scope="module")
 def ws(tmp_path_factory):
-    root = tmp_path_factory.mktemp("layout")
-    for d, places in DRIVES.items():
-        write_drive(root / "shards", d, places)
-    tiny_model(root / "models" / "m0" / "model.pt", seed=0)
+    root = workspace_of_drives(tmp_path_factory.mktemp("layout"), DRIVES)
     from stages.encoder.api import load_encoder
 
     return root, load_encoder(root / "models" / "m0" / "model.pt")
