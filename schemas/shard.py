@@ -84,10 +84,11 @@ def scan_unit_for(max_range_m: float) -> float:
     return max(float(max_range_m), 1.0) / 65535.0
 
 
-# Rows per Parquet row group: ~64 keyframes (a few MB) keeps streaming reads bounded in memory.
-ROWS_PER_ROW_GROUP = 64
-# Rows per part: ingest holds a part's rows until it is written (~2.5 MB each in memory at the paper's
-# 800x128 with the frustum cloud), so 128 rows keep ingest's peak RSS near 0.6 GB whatever the drive's length.
+# Rows per Parquet row group: 16 keyframes (~20 MB at the paper preset) keeps streaming reads bounded in memory,
+# and ingest writes each group while the next keyframes are transformed (only the last one is left at the end).
+ROWS_PER_ROW_GROUP = 16
+# Rows per part: the unit of an interrupted ingest's resume and of shard verification (a part appears only
+# when complete); ingest holds at most one row group of rows in memory, whatever the drive's length.
 ROWS_PER_PART = 128
 
 

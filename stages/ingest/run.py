@@ -247,7 +247,7 @@ class _Parts:
             return
         self.sink.add_row(row)
         self.written += 1
-        if len(self.sink.rows) >= self.rows_per_part:
+        if self.sink.rows_in_part >= self.rows_per_part:
             self.sink.flush()
             self.progress["parts"].append({"plan_end": k + 1, "empty_clouds": self.empty_clouds})
             write_json_atomic(self.shard_dir / PROGRESS, self.progress)
@@ -324,8 +324,10 @@ def _write_planned(log_path: Path, shard_dir: Path, cfg: ModalinkConfig, drive_i
         try:
             for k, row in _keyframe_rows(frames, start, plan, index, cfg, drive_id, log_path, parts.written, on_keyframe):
                 parts.add(k, row)
-        except InputError as exc:
-            if str(log_path) not in str(exc) and not str(exc).startswith(f"{log_path.name}: "):  # a reader's own error names the file
+        except BaseException as exc:
+            parts.sink.abort()  # the part in progress is not complete: only ended parts are resumed
+            if isinstance(exc, InputError) and str(log_path) not in str(exc) \
+                    and not str(exc).startswith(f"{log_path.name}: "):  # a reader's own error names the file
                 raise type(exc)(f"{log_path}: {exc}") from None  # a frame's error names its topic and time only
             raise
         parts.sink.close()

@@ -51,53 +51,105 @@ def part_name(part_index: int) -> str:
     return f"part-{part_index:05d}.parquet"
 
 
+_PART_OPTIONS = dict(
+    compression="zstd",
+    use_dictionary=["drive_id", "world_frame", "source", "camera_topic", "lidar_topic"],
+    write_statistics=["drive_id", "keyframe_index", "stamp_ns"],
+    write_page_checksum=True,  # readers verify each page's CRC: a flipped bit is named, not decoded
+)
+
+
+class _OpenPart:
+    """A part being written: a temp file beside its final name, one row group appended at a time;
+    ``close`` makes it durable and renames it into place, ``abort`` removes it."""
+
+    def __init__(self, path: Path):
+        self._atomic = atomic_path(path)
+        self._writer = pq.ParquetWriter(self._atomic.__enter__(), SHARD_SCHEMA, **_PART_OPTIONS)
+
+    def write_group(self, rows: list[dict]) -> None:
+        self._writer.write_table(pa.Table.from_pylist(rows, schema=SHARD_SCHEMA))
+
+    def close(self) -> None:
+        self._writer.close()
+        self._atomic.__exit__(None, None, None)
+
+    def abort(self) -> None:
+        self._writer.close()
+        err = RuntimeError("shard part aborted")
+        try:
+            self._atomic.__exit__(type(err), err, None)  # removes the temp file
+        except RuntimeError:
+            pass
+
+
 def write_part(path: Path, rows: list[dict]) -> None:
-    """Write one Parquet part (zstd, bounded row groups) atomically."""
-    table = pa.Table.from_pylist(rows, schema=SHARD_SCHEMA)
-    with atomic_path(path) as tmp:
-        pq.write_table(
-            table,
-            tmp,
-            compression="zstd",
-            row_group_size=ROWS_PER_ROW_GROUP,
-            use_dictionary=["drive_id", "world_frame", "source", "camera_topic", "lidar_topic"],
-            write_statistics=["drive_id", "keyframe_index", "stamp_ns"],
-            write_page_checksum=True,  # readers verify each page's CRC: a flipped bit is named, not decoded
-        )
+    """Write one Parquet part (zstd, row groups of ``ROWS_PER_ROW_GROUP``) atomically."""
+    part = _OpenPart(path)
+    try:
+        for i in range(0, len(rows), ROWS_PER_ROW_GROUP):
+            part.write_group(rows[i:i + ROWS_PER_ROW_GROUP])
+    except BaseException:
+        part.abort()
+        raise
+    part.close()
 
 
 class ShardSink:
-    """Buffers rows and flushes full parts; ``close()`` flushes the last one. Returns written paths."""
+    """Writes rows into parts of ``rows_per_part``; ``close()`` ends the last one. Returns written paths.
+
+    Each row group is written as soon as it is full, so encoding and compressing a part overlaps with
+    the work that produces its rows, and only the last row group is left for the part's end. A part
+    appears under its name only when complete.
+    """
 
     def __init__(self, folder: Path, rows_per_part: int = ROWS_PER_PART, first_part: int = 0):
         self.folder = Path(folder)
         self.rows_per_part = rows_per_part
         self.part_index = first_part
-        self.rows: list[dict] = []
+        self.rows_in_part = 0
+        self._group: list[dict] = []
+        self._open: _OpenPart | None = None
         self.paths: list[Path] = []
 
     def add(self, rec: KeyframeRecord) -> None:
-        """Add one keyframe; flushes a part when full."""
+        """Add one keyframe; ends a part when full."""
         self.add_row(record_to_row(rec))
 
     def add_row(self, row: dict) -> None:
-        """Add one already encoded row (see :func:`record_to_row`); flushes a part when full."""
-        self.rows.append(row)
-        if len(self.rows) >= self.rows_per_part:
+        """Add one already encoded row (see :func:`record_to_row`); ends a part when full."""
+        self._group.append(row)
+        self.rows_in_part += 1
+        if len(self._group) >= ROWS_PER_ROW_GROUP:
+            self._write_group()
+        if self.rows_in_part >= self.rows_per_part:
             self.flush()
 
+    def _write_group(self) -> None:
+        if self._open is None:
+            self._open = _OpenPart(self.folder / part_name(self.part_index))
+        self._open.write_group(self._group)
+        self._group = []
+
     def flush(self) -> None:
-        """Write buffered rows as the next part."""
-        if not self.rows:
+        """End the part being written (its last row group, then the file in place)."""
+        if not self.rows_in_part:
             return
-        path = self.folder / part_name(self.part_index)
-        write_part(path, self.rows)
-        self.paths.append(path)
+        if self._group:
+            self._write_group()
+        self._open.close()
+        self.paths.append(self.folder / part_name(self.part_index))
+        self._open, self.rows_in_part = None, 0
         self.part_index += 1
-        self.rows = []
+
+    def abort(self) -> None:
+        """Drop the part being written (its temp file); parts already ended stay."""
+        if self._open is not None:
+            self._open.abort()
+        self._open, self._group, self.rows_in_part = None, [], 0
 
     def close(self) -> list[Path]:
-        """Flush and return all part paths written by this sink."""
+        """End the last part and return all part paths written by this sink."""
         self.flush()
         return self.paths
 

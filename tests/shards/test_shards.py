@@ -56,6 +56,33 @@ def test_round_trip_exact(tmp_path):
     assert pq.ParquetFile(parts[0]).metadata.row_group(0).column(0).compression == "ZSTD"
 
 
+def test_sink_writes_row_groups_as_they_fill_and_only_complete_parts_appear(tmp_path):
+    from schemas.shard import ROWS_PER_ROW_GROUP
+    from stages.shards.writer import ShardSink, record_to_row, write_part
+
+    n = ROWS_PER_ROW_GROUP * 2 + 3
+    rows = [record_to_row(make_record(i)) for i in range(n)]
+    sink = ShardSink(tmp_path / "a", rows_per_part=n)
+    for r in rows[:ROWS_PER_ROW_GROUP + 1]:
+        sink.add_row(r)
+    # the first row group is on disk already, under a temp name: the part itself is not visible yet
+    assert not (tmp_path / "a" / "part-00000.parquet").exists() and len(list((tmp_path / "a").iterdir())) == 1
+    for r in rows[ROWS_PER_ROW_GROUP + 1:]:
+        sink.add_row(r)
+    [part] = sink.close()
+    md = pq.ParquetFile(part).metadata
+    assert [md.row_group(g).num_rows for g in range(md.num_row_groups)] == [ROWS_PER_ROW_GROUP, ROWS_PER_ROW_GROUP, 3]
+    write_part(tmp_path / "b.parquet", rows)  # the same rows in one call: the same bytes
+    assert (tmp_path / "b.parquet").read_bytes() == part.read_bytes()
+    assert [r.keyframe_index for r in iter_records([part])] == list(range(n))
+    # an aborted part leaves nothing behind; parts ended before it stay
+    sink = ShardSink(tmp_path / "c", rows_per_part=ROWS_PER_ROW_GROUP)
+    for r in rows[:ROWS_PER_ROW_GROUP + 2]:
+        sink.add_row(r)
+    sink.abort()
+    assert sorted(p.name for p in (tmp_path / "c").iterdir()) == ["part-00000.parquet"]
+
+
 def test_readable_without_modalink(tmp_path):
     duckdb = pytest.importorskip("duckdb")
     write_records(tmp_path, [make_record(i) for i in range(3)])
