@@ -13,10 +13,12 @@ from schemas.errors import InputError, WorkspaceError
 
 def resolve_model(ws: Workspace, given: str | None) -> tuple[Path, str]:
     """(checkpoint path, model name) of ``--model NAME|FILE`` (default: the workspace's newest model)."""
+    from stages.encoder.api import model_name_of
+
     if given:
         p = Path(given).expanduser()
         if p.is_file():
-            return p.resolve(), (p.parent.name if p.name == "model.pt" else p.stem)
+            return p.resolve(), model_name_of(p)
         if "/" in given or "\\" in given or p.suffix == ".pt":  # a path, not a model name
             raise InputError(f"{given}: model file not found; give an existing model.pt or a model name "
                              f"(have: {', '.join(ws.model_names()) or 'none'})")

@@ -139,6 +139,12 @@ def net_from_checkpoint(ckpt: dict[str, Any]) -> tuple[ModaLinkNet, ModelConfig]
     return net, cfg
 
 
+def model_name_of(path: Path) -> str:
+    """The name a model file goes by in maps: its folder for ``<models>/NAME/model.pt``, else the file's stem."""
+    path = Path(path)
+    return path.parent.name if path.name == "model.pt" else path.stem
+
+
 def load_encoder(path: Path, device: str = "cpu", precision: str = "fp32") -> Encoder:
     """Load ``model.pt`` (``weights_only=True``) into an :class:`Encoder` on ``device``.
 

@@ -48,13 +48,13 @@ def build_map_version(cfg: ModalinkConfig, paths: BuildMapPaths, encoder: Any | 
         rebuild: encode every drive again; retrain_index: train the compact index afresh.
         on_progress: called with the rows (keyframe views) encoded or linked in each batch.
     """
-    from stages.encoder.api import load_encoder
+    from stages.encoder.api import load_encoder, model_name_of
     from stages.index.build import build_map, open_shard_set, shard_rows
 
     sets = [open_shard_set(d, Path(f), verify_sha256=verify_sha256) for d, f in paths.shard_sets]
     encoder = encoder if encoder is not None else load_encoder(Path(paths.model))
     name = Path(paths.map_dir).name
-    model = model_name or (Path(paths.model).parent.name if Path(paths.model).name == "model.pt" else Path(paths.model).stem)
+    model = model_name or model_name_of(paths.model)
     res = build_map(sets, encoder, Path(paths.map_dir), map_name=name, model_name=model, index_kind=cfg.map.index,
                     compact_dim=cfg.map.compact_dim, batch_size=cfg.map.batch_size, fov=asdict(cfg.fov),
                     on_progress=on_progress, view_yaws_deg=cfg.map.view_yaws_deg,
