@@ -77,10 +77,7 @@ class _OpenPart:
     def abort(self) -> None:
         self._writer.close()
         err = RuntimeError("shard part aborted")
-        try:
-            self._atomic.__exit__(type(err), err, None)  # removes the temp file
-        except RuntimeError:
-            pass
+        self._atomic.__exit__(type(err), err, None)  # atomic_path's failure path: the temp file is removed
 
 
 def write_part(path: Path, rows: list[dict]) -> None:
