@@ -74,6 +74,10 @@ def cli(ctx: click.Context, debug: bool, verbose: int, quiet: bool) -> None:
     logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
 
 
+EXIT_USAGE = 64  # sysexits.h EX_USAGE: the command line itself is wrong (click's own default, 2, is InputError's)
+EXIT_INTERNAL = 70  # sysexits.h EX_SOFTWARE: a bug, not the user's input
+
+
 def main(argv: list[str] | None = None) -> int:
     """Console entry point: run the CLI, map ModalinkError to one stderr line and its exit code."""
     from schemas.errors import ModalinkError
@@ -83,6 +87,9 @@ def main(argv: list[str] | None = None) -> int:
         cli.main(args=argv, prog_name="modalink", standalone_mode=False)
     except click.exceptions.Exit as exc:
         return int(exc.exit_code or 0)
+    except click.UsageError as exc:  # a mistyped command line; InputError (bad data) keeps 2
+        exc.show()
+        return EXIT_USAGE
     except click.ClickException as exc:
         exc.show()
         return exc.exit_code
@@ -101,7 +108,7 @@ def main(argv: list[str] | None = None) -> int:
         if debug:
             raise
         click.echo(f"modalink: internal error: {type(exc).__name__}: {exc} (rerun with --debug for a traceback)", err=True)
-        return 70
+        return EXIT_INTERNAL
     return 0
 
 

@@ -49,7 +49,12 @@ def test_debug_shows_the_traceback(tmp_path):
     assert "Traceback" in res.stderr and "ConfigError" in res.stderr
 
 
-def test_usage_error_exit_2(run_cli):
+def test_usage_error_exit_64_apart_from_input_errors(run_cli, tmp_path):
     code, _, err = run_cli("config", "--preset", "huge")
-    assert code == 2
+    assert code == 64
     assert "Invalid value for '--preset'" in err
+    code, _, err = run_cli("ingest", "--no-such-flag")
+    assert code == 64 and "No such option '--no-such-flag'" in err
+    # a bad input file (InputError) exits 2: a script tells the two apart
+    code, _, err = run_cli("evaluate", str(tmp_path / "missing.parquet"))
+    assert code == 2 and "missing.parquet: not found" in err
