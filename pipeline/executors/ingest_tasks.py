@@ -17,7 +17,8 @@ from schemas.config import ModalinkConfig
 
 def ingest_task(payload: dict[str, Any]):
     """Ingest one log (``payload``: log, drive_id, shard_dir, cfg[, on_plan, on_keyframe]) -> IngestResult."""
-    from stages.ingest.run import MANIFEST, ingest_log
+    from stages.ingest.run import ingest_log
+    from stages.ingest.set_state import MANIFEST
 
     log, drive_id, shard_dir, cfg = payload["log"], payload["drive_id"], payload["shard_dir"], payload["cfg"]
     hooks = {k: payload[k] for k in ("on_plan", "on_keyframe") if payload.get(k)}

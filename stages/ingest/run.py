@@ -19,7 +19,6 @@ made by other code is re-made, and the result says why.
 """
 from __future__ import annotations
 
-import json
 import os
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -34,22 +33,19 @@ from schemas.errors import CalibrationError, InputError
 from schemas.shard import ROWS_PER_PART, SHARD_CONTRACT, SHARD_SET_CONTRACT, KeyframeRecord, scan_unit_for
 from stages.fov.transform import fov_transform
 from stages.ingest.fingerprint import log_fingerprint
-from stages.ingest.code_version import SHARD_CODE_VERSION
 from stages.ingest.gnss_track import gnss_track
 from stages.ingest.prefetch import Prefetch
+from stages.ingest.set_state import MANIFEST, PROGRESS, inputs_key, resumable_parts, set_state
 from stages.ingest.swap import drive_lock, recover_interrupted_swap, staging_dir, swap_in
-from stages.io.atomic import remove_stale_temps, write_json_atomic
+from stages.io.atomic import write_json_atomic
 from stages.io.in_order import in_order
-from stages.poses.keyframes import select_keyframes
+from stages.poses.camera_track import camera_poses, camera_stamps_ns, spaced_frames
 from stages.poses.sync import pair_nearest
-from stages.poses.trajectory import Trajectory, travelled_m
-from stages.shards.verify import describe_parts, verify_shard_set
-from stages.shards.writer import ShardSink, part_name, record_to_row
+from stages.shards.verify import describe_parts
+from stages.shards.writer import ShardSink, record_to_row
 from stages.sources.open import open_log
 from stages.sources.records import DriveIndex, PlannedStampMismatch
 
-MANIFEST = "manifest.json"
-PROGRESS = ".progress.json"
 
 
 @dataclass
@@ -83,8 +79,7 @@ class IngestResult:
 def plan_keyframes(index: DriveIndex, cfg: ModalinkConfig) -> KeyframePlan:
     """Pair camera/LiDAR, put camera frames on the trajectory and pick keyframes every spacing_m."""
     where = str(index.log_path)
-    if not index.camera:
-        raise InputError(f"{where}: no camera images on {index.camera_topic or 'any topic'}; check `modalink inspect {where}`")
+    cam_ns = camera_stamps_ns(index)
     if not index.lidar:
         raise InputError(f"{where}: no LiDAR point clouds found; check `modalink inspect {where}` or pass --lidar-topic")
     if index.poses is None:
@@ -93,78 +88,30 @@ def plan_keyframes(index: DriveIndex, cfg: ModalinkConfig) -> KeyframePlan:
         raise CalibrationError(f"{where}: no LiDAR->camera extrinsic (TF or KITTI calib); add /tf_static or calib files")
     if index.camera_calibration is None:
         raise CalibrationError(f"{where}: no camera intrinsics (CameraInfo or KITTI calib_cam_to_cam.txt)")
-    T_body_cam = np.eye(4) if index.T_body_cam is None else index.T_body_cam
 
-    cam_ns = np.array([r.stamp_ns for r in index.camera], dtype=np.int64)
     lidar_ns = np.array([r.stamp_ns for r in index.lidar], dtype=np.int64)
     tol_ns = int(round(cfg.source.sync_tolerance_ms * 1e6))
     cam_idx, lidar_idx = pair_nearest(cam_ns, lidar_ns, tol_ns)
     counts = {"camera_frames": len(cam_ns), "lidar_scans": len(lidar_ns), "unpaired_camera": len(cam_ns) - len(cam_idx)}
 
-    traj = Trajectory(index.poses.stamps_ns, index.poses.T_world_body)
-    covered = traj.covers(cam_ns[cam_idx])
+    covered, T_world_cam_all = camera_poses(index, cam_ns[cam_idx])
     counts["outside_poses"] = int((~covered).sum())
-    cam_idx, lidar_idx = cam_idx[covered], lidar_idx[covered]
+    cam_idx, lidar_idx, T_world_cam_all = cam_idx[covered], lidar_idx[covered], T_world_cam_all[covered]
     if len(cam_idx) == 0:
         raise InputError(
             f"{where}: no camera frame has a LiDAR scan within {cfg.source.sync_tolerance_ms:g} ms and a pose; "
             f"check the clocks or raise --set source.sync_tolerance_ms"
         )
-    T_world_cam_all = traj.interpolate(cam_ns[cam_idx]) @ T_body_cam
-    travelled = travelled_m(T_world_cam_all)
+    kf, travelled = spaced_frames(T_world_cam_all, cfg.keyframes.spacing_m)
     length = float(travelled[-1])
     if length < cfg.keyframes.spacing_m:
         raise InputError(
             f"{where}: the drive is only {length:.1f} m long, shorter than the {cfg.keyframes.spacing_m:g} m keyframe spacing; "
             f"give a longer drive or lower --set keyframes.spacing_m"
         )
-    kf = select_keyframes(travelled, cfg.keyframes.spacing_m)
     counts["paired_frames"] = len(cam_idx)
     counts["keyframes_planned"] = len(kf)
     return KeyframePlan(cam_idx[kf], lidar_idx[kf], T_world_cam_all[kf], travelled[kf], length, counts)
-
-
-def _inputs_key(fingerprint: dict, cfg: ModalinkConfig, drive_id: str) -> dict:
-    # Only what changes the shard bytes: the log, the drive id and the config sections ingest uses.
-    c = cfg.to_dict()
-    return {"drive_id": drive_id, "input": fingerprint,
-            "config": {k: c[k] for k in ("source", "keyframes", "fov")},
-            "shard_contract": str(SHARD_CONTRACT), "code_version": SHARD_CODE_VERSION}
-
-
-def _stale_reason(old: dict, key: dict) -> str:
-    """Why a set made with inputs key ``old`` is not what ``key`` would make (first difference)."""
-    if "shard_contract" in old and old["shard_contract"] != key["shard_contract"]:
-        return f"it has shard contract {old['shard_contract']}, this version writes {key['shard_contract']}"
-    if old.get("code_version", 1) != key["code_version"]:
-        return f"it was made by shard code version {old.get('code_version', 1)}, this version is {key['code_version']}"
-    if old.get("input") != key["input"]:
-        return "the log differs from the one it was made from"
-    changed = [k for k in key["config"] if (old.get("config") or {}).get(k) != key["config"][k]]
-    if changed:
-        return f"the config changed ({', '.join(changed)})"
-    return "its drive id or inputs differ"
-
-
-def _set_state(shard_dir: Path, key: dict, verify: bool) -> tuple[str | None, dict]:
-    """(None, manifest) when ``shard_dir`` holds a complete, verified set of ``key``; else (why not, {}).
-
-    The reason is "" when there is no set at all (a first ingest)."""
-    if not (shard_dir / MANIFEST).is_file():
-        return "", {}
-    try:
-        manifest = json.loads((shard_dir / MANIFEST).read_text())
-        old = manifest.get("inputs_key") if isinstance(manifest, dict) else None
-    except (json.JSONDecodeError, UnicodeDecodeError, OSError) as exc:
-        return f"its manifest is unreadable ({exc})", {}
-    if old != key:
-        return _stale_reason(old if isinstance(old, dict) else {}, key), {}
-    if verify:
-        try:
-            verify_shard_set(shard_dir, key["drive_id"], check_sha256=True)
-        except InputError as exc:
-            return str(exc).split(" (")[0].removeprefix(f"drive {key['drive_id']}: "), {}
-    return None, manifest
 
 
 def ingest_log(
@@ -186,15 +133,15 @@ def ingest_log(
     t0 = time.perf_counter()
     log_path = Path(log_path)
     shard_dir = Path(shard_dir)
-    key = _inputs_key(log_fingerprint(log_path), cfg, drive_id)
+    key = inputs_key(log_fingerprint(log_path), cfg, drive_id)
     with drive_lock(shard_dir):
         recover_interrupted_swap(shard_dir)
-        reason, manifest = _set_state(shard_dir, key, verify_existing)
+        reason, manifest = set_state(shard_dir, key, verify_existing)
         if reason is None:
             return IngestResult(drive_id, shard_dir, manifest["counts"]["keyframes"], manifest["skipped"], 0,
                                 time.perf_counter() - t0, up_to_date=True, manifest=manifest)
         staged = staging_dir(shard_dir)
-        missed_swap, staged_manifest = _set_state(staged, key, True)
+        missed_swap, staged_manifest = set_state(staged, key, True)
         if missed_swap is None:  # complete already: a previous run died just before its swap
             res = IngestResult(drive_id, shard_dir, staged_manifest["counts"]["keyframes"],
                                staged_manifest["skipped"], 0, 0.0, manifest=staged_manifest)
@@ -301,7 +248,7 @@ def _write_planned(log_path: Path, shard_dir: Path, cfg: ModalinkConfig, drive_i
                    rows_per_part: int, progress_key: dict) -> IngestResult:
     """One plan of ``log_path`` written into ``shard_dir`` (resuming parts recorded under ``progress_key``)."""
     t0 = time.perf_counter()
-    done = _resumable_parts(shard_dir, progress_key, rows_per_part)
+    done = resumable_parts(shard_dir, progress_key, rows_per_part)
     log = open_log(log_path)
     frames = None
     try:
@@ -381,29 +328,3 @@ def _keyframe_row(rgb: np.ndarray, xyz: np.ndarray, K: np.ndarray, T_cam_lidar: 
     return record_to_row(KeyframeRecord(
         K=fov.K, rgb=fov.rgb, depth_m=fov.depth_m, mask=fov.mask, scan_xyz=fov.scan_xyz,
         scan_range_unit_m=scan_unit_for(cfg.fov.max_depth_m), crop_top=fov.crop_top, crop_bottom=fov.crop_bottom, **meta))
-
-
-def _resumable_parts(shard_dir: Path, key: dict, rows_per_part: int) -> list[dict]:
-    """The finished parts an interrupted run with these inputs left (from .progress.json); clears the rest."""
-    remove_stale_temps(shard_dir)
-    if not shard_dir.is_dir():
-        return []
-    done: list[dict] = []
-    progress = shard_dir / PROGRESS
-    if progress.is_file():
-        try:
-            saved = json.loads(progress.read_text())
-            if saved.get("inputs_key") == key and saved.get("rows_per_part") == rows_per_part:
-                done = list(saved.get("parts", []))
-        except (json.JSONDecodeError, OSError):
-            done = []
-    # Keep the longest prefix of recorded parts that are all still on disk.
-    n = 0
-    while n < len(done) and (shard_dir / part_name(n)).is_file():
-        n += 1
-    done = done[:n]
-    (shard_dir / MANIFEST).unlink(missing_ok=True)  # the set is being rewritten: not complete any more
-    for p in shard_dir.glob("part-*.parquet"):
-        if int(p.stem.split("-")[1]) >= n:
-            p.unlink()
-    return done

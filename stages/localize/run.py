@@ -30,6 +30,7 @@ from stages.localize.poses_io import poses_table
 from stages.localize.prior import PriorParams, columns_with_prior, gated_index, plan_prior
 from stages.localize.sequence import SequenceParams, filter_matches, map_chains
 from stages.localize.window import DERIVED, WindowChoice, derived_window
+from stages.poses.camera_track import camera_poses, camera_stamps_ns, spaced_frames
 
 
 
@@ -74,31 +75,19 @@ def fov_config_of(lmap: LoadedMap, fallback: FovConfig) -> FovConfig:
 
 def plan_queries(index, lmap: LoadedMap, every: int = 1, keyframes_m: float = 0.0) -> QueryPlan:
     """Pick query frames (every Nth, or one per ``keyframes_m`` of travel) and attach ground truth."""
-    from stages.poses.keyframes import select_keyframes
-    from stages.poses.trajectory import Trajectory, travelled_m
-
     where = str(index.log_path)
-    if not index.camera:
-        raise InputError(f"{where}: no camera images on {index.camera_topic or 'any topic'}; check `modalink inspect {where}`")
+    stamps = camera_stamps_ns(index)
     if every < 1:
         raise ConfigError(f"--every must be >= 1, got {every}")
-    stamps = np.asarray([r.stamp_ns for r in index.camera], dtype=np.int64)
     warnings: list[str] = []
     T_gt = None
-    covered = np.ones(len(stamps), bool)
     if index.poses is not None:
-        traj = Trajectory(index.poses.stamps_ns, index.poses.T_world_body, source=index.poses.source)
-        covered = traj.covers(stamps)
-        T_body_cam = index.T_body_cam if index.T_body_cam is not None else np.eye(4)
-        T_all = np.full((len(stamps), 4, 4), np.nan)
-        if covered.any():
-            T_all[covered] = traj.interpolate(stamps[covered]) @ T_body_cam
-        T_gt = T_all
+        covered, T_gt = camera_poses(index, stamps)
     if keyframes_m > 0:
         if T_gt is None:
             raise InputError(f"{where}: --keyframes {keyframes_m:g}m needs the drive's poses, and it has none; use --every N")
         idx_cov = np.flatnonzero(covered)
-        sel = idx_cov[select_keyframes(travelled_m(T_gt[idx_cov]), keyframes_m)]
+        sel = idx_cov[spaced_frames(T_gt[idx_cov], keyframes_m)[0]]
     else:
         sel = np.arange(0, len(stamps), every)
     if T_gt is not None and index.poses.world_frame != lmap.manifest.world_frame:
@@ -165,12 +154,10 @@ def localize_log(
 
     ``sequence.window`` -1 is derived from this drive's query rate (``on_window`` hears the choice).
     """
-    from stages.fov.transform import crop_camera_image
     from stages.sources.open import open_log
 
     fov = fov_config_of(lmap, fov or FovConfig())
-    log = open_log(Path(log_path))
-    try:
+    with open_log(Path(log_path)) as log:
         index = log.index(source or SourceConfig(), need_lidar=False)
         if index.camera_calibration is None:
             raise CalibrationError(f"{log_path}: no camera intrinsics (CameraInfo or KITTI calib_cam_to_cam.txt); "
@@ -189,21 +176,9 @@ def localize_log(
         k_search = min(lmap.manifest.keyframe_count, max(k, sequence.search_k)) if sequence and sequence.window > 0 else k
         refs = [index.camera[i] for i in plan.cam_idx]
         scores_all, ids_all = [], []
-        T_cam_ref = crop_reference(index)
-
-        def crops():
-            batch: list[np.ndarray] = []
-            for _ref, rgb in log.read_images(refs):
-                out, _K_out, _window = crop_camera_image(rgb, K, T_cam_ref, fov)
-                batch.append(out)
-                if len(batch) >= batch_size:
-                    yield len(batch), np.stack(batch)
-                    batch = []
-            if batch:
-                yield len(batch), np.stack(batch)
-
+        crops = query_crops(log, refs, K, crop_reference(index), fov, batch_size)
         # pipelined over the executor's workers when the encoder is pooled (same bits per batch)
-        for n, d in encode_batches(encoder, "rgb", crops()):
+        for n, d in encode_batches(encoder, "rgb", crops):
             s, i = lmap.search(np.asarray(d, dtype=np.float32), k_search)
             if qprior is not None:  # the same images, searched again inside each one's GNSS gate
                 rows = np.arange(len(s)) + sum(len(x) for x in ids_all)
@@ -213,14 +188,26 @@ def localize_log(
             ids_all.append(i)
             if on_progress is not None:
                 on_progress(n)
-    finally:
-        log.close()
     scores = np.concatenate(scores_all) if scores_all else np.zeros((0, k_search), np.float32)
     ids = np.concatenate(ids_all) if ids_all else np.zeros((0, k_search), np.int64)
     if len(ids) != len(plan.cam_idx):
         raise InputError(f"{log_path}: read {len(ids)} of {len(plan.cam_idx)} query images; the log is truncated")
     gated = (np.concatenate([g[0] for g in gated_all]), np.concatenate([g[1] for g in gated_all])) if gated_all else None
     return columns_with_prior(plan, lmap, scores, ids, gated, qprior, prior_params, sequence, k, result_columns), plan.warnings
+
+
+def query_crops(log, refs: list, K: np.ndarray, T_cam_ref: np.ndarray | None, fov: FovConfig, batch_size: int):
+    """``(n, (n, h, w, 3) uint8)`` batches of the camera images ``refs``, cut to the map's FoV crop."""
+    from stages.fov.transform import crop_camera_image
+
+    batch: list[np.ndarray] = []
+    for _ref, rgb in log.read_images(refs):
+        batch.append(crop_camera_image(rgb, K, T_cam_ref, fov)[0])
+        if len(batch) >= batch_size:
+            yield len(batch), np.stack(batch)
+            batch = []
+    if batch:
+        yield len(batch), np.stack(batch)
 
 
 def resolve_window(sequence: SequenceParams | None, plan: QueryPlan, lmap: LoadedMap,

@@ -18,7 +18,7 @@ import fixtures_logs as fx  # noqa: E402
 from pipeline.config import build_config  # noqa: E402
 from pipeline.workspace import Workspace  # noqa: E402
 from schemas.errors import InputError  # noqa: E402
-from stages.ingest import run as ingest_run  # noqa: E402
+from stages.ingest import set_state as ingest_state  # noqa: E402  (the inputs key ingest compares)
 from stages.ingest.run import ingest_log  # noqa: E402
 from stages.shards.reader import read_meta  # noqa: E402
 
@@ -103,14 +103,14 @@ def test_set_of_older_shard_code_is_remade_with_a_line(run_cli, tmp_path, monkey
     log = fx.write_mcap_drive(tmp_path / "town.mcap", n_frames=12)
     opts = [a for s in SMALL for a in ("--set", s)]
     assert run_cli("ingest", log, *opts)[0] == 0
-    monkeypatch.setattr(ingest_run, "SHARD_CODE_VERSION", ingest_run.SHARD_CODE_VERSION + 1)
+    monkeypatch.setattr(ingest_state, "SHARD_CODE_VERSION", ingest_state.SHARD_CODE_VERSION + 1)
     code, out, err = run_cli("ingest", log, *opts)
-    v = ingest_run.SHARD_CODE_VERSION
+    v = ingest_state.SHARD_CODE_VERSION
     assert code == 0 and f"town: shard set re-made: it was made by shard code version {v - 1}, this version is {v}" in out
     code, out, _ = run_cli("ingest", log, *opts)
     assert code == 0 and out.startswith("town: up to date")
-    made_with = str(ingest_run.SHARD_CONTRACT)
-    monkeypatch.setattr(ingest_run, "SHARD_CONTRACT", type(ingest_run.SHARD_CONTRACT)("modalink.shard", 99, 0))
+    made_with = str(ingest_state.SHARD_CONTRACT)
+    monkeypatch.setattr(ingest_state, "SHARD_CONTRACT", type(ingest_state.SHARD_CONTRACT)("modalink.shard", 99, 0))
     code, out, _ = run_cli("ingest", log, *opts)
     assert code == 0 and f"town: shard set re-made: it has shard contract {made_with}, this version writes 99.0" in out
 
@@ -172,4 +172,4 @@ def test_set_made_before_versions_were_recorded_is_remade(tmp_path):
     (shard_dir / "manifest.json").write_text(json.dumps(m))
     res = ingest_log(log, shard_dir, CFG, "d")
     assert not res.up_to_date
-    assert res.remade_reason == f"it was made by shard code version 1, this version is {ingest_run.SHARD_CODE_VERSION}"
+    assert res.remade_reason == f"it was made by shard code version 1, this version is {ingest_state.SHARD_CODE_VERSION}"
