@@ -16,6 +16,7 @@ import numpy as np
 
 from stages.simulate import geometry as g
 from stages.simulate.geometry import MeshBuilder, MeshParts
+from stages.simulate.street_furniture import KERB_H_M, fence, jit, sidewalk_furniture, tree
 
 NX = 5  # streets along y (x = const)
 NY = 4  # streets along x (y = const)
@@ -23,7 +24,6 @@ LANE_W_M = 3.5
 PARK_W_M = 2.3
 ROAD_HALF_M = LANE_W_M + PARK_W_M  # kerb line from the street centre
 SIDEWALK_W_M = 3.2
-KERB_H_M = 0.12
 OUTER_MARGIN_M = 48.0
 TILE_M = 0.0  # ground / road tile size (BVH quality)  # blocks outside the outermost streets, so they have buildings on both sides
 
@@ -82,11 +82,11 @@ def build_town(seed: int) -> Town:
             by1 = ys[j + 1] - (ROAD_HALF_M if j + 1 < len(ys) - 1 else 0.0)
             street = (j > 0, i + 1 < len(xs) - 1, j + 1 < len(ys) - 1, i > 0)  # south, east, north, west
             b.add(g.box(((bx0 + bx1) / 2, (by0 + by1) / 2), (bx1 - bx0, by1 - by0, KERB_H_M)), g.SIDEWALK,
-                  _jit(rng, [0.62, 0.61, 0.58], 0.04))
+                  jit(rng, [0.62, 0.61, 0.58], 0.04))
             kind = kinds[int(rng.integers(len(kinds)))]
             _block(b, rng, kind, (bx0 + SIDEWALK_W_M, by0 + SIDEWALK_W_M, bx1 - SIDEWALK_W_M, by1 - SIDEWALK_W_M),
                    street, state)
-            _sidewalk_furniture(b, rng, (bx0, by0, bx1, by1), street, kind)
+            sidewalk_furniture(b, rng, (bx0, by0, bx1, by1), street, kind)
     parking = _parking_spots(rng, x_lines, y_lines)
     n_groups = state["group"]
     return Town(seed=seed, parts=b.build(), x_lines=x_lines, y_lines=y_lines, parking=parking,
@@ -106,10 +106,6 @@ def parked_cars(town: Town, drive: int) -> MeshParts:
             colour = rng.integers(len(CAR_PALETTE))
         _car(b, (x, y), yaw, float(length), CAR_PALETTE[int(colour)], base_group + int(k))
     return b.build()
-
-
-def _jit(rng: np.random.Generator, rgb, amount: float) -> np.ndarray:
-    return np.clip(np.asarray(rgb, np.float32) * (1.0 + rng.uniform(-amount, amount, 3)), 0.0, 1.0)
 
 
 def _ground_and_roads(b: MeshBuilder, rng, x_lines, y_lines, extent) -> None:
@@ -160,28 +156,28 @@ def _block(b: MeshBuilder, rng, kind: str, rect, street, state) -> None:
     if x1 - x0 < 6 or y1 - y0 < 6:
         return
     if kind == "park":
-        b.add(g.ground_rect(x0, y0, x1, y1, KERB_H_M + 0.002), g.GRASS, _jit(rng, [0.28, 0.45, 0.18], 0.15))
+        b.add(g.ground_rect(x0, y0, x1, y1, KERB_H_M + 0.002), g.GRASS, jit(rng, [0.28, 0.45, 0.18], 0.15))
         n = int((x1 - x0) * (y1 - y0) / 180)
         for _ in range(n):
-            _tree(b, rng, (rng.uniform(x0 + 2, x1 - 2), rng.uniform(y0 + 2, y1 - 2)), big=True)
-        _fence(b, rng, rect, street)
+            tree(b, rng, (rng.uniform(x0 + 2, x1 - 2), rng.uniform(y0 + 2, y1 - 2)), big=True)
+        fence(b, rng, rect, street)
         return
     if kind in ("lot", "plaza"):
         col = [0.28, 0.28, 0.29] if kind == "lot" else [0.66, 0.58, 0.50]
-        b.add(g.ground_rect(x0, y0, x1, y1, KERB_H_M + 0.002), g.PAVING, _jit(rng, col, 0.08))
+        b.add(g.ground_rect(x0, y0, x1, y1, KERB_H_M + 0.002), g.PAVING, jit(rng, col, 0.08))
         if kind == "lot":
             for _ in range(int((x1 - x0) * (y1 - y0) / 90)):
                 c = (rng.uniform(x0 + 3, x1 - 3), rng.uniform(y0 + 3, y1 - 3))
                 _car(b, c, float(rng.choice([0.0, np.pi / 2])), 4.4, CAR_PALETTE[rng.integers(len(CAR_PALETTE))],
                      state["group"], z0=KERB_H_M)
                 state["group"] += 1
-            _fence(b, rng, rect, street)
+            fence(b, rng, rect, street)
         else:  # a plaza: a monument, a kiosk and a few trees
             cx, cy = (x0 + x1) / 2, (y0 + y1) / 2
             b.add(g.cylinder((cx, cy), 3.0, 1.0, KERB_H_M, 16), g.FACADE, [0.7, 0.7, 0.72])
             b.add(g.cylinder((cx, cy), 0.6, rng.uniform(6, 14), KERB_H_M, 8), g.METAL, [0.35, 0.40, 0.38])
             for _ in range(6):
-                _tree(b, rng, (rng.uniform(x0 + 2, x1 - 2), rng.uniform(y0 + 2, y1 - 2)), big=True)
+                tree(b, rng, (rng.uniform(x0 + 2, x1 - 2), rng.uniform(y0 + 2, y1 - 2)), big=True)
         # buildings at the far side of open areas so the view is not empty
         _frontage(b, rng, "detached", rect, street, state, only_back=True)
         return
@@ -222,21 +218,21 @@ def _frontage(b: MeshBuilder, rng, kind: str, rect, street, state, only_back: bo
             _front(b, rng, np.array([ox, oy]) + along * s, along, inward, w, setback, yaw)
             if gap > 0 and rng.random() < 0.6:
                 gc = np.array([ox, oy]) + along * (s + w + gap / 2) + inward * rng.uniform(2, 5)
-                _tree(b, rng, gc, big=gap > 7)
+                tree(b, rng, gc, big=gap > 7)
             s += w + gap
 
 
 def _building(b: MeshBuilder, rng, c, w: float, d: float, h: float, yaw: float, kind: str, state) -> None:
     grp = state["group"]
     state["group"] += 1
-    colour = _jit(rng, FACADE_PALETTE[rng.integers(len(FACADE_PALETTE))], 0.12)
+    colour = jit(rng, FACADE_PALETTE[rng.integers(len(FACADE_PALETTE))], 0.12)
     curtain = kind == "towers" and rng.random() < 0.5
     su = rng.uniform(2.2, 4.5) if not curtain else rng.uniform(1.4, 2.0)
     sv = rng.uniform(2.9, 3.8)
     wf = rng.uniform(0.35, 0.7) if not curtain else 0.92
     hf = rng.uniform(0.4, 0.62) if not curtain else 0.85
     shop = float(kind in ("terrace", "mixed") and rng.random() < 0.45)
-    roof = _jit(rng, [0.30, 0.22, 0.20] if rng.random() < 0.4 else [0.35, 0.35, 0.36], 0.1)
+    roof = jit(rng, [0.30, 0.22, 0.20] if rng.random() < 0.4 else [0.35, 0.35, 0.36], 0.1)
     tiers = [(w, d, h)]
     if h > 14 and rng.random() < 0.4:  # a set-back upper part
         tiers = [(w, d, h * rng.uniform(0.5, 0.75)), (w * rng.uniform(0.5, 0.8), d * rng.uniform(0.5, 0.8), h)]
@@ -279,12 +275,12 @@ def _front(b: MeshBuilder, rng, start, along, inward, w: float, setback: float, 
                 c = start + along * ((a0 + a1) / 2) + inward * 0.3
                 b.add(g.box(c, (a1 - a0, 0.5 if hedge else 0.25, h), yaw, KERB_H_M),
                       g.FOLIAGE if hedge else g.FENCE,
-                      _jit(rng, [0.16, 0.30, 0.10] if hedge else [0.55, 0.50, 0.45], 0.15))
+                      jit(rng, [0.16, 0.30, 0.10] if hedge else [0.55, 0.50, 0.45], 0.15))
     elif setback < 1.5 and r < 0.35:  # shop awning over the sidewalk
         depth = rng.uniform(1.2, 2.2)
         c = mid + inward * (setback - depth / 2)
         b.add(g.box(c, (w * rng.uniform(0.5, 0.9), depth, 0.15), yaw, rng.uniform(2.4, 3.0)), g.SIGN,
-              _jit(rng, [[0.6, 0.1, 0.1], [0.1, 0.35, 0.2], [0.2, 0.2, 0.5], [0.8, 0.6, 0.2]][int(rng.integers(4))], 0.1))
+              jit(rng, [[0.6, 0.1, 0.1], [0.1, 0.35, 0.2], [0.2, 0.2, 0.5], [0.8, 0.6, 0.2]][int(rng.integers(4))], 0.1))
     elif r < 0.55:  # steps to the door
         c = mid + inward * (setback - 0.6)
         b.add(g.box(c, (rng.uniform(1.5, 3.0), 1.2, rng.uniform(0.3, 0.7)), yaw, 0.0), g.PAVING, [0.6, 0.6, 0.58])
@@ -292,90 +288,6 @@ def _front(b: MeshBuilder, rng, start, along, inward, w: float, setback: float, 
         for k in range(int(rng.integers(3, 7))):
             c = start + along * (w * (k + 0.5) / 6) - inward * rng.uniform(0.0, 0.4)
             b.add(g.cylinder(c, 0.1, 0.9, KERB_H_M, 6), g.METAL, [0.25, 0.25, 0.27])
-
-
-def _clutter(b: MeshBuilder, rng, p, along, inward, yaw: float) -> None:
-    """One piece of sidewalk furniture: a bench, a bin, a kiosk, a bus shelter, a hydrant, a bike rack."""
-    k = int(rng.integers(6))
-    if k == 0:
-        b.add(g.box(p + inward * 1.0, (1.8, 0.6, 0.45), yaw, KERB_H_M), g.FENCE, [0.45, 0.30, 0.18])
-    elif k == 1:
-        b.add(g.cylinder(p + inward * 0.5, 0.3, 1.0, KERB_H_M, 8), g.METAL, _jit(rng, [0.2, 0.35, 0.2], 0.3))
-    elif k == 2:
-        b.add(g.box(p + inward * 1.6, (2.5, 2.0, 2.6), yaw, KERB_H_M), g.CAR, _jit(rng, [0.5, 0.45, 0.3], 0.3))
-    elif k == 3:  # bus shelter: roof and a back wall
-        b.add(g.box(p + inward * 1.9, (4.0, 0.1, 2.3), yaw, KERB_H_M), g.CAR_GLASS, [0.3, 0.35, 0.38])
-        b.add(g.box(p + inward * 1.3, (4.2, 1.4, 0.12), yaw, KERB_H_M + 2.3), g.METAL, [0.5, 0.5, 0.52])
-    elif k == 4:
-        b.add(g.cylinder(p + inward * 0.4, 0.15, 0.7, KERB_H_M, 8), g.SIGN, [0.8, 0.1, 0.1])
-    else:
-        for j in range(4):
-            b.add(g.box(p + inward * 1.0 + along * (j * 0.7), (0.05, 0.6, 0.8), yaw, KERB_H_M), g.METAL, [0.6, 0.6, 0.6])
-
-
-def _tree(b: MeshBuilder, rng, c, big: bool = False) -> None:
-    trunk_h = rng.uniform(2.0, 3.5) if not big else rng.uniform(2.5, 4.5)
-    r = rng.uniform(1.4, 2.6) if not big else rng.uniform(2.2, 4.0)
-    b.add(g.cylinder(c, rng.uniform(0.15, 0.3), trunk_h + r * 0.5, 0.0, 6), g.TRUNK, _jit(rng, [0.30, 0.22, 0.15], 0.1))
-    crown = g.blob((c[0], c[1], trunk_h + r * 0.8), (r, r, r * rng.uniform(0.8, 1.3)), rng)
-    b.add(crown, g.FOLIAGE, _jit(rng, [0.18, 0.34, 0.12], 0.25))
-
-
-def _fence(b: MeshBuilder, rng, rect, street) -> None:
-    x0, y0, x1, y1 = rect
-    h = rng.uniform(0.8, 1.8)
-    col = _jit(rng, [0.25, 0.25, 0.27] if rng.random() < 0.5 else [0.55, 0.42, 0.30], 0.1)
-    segs = [((x0 + x1) / 2, y0, x1 - x0, 0.08), (x1, (y0 + y1) / 2, 0.08, y1 - y0),
-            ((x0 + x1) / 2, y1, x1 - x0, 0.08), (x0, (y0 + y1) / 2, 0.08, y1 - y0)]
-    for e, (cx, cy, sx, sy) in enumerate(segs):
-        if street[e] and rng.random() < 0.8:
-            b.add(g.box((cx, cy), (sx, sy, h), 0.0, KERB_H_M), g.FENCE, col)
-
-
-def _sidewalk_furniture(b: MeshBuilder, rng, rect, street, kind: str) -> None:
-    """Street lamps, signs and avenue trees on the sidewalk, near the kerb, spaced per street side."""
-    x0, y0, x1, y1 = rect
-    edges = [((x0, y0), (1, 0), (0, 1), x1 - x0), ((x1, y0), (0, 1), (-1, 0), y1 - y0),
-             ((x1, y1), (-1, 0), (0, -1), x1 - x0), ((x0, y1), (0, -1), (1, 0), y1 - y0)]
-    for e, ((ox, oy), along, inward, length) in enumerate(edges):
-        if not street[e]:
-            continue
-        along, inward = np.array(along, float), np.array(inward, float)
-        o = np.array([ox, oy])
-        spacing = rng.uniform(22, 40)
-        s = rng.uniform(3, spacing)
-        while s < length - 3:
-            p = o + along * s + inward * 0.6
-            _lamp(b, rng, p, -inward)
-            s += spacing * rng.uniform(0.8, 1.2)
-        s = rng.uniform(5, 30)
-        while s < length - 5:  # street furniture, irregularly spaced
-            _clutter(b, rng, o + along * s, along, inward, float(np.arctan2(along[1], along[0])))
-            s += rng.uniform(12, 45)
-        if rng.random() < (0.55 if kind != "park" else 0.3):  # trees along this side, with irregular gaps
-            s = rng.uniform(4, 10)
-            step = rng.uniform(8, 16)
-            while s < length - 4:
-                if rng.random() < 0.8:
-                    _tree(b, rng, o + along * s + inward * 1.6)
-                s += step * rng.uniform(0.7, 1.4)
-        for end in (2.0, length - 2.0):  # signs near crossings, on some corners
-            if rng.random() < 0.35:
-                p = o + along * end + inward * 0.5
-                b.add(g.cylinder(p, 0.04, 2.6, KERB_H_M, 6), g.METAL, [0.6, 0.6, 0.62])
-                yaw = float(np.arctan2(along[1], along[0]))
-                col = [[0.75, 0.1, 0.1], [0.1, 0.25, 0.7], [0.9, 0.8, 0.1]][int(rng.integers(3))]
-                b.add(g.box(p, (0.7, 0.05, 0.7), yaw, 2.1), g.SIGN, col)
-
-
-def _lamp(b: MeshBuilder, rng, p, toward_road) -> None:
-    h = 6.5
-    col = [0.32, 0.33, 0.35]
-    b.add(g.cylinder(p, 0.09, h, KERB_H_M, 6), g.METAL, col)
-    arm_c = p + toward_road * 0.9
-    yaw = float(np.arctan2(toward_road[1], toward_road[0]))
-    b.add(g.box(arm_c, (1.8, 0.12, 0.12), yaw, KERB_H_M + h - 0.2), g.METAL, col)
-    b.add(g.box(p + toward_road * 1.7, (0.6, 0.3, 0.18), yaw, KERB_H_M + h - 0.35), g.METAL, [0.8, 0.8, 0.7])
 
 
 def _car(b: MeshBuilder, c, yaw: float, length: float, rgb, group: int, z0: float = 0.0) -> None:
