@@ -5,11 +5,35 @@ import math
 from pathlib import Path
 from typing import Any
 
-from schemas.model import MANIFEST_FILE
+from schemas.model import MANIFEST_FILE, MODEL_CONTRACT
 from stages.encoder.api import save_checkpoint
+from stages.encoder.model import config_to_dict
 from stages.io.atomic import write_json_atomic
 
 MANIFEST_KEYS = ("format", "version", "model_config", "train_config", "epoch", "step", "metrics", "shard_sets")
+
+
+def training_checkpoint(trainer) -> dict[str, Any]:
+    """The checkpoint dict (schemas/model.py) of a ``Trainer``'s current state: weights, optimiser and
+    schedule, counters, history and warm-up state, all that ``--resume`` needs to continue exactly."""
+    t = trainer
+    aux = {k: v.detach().cpu() for k, v in t.aux.state_dict().items()} if t.aux is not None else {}
+    return {
+        "format": MODEL_CONTRACT.name,
+        "version": str(MODEL_CONTRACT),
+        "model_config": config_to_dict(t.mc),
+        "train_config": config_to_dict(t.tc),
+        "state_dict": {k: v.detach().cpu() for k, v in t.net.state_dict().items()},
+        "epoch": t.epoch,
+        "step": t.step,
+        "optimizer": t.opt.state_dict(),
+        "scheduler": t.sched.state_dict(),
+        "metrics": {"history": t.history, "init": t.init_info,
+                    "recall_at_1": t.history[-1]["recall_at_1"] if t.history else None},
+        "shard_sets": t.shard_sets,
+        "rng": {"seed": t.tc.seed},
+        "warmup": {"done": t.warm_done, "train_s": t.train_s, "elapsed_s": t.elapsed_s, "aux_state": aux},
+    }
 
 
 def save_model(out_path: Path, ckpt: dict[str, Any], descriptor_dim: int, keyframes: dict[str, int]) -> str:

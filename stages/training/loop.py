@@ -18,16 +18,16 @@ import torch
 from schemas.config import ModalinkConfig, TrainConfig
 from schemas.config_validation import revalidated
 from schemas.errors import ConfigError, InputError, WorkspaceError
-from schemas.model import MODEL_CONTRACT
 from stages.encoder.api import cpu_has_bf16, pick_device, read_checkpoint
-from stages.encoder.model import DEPTH, RGB, ModaLinkNet, config_to_dict, model_config_from_dict
+from stages.encoder.model import DEPTH, RGB, ModaLinkNet, model_config_from_dict
 from stages.encoder.preprocess import depth_to_input, rgb_to_input
 from stages.encoder.resnet import load_backbone_weights
-from stages.training.checkpointing import save_model
+from stages.training.checkpointing import save_model, training_checkpoint
 from stages.training.augment import augmented_camera_input, augmented_depth, flip_mask
 from stages.training.dataset import KeyframeStore
 from stages.training.kmeans import init_clusters
 from stages.training.loss import info_nce_loss, lazy_triplet_loss
+from stages.training.schedule import cosine_lr, warmup_over
 from stages.training.warmup import PooledHead
 from stages.training.mining import best_positive, negative_candidates, pick_negatives, place_neighbours
 from stages.training.threads import auto_threads
@@ -66,22 +66,7 @@ class Trainer:
         self.train_idx, self.val_idx = split_validation(self.store, self.tc.val_fraction, self.tc.val_block)
         if len(self.train_idx) < 2:
             raise WorkspaceError(f"only {len(self.train_idx)} training keyframes; ingest more or longer drives to train")
-        pos = self.store.positions_m[self.train_idx]
-        self.positives, self.near = place_neighbours(pos, self.tc.positive_radius_m, self.tc.negative_radius_m)
-        if self.tc.positive_max_angle_deg > 0:
-            # a place seen from the opposite lane or at a crossing from another street is not a positive
-            views = self.store.view_dirs[self.train_idx]
-            cos_min = math.cos(math.radians(self.tc.positive_max_angle_deg))
-            self.positives = [p[(views[p] @ views[i]) >= cos_min] for i, p in enumerate(self.positives)]
-        # InfoNCE positives as codes j * len(yaws) + view (train-local j); None: real views only
-        self.view_codes = None
-        if len(yaws) > 1:
-            g = self.train_idx
-            axes = view_axes(self.store.T_world_cam[g], self.store.T_cam_lidar[g], yaws)
-            self.view_codes = view_positive_codes(pos, axes, self.tc.positive_radius_m, self.tc.positive_max_angle_deg)
-        self.neg_candidates = [negative_candidates(len(pos), n) for n in self.near]
-        if all(len(c) == 0 for c in self.neg_candidates):
-            raise WorkspaceError(f"no keyframe lies beyond {self.tc.negative_radius_m} m of another: drives too short to mine negatives")
+        self._plan_pairs(yaws)
         self.epoch = 0
         self.step = 0
         self.history: list[dict] = []
@@ -119,6 +104,28 @@ class Trainer:
         self.resumed = resumed
         self.cache_rgb: np.ndarray | None = None
         self.cache_depth: np.ndarray | None = None
+
+    def _plan_pairs(self, yaws: tuple[float, ...]) -> None:
+        """Each training keyframe's positives (real views, and turned views when ``yaws`` has more than the
+        real one) and negative candidates, from the keyframes' positions and view directions."""
+        tc = self.tc
+        pos = self.store.positions_m[self.train_idx]
+        self.positives, self.near = place_neighbours(pos, tc.positive_radius_m, tc.negative_radius_m)
+        if tc.positive_max_angle_deg > 0:
+            # a place seen from the opposite lane or at a crossing from another street is not a positive
+            views = self.store.view_dirs[self.train_idx]
+            cos_min = math.cos(math.radians(tc.positive_max_angle_deg))
+            self.positives = [p[(views[p] @ views[i]) >= cos_min] for i, p in enumerate(self.positives)]
+        # InfoNCE positives as codes j * len(yaws) + view (train-local j); None: real views only
+        self.view_codes = None
+        if len(yaws) > 1:
+            g = self.train_idx
+            axes = view_axes(self.store.T_world_cam[g], self.store.T_cam_lidar[g], yaws)
+            self.view_codes = view_positive_codes(pos, axes, tc.positive_radius_m, tc.positive_max_angle_deg,
+                                                  tc.view_positive_radius_m)
+        self.neg_candidates = [negative_candidates(len(pos), n) for n in self.near]
+        if all(len(c) == 0 for c in self.neg_candidates):
+            raise WorkspaceError(f"no keyframe lies beyond {tc.negative_radius_m} m of another: drives too short to mine negatives")
 
     def _restore(self, ckpt: dict) -> None:
         """Optimiser, schedule, counters, history and warm-up state of the checkpoint being resumed."""
@@ -232,23 +239,11 @@ class Trainer:
         return float(loss.item())
 
     def _warmup_over(self, total_steps: int) -> bool:
-        """The warm-up's share is over: of the steps of all epochs, or of the time budget when one is set
-        (whichever ends first, so a short run with few epochs still trains the paper's head)."""
-        tc = self.tc
-        by_time = tc.max_minutes > 0 and self.train_s >= tc.warmup_fraction * tc.max_minutes * 60
-        return by_time or self.step >= tc.warmup_fraction * total_steps
+        return warmup_over(self.tc, self.train_s, self.step, total_steps)
 
     def cosine_lr(self, total_steps: int) -> float:
-        """The cosine schedule's lr now: from ``lr`` after the warm-up down to 2 % at the budget's end."""
-        tc = self.tc
-        w = tc.warmup_fraction
-        if tc.max_minutes > 0:
-            budget = tc.max_minutes * 60
-            frac = (self.train_s - w * budget) / max(budget * (1 - w), 1e-9)
-        else:
-            frac = (self.step - w * total_steps) / max(total_steps * (1 - w), 1e-9)
-        frac = min(max(frac, 0.0), 1.0)
-        return tc.lr * (0.02 + 0.98 * 0.5 * (1 + math.cos(math.pi * frac)))
+        """The cosine schedule's lr now (stages/training/schedule.py)."""
+        return cosine_lr(self.tc, self.train_s, self.step, total_steps)
 
     def end_warmup(self) -> dict:
         """Re-initialise NMF and both NetVLADs by k-means on the warmed trunk (see warmup.py)."""
@@ -308,23 +303,7 @@ class Trainer:
     # --- checkpoint ---------------------------------------------------------------------------------
     def checkpoint(self) -> dict[str, Any]:
         """The checkpoint dict (schemas/model.py) of the current state."""
-        return {
-            "format": MODEL_CONTRACT.name,
-            "version": str(MODEL_CONTRACT),
-            "model_config": config_to_dict(self.mc),
-            "train_config": config_to_dict(self.tc),
-            "state_dict": {k: v.detach().cpu() for k, v in self.net.state_dict().items()},
-            "epoch": self.epoch,
-            "step": self.step,
-            "optimizer": self.opt.state_dict(),
-            "scheduler": self.sched.state_dict(),
-            "metrics": {"history": self.history, "init": self.init_info,
-                        "recall_at_1": self.history[-1]["recall_at_1"] if self.history else None},
-            "shard_sets": self.shard_sets,
-            "rng": {"seed": self.tc.seed},
-            "warmup": {"done": self.warm_done, "train_s": self.train_s, "elapsed_s": self.elapsed_s,
-                       "aux_state": {k: v.detach().cpu() for k, v in self.aux.state_dict().items()} if self.aux is not None else {}},
-        }
+        return training_checkpoint(self)
 
     def save(self) -> str:
         """Write model.pt and manifest.json (both atomic); returns the checkpoint sha256."""
