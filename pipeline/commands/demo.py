@@ -62,26 +62,14 @@ def command(ui, out_dir: Path, town: int, seconds: float | None, rate: float, ma
 
     Finishes in under 10 minutes on 2 CPU cores; rerunning resumes (finished stages are no-ops).
     """
-    try:
-        extra = sorted({int(d) for d in train_drives.split(",") if d.strip()})
-    except ValueError:
-        raise ModalinkError(f"--train-drives {train_drives!r}: expected drive numbers like 3,4,5") from None
-    if query_drive in extra or 0 in extra or reversed_drive in extra:
-        raise ModalinkError(f"--train-drives {train_drives!r} must not hold the map drive 0 or a query drive "
-                            f"({query_drive}, {reversed_drive})")
-    if reversed_drive in (0, query_drive):
-        raise ModalinkError(f"--reversed-drive {reversed_drive} must differ from the map drive 0 and --query-drive {query_drive}")
+    extra = training_drives(train_drives, query_drive, reversed_drive)
     out_dir = out_dir.resolve()
     logs = out_dir / "logs"
     ws = out_dir / "workspace"
     logs.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()
     walls: dict[str, float] = {}
-    # drive -> (rate, seconds); the map drive at its own (higher) rate
-    plan = {0: (map_rate, seconds), query_drive: (rate, seconds) if query_drive else (map_rate, seconds)}
-    plan.update({d: (rate, train_seconds) for d in extra})
-    if reversed_drive >= 0:
-        plan[reversed_drive] = (rate, seconds)
+    plan = drive_plan(extra, query_drive, reversed_drive, seconds, rate, map_rate, train_seconds)
     drives = {d: logs / f"town{town}_drive{d}.mcap" for d in sorted(plan)}
     for drive, path in drives.items():
         if path.is_file():
@@ -143,3 +131,28 @@ def _side_by_side(ui, evaluated: list[tuple[str, Path]]) -> None:
     rows = [summary_row(name, json.loads((eval_dir / "metrics.json").read_text())) for name, eval_dir in evaluated]
     ui.info("\n== recall@1 within 10 m, each query drive against the map of drive 0")
     ui.table(SUMMARY_HEADERS, rows)
+
+
+def training_drives(train_drives: str, query_drive: int, reversed_drive: int) -> list[int]:
+    """``--train-drives`` as sorted drive numbers; none may be the map drive 0 or a query drive."""
+    try:
+        extra = sorted({int(d) for d in train_drives.split(",") if d.strip()})
+    except ValueError:
+        raise ModalinkError(f"--train-drives {train_drives!r}: expected drive numbers like 3,4,5") from None
+    if query_drive in extra or 0 in extra or reversed_drive in extra:
+        raise ModalinkError(f"--train-drives {train_drives!r} must not hold the map drive 0 or a query drive "
+                            f"({query_drive}, {reversed_drive})")
+    if reversed_drive in (0, query_drive):
+        raise ModalinkError(f"--reversed-drive {reversed_drive} must differ from the map drive 0 and --query-drive {query_drive}")
+    return extra
+
+
+def drive_plan(extra: list[int], query_drive: int, reversed_drive: int, seconds: float | None, rate: float,
+               map_rate: float, train_seconds: float) -> dict[int, tuple[float, float | None]]:
+    """drive -> (camera/LiDAR rate Hz, seconds) of every drive the demo simulates; the map drive (and a
+    query drive 0, the mapped drive itself) at the map's own higher rate."""
+    plan = {0: (map_rate, seconds), query_drive: (rate, seconds) if query_drive else (map_rate, seconds)}
+    plan.update({d: (rate, train_seconds) for d in extra})
+    if reversed_drive >= 0:
+        plan[reversed_drive] = (rate, seconds)
+    return plan

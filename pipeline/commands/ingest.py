@@ -56,19 +56,12 @@ def command(ui, logs, workspace, drive_ids, spacing_m, verify, camera_topic, lid
     """
     from pipeline.executors import get_executor
     from pipeline.executors.ingest_tasks import run_ingest
-    from stages.sources.open import drive_id_for
 
     cfg = config_from_options(preset, config_path, overrides)
     cfg = with_section(cfg, "source", **source_overrides(camera_topic, lidar_topic, pose_topic, camera_info_topic, world_frame))
     cfg = with_section(cfg, "keyframes", spacing_m=spacing_m)
-    if drive_ids and len(drive_ids) != len(logs):
-        raise ConfigError(f"{len(drive_ids)} --drive-id for {len(logs)} logs: give one per log, in the logs' order, "
-                          "or none to take ids from the file names")
+    ids = log_drive_ids(logs, drive_ids)
     ws = Workspace.resolve(workspace)
-    ids = [check_name(d, "drive") for d in drive_ids] if drive_ids else [drive_id_for(Path(p)) for p in logs]
-    dupes = sorted({i for i in ids if ids.count(i) > 1})
-    if dupes:
-        raise ConfigError(f"several logs map to drive id {', '.join(dupes)}; ingest them in separate calls with --drive-id")
     if verify:
         from pipeline.commands.ingest_verify import verify_logs
 
@@ -89,15 +82,7 @@ def command(ui, logs, workspace, drive_ids, spacing_m, verify, camera_topic, lid
             ui.warn(f"{log_path}: {w}")
         if result.remade_reason:
             ui.info(f"{did}: shard set re-made: {result.remade_reason}")
-        if result.up_to_date:
-            ui.info(f"{did}: up to date ({result.keyframes} keyframes in {result.shard_dir})")
-            total_kf += result.keyframes
-            return
-        skipped = ", ".join(f"{k} {v}" for k, v in sorted(result.skipped.items())) or "none"
-        mb_s = result.bytes_read / 1e6 / max(result.wall_s, 1e-9)
-        ui.info(f"{did}: {result.keyframes} keyframes, {result.manifest['drive_length_m']:.1f} m, skipped: {skipped}; "
-                f"{result.bytes_read / 1e6:.1f} MB read in {result.wall_s:.1f} s ({mb_s:.1f} MB/s, "
-                f"{result.keyframes / max(result.wall_s, 1e-9):.1f} keyframes/s) -> {result.shard_dir}")
+        ui.info(result_line(did, result))
         total_kf += result.keyframes
 
     # One log per task; a failed log is retried once, then reported by name while the others finish.
@@ -119,3 +104,28 @@ def command(ui, logs, workspace, drive_ids, spacing_m, verify, camera_topic, lid
         names = ", ".join(f"{r.name} ({log_of[r.name]})" for r in failed)
         raise InputError(f"{len(failed)} of {len(logs)} logs failed: {names}; the other logs were ingested; "
                          f"fix or drop the failed logs and run again")
+
+
+def log_drive_ids(logs, drive_ids) -> list[str]:
+    """The drive id of each log: ``--drive-id`` in the logs' order, else from each file or folder name."""
+    from stages.sources.open import drive_id_for
+
+    if drive_ids and len(drive_ids) != len(logs):
+        raise ConfigError(f"{len(drive_ids)} --drive-id for {len(logs)} logs: give one per log, in the logs' order, "
+                          "or none to take ids from the file names")
+    ids = [check_name(d, "drive") for d in drive_ids] if drive_ids else [drive_id_for(Path(p)) for p in logs]
+    dupes = sorted({i for i in ids if ids.count(i) > 1})
+    if dupes:
+        raise ConfigError(f"several logs map to drive id {', '.join(dupes)}; ingest them in separate calls with --drive-id")
+    return ids
+
+
+def result_line(drive_id: str, result) -> str:
+    """One log's summary line: keyframes, length, what was skipped, bytes read and speed (or "up to date")."""
+    if result.up_to_date:
+        return f"{drive_id}: up to date ({result.keyframes} keyframes in {result.shard_dir})"
+    skipped = ", ".join(f"{k} {v}" for k, v in sorted(result.skipped.items())) or "none"
+    wall = max(result.wall_s, 1e-9)
+    return (f"{drive_id}: {result.keyframes} keyframes, {result.manifest['drive_length_m']:.1f} m, skipped: {skipped}; "
+            f"{result.bytes_read / 1e6:.1f} MB read in {result.wall_s:.1f} s ({result.bytes_read / 1e6 / wall:.1f} MB/s, "
+            f"{result.keyframes / wall:.1f} keyframes/s) -> {result.shard_dir}")

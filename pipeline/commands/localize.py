@@ -44,6 +44,35 @@ def check_window(window: int, where: str) -> int:
     return window
 
 
+def localize_config(cfg, every: int | None, keyframes: str | None, top_k: int | None, sequence: str | None,
+                    sequence_mode: str | None, prior: str | None, camera_topic: str | None):
+    """``cfg`` with localize's command-line options applied over its ``localize`` / ``source`` sections."""
+    from dataclasses import replace
+
+    from pipeline.config import with_section
+
+    if every is not None and keyframes is not None:
+        raise ConfigError("--every and --keyframes exclude each other; give one")
+    lc = cfg.localize
+    if keyframes is not None:
+        every, spacing = 1, parse_metres(keyframes)
+    else:
+        every = every if every is not None else lc.every
+        spacing = lc.keyframes_m
+    top_k = top_k if top_k is not None else lc.top_k
+    if top_k < 1:
+        raise ConfigError(f"--top-k must be >= 1, got {top_k}")
+    if sequence is not None:
+        window = check_window(parse_window(sequence), "--sequence")
+    else:
+        window = check_window(lc.sequence_window, "localize.sequence_window")
+    cfg = with_section(cfg, "localize", every=every, keyframes_m=spacing, top_k=top_k, sequence_window=window,
+                       sequence_mode=sequence_mode or lc.sequence_mode, prior=prior or lc.prior)
+    if camera_topic:
+        cfg = replace(cfg, source=replace(cfg.source, camera_topic=camera_topic))
+    return cfg
+
+
 @click.command(name="localize")
 @click.argument("logs", nargs=-1, required=True, type=click.Path(exists=True, path_type=Path))
 @workspace_option
@@ -70,35 +99,14 @@ def check_window(window: int, where: str) -> int:
 def command(ui, logs, workspace, map_ref, out, every, keyframes, top_k, sequence, sequence_mode, model, prior, camera_topic, executor, ray_address, workers,
             preset, config_path, overrides) -> None:
     """Localize each LOG's camera images (no LiDAR needed) and write poses.parquet."""
-    from dataclasses import replace
-
     from pipeline.commands.build_map import resolve_model
-    from pipeline.config import with_section
     from pipeline.executors.encode_tasks import executor_encoder
     from stages.index.store import resolve
     from stages.localize.api import LocalizePaths, localize
     from stages.localize.run import map_places
 
-    if every is not None and keyframes is not None:
-        raise ConfigError("--every and --keyframes exclude each other; give one")
-    cfg = config_from_options(preset, config_path, overrides)
-    lc = cfg.localize
-    if keyframes is not None:
-        every, spacing = 1, parse_metres(keyframes)
-    else:
-        every = every if every is not None else lc.every
-        spacing = lc.keyframes_m
-    top_k = top_k if top_k is not None else lc.top_k
-    if top_k < 1:
-        raise ConfigError(f"--top-k must be >= 1, got {top_k}")
-    if sequence is not None:
-        window = check_window(parse_window(sequence), "--sequence")
-    else:
-        window = check_window(lc.sequence_window, "localize.sequence_window")
-    cfg = with_section(cfg, "localize", every=every, keyframes_m=spacing, top_k=top_k, sequence_window=window,
-                       sequence_mode=sequence_mode or lc.sequence_mode, prior=prior or lc.prior)
-    if camera_topic:
-        cfg = replace(cfg, source=replace(cfg.source, camera_topic=camera_topic))
+    cfg = localize_config(config_from_options(preset, config_path, overrides), every, keyframes, top_k, sequence,
+                          sequence_mode, prior, camera_topic)
     ws = Workspace.resolve(workspace)
     folder, m = resolve(ws.maps_dir, map_ref)  # CURRENT read once: later switches do not affect this run
     if model is None:
