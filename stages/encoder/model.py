@@ -48,7 +48,7 @@ class ModaLinkNet(nn.Module):
         """Trunk feature map (B, C, H/16, W/16), non-negative."""
         bb = self.backbone
         if self.cfg.modality_bn:
-            bb.set_split(0 if modality == DEPTH else None)
+            bb.set_modality(modality == DEPTH)
         if modality == DEPTH and self.depth_conv1 is not None:
             x = bb.maxpool(bb.relu(bb.bn1(self.depth_conv1(x))))
         else:
@@ -69,22 +69,20 @@ class ModaLinkNet(nn.Module):
         return d[: len(rgb)], d[len(rgb):]
 
     def features_pair(self, rgb: torch.Tensor, depth: torch.Tensor) -> torch.Tensor:
-        """Trunk feature maps of ``cat([rgb, depth])`` computed in one pass (see ``forward_pair``)."""
+        """Trunk feature maps of ``cat([rgb, depth])`` (see ``forward_pair``).
+
+        Fully shared BatchNorm needs one pass over both modalities (its statistics span the whole batch).
+        With modality BatchNorm each modality has its own statistics anyway, so the two go through the trunk
+        as two batches: the same result without splitting and re-joining the batch at every BatchNorm
+        (slicing and concatenating the activations, forward and backward, took ~30 % of a CPU step).
+        """
+        if self.cfg.modality_bn:
+            return torch.cat([self.features(rgb, RGB), self.features(depth, DEPTH)])
         bb = self.backbone
         if self.depth_conv1 is None:
-            if self.cfg.modality_bn:
-                bb.set_split(len(rgb))
             stem = bb.stem(torch.cat([rgb, depth]))
         else:
-            if self.cfg.modality_bn:
-                bb.set_split(None)
-                s_rgb = bb.stem(rgb)
-                bb.set_split(0)
-                s_depth = bb.maxpool(bb.relu(bb.bn1(self.depth_conv1(depth))))
-                bb.set_split(len(rgb))
-            else:
-                s_rgb, s_depth = bb.stem(rgb), bb.maxpool(bb.relu(bb.bn1(self.depth_conv1(depth))))
-            stem = torch.cat([s_rgb, s_depth])
+            stem = torch.cat([bb.stem(rgb), bb.maxpool(bb.relu(bb.bn1(self.depth_conv1(depth))))])
         return bb.body(stem)
 
     def forward(self, x: torch.Tensor, modality: str = RGB) -> torch.Tensor:

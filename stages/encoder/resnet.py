@@ -19,22 +19,17 @@ from schemas.errors import InputError
 class ModalBatchNorm2d(nn.BatchNorm2d):
     """BatchNorm with a second set of statistics/affine for depth images (``.depth``); conv weights stay shared.
 
-    ``split`` says which rows of the batch are camera images: None = all, n = the first n (the rest depth).
+    ``for_depth`` says which set the next batch goes through (a batch is all camera or all depth images).
     The camera set keeps torchvision's key names, so ImageNet weights still load into it.
     """
 
     def __init__(self, channels: int):
         super().__init__(channels)
         self.depth = nn.BatchNorm2d(channels)
-        self.split: int | None = None
+        self.for_depth = False
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        n = x.shape[0] if self.split is None else self.split
-        if n >= x.shape[0]:
-            return super().forward(x)
-        if n <= 0:
-            return self.depth(x)
-        return torch.cat([super().forward(x[:n]), self.depth(x[n:])])
+        return self.depth(x) if self.for_depth else super().forward(x)
 
 
 class BasicBlock(nn.Module):
@@ -90,11 +85,11 @@ class ResNetTrunk(nn.Module):
                 if isinstance(m.bn2, ModalBatchNorm2d):
                     nn.init.zeros_(m.bn2.depth.weight)
 
-    def set_split(self, n_rgb: int | None) -> None:
-        """Route the next batch's rows through the camera (first ``n_rgb``) or depth BatchNorm sets."""
+    def set_modality(self, depth: bool) -> None:
+        """Route the next batch through the depth (True) or camera (False) BatchNorm sets."""
         for m in self.modules():
             if isinstance(m, ModalBatchNorm2d):
-                m.split = n_rgb
+                m.for_depth = depth
 
     def stem(self, x: torch.Tensor) -> torch.Tensor:
         """conv1 -> bn1 -> relu -> maxpool (stride 4)."""

@@ -44,6 +44,28 @@ def test_stem1_depth_input_has_its_own_first_conv():
     assert model_config_from_dict(config_to_dict(cfg)) == cfg  # lists in the checkpoint come back as tuples
 
 
+
+def test_modality_batchnorm_pair_pass_normalises_each_modality_by_its_own_batch():
+    """In train mode each modality's BatchNorm set sees only that modality's images and updates only its own
+    running statistics; the pair pass gives what the two single-modality passes give."""
+    cfg = replace(preset("tiny").model, input_width=64, input_height=32)
+    torch.manual_seed(0)
+    net = ModaLinkNet(cfg).train()
+    rgb, depth = torch.randn(4, 3, 32, 64), 3.0 + 2.0 * torch.randn(4, 3, 32, 64)  # depth: other mean / spread
+    state = {k: v.clone() for k, v in net.state_dict().items()}
+    pair = net.features_pair(rgb, depth)
+    after_pair = {k: v.clone() for k, v in net.state_dict().items()}
+    net.load_state_dict(state)
+    alone = torch.cat([net.features(rgb, RGB), net.features(depth, DEPTH)])
+    torch.testing.assert_close(pair, alone)
+    for k, v in net.state_dict().items():
+        torch.testing.assert_close(after_pair[k], v)
+    # the first BatchNorm's two sets moved to their own modality's statistics (momentum 0.1 from 0)
+    bn = net.backbone.bn1
+    cam_mean, dep_mean = float(bn.running_mean.abs().mean()), float(bn.depth.running_mean.abs().mean())
+    assert dep_mean > 2.0 * cam_mean
+    assert int(bn.num_batches_tracked) == 1 and int(bn.depth.num_batches_tracked) == 1
+
 def test_nmf_is_batch_independent():
     torch.manual_seed(1)
     nmf = NMF(channels=32, components=16, iterations=10)
