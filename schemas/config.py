@@ -135,6 +135,9 @@ class TrainConfig:
     # InfoNCE positives also from virtual views (stages/training/view_pairs.py): the depth image of a nearby
     # keyframe turned to each of map.view_yaws_deg, when that heading is within positive_max_angle_deg
     view_positives: bool = False
+    # how near another drive's keyframe must be for its turned views to be positives: a car driving the other
+    # way is a lane over (3-4 m), beyond positive_radius_m's 3 m (stages/training/view_pairs.py)
+    view_positive_radius_m: float = 5.0
     # Share of training (of max_minutes when set, else of all steps) spent warming the trunk up through an
     # auxiliary pooled head before NMF / NetVLAD are re-initialised on it (stages/training/warmup.py); 0 = off.
     warmup_fraction: float = 0.0

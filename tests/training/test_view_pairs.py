@@ -49,6 +49,30 @@ def test_an_opposite_drive_is_a_positive_of_the_turned_view_only():
     assert codes4[1].tolist() == [1 * 4 + 0, 4 * 4 + 2, 6 * 4 + 3]
 
 
+def test_a_drive_a_lane_over_pairs_with_turned_views_within_their_own_radius():
+    # Drive A heads +x along y = 0; drive B heads -x a lane over (y = 3.5 m), 1 m behind: 3.64 m apart.
+    T_a = _pose(0.0, 0.0)
+    T_b = _pose(1.0, 180.0)
+    T_b[1, 3] = 3.5
+    T_far = _pose(4.5, 180.0)  # also a lane over, but 5.6 m away
+    T_far[1, 3] = 3.5
+    T = np.array([T_a, T_b, T_far])
+    pos = T[:, :3, 3]
+    axes = view_axes(T, np.array([camera_T_cam_lidar()] * 3), (0.0, 180.0))
+    # one radius for both (the real views' 3 m): the lane-over keyframe is too far to pair with
+    assert view_positive_codes(pos, axes, 3.0, 35.0)[0].tolist() == [0]
+    # turned views within 5 m: B's 180 deg view pairs with A (and A's with B); the far one and B's real view do not
+    codes = view_positive_codes(pos, axes, 3.0, 35.0, view_radius_m=5.0)
+    assert codes[0].tolist() == [0 * 2 + 0, 1 * 2 + 1]
+    assert codes[1].tolist() == [0 * 2 + 1, 1 * 2 + 0]
+    # the real views keep their own (smaller) radius: a same-direction keyframe 4 m ahead is no positive
+    T_ahead = _pose(4.0, 0.0)
+    T2 = np.array([T_a, T_ahead])
+    codes2 = view_positive_codes(T2[:, :3, 3], view_axes(T2, np.array([camera_T_cam_lidar()] * 2), (0.0, 180.0)),
+                                 3.0, 35.0, view_radius_m=5.0)
+    assert codes2[0].tolist() == [0]
+
+
 def test_store_renders_the_views_from_the_stored_scan(tmp_path):
     from tests.index.test_map_views import FOV, _write_drive
 
@@ -110,7 +134,8 @@ def test_a_training_step_pairs_cameras_with_the_other_drive_turned_views(tmp_pat
 
     parts = list_parts(_write_drive(tmp_path, "a", count=8)) + list_parts(_write_drive(tmp_path, "b", count=8, heading_deg=180.0))
     over = ["model.input_width=80", "model.input_height=20", "train.val_fraction=0", "train.batch_size=16",
-            "train.negative_radius_m=4", "train.view_positives=true", "fov.out_width=160", "fov.out_height=40"]
+            "train.negative_radius_m=4", "train.view_positives=true", "train.view_positive_radius_m=4",
+            "fov.out_width=160", "fov.out_height=40"]
     trainer = Trainer(parts, build_config("tiny", overrides=over), tmp_path / "m.pt")
     assert trainer.store.view_yaws_deg == (0.0, 180.0)
     # Keyframe a3 (x = 15 m, heading +x): itself and b3 (same place, heading -x) turned by 180 deg.
