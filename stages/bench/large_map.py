@@ -151,6 +151,24 @@ def _latency_ms(index, queries: np.ndarray, threads: int | None) -> dict:
             "batched_ms_per_query": batch * 1e3 / len(queries)}
 
 
+def pca_front_end_ms(input_dim: int, dim: int, rng: np.random.Generator, n_queries: int = 50) -> tuple[float, float]:
+    """ms per query of the PCA front end (a faiss LinearTransform, the kernel PCAMatrix.apply runs) of
+    ``input_dim -> dim``: one query at a time, and per query in one batch."""
+    faiss = _faiss()
+    lt = faiss.LinearTransform(input_dim, dim, False)
+    faiss.copy_array_to_vector((rng.standard_normal(input_dim * dim) / np.sqrt(input_dim)).astype(np.float32), lt.A)
+    lt.is_trained = True
+    qin = rng.standard_normal((n_queries, input_dim), dtype=np.float32)
+    lt.apply(qin[:2])  # warm-up
+    t = time.perf_counter()
+    for q in qin:
+        lt.apply(q[None])
+    one_ms = (time.perf_counter() - t) * 1e3 / len(qin)
+    t = time.perf_counter()
+    lt.apply(qin)
+    return one_ms, (time.perf_counter() - t) * 1e3 / len(qin)
+
+
 def large_map_figures(n_keyframes: int = 1_000_000, mixture: Mixture | None = None, input_dim: int = PAPER_DIM,
                       chunk: int = 50_000, n_queries: int = 200, train_size: int = 65_536, niter: int = 8,
                       query_cosine: float = 0.8, seed: int = 0) -> dict:
@@ -162,7 +180,7 @@ def large_map_figures(n_keyframes: int = 1_000_000, mixture: Mixture | None = No
         input_dim: the model's descriptor size (for the PCA front end's memory and time).
         chunk: descriptors drawn and added per step (incremental build).
         train_size: the sample IVF/PQ are trained on.
-        query_cosine: queries are stored keyframes perturbed to this cosine (whitened space), as a camera
+        query_cosine: queries are stored keyframes perturbed to this cosine (PCA space), as a camera
             query is a noisy view of its place's keyframe; a fresh mixture sample would have no clear
             nearest neighbour in 256-D and measure nothing useful.
     """
@@ -211,19 +229,7 @@ def large_map_figures(n_keyframes: int = 1_000_000, mixture: Mixture | None = No
     src_exact = float((best_id == source_id).mean())
     lat1 = _latency_ms(inner, queries, threads=1)
     latn = _latency_ms(inner, queries, threads=None)
-    # The whitening front end: a faiss LinearTransform (the kernel PCAMatrix.apply runs) of input_dim -> d.
-    lt = faiss.LinearTransform(input_dim, d, False)
-    faiss.copy_array_to_vector((rng.standard_normal(input_dim * d) / np.sqrt(input_dim)).astype(np.float32), lt.A)
-    lt.is_trained = True
-    qin = rng.standard_normal((50, input_dim), dtype=np.float32)
-    lt.apply(qin[:2])
-    t = time.perf_counter()
-    for q in qin:
-        lt.apply(q[None])
-    pca_ms = (time.perf_counter() - t) * 1e3 / len(qin)
-    t = time.perf_counter()
-    lt.apply(qin)
-    pca_batched_ms = (time.perf_counter() - t) * 1e3 / len(qin)
+    pca_ms, pca_batched_ms = pca_front_end_ms(input_dim, d, rng)
     return {
         "keyframes": n_keyframes, "distribution": mixture.source, "index": spec.factory,
         "input_dim": input_dim, "searched_dim": d, "nlist": spec.nlist, "nprobe": spec.nprobe, "pq_bytes_per_vector": spec.pq_m,

@@ -108,6 +108,56 @@ def _available_bytes() -> int:
     return int(psutil.virtual_memory().available)
 
 
+def _figures_at(n: int, gen, rng: np.random.Generator, compact_dim: int, n_queries: int, chunk: int, seed: int,
+                flat: bool, memory_margin_bytes: int, say: Callable[[str], None]) -> dict:
+    """Flat and compact figures on one synthetic map of ``n`` keyframes (flat skipped when RAM is short)."""
+    import faiss
+
+    dim = gen.dim
+    res: dict = {}
+    spec = plan_index("compact", n, dim, compact_dim)
+    flat_bytes = n * dim * 4
+    avail = _available_bytes()
+    want_flat = flat and flat_bytes + memory_margin_bytes < avail
+    flat_index = faiss.IndexFlatIP(dim) if want_flat else None
+    chunks = gen.keyframes(n, chunk)
+    first = next(chunks)
+
+    def stream():
+        # One pass: each generated chunk goes into the flat index and, reduced, into the compact one.
+        for start, x in itertools.chain([first], chunks):
+            if flat_index is not None:
+                flat_index.add(x)
+            say(f"{n}: {start + len(x)}/{n} keyframes")
+            yield x
+
+    t0 = time.perf_counter()
+    compact = build_compact(spec, first[1], stream(), seed=seed)  # PCA learned from the first chunk
+    build_s = time.perf_counter() - t0
+    ids = np.sort(rng.choice(n, size=min(n_queries, n), replace=False))
+    q = gen.queries(ids, chunk)
+    r_c = float(gen.correct(compact.search(q, 1)[1][:, 0], ids, 2).mean())
+    lat_c, bat_c = _latency_ms(compact, q, 10)
+    comp_bytes = int(faiss.serialize_index(compact).nbytes)
+    transform_bytes = 4 * (spec.dim * dim + spec.dim)  # the PCA matrix: fixed, whatever the map size
+    per_kf = (comp_bytes - transform_bytes) / n
+    res["compact"] = {"structure": spec.factory, "recall_at_1": r_c, "latency_ms": lat_c, "batched_ms_per_query": bat_c,
+                      "map_MB": comp_bytes / 1e6, "transform_MB": transform_bytes / 1e6,
+                      "MB_per_100k": (transform_bytes + per_kf * 100_000) / 1e6, "build_s": build_s}
+    if flat_index is not None:
+        r_f = float(gen.correct(flat_index.search(q, 1)[1][:, 0], ids, 2).mean())
+        lat_f, bat_f = _latency_ms(flat_index, q[: min(len(q), 50)], 10, repeats=1)
+        res["flat"] = {"structure": "FlatIP", "recall_at_1": r_f, "latency_ms": lat_f, "batched_ms_per_query": bat_f,
+                       "map_MB": flat_bytes / 1e6}
+        res["recall1_loss_points"] = 100.0 * (r_f - r_c)
+        del flat_index
+    else:
+        why = ("not requested" if not flat else f"needs {flat_bytes / 2**30:.1f} GiB + {memory_margin_bytes / 2**30:.0f} GiB "
+               f"margin, {avail / 2**30:.1f} GiB available")
+        res["flat"] = {"skipped": why, "map_MB": flat_bytes / 1e6}
+    return res
+
+
 def bench_search(
     n_keyframes: tuple[int, ...] = (10_000, 100_000),
     dim: int = 17408,
@@ -150,47 +200,6 @@ def bench_search(
                            "load_avg_1min": os.getloadavg()[0]}}
     rng = np.random.default_rng(seed)
     for n in n_keyframes:
-        res: dict = {}
-        spec = plan_index("compact", n, dim, compact_dim)
-        flat_bytes = n * dim * 4
-        avail = _available_bytes()
-        want_flat = flat and flat_bytes + memory_margin_bytes < avail
-        flat_index = faiss.IndexFlatIP(dim) if want_flat else None
-        chunks = gen.keyframes(n, chunk)
-        first = next(chunks)
-
-        def stream():
-            # One pass: each generated chunk goes into the flat index and, reduced, into the compact one.
-            for start, x in itertools.chain([first], chunks):
-                if flat_index is not None:
-                    flat_index.add(x)
-                say(f"{n}: {start + len(x)}/{n} keyframes")
-                yield x
-
-        t0 = time.perf_counter()
-        compact = build_compact(spec, first[1], stream(), seed=seed)  # PCA learned from the first chunk
-        build_s = time.perf_counter() - t0
-        ids = np.sort(rng.choice(n, size=min(n_queries, n), replace=False))
-        q = gen.queries(ids, chunk)
-        r_c = float(gen.correct(compact.search(q, 1)[1][:, 0], ids, 2).mean())
-        lat_c, bat_c = _latency_ms(compact, q, 10)
-        comp_bytes = int(faiss.serialize_index(compact).nbytes)
-        transform_bytes = 4 * (spec.dim * dim + spec.dim)  # the whitening matrix: fixed, whatever the map size
-        per_kf = (comp_bytes - transform_bytes) / n
-        res["compact"] = {"structure": spec.factory, "recall_at_1": r_c, "latency_ms": lat_c, "batched_ms_per_query": bat_c,
-                          "map_MB": comp_bytes / 1e6, "transform_MB": transform_bytes / 1e6,
-                          "MB_per_100k": (transform_bytes + per_kf * 100_000) / 1e6, "build_s": build_s}
-        if flat_index is not None:
-            r_f = float(gen.correct(flat_index.search(q, 1)[1][:, 0], ids, 2).mean())
-            lat_f, bat_f = _latency_ms(flat_index, q[: min(len(q), 50)], 10, repeats=1)
-            res["flat"] = {"structure": "FlatIP", "recall_at_1": r_f, "latency_ms": lat_f, "batched_ms_per_query": bat_f,
-                           "map_MB": flat_bytes / 1e6}
-            res["recall1_loss_points"] = 100.0 * (r_f - r_c)
-            del flat_index
-        else:
-            why = ("not requested" if not flat else f"needs {flat_bytes / 2**30:.1f} GiB + {memory_margin_bytes / 2**30:.0f} GiB "
-                   f"margin, {avail / 2**30:.1f} GiB available")
-            res["flat"] = {"skipped": why, "map_MB": flat_bytes / 1e6}
-        out[str(n)] = res
+        out[str(n)] = _figures_at(n, gen, rng, compact_dim, n_queries, chunk, seed, flat, memory_margin_bytes, say)
         say(f"{n}: done")
     return out

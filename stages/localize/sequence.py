@@ -85,6 +85,8 @@ class MapChains:
     slot_of: np.ndarray  # (N,) position of keyframe id m in the laid-out array
     id_at: np.ndarray  # (L,) keyframe id at each slot, -1 in the gaps
     spacing_m: float  # median distance between consecutive keyframes of a drive
+    # (first slot, last slot) of each chain whose drive ends where it started (a loop): its ends are neighbours
+    loops: tuple[tuple[int, int], ...] = ()
 
 
 def map_chains(drive: np.ndarray, keyframe_index: np.ndarray, positions: np.ndarray, gap: int,
@@ -110,7 +112,27 @@ def map_chains(drive: np.ndarray, keyframe_index: np.ndarray, positions: np.ndar
     same = ~starts[1:]  # consecutive keyframes of one chain
     all_steps = np.linalg.norm(np.diff(np.asarray(positions)[order], axis=0), axis=1)[same]
     spacing = float(np.median(all_steps[all_steps > 0])) if (all_steps > 0).any() else 5.0
-    return MapChains(slot_of=slot_of, id_at=id_at, spacing_m=spacing)
+    return MapChains(slot_of=slot_of, id_at=id_at, spacing_m=spacing,
+                     loops=_loops(np.asarray(positions)[order], slot_of[order], starts, spacing))
+
+
+def _loops(pos_sorted: np.ndarray, slots_sorted: np.ndarray, starts: np.ndarray, spacing_m: float,
+           min_keyframes: int = 8) -> tuple[tuple[int, int], ...]:
+    """(first, last) slots of the chains that close on themselves: last keyframe within 1.5 spacings of the first.
+
+    A mapping drive that starts and ends at the depot is one loop; without the link a car crossing the
+    drive's start would have to jump between the chain's two ends, which the filter charges as leaving
+    the map. Short chains (under ``min_keyframes``) are never loops: their ends are near by construction.
+    """
+    if len(slots_sorted) == 0:
+        return ()
+    first = np.flatnonzero(np.concatenate([[True], starts[1:]]))
+    last = np.concatenate([first[1:] - 1, [len(slots_sorted) - 1]])
+    out = []
+    for a, b in zip(first, last):
+        if b - a + 1 >= min_keyframes and np.linalg.norm(pos_sorted[b] - pos_sorted[a]) <= 1.5 * spacing_m:
+            out.append((int(slots_sorted[a]), int(slots_sorted[b])))
+    return tuple(out)
 
 
 def listed_evidence(topk_ids: np.ndarray, topk_scores: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -146,6 +168,21 @@ def band_max(a: np.ndarray, band: int, step_cost: float, speed_cost: float = 0.0
         cost = step_cost * j + speed_cost * abs(j - expect)
         np.maximum(out[j:], a[:-j] - cost, out=out[j:])
         np.maximum(out[:-j], a[j:] - cost, out=out[:-j])
+    return out
+
+
+def band_max_loops(a: np.ndarray, out: np.ndarray, loops: tuple[tuple[int, int], ...], band: int, step_cost: float,
+                   speed_cost: float = 0.0, expect: float = 0.0) -> np.ndarray:
+    """``out`` (``band_max`` of ``a``) also over the wrap of each closed chain: the last slots of a loop
+    reach its first ones and back, at the same cost per keyframe as along the chain."""
+    if band <= 0 or not loops:
+        return out
+    for s0, s1 in loops:
+        w = min(band, s1 - s0 + 1)
+        seg = np.concatenate([a[s1 - w + 1:s1 + 1], a[s0:s0 + w]])  # tail then head: contiguous across the wrap
+        m = band_max(seg, band, step_cost, speed_cost, expect)
+        np.maximum(out[s1 - w + 1:s1 + 1], m[:w], out=out[s1 - w + 1:s1 + 1])
+        np.maximum(out[s0:s0 + w], m[w:], out=out[s0:s0 + w])
     return out
 
 
@@ -204,11 +241,13 @@ class _Recursion:
         band = self.band(dt)
         if self.speed is not None and p.speed_cost > 0:
             expect = 0.5 * (self.speed[q] + self.speed[prev]) * dt
-            stay = band_max(a, band, p.step_cost, p.speed_cost, expect)
+            costs = (p.step_cost, p.speed_cost, expect)
         else:
-            stay = band_max(a, band, p.step_cost)
+            costs = (p.step_cost,)
+        stay = band_max(a, band, *costs)
         if stay is a:
             stay = a.copy()
+        band_max_loops(a, stay, self.chains.loops, band, *costs)
         # in place on the fresh array (no masked copies: a map of several views per keyframe has many slots)
         np.maximum(stay, a.max() - p.jump / self.gamma, out=stay)
         stay *= self.gamma

@@ -194,3 +194,48 @@ def test_speed_prior_keeps_the_path_off_look_alike_neighbours():
     prior = filter_matches(ids, scores, stamps, ch, _params(window=8, mode="smooth", speed_cost=0.4,
                                                                    speed_window=10))[0][:, 0]
     assert (plain == truth).sum() == 28 and (prior == truth).sum() == 38
+
+
+def _loop_map(n: int = 40, radius_m: float = 31.8):
+    """One mapped drive around a circle (n keyframes ~5 m apart) that ends where it started."""
+    ang = 2 * np.pi * np.arange(n) / n
+    pos = np.stack([radius_m * np.cos(ang), radius_m * np.sin(ang), np.zeros(n)], axis=1)
+    return np.array(["loop"] * n), np.arange(n), pos
+
+
+def test_a_loop_drive_closes_its_chain_and_an_open_one_does_not():
+    drive, kf, pos = _loop_map()
+    ch = map_chains(drive, kf, pos, gap=26)
+    assert ch.loops == ((0, 39),)
+    # the same street driven only half way round: its ends are 64 m apart, not a loop
+    half = map_chains(drive[:20], kf[:20], pos[:20], gap=26)
+    assert half.loops == ()
+    # two views of one loop drive: two closed chains, 26 empty slots apart
+    views = map_chains(np.repeat(drive, 2), np.repeat(kf, 2), np.repeat(pos, 2, axis=0), gap=26,
+                       view_yaw_deg=np.tile([0.0, 180.0], 40))
+    assert views.loops == ((0, 39), (66, 105))
+
+
+def test_filter_follows_a_drive_across_the_start_of_a_mapped_loop():
+    drive, kf, pos = _loop_map()
+    # the car drives the loop against its direction from keyframe 10 down through 0 on to 25 (one per query)
+    truth = (10 - np.arange(26)) % 40
+    decoys = np.random.default_rng(1).integers(0, 40, 26)
+    confuse = np.zeros(26, bool)
+    confuse[[9, 10, 11, 13]] = True  # around the wrap a look-alike place wins, the truth comes second
+    ids = np.zeros((26, 3), np.int64)
+    scores = np.tile(np.array([0.8, 0.7, 0.6], np.float32), (26, 1))
+    for t in range(26):
+        far = (truth[t] + 20) % 40
+        ids[t] = [decoys[t], truth[t], far] if confuse[t] else [truth[t], far, (truth[t] + 13) % 40]
+    stamps = (np.arange(26) * 0.5e9).astype(np.int64)
+    assert (ids[:, 0] == truth).sum() == 22  # each image alone
+    for mode in ("smooth", "causal"):
+        params = _params(window=8, jump=1.0, mode=mode)
+        out, _ = filter_matches(ids, scores, stamps, map_chains(drive, kf, pos, gap=26), params)
+        assert (out[:, 0] == truth).all(), mode
+        # without the link the chain's two ends are strangers: frames just past the wrap go wrong
+        open_chain = map_chains(drive, kf, pos, gap=26)
+        open_chain.loops = ()
+        out_open, _ = filter_matches(ids, scores, stamps, open_chain, params)
+        assert (out_open[:, 0] != truth).sum() == 2, mode
