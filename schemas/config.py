@@ -198,9 +198,12 @@ class LocalizeConfig:
     sequence_window_keyframes: float = 20.0  # road the derived window covers, in map keyframe spacings
     sequence_typical_speed_mps: float = 10.0  # city speed (m/s) that turns that road into frames
     sequence_max_view_empty: float = 0.9  # map views this empty on average (LiDAR not 360 deg) give the smoother no evidence
-    # Tuned on the demo (tiny model, 2 Hz queries): jump 1 -> 4 raised recall@1 0.63 -> 0.72; 20 and 15 m/s
-    # gave the same, 30 m/s 0.02-0.05 less. Raise the speed bound for highway drives.
-    sequence_jump: float = 4.0  # cost of leaving the mapped drive's chain, in units of one query's evidence
+    # Cost of leaving the mapped drive's chain, in units of one query's evidence. Without GNSS a jump is
+    # mostly a run of wrong per-image matches: demo map, --prior none, five models, 4 -> 8 raised smoothed
+    # recall@1 on the reversed drive by 4-18 points and on the same-direction and random-walk drives by 0-5;
+    # 12 gave the same as 8. (Earlier, 1 -> 4: 0.63 -> 0.72.) 20 and 15 m/s max speed gave the same, 30 m/s
+    # 0.02-0.05 less. Raise the speed bound for highway drives.
+    sequence_jump: float = 8.0
     sequence_max_speed_mps: float = 20.0  # bounds how many map keyframes the car passes between two queries
     # "smooth": each query's match from the whole drive (forward-backward, for recorded logs); "causal":
     # from its past only, as a car would run it online. Demo, same per-image matches: 0.76 causal, 0.87 smooth.
@@ -225,6 +228,9 @@ class LocalizeConfig:
     prior_fallback_margin: float = 0.2
     prior_outlier_m: float = 0.0  # fix this far from the smoothed path: search the whole map (0: 2 x gate radius)
     prior_outside_m: float = 300.0  # no fix within this of any map view: the drive is outside the map
+    # sequence_jump while the prior is on: the fixes themselves show a car leaving and re-entering the map,
+    # so the path may switch sooner (demo random walk with the prior: 4 -> 96.7 %, 8 -> 93.9 % smoothed)
+    prior_sequence_jump: float = 4.0
 
 
 @dataclass(frozen=True)

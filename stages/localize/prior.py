@@ -22,7 +22,7 @@ Pure functions of arrays, except :class:`GatedIndex`, which holds the grid and t
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 
 import numpy as np
 
@@ -50,6 +50,7 @@ class PriorParams:
     outlier_m: float = _CONFIG.prior_outlier_m  # fix further than this from the smoothed path: global search (0: 2 x radius)
     outside_m: float = _CONFIG.prior_outside_m  # no fix within this of any map view: the drive is outside the map
     scale_floor_m: float = _CONFIG.prior_scale_floor_m  # the prior's cost scale: sigma_k x the fix's sigma, at least this
+    sequence_jump: float = _CONFIG.prior_sequence_jump  # the smoother's jump cost while the prior is on
 
 
 def prior_params(localize_cfg) -> PriorParams:
@@ -261,6 +262,8 @@ def columns_with_prior(plan, lmap, scores: np.ndarray, ids: np.ndarray, gated: t
         cols.update(prior_columns(QueryPrior.none(q), np.zeros(q, bool), _xyz(cols), None))
         return cols
     k = ids.shape[1]
+    if sequence is not None and getattr(sequence, "window", 0) > 0:
+        sequence = replace(sequence, jump=params.sequence_jump)
     use = prior.usable & ~gate_rejected(scores, gated[0], params)
     cols = result_columns(plan, lmap, *fuse(scores, ids, *gated, lmap.positions, prior, use, params, k), sequence, keep=keep)
     if sequence is not None and getattr(sequence, "window", 0) > 0:

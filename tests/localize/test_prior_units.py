@@ -91,3 +91,26 @@ def test_multipath_jump_does_not_throw_the_smoothed_path_away():
     # the images alone are up to 265 m off there)
     assert (err <= 10).mean() >= 0.85 and np.median(err) <= 5.0
     assert np.all(err[25:31] <= 30.0)
+
+
+def test_the_prior_path_smooths_with_its_own_jump_cost():
+    lmap, desc, rng = _street()
+    truth = np.arange(10, 40)
+    q = normalise(desc[truth] + 0.9 * rng.standard_normal(desc[truth].shape).astype(np.float32))
+    g_s, g_i = lmap.search(q, 20)
+    prior = _prior(lmap.positions[truth], scale=10.0, radius=50.0)
+    gated = gated_index(lmap).search(q, prior.xyz, prior.radius_m, 20)
+    plan = QueryPlan(drive="q", cam_idx=np.arange(len(truth)), stamps_ns=np.arange(len(truth)) * 500_000_000,
+                     T_world_cam_gt=None)
+    seen = []
+
+    def spy(plan, lmap, scores, ids, sequence, keep):
+        seen.append(sequence.jump)
+        return result_columns(plan, lmap, scores, ids, sequence, keep=keep)
+
+    seq = SequenceParams(window=20, jump=8.0, search_k=20, mode="smooth")
+    columns_with_prior(plan, lmap, g_s, g_i, gated, prior, PriorParams(sequence_jump=3.0), seq, 10, spy)
+    assert seen and set(seen) == {3.0}
+    seen.clear()
+    columns_with_prior(plan, lmap, g_s, g_i, None, None, PriorParams(sequence_jump=3.0), seq, 10, spy)
+    assert seen == [8.0]  # no prior: the run's own jump cost

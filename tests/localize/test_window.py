@@ -6,6 +6,7 @@ import pytest
 
 from schemas.config import LocalizeConfig
 from stages.localize.sequence import SequenceParams, filter_matches, map_chains
+from stages.localize.prior import prior_params
 from stages.localize.window import (
     DERIVED,
     derived_window,
@@ -43,7 +44,8 @@ def test_sequence_params_from_config():
     lc = LocalizeConfig()
     assert lc.sequence_window == DERIVED  # smoothing is the default, the window derived
     p = sequence_params(lc)
-    assert (p.window, p.mode, p.window_keyframes, p.typical_speed_mps, p.jump) == (-1, "smooth", 20.0, 10.0, 4.0)
+    assert (p.window, p.mode, p.window_keyframes, p.typical_speed_mps, p.jump) == (-1, "smooth", 20.0, 10.0, 8.0)
+    assert prior_params(lc).sequence_jump == 4.0  # with the GNSS prior on, leaving the chain costs less
     assert sequence_params(lc, 0) is None and sequence_params(lc, 7, "causal").window == 7
 
 
