@@ -18,8 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from stages.bench.completion import K_KITTI, KITTI_H, KITTI_W, synthetic_scan, time_completion
-
-R_BASE_CAM = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+from stages.poses.frames import R_BASE_OPTICAL
 
 
 def write_bench_mcap(path: Path, size_gb: float, speed_mps: float = 10.0, rate_hz: float = 10.0,
@@ -36,7 +35,7 @@ def write_bench_mcap(path: Path, size_gb: float, speed_mps: float = 10.0, rate_h
     n_frames = int(np.ceil(size_gb * 1e9 / per_frame))
     base = rng.integers(0, 256, (KITTI_H, KITTI_W, 3), dtype=np.uint8)
     T_base_cam = np.eye(4)
-    T_base_cam[:3, :3] = R_BASE_CAM
+    T_base_cam[:3, :3] = R_BASE_OPTICAL
     T_base_cam[:3, 3] = [0.3, 0.0, 1.6]
     T_base_lidar = np.eye(4)
     T_base_lidar[:3, 3] = [0.0, 0.0, 1.7]
