@@ -95,6 +95,30 @@ def _view_empty(empty: EmptyShare, reuse) -> dict[str, dict[str, float]]:
     return dict(sorted(out.items()))
 
 
+def _version_manifest(version: str, sets: list[ShardSet], files, trained, reuse, parent: MapManifest | None, *,
+                      map_name: str, model_name: str, model_checksum: str, model_cfg: dict[str, Any], dim: int, index_spec,
+                      n_total: int, shard_fov: dict[str, Any], yaws: tuple[float, ...], view_empty: dict, shas: dict[str, str],
+                      fp: str, keys: dict[str, str]) -> MapManifest:
+    """The manifest of map version ``version``: its inputs (drives, model, shard sets), what was written
+    (rows files, index), what was reused from ``parent`` and when each drive joined the map."""
+    frames = files.frames
+    created = datetime.now(timezone.utc).isoformat(timespec="seconds")
+    drives = [s.drive for s in sets]
+    return MapManifest(
+        name=map_name, version=version, created_utc=created,
+        model_name=model_name, model_checksum=model_checksum, model_config=model_cfg,
+        preset=str(model_cfg.get("preset", "")), descriptor_dim=dim, index=spec_dict(index_spec),
+        keyframe_count=n_total, drives=drives, world_frame=next(iter(frames)),
+        fov=shard_fov, shard_sets={s.drive: s.manifest for s in sets},
+        view_yaws_deg=list(yaws), view_empty_fraction=view_empty,
+        shard_set_sha256=shas, fingerprint=fp, georef=map_georef({s.drive: s.manifest for s in sets}),
+        **files.manifest_fields(),
+        parent_version=parent.version if parent else None, drive_reuse_keys=keys,
+        reused_drives=sorted(reuse.drives), drive_added=drive_added(parent, reuse.drives, drives, version, created),
+        index_trained_by=trained.trained_by or version, index_trained_keyframes=trained.trained_keyframes,
+    )
+
+
 def build_map(
     sets: list[ShardSet],
     encoder: DescriptorModel,
@@ -166,20 +190,10 @@ def build_map(
         if len(frames) > 1:
             raise InputError(f"drives {', '.join(counts)} are in different world frames ({', '.join(sorted(frames))}); map them separately with --drives")
         index_spec = write_compact(files, spec, trained, reuse, reservoir.sample() if reservoir else None) if spec.kind == "compact" else spec
-        created = datetime.now(timezone.utc).isoformat(timespec="seconds")
-        manifest = MapManifest(
-            name=map_name, version=version, created_utc=created,
-            model_name=model_name, model_checksum=encoder.checksum, model_config=model_cfg,
-            preset=str(model_cfg.get("preset", "")), descriptor_dim=dim, index=spec_dict(index_spec),
-            keyframe_count=n_total, drives=[s.drive for s in sets], world_frame=next(iter(frames)),
-            fov=shard_fov, shard_sets={s.drive: s.manifest for s in sets},
-            view_yaws_deg=list(yaws), view_empty_fraction=_view_empty(empty, reuse),
-            shard_set_sha256=shas, fingerprint=fp, georef=map_georef({s.drive: s.manifest for s in sets}),
-            **files.manifest_fields(),
-            parent_version=parent[1].version if parent[1] else None, drive_reuse_keys=keys,
-            reused_drives=sorted(reuse.drives), drive_added=drive_added(parent[1], reuse.drives, [s.drive for s in sets], version, created),
-            index_trained_by=trained.trained_by or version, index_trained_keyframes=trained.trained_keyframes,
-        )
+        manifest = _version_manifest(
+            version, sets, files, trained, reuse, parent[1], map_name=map_name, model_name=model_name,
+            model_checksum=encoder.checksum, model_cfg=model_cfg, dim=dim, index_spec=index_spec, n_total=n_total,
+            shard_fov=shard_fov, yaws=yaws, view_empty=_view_empty(empty, reuse), shas=shas, fp=fp, keys=keys)
         (tmp / MANIFEST_NAME).write_text(json.dumps(manifest.to_dict(), indent=2, sort_keys=True) + "\n")
 
     try:
