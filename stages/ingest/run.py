@@ -47,7 +47,6 @@ from stages.sources.open import open_log
 from stages.sources.records import DriveIndex, PlannedStampMismatch
 
 
-
 @dataclass
 class KeyframePlan:
     """Which frames become keyframes, decided from poses alone (nothing heavy decoded yet)."""

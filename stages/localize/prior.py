@@ -262,11 +262,12 @@ def columns_with_prior(plan, lmap, scores: np.ndarray, ids: np.ndarray, gated: t
         cols.update(prior_columns(QueryPrior.none(q), np.zeros(q, bool), _xyz(cols), None))
         return cols
     k = ids.shape[1]
-    if sequence is not None and getattr(sequence, "window", 0) > 0:
+    smoothing = sequence is not None and getattr(sequence, "window", 0) > 0
+    if smoothing:
         sequence = replace(sequence, jump=params.sequence_jump)
     use = prior.usable & ~gate_rejected(scores, gated[0], params)
     cols = result_columns(plan, lmap, *fuse(scores, ids, *gated, lmap.positions, prior, use, params, k), sequence, keep=keep)
-    if sequence is not None and getattr(sequence, "window", 0) > 0:
+    if smoothing:
         far, doubted = outlier_fixes(prior, _xyz(cols), params)
         if (far & use).any() or (doubted & use).any():  # fixes the whole drive's path disagrees with
             use &= ~far
