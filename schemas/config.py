@@ -215,6 +215,15 @@ class LocalizeConfig:
     # recall@1 0.888 -> 0.931 (speed cost 0.4, window 20).
     sequence_speed_cost: float = 0.4
     sequence_speed_window: int = 20
+    # Links between the chains of different mapped drives (stages/localize/links.py): views within this many
+    # keyframe spacings (8 m at 5 m keyframes) and this angle of each other; crossing one costs
+    # sequence_link_cost instead of a jump. Two models, --prior none, smoothed: the random walk on a map of
+    # drive 0 and its reverse (drive 2) 57.1 -> 63.1 % and 53.0 -> 58.1 %; on a map of drives 0 and 1
+    # 54.3 -> 51.9 % and 54.3 -> 55.8 %, the reversed drive there 86.8 -> 87.9 % and 92.6 -> 90.4 %; on
+    # the demo's one-drive map nothing changed.
+    sequence_link_radius_keyframes: float = 1.6
+    sequence_link_max_angle_deg: float = 60.0
+    sequence_link_cost: float = 0.5
     # GNSS prior (stages/localize/prior.py): "auto" = on when the log has GNSS and the map is georeferenced
     prior: Literal["auto", "gnss", "none"] = "auto"
     prior_radius_m: float = 50.0  # smallest search gate around the fix, m (urban-canyon GNSS is off by 20-50 m)
@@ -231,6 +240,15 @@ class LocalizeConfig:
     # sequence_jump while the prior is on: the fixes themselves show a car leaving and re-entering the map,
     # so the path may switch sooner (demo random walk with the prior: 4 -> 96.7 %, 8 -> 93.9 % smoothed)
     prior_sequence_jump: float = 4.0
+
+    def __post_init__(self):
+        if not self.sequence_link_radius_keyframes >= 0:
+            raise ConfigError(f"localize.sequence_link_radius_keyframes {self.sequence_link_radius_keyframes}: "
+                              "give >= 0 keyframe spacings (0: no links between mapped drives)")
+        if not 0 < self.sequence_link_max_angle_deg <= 180:
+            raise ConfigError(f"localize.sequence_link_max_angle_deg {self.sequence_link_max_angle_deg}: give an angle in (0, 180]")
+        if not self.sequence_link_cost >= 0:
+            raise ConfigError(f"localize.sequence_link_cost {self.sequence_link_cost}: give a cost >= 0")
 
 
 @dataclass(frozen=True)

@@ -178,5 +178,50 @@ def bench_smoother(n_keyframes: int = 100_000, views: tuple[float, ...] = (0.0, 
     out = {f"{n}view_cpu_ms_per_query": 1e3 * float(np.median(w)) / queries for n, w in walls.items()}
     if len(cases) > 1:
         out["ratio"] = out[f"{len(views)}view_cpu_ms_per_query"] / out["1view_cpu_ms_per_query"]
+    out.update(fleet_links_figures(n_keyframes, views, stamps, cases[len(views)][:2], params, repeats))
     out.update({"map_keyframes": n_keyframes, "queries": queries, "repeats": repeats})
     return out
+
+
+def fleet_links_figures(n_keyframes: int, views: tuple[float, ...], stamps: np.ndarray, lists: tuple, params,
+                        repeats: int, drives: int = 10) -> dict:
+    """The smoother on a fleet map: ``n_keyframes`` from ``drives`` drives over one route (a lane apart at
+    most, same heading), so every row has links into every other drive (stages/localize/links.py).
+    Figures: CPU s to build the links, their count, CPU ms per query with them and without."""
+    from dataclasses import replace
+
+    from scipy.spatial.transform import Rotation
+
+    from stages.localize.links import with_links
+    from stages.localize.sequence import filter_matches, map_chains
+
+    v = np.asarray(views, np.float64)
+    per = n_keyframes // drives
+    rows = per * drives * len(v)
+    kf = np.tile(np.repeat(np.arange(per), len(v)), drives)
+    drive = np.repeat(np.arange(drives), per * len(v)).astype(str)
+    yaw = np.tile(v, per * drives)
+    pos = np.zeros((rows, 3))
+    pos[:, 0] = 5.0 * kf + np.repeat(np.linspace(0.0, 2.5, drives), per * len(v))  # keyframes at other stations
+    pos[:, 1] = np.repeat(np.linspace(0.0, 3.0, drives), per * len(v))
+    # the car heads +x; a view yawed by y looks y deg to the left (optical axis z, image y down)
+    base = Rotation.from_matrix(np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]]))
+    quat = (Rotation.from_euler("z", yaw[:, None], degrees=True) * base).as_quat()
+    chains = map_chains(drive, kf, pos, gap=26, view_yaw_deg=yaw)
+    t0 = time.process_time()
+    linked = with_links(chains, pos, quat, params.link_radius_keyframes, params.link_max_angle_deg)
+    build_s = time.process_time() - t0
+    ids, scores = lists
+    ids = ids % rows
+    walls: dict[str, list[float]] = {"with": [], "without": []}
+    plain = replace(linked, links=None)
+    for _ in range(repeats):
+        for name, ch in (("with", linked), ("without", plain)):
+            t0 = time.process_time()
+            filter_matches(ids, scores, stamps, ch, params, k=10)
+            walls[name].append(time.process_time() - t0)
+    q = len(stamps)
+    with_ms, without_ms = (1e3 * float(np.median(walls[k])) / q for k in ("with", "without"))
+    return {"fleet_drives": drives, "fleet_links": len(linked.links), "fleet_link_build_cpu_s": build_s,
+            "fleet_cpu_ms_per_query_with_links": with_ms, "fleet_cpu_ms_per_query_without_links": without_ms,
+            "fleet_links_ratio": with_ms / without_ms}

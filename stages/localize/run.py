@@ -28,6 +28,7 @@ from stages.index.loaded import LoadedMap
 from stages.localize.heading import heading_columns
 from stages.localize.poses_io import poses_table
 from stages.localize.prior import PriorParams, columns_with_prior, gated_index, plan_prior
+from stages.localize.links import with_links
 from stages.localize.sequence import SequenceParams, filter_matches, map_chains
 from stages.localize.window import DERIVED, WindowChoice, derived_window
 from stages.poses.camera_track import camera_poses, camera_stamps_ns, spaced_frames
@@ -259,6 +260,7 @@ def sequence_filter(plan: QueryPlan, lmap: LoadedMap, scores: np.ndarray, ids: n
     """The sequence filter's (scores, ids) for one drive's per-image search results (same shapes)."""
     band_gap = params.max_band + 1  # drives never touch: a band cannot reach across the gap
     chains = map_chains(lmap.drive, lmap.keyframe_index, lmap.positions, gap=band_gap, view_yaw_deg=lmap.view_yaw_deg)
+    chains = with_links(chains, lmap.positions, lmap.pose[:, 3:7], params.link_radius_keyframes, params.link_max_angle_deg)
     empty = empty_view_rows(lmap, params.max_view_empty)
     evidence_ids = np.where((ids >= 0) & ~empty[np.maximum(ids, 0)], ids, -1) if empty.any() else ids
     f_ids, f_scores = filter_matches(evidence_ids, scores, plan.stamps_ns, chains, params, k=ids.shape[1])

@@ -51,6 +51,7 @@ import numpy as np
 from scipy.ndimage import maximum_filter1d
 
 from schemas.config import LocalizeConfig
+from stages.localize.links import ChainLinks
 
 NEG = -1e9
 _CONFIG = LocalizeConfig()
@@ -76,6 +77,9 @@ class SequenceParams:
     window_keyframes: float = _CONFIG.sequence_window_keyframes  # derived window: this many map keyframe spacings of travel...
     typical_speed_mps: float = _CONFIG.sequence_typical_speed_mps  # ... at this speed
     max_view_empty: float = _CONFIG.sequence_max_view_empty  # map views at least this empty on average give no evidence (localize)
+    link_radius_keyframes: float = _CONFIG.sequence_link_radius_keyframes  # links between chains (links.py): this many spacings apart at most, 0 = none
+    link_max_angle_deg: float = _CONFIG.sequence_link_max_angle_deg  # ... looking within this angle of each other
+    link_cost: float = _CONFIG.sequence_link_cost  # ... crossing one costs this (one query's evidence is at most 1)
 
 
 @dataclass
@@ -87,6 +91,8 @@ class MapChains:
     spacing_m: float  # median distance between consecutive keyframes of a drive
     # (first slot, last slot) of each chain whose drive ends where it started (a loop): its ends are neighbours
     loops: tuple[tuple[int, int], ...] = ()
+    chain_of: np.ndarray | None = None  # (N,) chain number of each keyframe id (one chain per drive and view)
+    links: ChainLinks | None = None  # where chains of other drives (or another stretch of one) meet: links.py
 
 
 def map_chains(drive: np.ndarray, keyframe_index: np.ndarray, positions: np.ndarray, gap: int,
@@ -112,8 +118,10 @@ def map_chains(drive: np.ndarray, keyframe_index: np.ndarray, positions: np.ndar
     same = ~starts[1:]  # consecutive keyframes of one chain
     all_steps = np.linalg.norm(np.diff(np.asarray(positions)[order], axis=0), axis=1)[same]
     spacing = float(np.median(all_steps[all_steps > 0])) if (all_steps > 0).any() else 5.0
+    chain_of = np.empty(len(order), np.int64)
+    chain_of[order] = rank
     return MapChains(slot_of=slot_of, id_at=id_at, spacing_m=spacing,
-                     loops=_loops(np.asarray(positions)[order], slot_of[order], starts, spacing))
+                     loops=_loops(np.asarray(positions)[order], slot_of[order], starts, spacing), chain_of=chain_of)
 
 
 def _loops(pos_sorted: np.ndarray, slots_sorted: np.ndarray, starts: np.ndarray, spacing_m: float,
@@ -248,6 +256,8 @@ class _Recursion:
         if stay is a:
             stay = a.copy()
         band_max_loops(a, stay, self.chains.loops, band, *costs)
+        if self.chains.links is not None:
+            self.chains.links.apply(a, stay, p.link_cost)  # onto another drive's chain where the two meet
         # in place on the fresh array (no masked copies: a map of several views per keyframe has many slots)
         np.maximum(stay, a.max() - p.jump / self.gamma, out=stay)
         stay *= self.gamma
