@@ -58,7 +58,8 @@ def no_links() -> ChainLinks:
 
 
 def chain_links(slot_of: np.ndarray, chain_of: np.ndarray, positions_m: np.ndarray, view_axes: np.ndarray,
-                radius_m: float, max_angle_deg: float, min_slot_gap: int, per_row: int = 3) -> ChainLinks:
+                radius_m: float, max_angle_deg: float, min_slot_gap: int, per_row: int = 3,
+                candidates: int = 32) -> ChainLinks:
     """Links between map rows within ``radius_m`` and ``max_angle_deg`` of each other (see the module doc).
 
     Args:
@@ -67,26 +68,27 @@ def chain_links(slot_of: np.ndarray, chain_of: np.ndarray, positions_m: np.ndarr
         positions_m: (N, 3) view camera centres.
         view_axes: (N, 3) unit optical axes of the views in the world.
         min_slot_gap: rows of one chain fewer than this many slots apart are chain neighbours, not links.
-        per_row: each row keeps its nearest this many links in (and, as links are symmetric, out).
+        per_row: each row keeps its nearest this many links in.
+        candidates: how many nearest rows of each row are tested for a link.
     """
     n = len(slot_of)
     if n < 2 or not radius_m > 0:
         return no_links()
-    pairs = cKDTree(np.asarray(positions_m, np.float64)).query_pairs(float(radius_m), output_type="ndarray")
-    if len(pairs) == 0:
-        return no_links()
-    i, j = pairs[:, 0], pairs[:, 1]
+    # each row's nearest candidates (a bounded k, not all pairs: a street mapped by hundreds of drives
+    # would give every row hundreds of neighbours); the angle and chain tests then leave the links
+    k = min(n, candidates)
+    dist, nb = cKDTree(np.asarray(positions_m, np.float64)).query(positions_m, k=k, distance_upper_bound=float(radius_m))
+    dst = np.repeat(np.arange(n), k)
+    src, dist = nb.reshape(-1), dist.reshape(-1)
+    ok = (src < n) & (src != dst)  # missing neighbours come back as index n
+    src, dst, dist = src[ok], dst[ok], dist[ok]
     axes = np.asarray(view_axes, np.float64)
-    keep = np.einsum("ij,ij->i", axes[i], axes[j]) >= math.cos(math.radians(max_angle_deg))
-    same_chain = chain_of[i] == chain_of[j]
-    keep &= ~same_chain | (np.abs(slot_of[i] - slot_of[j]) >= min_slot_gap)
-    i, j = i[keep], j[keep]
-    src, dst = np.concatenate([i, j]), np.concatenate([j, i])  # both ways
+    keep = np.einsum("ij,ij->i", axes[src], axes[dst]) >= math.cos(math.radians(max_angle_deg))
+    keep &= (chain_of[src] != chain_of[dst]) | (np.abs(slot_of[src] - slot_of[dst]) >= min_slot_gap)
+    src, dst, dist = src[keep], dst[keep], dist[keep]
     if len(src) == 0:
         return no_links()
-    # the nearest few links into each row (the smoother's cost grows with their number); links are
-    # symmetric, so these are also each row's nearest few out
-    dist = np.linalg.norm(positions_m[src] - positions_m[dst], axis=1)
+    # the nearest few links into each row (the smoother's cost grows with their number)
     order = np.lexsort((dist, dst))
     src, dst = src[order], dst[order]
     group = np.concatenate([[True], dst[1:] != dst[:-1]])

@@ -136,3 +136,21 @@ def test_link_settings_are_checked_at_load():
             assert "localize.sequence_link" in str(exc)
         else:
             raise AssertionError(f"{bad} was accepted")
+
+
+def test_a_street_mapped_by_many_drives_keeps_a_few_links_per_view():
+    # 300 drives over the same 10 keyframes (a lane's width of spread): 3000 rows all within reach of each
+    # other; each row still gets its 3 nearest links, from other drives at its own station
+    drives, per = 300, 10
+    rng = np.random.default_rng(5)
+    drive = np.repeat(np.arange(drives).astype(str), per)
+    kf = np.tile(np.arange(per), drives)
+    pos = np.zeros((drives * per, 3))
+    pos[:, 0] = 5.0 * kf
+    pos[:, 1] = np.repeat(rng.uniform(0.0, 3.0, drives), per)
+    ch = with_links(map_chains(drive, kf, pos, gap=26), pos, _quat(np.zeros(len(pos))), 1.6, 60.0)
+    assert ch.links.sources.shape == (3, drives * per)
+    assert (ch.links.sources >= 0).all()
+    src_pos = pos[ch.id_at[ch.links.sources]]  # (3, N, 3)
+    dst_pos = pos[ch.id_at[ch.links.targets]]
+    assert np.abs(src_pos[..., 0] - dst_pos[None, :, 0]).max() == 0.0  # the nearest are at the same station
