@@ -23,15 +23,20 @@ def plot_recall_curve(metrics: dict, path: Path) -> None:
     fig, ax = plt.subplots(figsize=(5, 3.5), dpi=100)
     lines = [(p, r, "-") for p, r in metrics["protocols"].items()]
     lines += [(f"{p}, each image alone", r, "--") for p, r in metrics.get("image_only", {}).items()]
+    drawn = 0
     for proto, res, style in lines:
         curve = res.get("recall_curve") or []
         if curve:
             ax.plot(np.arange(1, len(curve) + 1), np.asarray(curve) * 100, style, marker="o", ms=3, label=proto)
+            drawn += 1
     ax.set_xlabel("N (top-N matches)")
     ax.set_ylabel(f"recall@N within {metrics['threshold_m']:g} m (%)")
     ax.set_ylim(0, 101)
     ax.grid(alpha=0.3)
-    ax.legend(loc="lower right")
+    if drawn:
+        ax.legend(loc="lower right")
+    else:  # no query had a map keyframe within the threshold: say so on the plot instead of an empty legend
+        ax.text(0.5, 0.5, "no evaluable queries", transform=ax.transAxes, ha="center", va="center")
     ax.set_title(f"map {metrics.get('map_name')} {metrics.get('map_version')}")
     fig.tight_layout()
     with atomic_path(Path(path)) as tmp:

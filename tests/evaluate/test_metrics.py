@@ -98,3 +98,17 @@ def test_evaluate_from_python_names_what_it_wrote(tmp_path):
     with pytest.raises(ConfigError, match=r"--threshold-m must be > 0, got 0"):
         evaluate(EvaluatePaths(path, tmp_path / "ev2"), threshold_m=0)
     assert not (tmp_path / "ev2").exists()
+
+
+def test_recall_plot_without_curves_says_so_and_warns_nothing(tmp_path):
+    import warnings
+
+    from stages.evaluate.plots import plot_recall_curve
+
+    metrics = {"threshold_m": 10.0, "map_name": "m", "map_version": "v0001",
+               "protocols": {"revisit": {"recall_curve": []}}}
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # matplotlib's "No artists with labels" was a UserWarning
+        plot_recall_curve(metrics, tmp_path / "r.png")
+    img = mpimg.imread(tmp_path / "r.png")
+    assert img.shape[:2] == (350, 500)
