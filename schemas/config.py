@@ -224,6 +224,12 @@ class LocalizeConfig:
     sequence_link_radius_keyframes: float = 1.6
     sequence_link_max_angle_deg: float = 60.0
     sequence_link_cost: float = 0.5
+    # Per keyframe moved along a chain against the way its view looks (a car in reverse gear; see
+    # stages/localize/sequence.py); 0 = both ways free. One query's evidence is at most 1, so at 1 no
+    # run of look-alike images pays for a path sliding backwards. Demo model, --prior none, smoothed,
+    # 0 -> 0.25 / 1 / 4: drive 1 93.8 -> 96.4 / 95.8 / 95.8 %, reversed drive 2 84.3 -> 87.1 / 91.2 /
+    # 91.2 %, random walk (drive 6) 42.3 -> 46.5 / 48.8 / 49.3 %.
+    sequence_reverse_cost: float = 1.0
     # GNSS prior (stages/localize/prior.py): "auto" = on when the log has GNSS and the map is georeferenced
     prior: Literal["auto", "gnss", "none"] = "auto"
     prior_radius_m: float = 50.0  # smallest search gate around the fix, m (urban-canyon GNSS is off by 20-50 m)
@@ -249,6 +255,8 @@ class LocalizeConfig:
             raise ConfigError(f"localize.sequence_link_max_angle_deg {self.sequence_link_max_angle_deg}: give an angle in (0, 180]")
         if not self.sequence_link_cost >= 0:
             raise ConfigError(f"localize.sequence_link_cost {self.sequence_link_cost}: give a cost >= 0")
+        if not self.sequence_reverse_cost >= 0:
+            raise ConfigError(f"localize.sequence_reverse_cost {self.sequence_reverse_cost}: give a cost >= 0")
 
 
 @dataclass(frozen=True)

@@ -12,6 +12,7 @@ the drive's rate), so the cost of a two-view map per query is a ratio measured i
 from __future__ import annotations
 
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -169,15 +170,22 @@ def bench_smoother(n_keyframes: int = 100_000, views: tuple[float, ...] = (0.0, 
         scores = np.sort(rng.uniform(0.3, 0.9, ids.shape).astype(np.float32), axis=1)[:, ::-1]
         params = sequence_params(lc, derived_window(stamps, chains.spacing_m).frames)
         cases[len(v)] = (ids, scores, chains, params)
-    walls: dict[int, list[float]] = {n: [] for n in cases}
-    for _ in range(repeats):  # interleaved: drift on a shared machine hits both alike
+    # the multi-view map once more with both directions along a chain free: what the reverse cost costs
+    ids, scores, chains, params = cases[len(views)]
+    cases["no_reverse"] = (ids, scores, chains, replace(params, reverse_cost=0.0))
+    walls: dict = {n: [] for n in cases}
+    for _ in range(repeats):  # interleaved: drift on a shared machine hits all alike
         for n, (ids, scores, chains, params) in cases.items():
             t0 = time.process_time()
             filter_matches(ids, scores, stamps, chains, params, k=10)
             walls[n].append(time.process_time() - t0)
-    out = {f"{n}view_cpu_ms_per_query": 1e3 * float(np.median(w)) / queries for n, w in walls.items()}
-    if len(cases) > 1:
+    out = {f"{n}view_cpu_ms_per_query" if n != "no_reverse" else f"{len(views)}view_no_reverse_cost_cpu_ms_per_query":
+           1e3 * float(np.median(w)) / queries for n, w in walls.items()}
+    if len(views) > 1:
         out["ratio"] = out[f"{len(views)}view_cpu_ms_per_query"] / out["1view_cpu_ms_per_query"]
+    out["reverse_cost_ratio"] = (out[f"{len(views)}view_cpu_ms_per_query"]
+                                 / out[f"{len(views)}view_no_reverse_cost_cpu_ms_per_query"])
+    params = cases[len(views)][3]
     out.update(fleet_links_figures(n_keyframes, views, stamps, cases[len(views)][:2], params, repeats))
     out.update({"map_keyframes": n_keyframes, "queries": queries, "repeats": repeats})
     return out

@@ -11,9 +11,13 @@ camera frames must match map keyframes that are close along a mapped drive. This
 - States m are the map rows (one per keyframe and view), laid out as one chain per (mapped drive, view)
   in keyframe-index order; moving j steps along a chain is free, jumping anywhere else (another drive,
   another view of the same keyframe, the car left the mapped route, or the filter was wrong) costs
-  ``jump``. The band and both costs depend on |j| only, so moving backwards along a chain is exactly as
-  cheap as moving forwards: a car driving against the mapped direction follows the 180 deg view's chain
-  at decreasing keyframe indices.
+  ``jump``. A car drives the way its camera looks: along a 0 deg view's chain that is towards higher
+  keyframe indices (the mapped drive's own direction), along a 180 deg view's chain towards lower ones (a
+  car driving against the mapped direction). Moving the other way along a chain, which only a car in
+  reverse gear does, costs ``reverse_cost`` per keyframe more; views across the street (90, 270 deg)
+  are free both ways. So the reversed drive follows the 180 deg chain at decreasing indices exactly as
+  naturally as the mapped direction follows the 0 deg chain, and a path that slides backwards along the
+  wrong view's chain (the two views of one stretch often look alike) pays for it.
 - ``J_t`` is how many keyframes the car can pass between two queries: ``max_speed_mps * dt / spacing``,
   from the query stamps and the map's median keyframe spacing, so no odometry is needed.
 - ``e_t(m)`` is the evidence of query t for keyframe m from its top-k list only, scaled per query to
@@ -80,6 +84,7 @@ class SequenceParams:
     link_radius_keyframes: float = _CONFIG.sequence_link_radius_keyframes  # links between chains (links.py): this many spacings apart at most, 0 = none
     link_max_angle_deg: float = _CONFIG.sequence_link_max_angle_deg  # ... looking within this angle of each other
     link_cost: float = _CONFIG.sequence_link_cost  # ... crossing one costs this (one query's evidence is at most 1)
+    reverse_cost: float = _CONFIG.sequence_reverse_cost  # per keyframe moved against the way a chain's view looks
 
 
 @dataclass
@@ -93,6 +98,10 @@ class MapChains:
     loops: tuple[tuple[int, int], ...] = ()
     chain_of: np.ndarray | None = None  # (N,) chain number of each keyframe id (one chain per drive and view)
     links: ChainLinks | None = None  # where chains of other drives (or another stretch of one) meet: links.py
+    # (L,) per slot, the way a car seeing that view drives along the chain: +1 to higher keyframe indices
+    # (view looks within 45 deg of the mapped drive's heading), -1 to lower ones (within 45 deg of behind),
+    # 0 for views across the street and in the gaps. None: every chain +1 (1.x layouts built by hand).
+    forward_step: np.ndarray | None = None
 
 
 def map_chains(drive: np.ndarray, keyframe_index: np.ndarray, positions: np.ndarray, gap: int,
@@ -100,8 +109,9 @@ def map_chains(drive: np.ndarray, keyframe_index: np.ndarray, positions: np.ndar
     """Lay map rows out as chains, one per (drive, view), each in keyframe-index order, ``gap`` empty slots apart.
 
     A view's chain is the mapped drive seen at that heading: a car driving the street against the mapped
-    direction matches the 180 deg view at decreasing keyframe indices, which the symmetric motion band
-    makes as natural as moving forward. ``view_yaw_deg`` None: one view per keyframe (1.x maps).
+    direction matches the 180 deg view at decreasing keyframe indices, which ``forward_step`` (-1 on that
+    chain) makes as natural as moving forward along the 0 deg chain. ``view_yaw_deg`` None: one view per
+    keyframe (1.x maps).
     """
     drive = np.asarray(drive).astype(str)
     views = np.zeros(len(drive), np.float64) if view_yaw_deg is None else np.asarray(view_yaw_deg, np.float64)
@@ -120,8 +130,19 @@ def map_chains(drive: np.ndarray, keyframe_index: np.ndarray, positions: np.ndar
     spacing = float(np.median(all_steps[all_steps > 0])) if (all_steps > 0).any() else 5.0
     chain_of = np.empty(len(order), np.int64)
     chain_of[order] = rank
+    forward_step = np.zeros(len(id_at), np.int8)
+    forward_step[slot_of] = view_forward_step(views)
     return MapChains(slot_of=slot_of, id_at=id_at, spacing_m=spacing,
-                     loops=_loops(np.asarray(positions)[order], slot_of[order], starts, spacing), chain_of=chain_of)
+                     loops=_loops(np.asarray(positions)[order], slot_of[order], starts, spacing), chain_of=chain_of,
+                     forward_step=forward_step)
+
+
+def view_forward_step(view_yaw_deg: np.ndarray) -> np.ndarray:
+    """(N,) int8: +1 where a view looks within 45 deg of the mapped drive's heading, -1 within 45 deg of
+    behind it, 0 across (the way along the chain a car that sees this view drives; see ``MapChains``)."""
+    c = np.cos(np.radians(np.asarray(view_yaw_deg, np.float64)))
+    half = np.cos(np.radians(45.0)) - 1e-9
+    return np.where(c > half, 1, np.where(c < -half, -1, 0)).astype(np.int8)
 
 
 def _loops(pos_sorted: np.ndarray, slots_sorted: np.ndarray, starts: np.ndarray, spacing_m: float,
@@ -161,34 +182,65 @@ def evidence(topk_ids: np.ndarray, topk_scores: np.ndarray, n_map: int) -> np.nd
     return e
 
 
-def band_max(a: np.ndarray, band: int, step_cost: float, speed_cost: float = 0.0, expect: float = 0.0) -> np.ndarray:
-    """``max_{|j| <= band} a[m + j] - step_cost |j| - speed_cost | |j| - expect |`` for every slot m.
+Reverse = tuple[np.ndarray, np.ndarray, float]  # (up (L,) bool, down (L,) bool, cost per keyframe)
+
+
+def band_max(a: np.ndarray, band: int, step_cost: float, speed_cost: float = 0.0, expect: float = 0.0,
+             reverse: Reverse | None = None) -> np.ndarray:
+    """``max_{|j| <= band} a[m - j] - step_cost |j| - speed_cost | |j| - expect | - r_m(j) |j|`` for every slot m.
 
     ``expect`` is how many keyframes the car is expected to pass (either direction); slots beyond the
-    ends count as NEG.
+    ends count as NEG. ``reverse`` = (up, down, cost): ``r_m(j)`` is ``cost`` where ``up[m]`` and j > 0
+    (arriving from a lower slot) or ``down[m]`` and j < 0 (from a higher one), else 0 (``reverse_costs``).
     """
     if band <= 0:
         return a
-    if step_cost <= 0 and speed_cost <= 0:
+    if step_cost <= 0 and speed_cost <= 0 and reverse is None:
         return maximum_filter1d(a, size=2 * band + 1, mode="constant", cval=NEG)
     out = a - speed_cost * abs(expect)
+    tmp = np.empty_like(a)
     for j in range(1, band + 1):
         cost = step_cost * j + speed_cost * abs(j - expect)
-        np.maximum(out[j:], a[:-j] - cost, out=out[j:])
-        np.maximum(out[:-j], a[j:] - cost, out=out[:-j])
+        if reverse is None:
+            np.maximum(out[j:], a[:-j] - cost, out=out[j:])
+            np.maximum(out[:-j], a[j:] - cost, out=out[:-j])
+            continue
+        up, down, rc = reverse
+        n = len(a) - j
+        t = tmp[:n]
+        np.subtract(a[:-j], cost, out=t)  # from slot m - j: moving j keyframes up the chain
+        np.subtract(t, rc * j, out=t, where=up[j:])
+        np.maximum(out[j:], t, out=out[j:])
+        np.subtract(a[j:], cost, out=t)  # from slot m + j: moving j keyframes down
+        np.subtract(t, rc * j, out=t, where=down[:-j])
+        np.maximum(out[:-j], t, out=out[:-j])
     return out
 
 
+def reverse_costs(forward_step: np.ndarray | None, cost: float) -> Reverse | None:
+    """``band_max``'s ``reverse``: moving up a chain whose car drives down it (forward_step -1), or down one
+    whose car drives up it (+1), costs ``cost`` per keyframe; None when ``cost`` is 0."""
+    if cost <= 0 or forward_step is None:
+        return None
+    return forward_step < 0, forward_step > 0, float(cost)
+
+
 def band_max_loops(a: np.ndarray, out: np.ndarray, loops: tuple[tuple[int, int], ...], band: int, step_cost: float,
-                   speed_cost: float = 0.0, expect: float = 0.0) -> np.ndarray:
+                   speed_cost: float = 0.0, expect: float = 0.0,
+                   reverse: Reverse | None = None) -> np.ndarray:
     """``out`` (``band_max`` of ``a``) also over the wrap of each closed chain: the last slots of a loop
     reach its first ones and back, at the same cost per keyframe as along the chain."""
     if band <= 0 or not loops:
         return out
     for s0, s1 in loops:
         w = min(band, s1 - s0 + 1)
-        seg = np.concatenate([a[s1 - w + 1:s1 + 1], a[s0:s0 + w]])  # tail then head: contiguous across the wrap
-        m = band_max(seg, band, step_cost, speed_cost, expect)
+
+        def wrap(x):  # tail then head: contiguous across the wrap
+            return np.concatenate([x[s1 - w + 1:s1 + 1], x[s0:s0 + w]])
+
+        seg = wrap(a)
+        m = band_max(seg, band, step_cost, speed_cost, expect,
+                     None if reverse is None else (wrap(reverse[0]), wrap(reverse[1]), reverse[2]))
         np.maximum(out[s1 - w + 1:s1 + 1], m[:w], out=out[s1 - w + 1:s1 + 1])
         np.maximum(out[s0:s0 + w], m[w:], out=out[s0:s0 + w])
     return out
@@ -226,6 +278,7 @@ class _Recursion:
         self.gaps = np.flatnonzero(~self.valid)  # few slots (between chains): set to NEG in place
         self.L = len(chains.id_at)
         self.speed: np.ndarray | None = None  # (Q,) keyframes/s: the speed prior's, once known
+        self.reverse = reverse_costs(chains.forward_step, params.reverse_cost)
 
     def band(self, dt_s: float) -> int:
         """How many keyframes the car can pass in ``dt_s`` seconds (the motion band)."""
@@ -239,8 +292,9 @@ class _Recursion:
         e[self.chains.slot_of[ids]] = value  # straight onto the slots: no (N,) array per query and pass
         return e
 
-    def step(self, a: np.ndarray | None, q: int, prev: int | None) -> np.ndarray:
-        """a_q from a_prev (None: the first query of the pass); q's evidence stays in ``last_evidence``."""
+    def step(self, a: np.ndarray | None, q: int, prev: int | None, backward: bool = False) -> np.ndarray:
+        """a_q from a_prev (None: the first query of the pass); q's evidence stays in ``last_evidence``.
+        ``backward``: the pass runs back in time (prev is the later query)."""
         e = self.last_evidence = self.evidence(q)
         if a is None:
             return np.where(self.valid, e, NEG)
@@ -252,10 +306,14 @@ class _Recursion:
             costs = (p.step_cost, p.speed_cost, expect)
         else:
             costs = (p.step_cost,)
-        stay = band_max(a, band, *costs)
+        # backwards in time the car's motion runs the other way along the chain: the two costs swap
+        reverse = self.reverse
+        if reverse is not None and backward:
+            reverse = (reverse[1], reverse[0], reverse[2])
+        stay = band_max(a, band, *costs, reverse=reverse)
         if stay is a:
             stay = a.copy()
-        band_max_loops(a, stay, self.chains.loops, band, *costs)
+        band_max_loops(a, stay, self.chains.loops, band, *costs, reverse=reverse)
         if self.chains.links is not None:
             self.chains.links.apply(a, stay, p.link_cost)  # onto another drive's chain where the two meet
         # in place on the fresh array (no masked copies: a map of several views per keyframe has many slots)
@@ -344,7 +402,7 @@ def _smooth(rec: _Recursion, order: np.ndarray, Q: int, emit) -> np.ndarray:
         fwd = [a_q for _q, a_q in rec.run(order[s:s + block], a0, p0)]
         for pos in range(min(s + block, Q) - 1, s - 1, -1):
             q = int(order[pos])
-            b = rec.step(b, q, b_prev)
+            b = rec.step(b, q, b_prev, backward=True)
             b_prev = q
             score = fwd[pos - s] + b
             score -= rec.last_evidence

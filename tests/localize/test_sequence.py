@@ -7,9 +7,9 @@ from stages.localize.sequence import SequenceParams, band_max, evidence, filter_
 
 
 def _params(**given) -> SequenceParams:
-    """The filter as these cases were measured: causal, no step or speed cost, 50 matches as evidence."""
+    """The filter as these cases were measured: causal, no step, speed or reverse cost, 50 matches as evidence."""
     return SequenceParams(**{"search_k": 50, "step_cost": 0.0, "speed_cost": 0.0, "speed_window": 10, "mode": "causal",
-                             **given})
+                             "reverse_cost": 0.0, **given})
 
 
 def _map(n_per_drive: int = 40, spacing_m: float = 5.0):
@@ -95,7 +95,10 @@ def test_motion_band_comes_from_stamps():
 
 
 def _brute_smooth(ids, scores, stamps, ch, p):
-    """Reference smoother: every forward and backward array kept, bands by explicit loops."""
+    """Reference smoother: every forward and backward array kept, bands by explicit loops.
+
+    Moving d slots (in time order) along a chain whose car drives the other way (``ch.forward_step``
+    times d < 0) costs ``p.reverse_cost`` per slot on top of the step cost."""
     gamma = 1.0 - 1.0 / p.window
     valid = ch.id_at >= 0
     L, Q = len(ch.id_at), len(stamps)
@@ -103,21 +106,26 @@ def _brute_smooth(ids, scores, stamps, ch, p):
     for q in range(Q):
         E[q, ch.slot_of] = evidence(ids[q], scores[q], len(ch.slot_of))
 
-    def one_pass(order):
+    def move_cost(d, m):
+        against = ch.forward_step is not None and d * int(ch.forward_step[m]) < 0
+        return p.step_cost * abs(d) + (p.reverse_cost * abs(d) if against else 0.0)
+
+    def one_pass(order, backward):
         out, a, prev = np.zeros((Q, L)), None, None
         for q in order:
             if a is None:
                 a = np.where(valid, E[q], -1e9)
             else:
                 band = int(min(p.max_band, np.ceil(p.max_speed_mps * abs(stamps[q] - stamps[prev]) * 1e-9 / ch.spacing_m)))
-                stay = np.array([max(a[m + j] - p.step_cost * abs(j) for j in range(-band, band + 1) if 0 <= m + j < L)
-                                 for m in range(L)])
+                # forward: the car came from m + j to m (moved -j); backward: it goes on from m to m + j
+                stay = np.array([max(a[m + j] - move_cost(j if backward else -j, m) for j in range(-band, band + 1)
+                                     if 0 <= m + j < L) for m in range(L)])
                 a = np.where(valid, E[q] + gamma * np.maximum(stay, a.max() - p.jump / gamma), -1e9)
                 a = a - a[valid].max()
             out[q], prev = a, q
         return out
 
-    M = one_pass(range(Q)) + one_pass(range(Q - 1, -1, -1)) - E
+    M = one_pass(range(Q), False) + one_pass(range(Q - 1, -1, -1), True) - E
     return np.where(valid, M, -1e9)
 
 
@@ -151,6 +159,34 @@ def test_smoother_blocks_match_a_full_forward_backward_pass():
         # the chosen keyframe is a best one of the reference's (ties: either)
         best = M.max(axis=1)
         np.testing.assert_allclose(M[np.arange(q_count), ch.slot_of[got[:, 0]]], best, atol=1e-5)
+
+
+def test_smoother_against_reverse_motion_matches_the_reference():
+    """Two views per keyframe (chains driven up and down) and a reverse cost: the smoother, whose backward
+    pass swaps the two directions' costs, picks a best keyframe of the explicit reference."""
+    drive, kf, pos = _map(12)
+    view = np.where(np.arange(len(drive)) % 4 < 2, 0.0, 180.0)
+    ch = map_chains(drive, kf, pos, gap=4, view_yaw_deg=view)
+    assert sorted(set(ch.forward_step.tolist())) == [-1, 0, 1]  # 0: the gaps
+    rng = np.random.default_rng(5)
+    for q_count in (7, 23):
+        ids = np.stack([rng.permutation(24)[:5] for _ in range(q_count)])
+        scores = np.sort(rng.random((q_count, 5)).astype(np.float32), axis=1)[:, ::-1]
+        stamps = np.sort(rng.integers(0, 20_000_000_000, q_count))
+        for cost in (0.3, 1.0):
+            p = _params(window=6, jump=2.0, max_speed_mps=12.0, max_band=3, step_cost=0.1, mode="smooth",
+                        reverse_cost=cost)
+            got = filter_matches(ids, scores, stamps, ch, p, k=1)[0]
+            M = _brute_smooth(ids, scores, stamps, ch, p)
+            np.testing.assert_allclose(M[np.arange(q_count), ch.slot_of[got[:, 0]]], M.max(axis=1), atol=1e-5)
+
+
+def test_band_max_charges_motion_against_the_chain():
+    a = np.array([0.0, 5.0, 0.0, 0.0, 9.0, 0.0])
+    up, down = np.zeros(6, bool), np.ones(6, bool)  # a chain driven up: moving down costs 2 per keyframe more
+    np.testing.assert_allclose(band_max(a, 2, 1.0, reverse=(up, down, 2.0)), [2.0, 5.0, 4.0, 6.0, 9.0, 8.0])
+    np.testing.assert_allclose(band_max(a, 2, 1.0, reverse=(down, up, 2.0)), [4.0, 5.0, 7.0, 8.0, 9.0, 6.0])
+    np.testing.assert_allclose(band_max(a, 2, 1.0, reverse=(up, up, 2.0)), band_max(a, 2, 1.0))
 
 
 def test_band_max_with_step_cost():

@@ -3,6 +3,8 @@ against the mapped direction follows the 180 deg chain backwards exactly as natu
 follows the real camera's chain; a U-turn is one jump between the views of a keyframe."""
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 
 from stages.localize.sequence import SequenceParams, filter_matches, map_chains
@@ -124,3 +126,56 @@ def test_a_u_turn_jumps_to_the_reversed_view_once():
     truth = np.array([row_of[("a", int(p), 0.0)] for p in out_places] + [row_of[("a", int(p), 180.0)] for p in back_places])
     wrong = np.flatnonzero(got != truth)
     assert len(wrong) <= 3 and all(abs(w - len(out_places)) <= 2 for w in wrong)  # only right at the turn
+
+
+def _both_views_listed(places, true_view, row_of, rng, p_wrong_first: float, k: int = 8):
+    """Top-k lists where the true row and the other view's row of the same keyframe are the first two
+    (the other view first with probability ``p_wrong_first``); then random rows."""
+    other_view = 180.0 - true_view
+    ids, scores = np.zeros((len(places), k), np.int64), np.zeros((len(places), k), np.float32)
+    for t, p in enumerate(places):
+        pair = [row_of[("a", int(p), true_view)], row_of[("a", int(p), other_view)]]
+        if rng.random() < p_wrong_first:
+            pair = pair[::-1]
+        rest = [i for i in dict.fromkeys(int(x) for x in rng.integers(0, len(row_of), 3 * k)) if i not in pair]
+        ids[t] = (pair + rest)[:k]
+        scores[t] = np.sort(rng.uniform(0.5, 0.9, k))[::-1]
+    return ids, scores
+
+
+def test_a_car_does_not_drive_backwards_along_the_wrong_view():
+    """A reversed drive whose images match the 0 deg view of the right keyframe a little more often than the
+    180 deg one: without the reverse cost the path slides down the 0 deg chain (the car in reverse gear);
+    with it, the path takes the 180 deg chain, the way a car seeing that view drives. A forward drive is
+    unaffected."""
+    drive, kf, view, pos, row_of = _two_view_map()
+    ch = map_chains(drive, kf, pos, gap=26, view_yaw_deg=view)
+    places = np.arange(54, 5, -1)
+    stamps = (np.arange(len(places)) * 0.5e9).astype(np.int64)
+    on_back_view = {0.0: [], 1.0: []}
+    for seed in range(12):
+        ids, scores = _both_views_listed(places, 180.0, row_of, np.random.default_rng(200 + seed), p_wrong_first=0.65)
+        for cost in on_back_view:
+            got = filter_matches(ids, scores, stamps, ch, replace(DEFAULT, reverse_cost=cost))[0][:, 0]
+            on_back_view[cost].append(np.mean(view[got] == 180.0))
+            assert np.mean(kf[got] == places) >= 0.9 and (drive[got] == "a").all()  # the place is right either way
+    # share of frames on the 180 deg chain, measured over seeds 200-219: 0.14 on average without the cost
+    # (0.05 over these twelve; single seeds 0-1), 1.0 on every seed with it
+    assert np.mean(on_back_view[0.0]) < 0.4
+    assert np.mean(on_back_view[1.0]) >= 0.95
+    fwd = np.arange(5, 54)
+    ids, scores = _both_views_listed(fwd, 0.0, row_of, np.random.default_rng(9), p_wrong_first=0.35)
+    got = filter_matches(ids, scores, stamps, ch, replace(DEFAULT, reverse_cost=1.0))[0][:, 0]
+    assert np.mean((view[got] == 0.0) & (kf[got] == fwd)) >= 0.95
+
+
+def test_reverse_cost_is_checked_at_load(run_cli, tmp_path):
+    import pytest
+
+    from schemas.config import LocalizeConfig
+    from schemas.errors import ConfigError
+
+    with pytest.raises(ConfigError, match=r"localize.sequence_reverse_cost -1.0: give a cost >= 0"):
+        LocalizeConfig(sequence_reverse_cost=-1.0)
+    code, _out, err = run_cli("config", "--set", "localize.sequence_reverse_cost=-1")
+    assert code != 0 and "localize.sequence_reverse_cost -1" in err and "Traceback" not in err
