@@ -212,8 +212,10 @@ class LocalizeConfig:
     sequence_search_k: int = 100  # per-image matches the filter weighs (demo, smoothed, cost 0.05: 50 -> 100: 0.873 -> 0.886)
     # smooth mode: a second pass that keeps the car near its own local speed along the first pass's path
     # (measured over +-sequence_speed_window queries; no odometry). Demo drive 1, four models: mean
-    # recall@1 0.888 -> 0.931 (speed cost 0.4, window 20).
-    sequence_speed_cost: float = 0.4
+    # recall@1 0.888 -> 0.931 (speed cost 0.4, window 20). With the reverse cost, --prior none, smoothed,
+    # drives 1 / 2 / 6, two models, cost 0.4 -> 0.8: 95.8 / 91.2 / 48.8 -> 96.4 / 93.4 / 50.2 % and
+    # 95.1 / 87.4 / 51.2 -> 96.4 / 90.7 / 54.0 %; 1.2-1.6 lowered drive 6 on one, 2.4 lost the path on both.
+    sequence_speed_cost: float = 0.8
     sequence_speed_window: int = 20
     # Links between the chains of different mapped drives (stages/localize/links.py): views within this many
     # keyframe spacings (8 m at 5 m keyframes) and this angle of each other; crossing one costs

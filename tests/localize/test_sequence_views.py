@@ -12,7 +12,7 @@ from stages.localize.sequence import SequenceParams, filter_matches, map_chains
 N_KF = 60
 VIEWS = (0.0, 180.0)
 # the smoother as `localize` runs it by default (config localize.*: jump, step and speed costs)
-DEFAULT = SequenceParams(window=20, jump=4.0, search_k=50, step_cost=0.05, speed_cost=0.4, speed_window=20, mode="smooth")
+DEFAULT = SequenceParams(window=20, jump=8.0, search_k=50, step_cost=0.05, speed_cost=0.8, speed_window=20, mode="smooth")
 
 
 def _two_view_map():
