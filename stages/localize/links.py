@@ -10,8 +10,12 @@ evidence before following the car onto the other chain.
 
 A link joins two map rows (views) that are within ``radius_m`` of each other and look within
 ``max_angle_deg`` of the same way, unless they are neighbours along one chain anyway. Crossing one costs
-``link_cost`` (a fraction of one query's evidence). The angle limit keeps a link from turning the car on
-the spot: a view of the same place looking the other way, or across a junction, stays a jump.
+``link_cost`` (a fraction of one query's evidence) plus what the same move costs along a chain: the link
+knows how far it carries the car ahead along the way the car drives (``advance``, in keyframe spacings,
+along the source view's optical axis), and pays the smoother's step, speed and reverse costs for that
+distance. Without that, hopping between two drives of one street would be a cheap way to stand still or
+to slide backwards, which the chain's own costs forbid. The angle limit keeps a link from turning the car
+on the spot: a view of the same place looking the other way, or across a junction, stays a jump.
 
 Each row keeps its three nearest links: on a map of two drives, the other drive's keyframe beside it and
 that one's neighbours (the nearest alone lost most of the gain); on a fleet map of many drives over one
@@ -34,19 +38,46 @@ class ChainLinks:
 
     targets: np.ndarray  # (R,) slots that have links
     sources: np.ndarray  # (K, R) the slots linked to each, -1 = none
+    # (K, R) keyframe spacings a car moves ahead (its driving direction) when it passes the link in time
+    # order: source -> target along the source view's axis; and target -> source along the target's (the
+    # backward pass reads links the other way in time). None: 0 (links of the same place).
+    advance: np.ndarray | None = None
+    advance_back: np.ndarray | None = None
 
     def __len__(self) -> int:
         return int(np.count_nonzero(self.sources >= 0))
 
-    def apply(self, a: np.ndarray, out: np.ndarray, cost: float) -> np.ndarray:
-        """``out[m] = max(out[m], max over links n -> m of a[n] - cost)``, in place; returns ``out``."""
+    def move_costs(self, link_cost: float, step_cost: float, reverse_cost: float, backward: bool = False) -> np.ndarray:
+        """(K, R) cost of passing each link: ``link_cost`` + the chain's step cost for the distance it
+        carries the car + ``reverse_cost`` per spacing it carries the car backwards (the speed prior's
+        share comes per query, ``speed_costs``)."""
+        d = self._advance(backward)
+        return link_cost + step_cost * np.abs(d) + reverse_cost * np.maximum(-d, 0.0)
+
+    def speed_costs(self, speed_cost: float, expect: float, backward: bool = False) -> np.ndarray:
+        """(K, R) the speed prior's cost of each link's move when the car is expected to pass ``expect``
+        keyframes (``sequence.band_max``: ``speed_cost * | |j| - expect |``)."""
+        return speed_cost * np.abs(np.abs(self._advance(backward)) - abs(expect))
+
+    def _advance(self, backward: bool) -> np.ndarray:
+        d = self.advance_back if backward else self.advance
+        return np.zeros(self.sources.shape) if d is None else d
+
+    def apply(self, a: np.ndarray, out: np.ndarray, cost) -> np.ndarray:
+        """``out[m] = max(out[m], max over links n -> m of a[n] - cost)``, in place; returns ``out``.
+        ``cost``: one number for every link, or (K, R) per link (``move_costs``)."""
         if len(self.targets) == 0:
             return out
         padded = np.append(a, -np.inf)  # index -1 (no link) reads -inf
-        best = padded[self.sources[0]]
-        for k in range(1, len(self.sources)):
-            np.maximum(best, padded[self.sources[k]], out=best)
-        best -= cost
+        if np.ndim(cost) == 0:
+            best = padded[self.sources[0]]
+            for k in range(1, len(self.sources)):
+                np.maximum(best, padded[self.sources[k]], out=best)
+            best -= cost
+        else:
+            best = padded[self.sources[0]] - cost[0]
+            for k in range(1, len(self.sources)):
+                np.maximum(best, padded[self.sources[k]] - cost[k], out=best)
         np.maximum(best, out[self.targets], out=best)
         out[self.targets] = best
         return out
@@ -59,7 +90,7 @@ def no_links() -> ChainLinks:
 
 def chain_links(slot_of: np.ndarray, chain_of: np.ndarray, positions_m: np.ndarray, view_axes: np.ndarray,
                 radius_m: float, max_angle_deg: float, min_slot_gap: int, per_row: int = 3,
-                candidates: int = 32) -> ChainLinks:
+                candidates: int = 32, spacing_m: float = 0.0) -> ChainLinks:
     """Links between map rows within ``radius_m`` and ``max_angle_deg`` of each other (see the module doc).
 
     Args:
@@ -70,6 +101,7 @@ def chain_links(slot_of: np.ndarray, chain_of: np.ndarray, positions_m: np.ndarr
         min_slot_gap: rows of one chain fewer than this many slots apart are chain neighbours, not links.
         per_row: each row keeps its nearest this many links in.
         candidates: how many nearest rows of each row are tested for a link.
+        spacing_m: the map's keyframe spacing, the unit of each link's ``advance`` (0: no advance kept).
     """
     n = len(slot_of)
     if n < 2 or not radius_m > 0:
@@ -99,7 +131,14 @@ def chain_links(slot_of: np.ndarray, chain_of: np.ndarray, positions_m: np.ndarr
     targets, row = np.unique(slot_of[dst], return_inverse=True)
     sources = np.full((int(rank.max()) + 1, len(targets)), -1, np.int64)
     sources[rank, row] = slot_of[src]
-    return ChainLinks(targets=targets.astype(np.int64), sources=sources)
+    if not spacing_m > 0:
+        return ChainLinks(targets=targets.astype(np.int64), sources=sources)
+    pos = np.asarray(positions_m, np.float64)
+    step = pos[dst] - pos[src]
+    advance, advance_back = np.zeros(sources.shape), np.zeros(sources.shape)
+    advance[rank, row] = np.einsum("ij,ij->i", step, axes[src]) / spacing_m
+    advance_back[rank, row] = np.einsum("ij,ij->i", -step, axes[dst]) / spacing_m
+    return ChainLinks(targets=targets.astype(np.int64), sources=sources, advance=advance, advance_back=advance_back)
 
 
 def with_links(chains, positions_m: np.ndarray, quat_xyzw: np.ndarray, radius_keyframes: float, max_angle_deg: float):
@@ -115,4 +154,4 @@ def with_links(chains, positions_m: np.ndarray, quat_xyzw: np.ndarray, radius_ke
     radius_m = float(radius_keyframes) * chains.spacing_m
     gap = int(math.ceil(radius_keyframes)) + 1  # nearer along one chain: the motion band reaches it anyway
     return replace(chains, links=chain_links(chains.slot_of, chains.chain_of, np.asarray(positions_m, np.float64), axes,
-                                             radius_m, max_angle_deg, gap))
+                                             radius_m, max_angle_deg, gap, spacing_m=chains.spacing_m))

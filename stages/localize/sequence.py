@@ -279,6 +279,14 @@ class _Recursion:
         self.L = len(chains.id_at)
         self.speed: np.ndarray | None = None  # (Q,) keyframes/s: the speed prior's, once known
         self.reverse = reverse_costs(chains.forward_step, params.reverse_cost)
+        self._link_costs: dict[bool, np.ndarray] = {}
+
+    def link_costs(self, backward: bool) -> np.ndarray:
+        """(K, R) each link's cost without the speed prior (fixed for the drive; one array per direction)."""
+        if backward not in self._link_costs:
+            p = self.p
+            self._link_costs[backward] = self.chains.links.move_costs(p.link_cost, p.step_cost, p.reverse_cost, backward)
+        return self._link_costs[backward]
 
     def band(self, dt_s: float) -> int:
         """How many keyframes the car can pass in ``dt_s`` seconds (the motion band)."""
@@ -314,8 +322,13 @@ class _Recursion:
         if stay is a:
             stay = a.copy()
         band_max_loops(a, stay, self.chains.loops, band, *costs, reverse=reverse)
-        if self.chains.links is not None:
-            self.chains.links.apply(a, stay, p.link_cost)  # onto another drive's chain where the two meet
+        links = self.chains.links
+        if links is not None and len(links.targets):
+            # onto another drive's chain where the two meet, paying for the move the link makes
+            cost = self.link_costs(backward)
+            if len(costs) == 3:
+                cost = cost + links.speed_costs(p.speed_cost, expect, backward)
+            links.apply(a, stay, cost)
         # in place on the fresh array (no masked copies: a map of several views per keyframe has many slots)
         np.maximum(stay, a.max() - p.jump / self.gamma, out=stay)
         stay *= self.gamma

@@ -154,3 +154,57 @@ def test_a_street_mapped_by_many_drives_keeps_a_few_links_per_view():
     src_pos = pos[ch.id_at[ch.links.sources]]  # (3, N, 3)
     dst_pos = pos[ch.id_at[ch.links.targets]]
     assert np.abs(src_pos[..., 0] - dst_pos[None, :, 0]).max() == 0.0  # the nearest are at the same station
+
+
+def test_a_link_knows_how_far_it_carries_the_car():
+    # drive a heading +x at y 0; drive b the lane over (y 3.3), same heading, keyframes 2 m further on
+    xa = np.arange(0.0, 100.0, 5.0)
+    drive = np.array(["a"] * 20 + ["b"] * 20)
+    kf = np.concatenate([np.arange(20), np.arange(20)])
+    pos = np.zeros((40, 3))
+    pos[:, 0] = np.concatenate([xa, xa + 2.0])
+    pos[20:, 1] = 3.3
+    ch = with_links(map_chains(drive, kf, pos, gap=26), pos, _quat(np.zeros(40)), 1.6, 60.0)
+    L = ch.links
+    for k, r in zip(*np.nonzero(L.sources >= 0)):
+        s, t = int(ch.id_at[L.sources[k, r]]), int(ch.id_at[L.targets[r]])
+        ahead_m = pos[t, 0] - pos[s, 0]  # along +x, the way both drives' cars drive
+        assert abs(L.advance[k, r] - ahead_m / 5.0) < 1e-9
+        assert abs(L.advance_back[k, r] + ahead_m / 5.0) < 1e-9
+    # 3 nearest links a row: b beside it (0.4 ahead or behind), the next b on (0.6) and the one after (1.4)
+    assert {round(float(x), 6) for x in L.advance[L.sources >= 0]} == {-1.4, -0.6, -0.4, 0.4, 0.6, 1.4}
+    # passing a link that carries the car 1.4 spacings backwards costs the reverse cost for that distance
+    cost = L.move_costs(link_cost=0.5, step_cost=0.05, reverse_cost=1.0)
+    back = (L.sources >= 0) & np.isclose(L.advance, -1.4)
+    ahead = (L.sources >= 0) & np.isclose(L.advance, 1.4)
+    np.testing.assert_allclose(cost[back], 0.5 + 0.05 * 1.4 + 1.4)
+    np.testing.assert_allclose(cost[ahead], 0.5 + 0.05 * 1.4)
+    np.testing.assert_allclose(L.speed_costs(0.8, 1.0)[ahead], 0.8 * 0.4)
+
+
+def test_smoother_over_links_matches_the_reference():
+    """A map of two drives over one street (and its reverse view): the smoother with links, whose costs
+    follow the move each link makes, against an explicit forward-backward pass with every transition."""
+    from tests.localize.test_sequence import _brute_smooth
+
+    xa = np.arange(0.0, 60.0, 5.0)
+    rows = [(d, i, v) for d in ("a", "b") for i in range(len(xa)) for v in (0.0, 180.0)]
+    drive = np.array([r[0] for r in rows])
+    kf = np.array([r[1] for r in rows])
+    view = np.array([r[2] for r in rows])
+    pos = np.zeros((len(rows), 3))
+    pos[:, 0] = xa[kf] + np.where(drive == "b", 2.0, 0.0)
+    pos[drive == "b", 1] = 3.3
+    ch = with_links(map_chains(drive, kf, pos, gap=4, view_yaw_deg=view), pos, _quat(view), 1.6, 60.0)
+    assert len(ch.links) > 0
+    rng = np.random.default_rng(11)
+    n = len(rows)
+    for q_count in (9, 17):
+        ids = np.stack([rng.permutation(n)[:6] for _ in range(q_count)])
+        scores = np.sort(rng.random((q_count, 6)).astype(np.float32), axis=1)[:, ::-1]
+        stamps = np.sort(rng.integers(0, 12_000_000_000, q_count))
+        p = SequenceParams(window=6, jump=2.0, max_speed_mps=12.0, max_band=3, step_cost=0.1, speed_cost=0.0,
+                           search_k=6, mode="smooth", reverse_cost=1.0, link_cost=0.3)
+        got = filter_matches(ids, scores, stamps, ch, p, k=1)[0]
+        M = _brute_smooth(ids, scores, stamps, ch, p, links=(pos, _quat(view)))
+        np.testing.assert_allclose(M[np.arange(q_count), ch.slot_of[got[:, 0]]], M.max(axis=1), atol=1e-5)

@@ -94,11 +94,14 @@ def test_motion_band_comes_from_stamps():
     assert slow[1, 0] == 10  # after 2 s, 25 m is within the band and its evidence wins
 
 
-def _brute_smooth(ids, scores, stamps, ch, p):
+def _brute_smooth(ids, scores, stamps, ch, p, links=None):
     """Reference smoother: every forward and backward array kept, bands by explicit loops.
 
     Moving d slots (in time order) along a chain whose car drives the other way (``ch.forward_step``
-    times d < 0) costs ``p.reverse_cost`` per slot on top of the step cost."""
+    times d < 0) costs ``p.reverse_cost`` per slot on top of the step cost. ``links`` = (positions,
+    camera quaternions xyzw) of the rows: each linked pair is also a transition, costing ``p.link_cost``
+    plus the step and reverse costs of the distance it carries the car along the view it leaves
+    (positions projected on that view's optical axis, in keyframe spacings)."""
     gamma = 1.0 - 1.0 / p.window
     valid = ch.id_at >= 0
     L, Q = len(ch.id_at), len(stamps)
@@ -110,6 +113,20 @@ def _brute_smooth(ids, scores, stamps, ch, p):
         against = ch.forward_step is not None and d * int(ch.forward_step[m]) < 0
         return p.step_cost * abs(d) + (p.reverse_cost * abs(d) if against else 0.0)
 
+    linked = []
+    if links is not None:
+        from scipy.spatial.transform import Rotation
+
+        pos, quat = links
+        axis = Rotation.from_quat(quat).as_matrix()[:, :, 2]
+        lk = ch.links
+        linked = [(int(lk.sources[k, r]), int(lk.targets[r])) for k, r in zip(*np.nonzero(lk.sources >= 0))]
+
+    def link_cost(frm_slot, to_slot):
+        i, j = ch.id_at[frm_slot], ch.id_at[to_slot]
+        d = float((pos[j] - pos[i]) @ axis[i]) / ch.spacing_m
+        return p.link_cost + p.step_cost * abs(d) + p.reverse_cost * max(-d, 0.0)
+
     def one_pass(order, backward):
         out, a, prev = np.zeros((Q, L)), None, None
         for q in order:
@@ -120,6 +137,10 @@ def _brute_smooth(ids, scores, stamps, ch, p):
                 # forward: the car came from m + j to m (moved -j); backward: it goes on from m to m + j
                 stay = np.array([max(a[m + j] - move_cost(j if backward else -j, m) for j in range(-band, band + 1)
                                      if 0 <= m + j < L) for m in range(L)])
+                for s_slot, t_slot in linked:
+                    # forward: the car went from s to t; backward: from t (now) on to s (next in time)
+                    frm, to = (t_slot, s_slot) if backward else (s_slot, t_slot)
+                    stay[t_slot] = max(stay[t_slot], a[s_slot] - link_cost(frm, to))
                 a = np.where(valid, E[q] + gamma * np.maximum(stay, a.max() - p.jump / gamma), -1e9)
                 a = a - a[valid].max()
             out[q], prev = a, q
