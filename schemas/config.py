@@ -219,10 +219,11 @@ class LocalizeConfig:
     sequence_speed_window: int = 20
     # Links between the chains of different mapped drives (stages/localize/links.py): views within this many
     # keyframe spacings (8 m at 5 m keyframes) and this angle of each other; crossing one costs
-    # sequence_link_cost instead of a jump. Two models, --prior none, smoothed: the random walk on a map of
-    # drive 0 and its reverse (drive 2) 57.1 -> 63.1 % and 53.0 -> 58.1 %; on a map of drives 0 and 1
-    # 54.3 -> 51.9 % and 54.3 -> 55.8 %, the reversed drive there 86.8 -> 87.9 % and 92.6 -> 90.4 %; on
-    # the demo's one-drive map nothing changed.
+    # sequence_link_cost plus the step, speed and reverse costs of the move it makes, instead of a jump.
+    # Two models, --prior none, smoothed, no links -> links: the random walk on a map of drive 0 and its
+    # reverse (drive 2) 70.0 -> 77.9 % and 61.3 -> 61.3 %; on a map of drives 0 and 1 62.0 -> 62.0 % and
+    # 57.0 -> 52.7 %, the reversed drive there 90.7 -> 89.3 % and 89.8 -> 87.9 %; on the demo's one-drive
+    # map nothing changed.
     sequence_link_radius_keyframes: float = 1.6
     sequence_link_max_angle_deg: float = 60.0
     sequence_link_cost: float = 0.5

@@ -170,23 +170,22 @@ def bench_smoother(n_keyframes: int = 100_000, views: tuple[float, ...] = (0.0, 
         scores = np.sort(rng.uniform(0.3, 0.9, ids.shape).astype(np.float32), axis=1)[:, ::-1]
         params = sequence_params(lc, derived_window(stamps, chains.spacing_m).frames)
         cases[len(v)] = (ids, scores, chains, params)
-    # the multi-view map once more with both directions along a chain free: what the reverse cost costs
+    many = f"{len(views)}view"
     ids, scores, chains, params = cases[len(views)]
-    cases["no_reverse"] = (ids, scores, chains, replace(params, reverse_cost=0.0))
-    walls: dict = {n: [] for n in cases}
+    named = {f"{n}view": case for n, case in cases.items()}
+    # the multi-view map once more with both directions along a chain free: what the reverse cost costs
+    named[f"{many}_no_reverse_cost"] = (ids, scores, chains, replace(params, reverse_cost=0.0))
+    walls: dict[str, list[float]] = {name: [] for name in named}
     for _ in range(repeats):  # interleaved: drift on a shared machine hits all alike
-        for n, (ids, scores, chains, params) in cases.items():
+        for name, case in named.items():
             t0 = time.process_time()
-            filter_matches(ids, scores, stamps, chains, params, k=10)
-            walls[n].append(time.process_time() - t0)
-    out = {f"{n}view_cpu_ms_per_query" if n != "no_reverse" else f"{len(views)}view_no_reverse_cost_cpu_ms_per_query":
-           1e3 * float(np.median(w)) / queries for n, w in walls.items()}
+            filter_matches(case[0], case[1], stamps, case[2], case[3], k=10)
+            walls[name].append(time.process_time() - t0)
+    out = {f"{name}_cpu_ms_per_query": 1e3 * float(np.median(w)) / queries for name, w in walls.items()}
     if len(views) > 1:
-        out["ratio"] = out[f"{len(views)}view_cpu_ms_per_query"] / out["1view_cpu_ms_per_query"]
-    out["reverse_cost_ratio"] = (out[f"{len(views)}view_cpu_ms_per_query"]
-                                 / out[f"{len(views)}view_no_reverse_cost_cpu_ms_per_query"])
-    params = cases[len(views)][3]
-    out.update(fleet_links_figures(n_keyframes, views, stamps, cases[len(views)][:2], params, repeats))
+        out["ratio"] = out[f"{many}_cpu_ms_per_query"] / out["1view_cpu_ms_per_query"]
+    out["reverse_cost_ratio"] = out[f"{many}_cpu_ms_per_query"] / out[f"{many}_no_reverse_cost_cpu_ms_per_query"]
+    out.update(fleet_links_figures(n_keyframes, views, stamps, (ids, scores), params, repeats))
     out.update({"map_keyframes": n_keyframes, "queries": queries, "repeats": repeats})
     return out
 
@@ -196,11 +195,10 @@ def fleet_links_figures(n_keyframes: int, views: tuple[float, ...], stamps: np.n
     """The smoother on a fleet map: ``n_keyframes`` from ``drives`` drives over one route (a lane apart at
     most, same heading), so every row has links into every other drive (stages/localize/links.py).
     Figures: CPU s to build the links, their count, CPU ms per query with them and without."""
-    from dataclasses import replace
-
     from scipy.spatial.transform import Rotation
 
     from stages.localize.links import with_links
+    from stages.poses.frames import R_BASE_OPTICAL
     from stages.localize.sequence import filter_matches, map_chains
 
     v = np.asarray(views, np.float64)
@@ -213,7 +211,7 @@ def fleet_links_figures(n_keyframes: int, views: tuple[float, ...], stamps: np.n
     pos[:, 0] = 5.0 * kf + np.repeat(np.linspace(0.0, 2.5, drives), per * len(v))  # keyframes at other stations
     pos[:, 1] = np.repeat(np.linspace(0.0, 3.0, drives), per * len(v))
     # the car heads +x; a view yawed by y looks y deg to the left (optical axis z, image y down)
-    base = Rotation.from_matrix(np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]]))
+    base = Rotation.from_matrix(R_BASE_OPTICAL)
     quat = (Rotation.from_euler("z", yaw[:, None], degrees=True) * base).as_quat()
     chains = map_chains(drive, kf, pos, gap=26, view_yaw_deg=yaw)
     t0 = time.process_time()

@@ -25,7 +25,7 @@ smoother's cost a small multiple of a one-drive map's (``modalink bench localize
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -43,6 +43,7 @@ class ChainLinks:
     # backward pass reads links the other way in time). None: 0 (links of the same place).
     advance: np.ndarray | None = None
     advance_back: np.ndarray | None = None
+    _abs_advance: dict = field(default_factory=dict, compare=False, repr=False)  # |advance| per direction, once
 
     def __len__(self) -> int:
         return int(np.count_nonzero(self.sources >= 0))
@@ -57,7 +58,11 @@ class ChainLinks:
     def speed_costs(self, speed_cost: float, expect: float, backward: bool = False) -> np.ndarray:
         """(K, R) the speed prior's cost of each link's move when the car is expected to pass ``expect``
         keyframes (``sequence.band_max``: ``speed_cost * | |j| - expect |``)."""
-        return speed_cost * np.abs(np.abs(self._advance(backward)) - abs(expect))
+        if backward not in self._abs_advance:  # the smoother asks once per query and pass
+            self._abs_advance[backward] = np.abs(self._advance(backward))
+        cost = np.abs(self._abs_advance[backward] - abs(expect))
+        cost *= speed_cost
+        return cost
 
     def _advance(self, backward: bool) -> np.ndarray:
         d = self.advance_back if backward else self.advance

@@ -309,7 +309,8 @@ class _Recursion:
         p = self.p
         dt = abs(float(self.stamps[q] - self.stamps[prev])) * 1e-9
         band = self.band(dt)
-        if self.speed is not None and p.speed_cost > 0:
+        speed_prior = self.speed is not None and p.speed_cost > 0
+        if speed_prior:
             expect = 0.5 * (self.speed[q] + self.speed[prev]) * dt
             costs = (p.step_cost, p.speed_cost, expect)
         else:
@@ -326,8 +327,9 @@ class _Recursion:
         if links is not None and len(links.targets):
             # onto another drive's chain where the two meet, paying for the move the link makes
             cost = self.link_costs(backward)
-            if len(costs) == 3:
-                cost = cost + links.speed_costs(p.speed_cost, expect, backward)
+            if speed_prior:
+                speed = links.speed_costs(p.speed_cost, expect, backward)
+                cost = np.add(speed, cost, out=speed)
             links.apply(a, stay, cost)
         # in place on the fresh array (no masked copies: a map of several views per keyframe has many slots)
         np.maximum(stay, a.max() - p.jump / self.gamma, out=stay)
