@@ -233,6 +233,9 @@ class LocalizeConfig:
     # 0 -> 0.25 / 1 / 4: drive 1 93.8 -> 96.4 / 95.8 / 95.8 %, reversed drive 2 84.3 -> 87.1 / 91.2 /
     # 91.2 %, random walk (drive 6) 42.3 -> 46.5 / 48.8 / 49.3 %.
     sequence_reverse_cost: float = 1.0
+    # Each view heading of a map takes its own share of a query's evidence list, scaled on its own
+    # (stages/localize/sequence.py); false = one list scaled as a whole.
+    sequence_evidence_per_view: bool = True
     # GNSS prior (stages/localize/prior.py): "auto" = on when the log has GNSS and the map is georeferenced
     prior: Literal["auto", "gnss", "none"] = "auto"
     prior_radius_m: float = 50.0  # smallest search gate around the fix, m (urban-canyon GNSS is off by 20-50 m)

@@ -23,6 +23,12 @@ camera frames must match map keyframes that are close along a mapped drive. This
 - ``e_t(m)`` is the evidence of query t for keyframe m from its top-k list only, scaled per query to
   [0, 1]: ``(s - s_k) / (s_1 - s_k)`` for the listed keyframes, 0 for the others. Only top-k lists are
   used, so the filter works with any index (flat or compact) and any map size (O(N) per query).
+  On a map of several views per keyframe each view gets its own share (``evidence_per_view``): a
+  view's top ``k / n_views`` entries of the list, scaled to [0, 1] among themselves. Why: rendered
+  views score lower against camera images than the real view does (on the demo map the best 180 deg
+  view of a query scores 0.37 on average, the best 0 deg view 0.40-0.45, whichever way the car drives),
+  so in one pooled list a car driving against the mapped direction finds its own view's rows
+  outranked by real views of other places, and the smoother gets little evidence where it is.
 - ``c`` (``step_cost``) makes a path that moves fewer keyframes per query a little better than one that
   zig-zags inside the band: cars move smoothly.
 - ``gamma`` (< 1) forgets old evidence: the filter effectively looks back about ``1 / (1 - gamma)`` frames
@@ -85,6 +91,7 @@ class SequenceParams:
     link_max_angle_deg: float = _CONFIG.sequence_link_max_angle_deg  # ... looking within this angle of each other
     link_cost: float = _CONFIG.sequence_link_cost  # ... crossing one costs this (one query's evidence is at most 1)
     reverse_cost: float = _CONFIG.sequence_reverse_cost  # per keyframe moved against the way a chain's view looks
+    evidence_per_view: bool = _CONFIG.sequence_evidence_per_view  # each view its own share of a query's list, scaled on its own
 
 
 @dataclass
@@ -102,6 +109,14 @@ class MapChains:
     # (view looks within 45 deg of the mapped drive's heading), -1 to lower ones (within 45 deg of behind),
     # 0 for views across the street and in the gaps. None: every chain +1 (1.x layouts built by hand).
     forward_step: np.ndarray | None = None
+    # (N,) per keyframe id, which of the map's view headings it is (0 .. n_views - 1, in yaw order); None:
+    # one view per keyframe
+    view_class: np.ndarray | None = None
+
+    @property
+    def n_views(self) -> int:
+        """How many view headings the map has (1 without ``view_class``)."""
+        return 1 if self.view_class is None or len(self.view_class) == 0 else int(self.view_class.max()) + 1
 
 
 def map_chains(drive: np.ndarray, keyframe_index: np.ndarray, positions: np.ndarray, gap: int,
@@ -132,9 +147,10 @@ def map_chains(drive: np.ndarray, keyframe_index: np.ndarray, positions: np.ndar
     chain_of[order] = rank
     forward_step = np.zeros(len(id_at), np.int8)
     forward_step[slot_of] = view_forward_step(views)
+    _, view_class = np.unique(np.round(views % 360.0, 6), return_inverse=True)
     return MapChains(slot_of=slot_of, id_at=id_at, spacing_m=spacing,
                      loops=_loops(np.asarray(positions)[order], slot_of[order], starts, spacing), chain_of=chain_of,
-                     forward_step=forward_step)
+                     forward_step=forward_step, view_class=view_class.ravel().astype(np.int64))
 
 
 def view_forward_step(view_yaw_deg: np.ndarray) -> np.ndarray:
@@ -164,20 +180,43 @@ def _loops(pos_sorted: np.ndarray, slots_sorted: np.ndarray, starts: np.ndarray,
     return tuple(out)
 
 
-def listed_evidence(topk_ids: np.ndarray, topk_scores: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(ids, evidence) of the keyframes in one query's top-k list: ``(s - s_k) / (s_1 - s_k)`` (ids -1 dropped)."""
+def _unit(s: np.ndarray) -> np.ndarray:
+    """``(s - min) / (max - min)``; all ones when the scores are equal."""
+    lo, hi = s.min(), s.max()
+    return (s - lo) / (hi - lo) if hi > lo else np.ones_like(s)
+
+
+def listed_evidence(topk_ids: np.ndarray, topk_scores: np.ndarray, view_class: np.ndarray | None = None,
+                    n_views: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """(ids, evidence) of the keyframes in one query's top-k list: ``(s - s_k) / (s_1 - s_k)`` (ids -1 dropped).
+
+    With ``view_class`` ((N,) view heading of each map row, 0 .. ``n_views`` - 1) and ``n_views`` > 1,
+    each view takes its own best ``K // n_views`` entries of the list (K its length), scaled to [0, 1]
+    among themselves: a view that scores lower across the board still gets evidence where it fits best.
+    """
     ok = topk_ids >= 0
     ids, s = topk_ids[ok], topk_scores[ok].astype(np.float64)
     if len(s) == 0:
         return ids, s
-    lo, hi = s.min(), s.max()
-    return ids, (s - lo) / (hi - lo) if hi > lo else np.ones_like(s)
+    if view_class is None or n_views <= 1:
+        return ids, _unit(s)
+    cap = max(1, len(topk_ids) // n_views)
+    order = np.argsort(-s, kind="stable")  # best first (search lists are; a fused list may not be)
+    ids, s = ids[order], s[order]
+    cls = view_class[ids]
+    out_ids, out_e = [], []
+    for c in np.unique(cls):
+        take = np.flatnonzero(cls == c)[:cap]
+        out_ids.append(ids[take])
+        out_e.append(_unit(s[take]))
+    return np.concatenate(out_ids), np.concatenate(out_e)
 
 
-def evidence(topk_ids: np.ndarray, topk_scores: np.ndarray, n_map: int) -> np.ndarray:
-    """(N,) evidence of one query for every keyframe from its top-k list (listed: (s - s_k)/(s_1 - s_k))."""
+def evidence(topk_ids: np.ndarray, topk_scores: np.ndarray, n_map: int, view_class: np.ndarray | None = None,
+             n_views: int = 1) -> np.ndarray:
+    """(N,) evidence of one query for every keyframe from its top-k list (``listed_evidence``; 0 unlisted)."""
     e = np.zeros(n_map, np.float64)
-    ids, value = listed_evidence(topk_ids, topk_scores)
+    ids, value = listed_evidence(topk_ids, topk_scores, view_class, n_views)
     e[ids] = value
     return e
 
@@ -280,6 +319,13 @@ class _Recursion:
         self.speed: np.ndarray | None = None  # (Q,) keyframes/s: the speed prior's, once known
         self.reverse = reverse_costs(chains.forward_step, params.reverse_cost)
         self._link_costs: dict[bool, np.ndarray] = {}
+        per_view = params.evidence_per_view and chains.n_views > 1
+        view_class, n_views = (chains.view_class, chains.n_views) if per_view else (None, 1)
+        # each query's (slots, evidence), once: every pass and block recomputation reads it again
+        self._listed = []
+        for q in range(len(topk_ids)):
+            ids, value = listed_evidence(topk_ids[q], topk_scores[q], view_class, n_views)
+            self._listed.append((chains.slot_of[ids], value))
 
     def link_costs(self, backward: bool) -> np.ndarray:
         """(K, R) each link's cost without the speed prior (fixed for the drive; one array per direction)."""
@@ -296,8 +342,8 @@ class _Recursion:
     def evidence(self, q: int) -> np.ndarray:
         """(L,) evidence of query q on the laid-out slots."""
         e = np.zeros(self.L)
-        ids, value = listed_evidence(self.ids[q], self.scores[q])
-        e[self.chains.slot_of[ids]] = value  # straight onto the slots: no (N,) array per query and pass
+        slots, value = self._listed[q]
+        e[slots] = value  # straight onto the slots: no (N,) array per query and pass
         return e
 
     def step(self, a: np.ndarray | None, q: int, prev: int | None, backward: bool = False) -> np.ndarray:

@@ -17,15 +17,15 @@ def test_defaults_are_the_configs():
     assert sequence_params(lc) == SequenceParams()
     assert prior_params(lc) == PriorParams()
     assert (SequenceParams().search_k, SequenceParams().speed_cost, SequenceParams().reverse_cost,
-            PriorParams().radius_m) == (100, 0.8, 1.0, 50.0)
+            SequenceParams().evidence_per_view, PriorParams().radius_m) == (100, 0.8, 1.0, True, 50.0)
 
 
 def test_every_setting_comes_through():
     lc = replace(LocalizeConfig(), sequence_jump=2.5, sequence_search_k=7, sequence_max_view_empty=0.5, sequence_reverse_cost=0.3,
-                 prior_radius_m=30.0, prior_scale_floor_m=4.0)
+                 sequence_evidence_per_view=False, prior_radius_m=30.0, prior_scale_floor_m=4.0)
     seq, prior = sequence_params(lc, 12, "causal"), prior_params(lc)
-    assert (seq.window, seq.mode, seq.jump, seq.search_k, seq.max_view_empty, seq.max_band, seq.reverse_cost) == (
-        12, "causal", 2.5, 7, 0.5, 25, 0.3)
+    assert (seq.window, seq.mode, seq.jump, seq.search_k, seq.max_view_empty, seq.max_band, seq.reverse_cost,
+            seq.evidence_per_view) == (12, "causal", 2.5, 7, 0.5, 25, 0.3, False)
     assert (prior.radius_m, prior.scale_floor_m, prior.weight) == (30.0, 4.0, 0.1)
 
 

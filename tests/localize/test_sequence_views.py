@@ -179,3 +179,69 @@ def test_reverse_cost_is_checked_at_load(run_cli, tmp_path):
         LocalizeConfig(sequence_reverse_cost=-1.0)
     code, _out, err = run_cli("config", "--set", "localize.sequence_reverse_cost=-1")
     assert code != 0 and "localize.sequence_reverse_cost -1" in err and "Traceback" not in err
+
+
+def _rendered_views_score_low(places, true_view, row_of, rng, k: int = 16, p_parked: float = 0.6):
+    """Top-k lists where the ``true_view`` rows' scores sit below the other view's across the board.
+
+    Each list holds k/2 rows of each view of drive a or b. The other view's rows score 0.6-0.9: random
+    places, plus on ``p_parked`` of the frames the other view's row of keyframe 30 (one place that looks
+    a bit like many). The true view's rows score 0.35-0.62: the true row first among them (on 85 % of the
+    frames; else a random row of that view), the rest random.
+    """
+    other = 180.0 - true_view
+    ids, scores = np.zeros((len(places), k), np.int64), np.zeros((len(places), k), np.float32)
+    half = k // 2
+    parked = row_of[("a", 30, other)]
+    for t, p in enumerate(places):
+        truth = row_of[("a", int(p), true_view)]
+
+        def random_rows(v, n, exclude):
+            got = []
+            while len(got) < n:
+                r = row_of[(str(rng.choice(["a", "b"])), int(rng.integers(N_KF)), v)]
+                if r not in exclude and r not in got:
+                    got.append(r)
+            return got
+
+        low = random_rows(true_view, half - 1, {truth})
+        low = [truth, *low] if rng.random() < 0.85 else [*low[:1], truth, *low[1:]]
+        high = random_rows(other, half, {parked})
+        if rng.random() < p_parked:
+            high[int(rng.integers(half))] = parked
+        high_s = np.sort(rng.uniform(0.6, 0.9, half))[::-1]
+        low_s = np.sort(rng.uniform(0.35, 0.62, half))[::-1]
+        ids[t] = high + low
+        scores[t] = np.concatenate([high_s, low_s])
+    return ids, scores
+
+
+def test_each_view_gets_its_own_share_of_the_evidence():
+    """A reversed drive whose own (180 deg) view scores below the real views of other places in every
+    list, as rendered views do against camera images: with one list scaled as a whole the path parks on
+    the real view of a place that shows up often; with each view scaled on its own it follows the 180 deg
+    chain. A forward drive, whose view scores high, is followed either way."""
+    drive, kf, view, pos, row_of = _two_view_map()
+    ch = map_chains(drive, kf, pos, gap=26, view_yaw_deg=view)
+    assert ch.n_views == 2 and sorted(set(ch.view_class[view == 180.0])) == [1]
+    places = np.arange(54, 5, -1)
+    stamps = (np.arange(len(places)) * 0.5e9).astype(np.int64)
+    params = replace(DEFAULT, search_k=16)
+    right = {True: [], False: []}
+    for seed in range(10):
+        ids, scores = _rendered_views_score_low(places, 180.0, row_of, np.random.default_rng(300 + seed))
+        truth = np.array([row_of[("a", int(p), 180.0)] for p in places])
+        for per_view in right:
+            got = filter_matches(ids, scores, stamps, ch, replace(params, evidence_per_view=per_view))[0][:, 0]
+            right[per_view].append(np.mean(got == truth))
+    # share of frames on the true row: one list scaled as a whole 0.0 on each of seeds 300-309 (0.05 on
+    # average over seeds 300-339, where single seeds reach 1.0); each view on its own 1.0 on all 40
+    assert np.mean(right[False]) < 0.5
+    assert np.mean(right[True]) >= 0.9 and min(right[True]) >= 0.8
+    fwd = np.arange(5, 54)
+    for per_view in (True, False):
+        ids, scores = _rendered_views_score_low(fwd, 0.0, row_of, np.random.default_rng(11))
+        # the forward drive's own rows score high: swap the two halves' scores
+        ids = np.concatenate([ids[:, 8:], ids[:, :8]], axis=1)
+        got = filter_matches(ids, scores, stamps, ch, replace(params, evidence_per_view=per_view))[0][:, 0]
+        assert np.mean(got == np.array([row_of[("a", int(p), 0.0)] for p in fwd])) >= 0.95
