@@ -233,9 +233,11 @@ class LocalizeConfig:
     # 0 -> 0.25 / 1 / 4: drive 1 93.8 -> 96.4 / 95.8 / 95.8 %, reversed drive 2 84.3 -> 87.1 / 91.2 /
     # 91.2 %, random walk (drive 6) 42.3 -> 46.5 / 48.8 / 49.3 %.
     sequence_reverse_cost: float = 1.0
-    # Each view heading of a map takes its own share of a query's evidence list, scaled on its own
-    # (stages/localize/sequence.py); false = one list scaled as a whole.
-    sequence_evidence_per_view: bool = True
+    # Weight of each view heading's own share of a query's evidence list, scaled on its own, against the
+    # list scaled as a whole (stages/localize/sequence.py): 0 = the whole list only, 1 = the shares only.
+    # Smoothed recall@1 on random walks (drive 6) of three towns, --prior none, 0 / 0.5 / 1: town 0
+    # 68.1 / 75.1 / 69.0 %, town 1 78.1 / 74.0 / 71.3 %, town 2 91.2 / 93.6 / 95.8 %.
+    sequence_view_share: float = 0.5
     # GNSS prior (stages/localize/prior.py): "auto" = on when the log has GNSS and the map is georeferenced
     prior: Literal["auto", "gnss", "none"] = "auto"
     prior_radius_m: float = 50.0  # smallest search gate around the fix, m (urban-canyon GNSS is off by 20-50 m)
@@ -261,6 +263,8 @@ class LocalizeConfig:
             raise ConfigError(f"localize.sequence_link_max_angle_deg {self.sequence_link_max_angle_deg}: give an angle in (0, 180]")
         if not self.sequence_link_cost >= 0:
             raise ConfigError(f"localize.sequence_link_cost {self.sequence_link_cost}: give a cost >= 0")
+        if not 0 <= self.sequence_view_share <= 1:
+            raise ConfigError(f"localize.sequence_view_share {self.sequence_view_share}: give a weight in [0, 1]")
         if not self.sequence_reverse_cost >= 0:
             raise ConfigError(f"localize.sequence_reverse_cost {self.sequence_reverse_cost}: give a cost >= 0")
 

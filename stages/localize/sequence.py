@@ -23,12 +23,15 @@ camera frames must match map keyframes that are close along a mapped drive. This
 - ``e_t(m)`` is the evidence of query t for keyframe m from its top-k list only, scaled per query to
   [0, 1]: ``(s - s_k) / (s_1 - s_k)`` for the listed keyframes, 0 for the others. Only top-k lists are
   used, so the filter works with any index (flat or compact) and any map size (O(N) per query).
-  On a map of several views per keyframe each view gets its own share (``evidence_per_view``): a
-  view's top ``k / n_views`` entries of the list, scaled to [0, 1] among themselves. Why: rendered
-  views score lower against camera images than the real view does (on the demo map the best 180 deg
-  view of a query scores 0.37 on average, the best 0 deg view 0.40-0.45, whichever way the car drives),
-  so in one pooled list a car driving against the mapped direction finds its own view's rows
-  outranked by real views of other places, and the smoother gets little evidence where it is.
+  On a map of several views per keyframe each view also gets its own share (``view_share``, the weight
+  w): a view's top ``k / n_views`` entries of the list, scaled to [0, 1] among themselves, and the
+  evidence is ``(1 - w) * pooled + w * own share``. Why: rendered views score lower against camera
+  images than the real view does (on the demo map the best 180 deg view of a query scores 0.37 on
+  average, the best 0 deg view 0.40-0.45, whichever way the car drives), so in the pooled list a car
+  driving against the mapped direction finds its own view's rows outranked by real views of other
+  places, and the smoother gets little evidence where it is. The share alone (w = 1) gives the view a
+  car is *not* seeing full evidence on every frame too; half of each had the best mean over the
+  random walks of three simulated towns (see the config's comment).
 - ``c`` (``step_cost``) makes a path that moves fewer keyframes per query a little better than one that
   zig-zags inside the band: cars move smoothly.
 - ``gamma`` (< 1) forgets old evidence: the filter effectively looks back about ``1 / (1 - gamma)`` frames
@@ -91,7 +94,7 @@ class SequenceParams:
     link_max_angle_deg: float = _CONFIG.sequence_link_max_angle_deg  # ... looking within this angle of each other
     link_cost: float = _CONFIG.sequence_link_cost  # ... crossing one costs this (one query's evidence is at most 1)
     reverse_cost: float = _CONFIG.sequence_reverse_cost  # per keyframe moved against the way a chain's view looks
-    evidence_per_view: bool = _CONFIG.sequence_evidence_per_view  # each view its own share of a query's list, scaled on its own
+    view_share: float = _CONFIG.sequence_view_share  # weight of each view's own share of a query's list (0: the pooled list only)
 
 
 @dataclass
@@ -187,36 +190,38 @@ def _unit(s: np.ndarray) -> np.ndarray:
 
 
 def listed_evidence(topk_ids: np.ndarray, topk_scores: np.ndarray, view_class: np.ndarray | None = None,
-                    n_views: int = 1) -> tuple[np.ndarray, np.ndarray]:
+                    n_views: int = 1, view_share: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
     """(ids, evidence) of the keyframes in one query's top-k list: ``(s - s_k) / (s_1 - s_k)`` (ids -1 dropped).
 
-    With ``view_class`` ((N,) view heading of each map row, 0 .. ``n_views`` - 1) and ``n_views`` > 1,
-    each view takes its own best ``K // n_views`` entries of the list (K its length), scaled to [0, 1]
-    among themselves: a view that scores lower across the board still gets evidence where it fits best.
+    With ``view_class`` ((N,) view heading of each map row, 0 .. ``n_views`` - 1), ``n_views`` > 1 and
+    ``view_share`` w > 0, each view also takes its own best ``K // n_views`` entries of the list (K its
+    length), scaled to [0, 1] among themselves, and an entry's evidence is ``(1 - w) * pooled + w * own``
+    (0 own past its view's share): a view that scores lower across the board still gets evidence where
+    it fits best.
     """
     ok = topk_ids >= 0
     ids, s = topk_ids[ok], topk_scores[ok].astype(np.float64)
     if len(s) == 0:
         return ids, s
-    if view_class is None or n_views <= 1:
-        return ids, _unit(s)
+    pooled = _unit(s)
+    if view_class is None or n_views <= 1 or view_share <= 0:
+        return ids, pooled
     cap = max(1, len(topk_ids) // n_views)
-    order = np.argsort(-s, kind="stable")  # best first (search lists are; a fused list may not be)
-    ids, s = ids[order], s[order]
     cls = view_class[ids]
-    out_ids, out_e = [], []
+    own = np.zeros_like(s)
+    rank = np.argsort(-s, kind="stable")  # best first (search lists are; a fused list may not be)
     for c in np.unique(cls):
-        take = np.flatnonzero(cls == c)[:cap]
-        out_ids.append(ids[take])
-        out_e.append(_unit(s[take]))
-    return np.concatenate(out_ids), np.concatenate(out_e)
+        take = rank[cls[rank] == c][:cap]
+        own[take] = _unit(s[take])
+    w = min(float(view_share), 1.0)
+    return ids, (1.0 - w) * pooled + w * own
 
 
 def evidence(topk_ids: np.ndarray, topk_scores: np.ndarray, n_map: int, view_class: np.ndarray | None = None,
-             n_views: int = 1) -> np.ndarray:
+             n_views: int = 1, view_share: float = 1.0) -> np.ndarray:
     """(N,) evidence of one query for every keyframe from its top-k list (``listed_evidence``; 0 unlisted)."""
     e = np.zeros(n_map, np.float64)
-    ids, value = listed_evidence(topk_ids, topk_scores, view_class, n_views)
+    ids, value = listed_evidence(topk_ids, topk_scores, view_class, n_views, view_share)
     e[ids] = value
     return e
 
@@ -319,12 +324,10 @@ class _Recursion:
         self.speed: np.ndarray | None = None  # (Q,) keyframes/s: the speed prior's, once known
         self.reverse = reverse_costs(chains.forward_step, params.reverse_cost)
         self._link_costs: dict[bool, np.ndarray] = {}
-        per_view = params.evidence_per_view and chains.n_views > 1
-        view_class, n_views = (chains.view_class, chains.n_views) if per_view else (None, 1)
         # each query's (slots, evidence), once: every pass and block recomputation reads it again
         self._listed = []
         for q in range(len(topk_ids)):
-            ids, value = listed_evidence(topk_ids[q], topk_scores[q], view_class, n_views)
+            ids, value = listed_evidence(topk_ids[q], topk_scores[q], chains.view_class, chains.n_views, params.view_share)
             self._listed.append((chains.slot_of[ids], value))
 
     def link_costs(self, backward: bool) -> np.ndarray:

@@ -36,7 +36,7 @@ def test_evidence_scaled_per_query():
     np.testing.assert_allclose(e, [0.0, 0.5, 0.0, 1.0, 0.0])
 
 
-def test_evidence_per_view_takes_each_views_best_share():
+def test_each_view_takes_its_best_share_of_the_evidence():
     # rows 0-5: views 0, 1, 0, 1, 0, 1; a list of 4 on a two-view map: each view keeps its best 2, scaled alone
     view_class = np.array([0, 1, 0, 1, 0, 1])
     ids, scores = np.array([0, 2, 4, 1]), np.array([0.9, 0.8, 0.7, 0.4])
@@ -46,8 +46,11 @@ def test_evidence_per_view_takes_each_views_best_share():
     e = evidence(np.array([1, 3, 0, 5, -1, -1]), np.array([0.9, 0.6, 0.5, 0.3, 0, 0]), 6, view_class, 2)
     # list of 6 (two unfilled): shares of 3; view 1: 0.9, 0.6, 0.3 -> 1, 0.5, 0; view 0: 0.5 alone -> 1
     np.testing.assert_allclose(e, [1.0, 1.0, 0.0, 0.5, 0.0, 0.0])
-    # pooled (one view, or per view off): the whole list scaled together
+    # pooled (one view, or a share weight of 0): the whole list scaled together
     np.testing.assert_allclose(evidence(ids, scores, 6), [1.0, 0.0, 0.8, 0.0, 0.6, 0.0])
+    np.testing.assert_allclose(evidence(ids, scores, 6, view_class, 2, view_share=0.0), [1.0, 0.0, 0.8, 0.0, 0.6, 0.0])
+    # half of each: pooled 1, 0, 0.8, 0.6 and own 1, 1, 0, 0 (0.7 past view 0's share) for ids 0, 1, 2, 4
+    np.testing.assert_allclose(evidence(ids, scores, 6, view_class, 2, view_share=0.5), [1.0, 0.5, 0.4, 0.0, 0.3, 0.0])
 
 
 def _queries(truth_ids: np.ndarray, decoy_ids: np.ndarray, confuse: np.ndarray, k: int = 3):
@@ -120,9 +123,8 @@ def _brute_smooth(ids, scores, stamps, ch, p, links=None):
     valid = ch.id_at >= 0
     L, Q = len(ch.id_at), len(stamps)
     E = np.zeros((Q, L))
-    views = (ch.view_class, ch.n_views) if p.evidence_per_view else (None, 1)
     for q in range(Q):
-        E[q, ch.slot_of] = evidence(ids[q], scores[q], len(ch.slot_of), *views)
+        E[q, ch.slot_of] = evidence(ids[q], scores[q], len(ch.slot_of), ch.view_class, ch.n_views, p.view_share)
 
     def move_cost(d, m):
         against = ch.forward_step is not None and d * int(ch.forward_step[m]) < 0

@@ -219,29 +219,31 @@ def _rendered_views_score_low(places, true_view, row_of, rng, k: int = 16, p_par
 def test_each_view_gets_its_own_share_of_the_evidence():
     """A reversed drive whose own (180 deg) view scores below the real views of other places in every
     list, as rendered views do against camera images: with one list scaled as a whole the path parks on
-    the real view of a place that shows up often; with each view scaled on its own it follows the 180 deg
-    chain. A forward drive, whose view scores high, is followed either way."""
+    the real view of a place that shows up often; with each view's own share in the evidence (half, the
+    default, or alone) it follows the 180 deg chain. A forward drive, whose view scores high, is followed
+    at every weight."""
     drive, kf, view, pos, row_of = _two_view_map()
     ch = map_chains(drive, kf, pos, gap=26, view_yaw_deg=view)
     assert ch.n_views == 2 and sorted(set(ch.view_class[view == 180.0])) == [1]
     places = np.arange(54, 5, -1)
     stamps = (np.arange(len(places)) * 0.5e9).astype(np.int64)
     params = replace(DEFAULT, search_k=16)
-    right = {True: [], False: []}
+    right = {0.0: [], 0.5: [], 1.0: []}
     for seed in range(10):
         ids, scores = _rendered_views_score_low(places, 180.0, row_of, np.random.default_rng(300 + seed))
         truth = np.array([row_of[("a", int(p), 180.0)] for p in places])
-        for per_view in right:
-            got = filter_matches(ids, scores, stamps, ch, replace(params, evidence_per_view=per_view))[0][:, 0]
-            right[per_view].append(np.mean(got == truth))
-    # share of frames on the true row: one list scaled as a whole 0.0 on each of seeds 300-309 (0.05 on
-    # average over seeds 300-339, where single seeds reach 1.0); each view on its own 1.0 on all 40
-    assert np.mean(right[False]) < 0.5
-    assert np.mean(right[True]) >= 0.9 and min(right[True]) >= 0.8
+        for share in right:
+            got = filter_matches(ids, scores, stamps, ch, replace(params, view_share=share))[0][:, 0]
+            right[share].append(np.mean(got == truth))
+    # share of frames on the true row, seeds 300-309 (and 300-339): the whole list only 0.0 on each
+    # (0.05 on average over 40, where single seeds reach 1.0); half of each and shares alone 1.0 on all 40
+    assert np.mean(right[0.0]) < 0.5
+    for share in (0.5, 1.0):
+        assert np.mean(right[share]) >= 0.9 and min(right[share]) >= 0.8
     fwd = np.arange(5, 54)
-    for per_view in (True, False):
+    for share in (0.0, 0.5, 1.0):
         ids, scores = _rendered_views_score_low(fwd, 0.0, row_of, np.random.default_rng(11))
         # the forward drive's own rows score high: swap the two halves' scores
         ids = np.concatenate([ids[:, 8:], ids[:, :8]], axis=1)
-        got = filter_matches(ids, scores, stamps, ch, replace(params, evidence_per_view=per_view))[0][:, 0]
+        got = filter_matches(ids, scores, stamps, ch, replace(params, view_share=share))[0][:, 0]
         assert np.mean(got == np.array([row_of[("a", int(p), 0.0)] for p in fwd])) >= 0.95

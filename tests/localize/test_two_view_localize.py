@@ -103,8 +103,9 @@ def test_views_the_lidar_cannot_fill_give_the_smoother_no_evidence(two_view, run
     t = read_poses(out)
     assert t.column("match_keyframe_index").to_pylist() == list(range(N))
     assert set(t.column("view_yaw_deg").to_pylist()) == {0.0}
-    # the same map with the guard off: the smoother sits on the empty views
+    # the same map with the guard off and the list scaled as a whole: the smoother sits on the empty views
+    # (each view's own share of the evidence, the default, keeps the real views' evidence on its own)
     code, _o, err = run_cli("localize", str(fwd), "--workspace", str(ws), "--map", ref, "--out", str(out),
-                            "--set", "localize.sequence_max_view_empty=1.01")
+                            "--set", "localize.sequence_max_view_empty=1.01", "--set", "localize.sequence_view_share=0")
     assert code == 0, err
     assert read_poses(out).column("match_keyframe_index").to_pylist() != list(range(N))
