@@ -315,7 +315,7 @@ class _Recursion:
     """The filter's recursion over queries in a given order (shared by the forward and backward passes)."""
 
     def __init__(self, topk_ids, topk_scores, stamps_ns, chains: MapChains, params: SequenceParams):
-        self.ids, self.scores, self.stamps = topk_ids, topk_scores, np.asarray(stamps_ns)
+        self.stamps = np.asarray(stamps_ns)
         self.chains, self.p = chains, params
         self.gamma = 1.0 - 1.0 / max(params.window, 1)
         self.valid = chains.id_at >= 0
@@ -326,8 +326,9 @@ class _Recursion:
         self._link_costs: dict[bool, np.ndarray] = {}
         # each query's (slots, evidence), once: every pass and block recomputation reads it again
         self._listed = []
+        n_views = chains.n_views  # a max over every row: once, not per query
         for q in range(len(topk_ids)):
-            ids, value = listed_evidence(topk_ids[q], topk_scores[q], chains.view_class, chains.n_views, params.view_share)
+            ids, value = listed_evidence(topk_ids[q], topk_scores[q], chains.view_class, n_views, params.view_share)
             self._listed.append((chains.slot_of[ids], value))
 
     def link_costs(self, backward: bool) -> np.ndarray:
