@@ -5,7 +5,8 @@ preset, on drive 0 and the training drives, never a query drive) -> build-map (d
 localize (drive 1's camera images only, as a user types it: smoothed, window from the frame rate) ->
 evaluate; then the same for drive 2, the loop driven the other way, and both recall tables side by side.
 Each stage runs through the same CLI commands a user would type, so the demo exercises exactly the
-product's paths; every artefact stays in ``--out``.
+product's paths; every artefact stays in ``--out``. Training is bounded by wall time, and on a slow machine
+it gets what the stages before it leave of the demo's budget (``training_minutes``).
 """
 from __future__ import annotations
 
@@ -43,7 +44,12 @@ def _stage(ui, title: str, argv: list[str]) -> float:
               help="Extra simulated drives (comma-separated numbers, '' for none) whose camera+LiDAR pairs the model "
                    "also trains on: other routes, other light. Never the query drive.")
 @click.option("--train-seconds", type=float, default=120.0, show_default=True, help="Length of each extra training drive.")
-@click.option("--train-minutes", type=float, default=4.5, show_default=True, help="Training time budget.")
+@click.option("--train-minutes", type=float, default=4.5, show_default=True,
+              help="Training time budget (at most; see --budget-minutes).")
+@click.option("--budget-minutes", type=float, default=9.5, show_default=True,
+              help="The whole demo's time budget: on a machine where simulating and ingesting take long, training "
+                   "gets what they leave (at most --train-minutes, at least 0.5). 0: train --train-minutes whatever "
+                   "the rest takes.")
 @click.option("--epochs", type=int, default=None, help="Training epochs (default: the tiny preset's).")
 @click.option("--sequence", default=None,
               help="localize --sequence N|auto|0 (default: none given, localize's own default: smoothed, window "
@@ -56,8 +62,8 @@ def _stage(ui, title: str, argv: list[str]) -> float:
                    "(-1: none).")
 @click.pass_obj
 def command(ui, out_dir: Path, town: int, seconds: float | None, rate: float, map_rate: float, train_drives: str,
-            train_seconds: float, train_minutes: float, epochs: int | None, sequence: str | None, query_drive: int,
-            reversed_drive: int) -> None:
+            train_seconds: float, train_minutes: float, budget_minutes: float, epochs: int | None, sequence: str | None,
+            query_drive: int, reversed_drive: int) -> None:
     """Simulate a town, ingest, train the tiny preset, build the map, localize a new drive, evaluate.
 
     Finishes in under 10 minutes on 2 CPU cores; rerunning resumes (finished stages are no-ops).
@@ -96,9 +102,10 @@ def command(ui, out_dir: Path, town: int, seconds: float | None, rate: float, ma
         ["ingest", *map(str, dense_logs), *[a for i in dense_ids for a in ("--drive-id", i)], "--workspace", str(ws),
          "--preset", "tiny", "--spacing-m", "1"])
     train_ids = dense_ids
+    train_minutes = _training_minutes(ui, out_dir, train_minutes, budget_minutes, time.perf_counter() - t_start)
     # --resume: a rerun continues (or, when every epoch is done, keeps) the demo model instead of refusing.
     train = ["train", "--workspace", str(ws), "--drives", ",".join(train_ids), "--preset", "tiny", "--name", "demo", "--resume",
-             "--set", f"train.max_minutes={train_minutes}"]
+             "--set", f"train.max_minutes={train_minutes:g}"]
     if epochs:
         train += ["--epochs", str(epochs)]
     walls["train"] = _stage(ui, f"train the tiny preset on {', '.join(train_ids)}", train)
@@ -120,6 +127,50 @@ def command(ui, out_dir: Path, town: int, seconds: float | None, rate: float, ma
     ui.info("\n== demo finished in {:.1f} s ({})".format(total, ", ".join(f"{k} {v:.0f} s" for k, v in walls.items())))
     extra_out = f", poses_drive{reversed_drive}.parquet, eval_drive{reversed_drive}/" if reversed_drive >= 0 else ""
     ui.info(f"   artefacts in {out_dir}: logs/, workspace/, poses.parquet, eval/{extra_out}")
+
+
+BUDGET_FILE = "demo_budget.json"
+MIN_TRAIN_MINUTES = 0.5
+
+
+def training_minutes(cap_minutes: float, budget_minutes: float, elapsed_s: float) -> float:
+    """Training minutes that keep the whole demo within ``budget_minutes``, given the ``elapsed_s`` seconds
+    the stages before training took: at most ``cap_minutes``, at least ``MIN_TRAIN_MINUTES``.
+
+    What follows training (its own setup and save, build-map, two localizes, two evaluates) is reserved as
+    10 s + 15 % of the time before it: it runs the same kind of work (rendering, encoding, log reading) on a
+    smaller share of the frames, so it slows down with the machine as the stages before it do.
+    ``budget_minutes`` <= 0: the cap alone.
+    """
+    if budget_minutes <= 0:
+        return cap_minutes
+    reserve_s = 10.0 + 0.15 * elapsed_s
+    left_min = (budget_minutes * 60.0 - elapsed_s - reserve_s) / 60.0
+    return round(max(min(cap_minutes, MIN_TRAIN_MINUTES), min(cap_minutes, left_min)), 2)
+
+
+def _training_minutes(ui, out_dir: Path, cap_minutes: float, budget_minutes: float, elapsed_s: float) -> float:
+    """The demo's training budget, fixed the first time training starts (kept in ``BUDGET_FILE``) so that a
+    rerun resumes the same training instead of stretching it by the time the skipped stages saved."""
+    import json
+
+    from stages.io.atomic import write_json_atomic
+
+    path = out_dir / BUDGET_FILE
+    asked = {"train_minutes": cap_minutes, "budget_minutes": budget_minutes}
+    if path.is_file():
+        try:
+            kept = json.loads(path.read_text())
+            if {k: kept.get(k) for k in asked} == asked:
+                return float(kept["chosen_train_minutes"])
+        except (ValueError, KeyError, TypeError):
+            pass  # unreadable or from other options: choose again
+    minutes = training_minutes(cap_minutes, budget_minutes, elapsed_s)
+    if minutes < cap_minutes:
+        ui.info(f"\n== training budget {minutes:g} min (not {cap_minutes:g}): the stages before it took {elapsed_s:.0f} s "
+                f"of the {budget_minutes:g}-minute demo budget")
+    write_json_atomic(path, {**asked, "chosen_train_minutes": minutes, "elapsed_before_s": round(elapsed_s, 1)})
+    return minutes
 
 
 def _side_by_side(ui, evaluated: list[tuple[str, Path]]) -> None:

@@ -44,6 +44,9 @@ def test_demo_reduced_size_end_to_end(run_cli, tmp_path):
     model = json.loads((ws / "models" / "demo" / "manifest.json").read_text())
     assert sorted(s["drive_id"] for s in model["shard_sets"]) == ["town0_drive0_1m", "town0_drive3"]
     assert (ws / "models" / "demo" / "model.pt").is_file()
+    # the stages before training took far less than the 9.5-minute budget: training keeps --train-minutes
+    assert json.loads((out / "demo_budget.json").read_text())["chosen_train_minutes"] == 1
+    assert "train.max_minutes=1" in stdout and "== training budget" not in stdout
     assert (ws / "maps" / "demo" / "CURRENT").read_text().strip() == "v0001"
     poses = pq.read_table(out / "poses.parquet").to_pydict()
     n = len(poses["stamp_ns"])
@@ -86,3 +89,47 @@ def test_reversed_drive_must_be_another_drive(run_cli, tmp_path):
     code, _out, err = run_cli("demo", "--out", tmp_path / "d", "--train-drives", "2,3")
     assert code != 0 and "must not hold the map drive 0 or a query drive (1, 2)" in err
     assert not (tmp_path / "d" / "logs").exists() or not any((tmp_path / "d" / "logs").iterdir())
+
+
+class _Lines:
+    """Collects what the demo would print."""
+
+    def __init__(self):
+        self.lines: list[str] = []
+
+    def info(self, text: str) -> None:
+        self.lines.append(text)
+
+
+def test_training_gets_what_the_stages_before_it_leave_of_the_budget():
+    from pipeline.commands.demo import training_minutes
+
+    # a fast machine (170 s before training): the cap
+    assert training_minutes(4.5, 9.5, 170.0) == 4.5
+    # a slow one (376 s before training): 570 - 376 - (10 + 0.15 * 376) = 127.6 s
+    assert training_minutes(4.5, 9.5, 376.0) == pytest.approx(127.6 / 60, abs=0.005)
+    # nothing left: still the floor, never more than the cap
+    assert training_minutes(4.5, 9.5, 560.0) == 0.5
+    assert training_minutes(0.2, 9.5, 560.0) == 0.2
+    # no whole-demo budget: the cap whatever came before
+    assert training_minutes(4.5, 0, 5000.0) == 4.5
+
+
+def test_training_budget_is_chosen_once_and_kept_for_a_rerun(tmp_path):
+    import json
+
+    from pipeline.commands.demo import BUDGET_FILE, _training_minutes
+
+    ui = _Lines()
+    first = _training_minutes(ui, tmp_path, 4.5, 9.5, 376.0)
+    assert first == pytest.approx(2.13, abs=0.005)
+    assert any("training budget 2.13 min (not 4.5)" in ln and "376 s" in ln for ln in ui.lines)
+    kept = json.loads((tmp_path / BUDGET_FILE).read_text())
+    assert kept["chosen_train_minutes"] == first and kept["elapsed_before_s"] == 376.0
+    # a rerun skips the finished stages (little time before training) but resumes the same training
+    assert _training_minutes(_Lines(), tmp_path, 4.5, 9.5, 3.0) == first
+    # other options: chosen again
+    assert _training_minutes(_Lines(), tmp_path, 3.0, 9.5, 3.0) == 3.0
+    # an unreadable file is chosen again, not an error
+    (tmp_path / BUDGET_FILE).write_text("{not json")
+    assert _training_minutes(_Lines(), tmp_path, 4.5, 9.5, 100.0) == 4.5
