@@ -97,23 +97,32 @@ def bench_encode(preset: str = "paper", batch: int = 8, repeats: int = 5, quick:
 
 
 def bench_train(cfg: ModalinkConfig, steps: int = 3, queries: int | None = None) -> dict:
-    """Training images/s (forward + backward + Adam step) at the config's batch shape."""
-    torch.manual_seed(0)
+    """Training images/s (forward + backward + Adam step) at the config's batch shape, NCHW (the top-level
+    figures) and channels_last (what training uses on the CPU), same run, same weights and batch."""
     mc, tc = cfg.model, cfg.train
     B = queries or tc.batch_size
-    net = ModaLinkNet(mc).train()
-    opt = torch.optim.Adam(net.parameters(), lr=tc.lr)
-    rgb = torch.randn(B, 3, mc.input_height, mc.input_width)
-    depth = torch.randn(B * (1 + tc.negatives), 3 if mc.depth_input == "replicate3" else 1, mc.input_height, mc.input_width)
-
-    def step():
-        d_rgb, d_depth = net.forward_pair(rgb, depth)
-        loss = lazy_triplet_loss(d_rgb, d_depth[:B], d_depth[B:].reshape(B, tc.negatives, -1), tc.margin)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-
-    times = _timed(step, steps)
-    med = statistics.median(times)
     n = B * (2 + tc.negatives)
-    return {"images_per_step": n, "s_per_step": med, "images_per_s": n / med}
+    out: dict = {"images_per_step": n}
+    for channels_last in (False, True):
+        torch.manual_seed(0)
+        fmt = torch.channels_last if channels_last else torch.contiguous_format
+        net = ModaLinkNet(mc).train().to(memory_format=fmt)
+        opt = torch.optim.Adam(net.parameters(), lr=tc.lr)
+        rgb = torch.randn(B, 3, mc.input_height, mc.input_width).contiguous(memory_format=fmt)
+        depth = torch.randn(B * (1 + tc.negatives), 3 if mc.depth_input == "replicate3" else 1,
+                            mc.input_height, mc.input_width).contiguous(memory_format=fmt)
+
+        def step():
+            d_rgb, d_depth = net.forward_pair(rgb, depth)
+            loss = lazy_triplet_loss(d_rgb, d_depth[:B], d_depth[B:].reshape(B, tc.negatives, -1), tc.margin)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+
+        med = statistics.median(_timed(step, steps))
+        if channels_last:
+            out["channels_last"] = {"s_per_step": med, "images_per_s": n / med}
+            out["speedup_channels_last"] = out["s_per_step"] / med
+        else:
+            out.update(s_per_step=med, images_per_s=n / med)
+    return out

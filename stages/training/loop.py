@@ -18,7 +18,7 @@ import torch
 from schemas.config import ModalinkConfig, TrainConfig
 from schemas.config_validation import revalidated
 from schemas.errors import ConfigError, InputError, WorkspaceError
-from stages.encoder.api import cpu_has_bf16, pick_device, read_checkpoint
+from stages.encoder.api import cpu_has_bf16, pick_device, read_checkpoint, wants_channels_last
 from stages.encoder.model import DEPTH, RGB, ModaLinkNet, model_config_from_dict
 from stages.encoder.preprocess import depth_to_input, rgb_to_input
 from stages.encoder.resnet import load_backbone_weights
@@ -91,7 +91,8 @@ class Trainer:
         self.net.to(self.device)
         fast = self.device == "cuda" or cpu_has_bf16()
         self.bf16 = self.tc.precision == "bf16" or (self.tc.precision == "auto" and fast)
-        if self.bf16:
+        self.channels_last = wants_channels_last(self.device, self.bf16)
+        if self.channels_last:
             self.net = self.net.to(memory_format=torch.channels_last)
         params = list(self.net.parameters()) + (list(self.aux.parameters()) if self.aux is not None else [])
         self.opt = torch.optim.Adam(params, lr=self.tc.lr, weight_decay=self.tc.weight_decay)
@@ -184,7 +185,8 @@ class Trainer:
     def _init_clusters(self) -> None:
         rng = np.random.default_rng([self.tc.seed, 7])
         ids = rng.choice(self.train_idx, size=min(self.tc.init_samples, len(self.train_idx)), replace=False)
-        self.init_info = init_clusters(self.net, self._rgb_batch(ids), self._depth_batch(ids), seed=self.tc.seed)
+        self.init_info = init_clusters(self.net, self._layout(self._rgb_batch(ids)), self._layout(self._depth_batch(ids)),
+                                       seed=self.tc.seed)
 
     @torch.no_grad()
     def encode(self, ids: Sequence[int], modality: str, batch: int = 32) -> np.ndarray:
@@ -194,7 +196,7 @@ class Trainer:
         for s in range(0, len(ids), batch):
             chunk = ids[s:s + batch]
             x = self._rgb_batch(chunk) if modality == RGB else self._depth_batch(chunk)
-            out.append(self.net(x, modality).float().cpu().numpy())
+            out.append(self.net(self._layout(x), modality).float().cpu().numpy())
         return np.concatenate(out) if out else np.zeros((0, self.net.descriptor_dim), np.float32)
 
     def refresh_cache(self) -> None:
@@ -251,13 +253,17 @@ class Trainer:
         self.warm_done = True
         return self.init_info
 
+    def _layout(self, x: torch.Tensor) -> torch.Tensor:
+        """``x`` in the trunk's memory format (channels_last where ``wants_channels_last``)."""
+        return x.contiguous(memory_format=torch.channels_last) if self.channels_last else x
+
     def _features_pair(self, rgb: torch.Tensor, depth: torch.Tensor) -> torch.Tensor:
         """Trunk features of a (camera, depth) batch; the trunk under bf16 autocast when ``self.bf16``."""
+        rgb, depth = self._layout(rgb), self._layout(depth)
         if not self.bf16:
             return self.net.features_pair(rgb, depth)
-        cl = torch.channels_last
         with torch.autocast(self.device, dtype=torch.bfloat16):
-            return self.net.features_pair(rgb.contiguous(memory_format=cl), depth.contiguous(memory_format=cl)).float()
+            return self.net.features_pair(rgb, depth).float()
 
     def _positive_of(self, q: int, rng: np.random.Generator) -> int:
         cands = self.positives[q]

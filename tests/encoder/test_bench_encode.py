@@ -21,6 +21,8 @@ def test_bench_encode_figures_and_variant_agreement():
     assert enc["channels_last_fp32"]["max_abs_diff_vs_fp32"] < 1e-4
     if "channels_last_bf16" in enc:  # bf16 trunk: descriptors move, but stay close on unit vectors
         assert enc["channels_last_bf16"]["max_abs_diff_vs_fp32"] < 0.1
-    assert fig["train"]["tiny"]["images_per_step"] == 2 * (2 + 2) and fig["train"]["tiny"]["images_per_s"] > 0
+    train = fig["train"]["tiny"]
+    assert train["images_per_step"] == 2 * (2 + 2) and train["images_per_s"] > 0
+    assert train["speedup_channels_last"] == pytest.approx(train["s_per_step"] / train["channels_last"]["s_per_step"])
     with pytest.raises(ConfigError, match=r"no config for preset 'paper' \(have tiny\)"):
         bench_encode("paper", configs={"tiny": small})
