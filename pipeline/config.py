@@ -36,6 +36,10 @@ def _tiny() -> ModalinkConfig:
             # From scratch (no ImageNet weights) per-modality BatchNorm closes the camera/depth gap faster:
             # synthetic shards, 150 steps: recall@1 0.175 -> 0.675 with it, -> 0.325 without.
             modality_bn=True,
+            # The warm-up's GeM-pooled head stays in the descriptor at half the paper part's length: the
+            # demo's data, four models (30-70 epochs), --prior none, per image on the drive in the mapped
+            # direction +4.2 to +7.2 points (random walk smoothed -1.5 to +16.5, reversed smoothed -7.7 to +0.6).
+            pooled_weight=0.5,
         ),
         # In-batch InfoNCE with a trunk warm-up (first 20 % of the budget, stages/training/warmup.py), camera
         # photometric jitter and pair mirroring: on the simulated town, 5 minutes of this (fp32) reached

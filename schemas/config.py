@@ -82,6 +82,17 @@ class ModelConfig:
     # empty pixels (no return: sky, beyond range) take depth_empty_value, i.e. "as far as it sees".
     depth_max_m: float = 80.0
     depth_empty_value: float = 0.0
+    # A GeM-pooled global vector of the trunk's features (stages/encoder/pooled.py), pooled_dim long, appended
+    # to the paper's descriptor with this weight; 0 = the paper's descriptor alone. Training needs
+    # train.loss = 'infonce' (the pooled head trains through its own InfoNCE term).
+    pooled_weight: float = 0.0
+    pooled_dim: int = 256
+
+    def __post_init__(self):
+        if not self.pooled_weight >= 0:
+            raise ConfigError(f"model.pooled_weight {self.pooled_weight}: must be >= 0 (0 = the paper's descriptor alone)")
+        if self.pooled_dim < 1:
+            raise ConfigError(f"model.pooled_dim {self.pooled_dim}: must be >= 1")
 
     @property
     def feature_channels(self) -> int:
@@ -90,8 +101,10 @@ class ModelConfig:
 
     @property
     def descriptor_dim(self) -> int:
-        """Final descriptor length: C*clusters + K*clusters (17408 for the paper preset)."""
-        return (self.feature_channels + self.nmf_components) * self.netvlad_clusters
+        """Final descriptor length: C*clusters + K*clusters (17408 for the paper preset), + pooled_dim when
+        pooled_weight > 0."""
+        pooled = self.pooled_dim if self.pooled_weight > 0 else 0
+        return (self.feature_channels + self.nmf_components) * self.netvlad_clusters + pooled
 
 
 @dataclass(frozen=True)

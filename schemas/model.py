@@ -17,12 +17,15 @@ Checkpoint keys (only tensors and primitive containers, so the safe unpickler lo
 
 Version history:
     1.0 -- first version.
+    2.0 -- ``model_config.pooled_weight`` / ``pooled_dim``: a GeM-pooled vector appended to the descriptor
+           (``state_dict`` gains ``pooled.proj.*``). A 1.x reader would drop it and encode other
+           descriptors, so the major goes up; 1.x checkpoints read as ``pooled_weight = 0``.
 """
 from __future__ import annotations
 
 from schemas.versioning import ContractVersion
 
-MODEL_CONTRACT = ContractVersion("modalink.model", 1, 0)
+MODEL_CONTRACT = ContractVersion("modalink.model", 2, 0)
 
 MODEL_FILE = "model.pt"
 MANIFEST_FILE = "manifest.json"

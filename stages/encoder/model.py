@@ -3,7 +3,9 @@
 One network encodes both modalities with shared weights (paper section III-B): a camera image and the
 depth image of the same place should land close in descriptor space. The descriptor is
 ``[NetVLAD(features) ; NetVLAD(P)]`` L2-normalised, of length ``C*clusters + K*clusters``
-(256*64 + 16*64 = 17408 for the paper preset).
+(256*64 + 16*64 = 17408 for the paper preset). With ``model.pooled_weight = w > 0`` a GeM-pooled vector
+of the same feature map (stages/encoder/pooled.py) is appended: ``[d_paper ; w * d_pooled]``, L2-normalised
+again, ``pooled_dim`` longer.
 """
 from __future__ import annotations
 
@@ -17,6 +19,7 @@ from schemas.config import ModelConfig
 from schemas.config_validation import validated
 from stages.encoder.netvlad import NetVLAD
 from stages.encoder.nmf import NMF
+from stages.encoder.pooled import PooledHead
 from stages.encoder.resnet import ResNetTrunk
 
 RGB = "rgb"
@@ -39,10 +42,11 @@ class ModaLinkNet(nn.Module):
         self.nmf = NMF(C, cfg.nmf_components, cfg.nmf_iterations)
         self.vlad_features = NetVLAD(C, cfg.netvlad_clusters)
         self.vlad_nmf = NetVLAD(cfg.nmf_components, cfg.netvlad_clusters)
+        self.pooled = PooledHead(C, cfg.pooled_dim) if cfg.pooled_weight > 0 else None
 
     @property
     def descriptor_dim(self) -> int:
-        return self.vlad_features.out_dim + self.vlad_nmf.out_dim
+        return self.vlad_features.out_dim + self.vlad_nmf.out_dim + (self.cfg.pooled_dim if self.pooled is not None else 0)
 
     def features(self, x: torch.Tensor, modality: str) -> torch.Tensor:
         """Trunk feature map (B, C, H/16, W/16), non-negative."""
@@ -55,12 +59,20 @@ class ModaLinkNet(nn.Module):
             x = bb.stem(x)
         return bb.body(x)
 
-    def head(self, feats: torch.Tensor) -> torch.Tensor:
-        """NMF + both NetVLADs on a feature map (always fp32) -> unit descriptor."""
+    def paper_head(self, feats: torch.Tensor) -> torch.Tensor:
+        """NMF + both NetVLADs on a feature map (always fp32) -> the paper's unit descriptor."""
         feats = feats.float()
         P = self.nmf(feats)
         d = torch.cat([self.vlad_features(feats), self.vlad_nmf(P)], dim=1)
         return nn.functional.normalize(d, dim=1)
+
+    def head(self, feats: torch.Tensor) -> torch.Tensor:
+        """The unit descriptor of a feature map: the paper's, with the weighted pooled vector appended when
+        ``model.pooled_weight > 0``."""
+        d = self.paper_head(feats)
+        if self.pooled is None:
+            return d
+        return nn.functional.normalize(torch.cat([d, self.cfg.pooled_weight * self.pooled(feats)], dim=1), dim=1)
 
     def forward_pair(self, rgb: torch.Tensor, depth: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Encode camera and depth images in one pass through the shared body (one set of BatchNorm

@@ -55,6 +55,9 @@ class Trainer:
         if self.tc.view_positives and (self.tc.loss != "infonce" or self.tc.positive_max_angle_deg <= 0):
             raise ConfigError("train.view_positives needs train.loss = 'infonce' and train.positive_max_angle_deg > 0 "
                               "(a view is a positive only when it looks the camera's way); use --preset tiny or set both")
+        if self.mc.pooled_weight > 0 and self.tc.loss != "infonce":
+            raise ConfigError("model.pooled_weight > 0 needs train.loss = 'infonce' (the pooled head trains through "
+                              "its own InfoNCE term); use --preset tiny or set model.pooled_weight = 0")
         if not 0.0 <= self.tc.warmup_fraction < 1.0:
             raise ConfigError(f"train.warmup_fraction {self.tc.warmup_fraction}: must be in [0, 1)")
         self.threads = auto_threads(self.tc.num_threads)
@@ -83,8 +86,12 @@ class Trainer:
             if self.net.depth_conv1 is not None:
                 with torch.no_grad():
                     self.net.depth_conv1.weight.copy_(self.net.backbone.conv1.weight.sum(dim=1, keepdim=True))
-        # auxiliary pooled head: trains the trunk first (warm-up), then stays as a second loss
-        self.aux = PooledHead(self.net.backbone.out_channels) if self.tc.warmup_fraction > 0 else None
+        # auxiliary pooled head: trains the trunk first (warm-up), then stays as a second loss; with
+        # model.pooled_weight > 0 it is the network's own pooled head (part of the descriptor)
+        if self.net.pooled is not None:
+            self.aux = self.net.pooled
+        else:
+            self.aux = PooledHead(self.net.backbone.out_channels) if self.tc.warmup_fraction > 0 else None
         self.warm_done = self.aux is None
         self.train_s = 0.0  # optimiser time so far (warm-up end under a time budget)
         self.elapsed_s = 0.0  # wall time of all runs so far (the max_minutes budget spans resumes)
@@ -94,7 +101,8 @@ class Trainer:
         self.channels_last = wants_channels_last(self.device, self.bf16)
         if self.channels_last:
             self.net = self.net.to(memory_format=torch.channels_last)
-        params = list(self.net.parameters()) + (list(self.aux.parameters()) if self.aux is not None else [])
+        own_aux = self.aux is not None and self.aux is not self.net.pooled
+        params = list(self.net.parameters()) + (list(self.aux.parameters()) if own_aux else [])
         self.opt = torch.optim.Adam(params, lr=self.tc.lr, weight_decay=self.tc.weight_decay)
         self.sched = torch.optim.lr_scheduler.StepLR(self.opt, step_size=max(1, self.tc.lr_step_epochs), gamma=self.tc.lr_gamma)
         self.init_info: dict = {}
@@ -230,7 +238,7 @@ class Trainer:
         rgb = self._rgb_batch(g[local_q])
         depth = self._depth_batch(g[np.concatenate([np.asarray(pos_ids)] + neg_ids)], rng)
         self.net.train()
-        d = self.net.head(self._features_pair(rgb, depth))
+        d = self.net.paper_head(self._features_pair(rgb, depth))
         B = len(local_q)
         d_rgb, d_depth = d[:B], d[B:]
         loss = lazy_triplet_loss(d_rgb, d_depth[:B], d_depth[B:].reshape(B, tc.negatives, -1), tc.margin)
@@ -294,7 +302,9 @@ class Trainer:
         feats = self._features_pair(rgb, depth)
         loss = torch.zeros((), device=self.device)
         if self.warm_done:
-            d = self.net.head(feats)
+            # the paper's descriptor and the pooled head each get their own InfoNCE term (below), so the
+            # two parts of a pooled descriptor are each trained to match alone
+            d = self.net.paper_head(feats)
             loss = info_nce_loss(d[:B], d[B:], same, tc.temperature)
         if self.aux is not None:
             a = self.aux(feats)

@@ -9,24 +9,12 @@ features into different clusters, and little gradient reaches the trunk to align
 So training starts with the trunk alone under this head (generalised-mean pooling, p = 3, and a linear
 projection); the camera and depth feature maps of one place become alike. Then the NMF basis and both
 NetVLADs are re-initialised by k-means on the *warmed* trunk's features and the paper's head trains on top
-(this head stays as an auxiliary loss). At inference only the paper's descriptor is used; this head is a
-training device, saved in the checkpoint only so that ``--resume`` continues exactly.
+(this head stays as an auxiliary loss). With ``model.pooled_weight = 0`` (the paper preset) it is a training
+device only, saved in the checkpoint so that ``--resume`` continues exactly; with a weight above 0 (the
+tiny preset) the network owns it and its vector is part of the descriptor (stages/encoder/pooled.py).
 """
 from __future__ import annotations
 
-import torch
-import torch.nn.functional as F
-from torch import nn
+from stages.encoder.pooled import PooledHead
 
-
-class PooledHead(nn.Module):
-    """(B, C, H, W) >= 0 -> (B, dim) unit vectors: GeM pooling (p = 3) then a linear projection."""
-
-    def __init__(self, channels: int, dim: int = 256, p: float = 3.0):
-        super().__init__()
-        self.p = p
-        self.proj = nn.Linear(channels, dim)
-
-    def forward(self, feats: torch.Tensor) -> torch.Tensor:
-        g = feats.float().clamp(min=1e-6).pow(self.p).mean(dim=(2, 3)).pow(1.0 / self.p)
-        return F.normalize(self.proj(g), dim=1)
+__all__ = ["PooledHead"]

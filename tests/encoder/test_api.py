@@ -34,7 +34,7 @@ def test_checkpoint_round_trip_gives_the_same_descriptors(tmp_path):
     checksum = save_checkpoint(path, _checkpoint(net))
     enc = load_encoder(path)
     assert enc.checksum == checksum == sha256_file(path)
-    assert enc.descriptor_dim == 1280 and enc.config == CFG and enc.manifest["epoch"] == 3
+    assert enc.descriptor_dim == 1280 + 256 and enc.config == CFG and enc.manifest["epoch"] == 3
     rng = np.random.default_rng(0)
     rgb = rng.integers(0, 256, (3, 32, 64, 3), dtype=np.uint8)
     depth = rng.uniform(0, 40, (3, 32, 64)).astype(np.float32)
@@ -43,7 +43,7 @@ def test_checkpoint_round_trip_gives_the_same_descriptors(tmp_path):
         want_rgb = net(torch.from_numpy(rgb_to_input(rgb, CFG)), RGB).numpy()
         want_depth = net(torch.from_numpy(depth_to_input(depth, CFG)), DEPTH).numpy()
     got_rgb, got_depth = enc.encode_rgb(rgb), enc.encode_depth(depth)
-    assert got_rgb.dtype == np.float32 and got_rgb.shape == (3, 1280)
+    assert got_rgb.dtype == np.float32 and got_rgb.shape == (3, 1280 + 256)
     np.testing.assert_allclose(got_rgb, want_rgb, atol=1e-5)
     np.testing.assert_allclose(got_depth, want_depth, atol=1e-5)
     np.testing.assert_allclose(np.linalg.norm(got_depth, axis=1), 1.0, atol=1e-5)
@@ -72,8 +72,8 @@ def test_load_encoder_refusals(tmp_path):
     with pytest.raises(InputError, match=r"other.pt: not a modalink model checkpoint"):
         load_encoder(other)
     newer = tmp_path / "newer.pt"
-    save_checkpoint(newer, _checkpoint(ModaLinkNet(CFG), version="2.0"))
-    with pytest.raises(SchemaVersionError, match=r"modalink.model version 2.0 is newer than this modalink supports \(1.0\)"):
+    save_checkpoint(newer, _checkpoint(ModaLinkNet(CFG), version="3.0"))
+    with pytest.raises(SchemaVersionError, match=r"modalink.model version 3.0 is newer than this modalink supports \(2.0\)"):
         load_encoder(newer)
 
 

@@ -16,7 +16,7 @@ def test_bench_encode_figures_and_variant_agreement():
                     train=replace(tiny.train, batch_size=2, negatives=2))
     fig = bench_encode("tiny", batch=2, repeats=1, quick=True, configs={"tiny": small})
     enc = fig["encode"]
-    assert fig["descriptor_dim"] == 1280 and fig["input"] == "64x32"
+    assert fig["descriptor_dim"] == 1280 + 256 and fig["input"] == "64x32"
     assert enc["eager_fp32"]["max_abs_diff_vs_fp32"] == 0.0
     assert enc["channels_last_fp32"]["max_abs_diff_vs_fp32"] < 1e-4
     if "channels_last_bf16" in enc:  # bf16 trunk: descriptors move, but stay close on unit vectors

@@ -20,7 +20,7 @@ def test_descriptor_dims_of_both_presets():
     net = ModaLinkNet(tiny).eval()
     with torch.inference_mode():
         d = net(torch.randn(2, 3, tiny.input_height, tiny.input_width), RGB)
-    assert d.shape == (2, 1280) == (2, tiny.descriptor_dim)  # (64 + 16) * 16
+    assert d.shape == (2, 1536) == (2, tiny.descriptor_dim)  # (64 + 16) * 16 NetVLAD + 256 pooled
     # The paper model at a small input: the dim does not depend on the input size.
     paper = replace(preset("paper").model, input_width=64, input_height=32)
     net = ModaLinkNet(paper).eval()
@@ -37,7 +37,7 @@ def test_stem1_depth_input_has_its_own_first_conv():
     assert tuple(net.depth_conv1.weight.shape) == (16, 1, 7, 7)
     with torch.inference_mode():
         d = net(torch.randn(2, 1, 32, 64), DEPTH)
-    assert d.shape == (2, 1280)
+    assert d.shape == (2, 1536)
     with pytest.raises(ConfigError, match=r"^checkpoint model_config: model.depth_input: got 'x', "
                                           r"expected one of 'replicate3', 'stem1'$"):
         model_config_from_dict(dict(config_to_dict(cfg), depth_input="x"))
@@ -114,7 +114,9 @@ def test_final_descriptor_concatenates_two_unit_vlads():
     net = ModaLinkNet(cfg).eval()
     with torch.inference_mode():
         feats = net.features(torch.randn(2, 3, 32, 64), RGB)
-        d = net.head(feats)
+        d = net.paper_head(feats)
         a = net.vlad_features(feats)
         b = net.vlad_nmf(net.nmf(feats))
     assert torch.allclose(d, torch.cat([a, b], 1) / np.sqrt(2), atol=1e-6)
+    # the full descriptor: the paper's, then the pooled part at tiny's weight (tests/encoder/test_pooled_descriptor.py)
+    assert torch.allclose(net.head(feats)[:, :1280], d / np.sqrt(1 + cfg.pooled_weight ** 2), atol=1e-6)

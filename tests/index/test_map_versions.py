@@ -57,7 +57,7 @@ def test_versions_fingerprint_and_contents(ws):
     assert (r2.version, r3.version) == ("v0002", "v0003")
     assert list_versions(ws / "maps" / "default") == ["v0001", "v0002", "v0003"]
     folder, m = resolve(ws / "maps", None)
-    assert (folder.name, m.keyframe_count, m.drives, m.descriptor_dim) == ("v0003", 18, ["d0", "d1"], 1280)
+    assert (folder.name, m.keyframe_count, m.drives, m.descriptor_dim) == ("v0003", 18, ["d0", "d1"], 1280 + 256)
     assert m.shard_sets["d1"]["counts"]["keyframes"] == 6 and m.model_name == "m1" and m.preset == "tiny"
     assert m.index["kind"] == "flat" and m.world_frame == "map"
     lm = open_map(folder)

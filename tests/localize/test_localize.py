@@ -39,7 +39,7 @@ def test_build_map_cli_then_localize_revisit(env, run_cli):
     code, out, err = run_cli("maps", "list", "--workspace", str(ws))
     assert code == 0 and "v0001 *" in out and "FlatIP" in out
     code, out, err = run_cli("maps", "show", "default@v0001", "--workspace", str(ws))
-    assert code == 0 and "1280" in out and "odom" in out
+    assert code == 0 and "1536" in out and "odom" in out
 
     poses = root / "poses.parquet"
     code, out, err = run_cli("localize", str(log), "--workspace", str(ws), "--out", str(poses), "--top-k", "3",

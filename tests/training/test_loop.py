@@ -24,7 +24,9 @@ TRIPLET = dict(loss="lazy_triplet", warmup_fraction=0.0, max_minutes=0.0, positi
 
 def _cfg(epochs: int, **train):
     cfg = preset("tiny")
-    return replace(cfg, model=replace(cfg.model, input_width=160, input_height=32),
+    # the pooled part of tiny's descriptor trains only under InfoNCE: the paper's trainer goes without it
+    pooled = cfg.model.pooled_weight if train.get("loss") == "infonce" else 0.0
+    return replace(cfg, model=replace(cfg.model, input_width=160, input_height=32, pooled_weight=pooled),
                    train=replace(cfg.train, **{**TRIPLET, **dict(epochs=epochs, batch_size=8, negatives=4, negative_radius_m=10.0,
                                                               augment_prob=0.0, lr=1e-3, val_fraction=0.0, num_threads=1), **train}))
 
@@ -189,3 +191,34 @@ def test_time_budget_spans_resumes(parts, tmp_path):
     again = Trainer(parts, cfg, tmp_path / "t" / "model.pt", resume=True)
     assert again.budget_spent and again.elapsed_s == pytest.approx(tr.elapsed_s)
     assert again.run()["epochs"] == res["epochs"]  # nothing more: a rerun of the demo does not train on
+
+
+def _pooled(cfg, weight: float = 1.0):
+    return replace(cfg, model=replace(cfg.model, pooled_weight=weight))
+
+
+def test_pooled_head_is_the_networks_own_and_trains_through_its_term(parts, tmp_path):
+    torch.manual_seed(0)
+    tr = Trainer(parts, _pooled(_infonce_cfg(4)), tmp_path / "p" / "model.pt")
+    assert tr.aux is tr.net.pooled
+    # each parameter once in the optimiser (the pooled head is both the aux head and part of the net)
+    opt_params = [p for g in tr.opt.param_groups for p in g["params"]]
+    assert len(opt_params) == len({id(p) for p in opt_params}) == len(list(tr.net.parameters()))
+    w0 = tr.net.pooled.proj.weight.detach().clone()
+    tr.run()
+    ck = read_checkpoint(tmp_path / "p" / "model.pt")
+    assert ck["version"] == "2.0" and ck["model_config"]["pooled_weight"] == 1.0
+    w1 = ck["state_dict"]["pooled.proj.weight"]
+    assert (w1 - w0).abs().max() > 1e-4  # it trained
+    assert torch.equal(ck["warmup"]["aux_state"]["proj.weight"], w1)
+    enc = load_encoder(tmp_path / "p" / "model.pt")
+    ids = np.arange(len(tr.store))
+    rgb = np.stack([tr.store.get(i).rgb for i in ids])
+    assert enc.descriptor_dim == 1280 + 256
+    assert np.allclose(enc.encode_rgb(rgb), tr.encode(ids, RGB), atol=1e-5)
+
+
+def test_pooled_descriptor_needs_the_infonce_trainer(parts):
+    assert preset("tiny").model.pooled_weight == 0.5 and preset("paper").model.pooled_weight == 0
+    with pytest.raises(ConfigError, match=r"model.pooled_weight > 0 needs train.loss = 'infonce'"):
+        Trainer(parts, _pooled(_cfg(1)), "/nonexistent/never-written.pt")

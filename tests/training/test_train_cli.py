@@ -24,7 +24,7 @@ def test_train_command_writes_model_and_resumes(run_cli, tmp_path):
     assert "training tiny on 2 drive(s): 16 train / 8 validation keyframes, device cpu" in out
     model = tmp_path / "ws" / "models" / "tiny" / "model.pt"
     manifest = json.loads((model.parent / "manifest.json").read_text())
-    assert manifest["epoch"] == 1 and manifest["descriptor_dim"] == 1280
+    assert manifest["epoch"] == 1 and manifest["descriptor_dim"] == 1280 + 256
     assert [s["drive_id"] for s in manifest["shard_sets"]] == ["a", "b"]
     assert load_encoder(model).checksum == manifest["checksum"]
     code, out, err = run_cli("train", *SMALL, "--epochs", "1")
