@@ -251,6 +251,14 @@ class LocalizeConfig:
     # Smoothed recall@1 on random walks (drive 6) of three towns, --prior none, 0 / 0.5 / 1: town 0
     # 68.1 / 75.1 / 69.0 %, town 1 78.1 / 74.0 / 71.3 %, town 2 91.2 / 93.6 / 95.8 %.
     sequence_view_share: float = 0.5
+    # Centred search (stages/index/centred.py): a drive's query descriptors minus their own mean against the
+    # flat map's rows minus theirs, for drives localized without the GNSS prior. It needs a drive long
+    # enough for its mean to average over many places: drives whose query images span fewer seconds are
+    # searched uncentred (on the demo a mean over 5 / 20 / 50 consecutive keyframes gave per-image recall@1
+    # 12.5 / 21.3 / 26.9 % on drive 1 against 22.4 % uncentred, over the whole drive 27.6 %). Compact maps:
+    # uncentred.
+    drive_centring: bool = True
+    drive_centring_min_s: float = 60.0
     # GNSS prior (stages/localize/prior.py): "auto" = on when the log has GNSS and the map is georeferenced
     prior: Literal["auto", "gnss", "none"] = "auto"
     prior_radius_m: float = 50.0  # smallest search gate around the fix, m (urban-canyon GNSS is off by 20-50 m)
@@ -280,6 +288,8 @@ class LocalizeConfig:
             raise ConfigError(f"localize.sequence_view_share {self.sequence_view_share}: give a weight in [0, 1]")
         if not self.sequence_reverse_cost >= 0:
             raise ConfigError(f"localize.sequence_reverse_cost {self.sequence_reverse_cost}: give a cost >= 0")
+        if not self.drive_centring_min_s >= 0:
+            raise ConfigError(f"localize.drive_centring_min_s {self.drive_centring_min_s}: give a duration >= 0 s")
 
 
 @dataclass(frozen=True)

@@ -139,7 +139,7 @@ def command(ui, logs, workspace, map_ref, out, every, keyframes, top_k, sequence
         med = f", median error {s.median_error_m:.1f} m" if s.median_error_m is not None else ""
         gated = f", GNSS prior on {s.prior_used}/{s.queries}" if s.prior_used else ""
         ui.info(f"  {s.log.name}: {s.queries} queries ({s.protocol or '-'}){med}"
-                f"{window_note(s.window) if s.window else ''}{gated}")
+                f"{window_note(s.window) if s.window else ''}{gated}{centring_note(s.centring)}")
 
     try:
         res = localize(cfg, LocalizePaths(tuple(logs), folder, model_path, out), encoder=encoder,
@@ -148,6 +148,18 @@ def command(ui, logs, workspace, map_ref, out, every, keyframes, top_k, sequence
         while bars:
             bars.pop().__exit__(None, None, None)
     ui.info(f"wrote {res.out} ({res.rows} rows)")
+
+
+def centring_note(choice) -> str:
+    """', centred by the drive's mean' / why not (a short drive, a compact map); '' when switched off or
+    the GNSS prior is used (its own note says so)."""
+    if choice is None or choice.reason in ("off", "GNSS prior"):
+        return ""
+    if choice.centred:
+        return ", searched centred by the drive's mean"
+    if choice.reason == "short drive":
+        return f", searched uncentred (queries span {choice.span_s:.0f} s < localize.drive_centring_min_s)"
+    return f", searched uncentred ({choice.reason})"
 
 
 def window_note(choice) -> str:

@@ -1,4 +1,12 @@
-"""A map version opened for search: manifest, keyframe metadata (no descriptors) and the faiss index."""
+"""A map version opened for search: manifest, keyframe metadata (no descriptors) and the faiss index.
+
+Besides the index of the stored descriptors, a map offers a *centred* search (``centred=True``): camera
+and depth descriptors sit in different regions of the shared space, and each drive's light and weather
+shift all of its camera descriptors the same way. Subtracting the map rows' mean from every row and a
+query drive's own mean from its queries (each renormalised) removes both shifts and leaves what tells
+places apart (stages/index/centred.py). A flat map's centred index is built from its rows on first use; compact
+maps have none and are searched uncentred.
+"""
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -8,6 +16,7 @@ import numpy as np
 
 from schemas.errors import InputError
 from schemas.map import IndexSpec, MapManifest
+from stages.index.centred import CentredIndex, centred_index
 from stages.index.faiss_index import search
 from stages.index.layout import open_index, read_rows, read_table, verify_files
 from stages.index.locks import ReaderLease
@@ -34,15 +43,23 @@ class LoadedMap:
     def __post_init__(self):
         if self.view_yaw_deg is None:
             self.view_yaw_deg = np.zeros(len(self.drive), np.float32)
+        self._centred: CentredIndex | None | bool = False  # False: not built yet
+
+    def centred_index(self) -> CentredIndex | None:
+        """The index of the rows centred by their mean (built once, on first use); None: a compact map."""
+        if self._centred is False:
+            self._centred = centred_index(self.index)
+        return self._centred
 
     @property
     def positions(self) -> np.ndarray:
         """(N, 3) keyframe camera positions in the map's world frame."""
         return self.pose[:, :3]
 
-    def search(self, queries: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
-        """Top-k (scores, ids) of L2-normalised queries."""
-        return search(self.index, queries, k)
+    def search(self, queries: np.ndarray, k: int, centred: bool = False) -> tuple[np.ndarray, np.ndarray]:
+        """Top-k (scores, ids) of L2-normalised queries; ``centred``: queries centred by their drive's
+        mean (:meth:`CentredIndex.queries`), searched against the map's centred rows."""
+        return search(self.centred_index().index if centred else self.index, queries, k)
 
 
 def read_descriptors_meta(path: Path, columns: list[str] | None = None):

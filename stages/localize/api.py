@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from schemas.config import ModalinkConfig
+from stages.localize.centring import CentringChoice
 from stages.localize.window import WindowChoice
 
 
@@ -39,6 +40,7 @@ class LogSummary:
     window: WindowChoice | None  # the smoother's window (None: each image alone)
     prior_used: int  # queries the GNSS prior was used for
     warnings: list[str] = field(default_factory=list)
+    centring: CentringChoice | None = None  # whether the drive was searched centred by its own mean
 
 
 @dataclass
@@ -81,26 +83,32 @@ def localize(cfg: ModalinkConfig, paths: LocalizePaths, encoder: Any | None = No
         on_map(lmap)
     seq = sequence_params(lc, lc.sequence_window, lc.sequence_mode)
     spacing = lc.keyframes_m if lc.every == 1 else 0.0
-    parts, windows, summaries = [], {}, []
+    parts, windows, centred, summaries = [], {}, {}, []
     for log in paths.logs:
         progress = on_log_start(Path(log)) if on_log_start else None
         chosen: list[WindowChoice] = []
+        centrings: list[CentringChoice] = []
         cols, warnings = localize_log(Path(log), lmap, encoder, source=cfg.source, fov=cfg.fov, every=lc.every,
                                       keyframes_m=spacing, top_k=lc.top_k, batch_size=lc.batch_size, sequence=seq,
                                       prior=lc.prior, prior_params=prior_params(lc), on_progress=progress,
-                                      on_window=chosen.append)
+                                      on_window=chosen.append, centring=lc.drive_centring,
+                                      centring_min_s=lc.drive_centring_min_s, on_centring=centrings.append)
         errs = sorted(e for e in cols["error_m"] if e is not None)
         summary = LogSummary(Path(log), cols["drive"][0] if cols["drive"] else "", len(cols["stamp_ns"]),
                              cols["protocol"][0] if cols["protocol"] else "",
                              errs[len(errs) // 2] if errs else None, chosen[0] if chosen else None,
-                             sum(1 for u in cols.get("prior_used", []) if u), list(warnings))
+                             sum(1 for u in cols.get("prior_used", []) if u), list(warnings),
+                             centrings[0] if centrings else None)
         if summary.window is not None and summary.drive:
             windows[summary.drive] = summary.window.frames
+        if summary.centring is not None and summary.drive:
+            centred[summary.drive] = summary.centring.centred
         summaries.append(summary)
         parts.append(cols)
         if on_log_done:
             on_log_done(summary)
     table = build_poses_table(concat_columns(parts), lmap, lc.top_k, max(lc.sequence_window, 0),
-                              lc.sequence_mode if seq else "", sequence_windows=windows or None)
+                              lc.sequence_mode if seq else "", sequence_windows=windows or None,
+                              centred_drives=centred or None)
     write_poses(table, Path(paths.out))
     return LocalizeResult(Path(paths.out), table.num_rows, summaries)

@@ -244,13 +244,15 @@ def plan_prior(index, stamps_ns: np.ndarray, lmap, mode: str, params: PriorParam
     return (prior if prior.usable.any() else None), prior.warnings
 
 
-def gated_index(lmap) -> GatedIndex:
-    """The map's :class:`GatedIndex`, built once per opened map (the grid costs ~0.1 s per 1M views)."""
-    g = getattr(lmap, "_gated_index", None)
-    if g is None:
-        g = GatedIndex(lmap.index, lmap.positions)
-        lmap._gated_index = g
-    return g
+def gated_index(lmap, centred: bool = False) -> GatedIndex:
+    """The map's :class:`GatedIndex` over its stored or (``centred``) centred rows, built once per opened
+    map (the grid costs ~0.1 s per 1M views)."""
+    cache = getattr(lmap, "_gated_index", None)
+    if not isinstance(cache, dict):
+        cache = lmap._gated_index = {}
+    if centred not in cache:
+        cache[centred] = GatedIndex(lmap.centred_index().index if centred else lmap.index, lmap.positions)
+    return cache[centred]
 
 
 def columns_with_prior(plan, lmap, scores: np.ndarray, ids: np.ndarray, gated: tuple[np.ndarray, np.ndarray] | None,

@@ -28,6 +28,7 @@ from stages.index.loaded import LoadedMap
 from stages.localize.heading import heading_columns
 from stages.localize.poses_io import poses_table
 from stages.localize.prior import PriorParams, columns_with_prior, gated_index, plan_prior
+from stages.localize.centring import CentringChoice, choose_centring, descriptor_buffer, drive_mean
 from stages.localize.links import with_links
 from stages.localize.sequence import SequenceParams, filter_matches, map_chains
 from stages.localize.window import DERIVED, WindowChoice, derived_window
@@ -150,10 +151,17 @@ def localize_log(
     prior: str = "none",
     prior_params: PriorParams | None = None,
     on_window: Callable[[WindowChoice], None] | None = None,
+    centring: bool = True,
+    centring_min_s: float = 60.0,
+    on_centring: Callable[[CentringChoice], None] | None = None,
+    search_batch: int = 1024,
 ) -> tuple[dict[str, list], list[str]]:
     """Localize one drive log's camera images; returns poses columns (see schemas/poses.py) and warnings.
 
     ``sequence.window`` -1 is derived from this drive's query rate (``on_window`` hears the choice).
+    All images are encoded before any is searched: with ``centring`` a drive whose queries span at least
+    ``centring_min_s`` seconds and no GNSS prior is searched centred by its own mean
+    (stages/localize/centring.py; ``on_centring`` hears the choice).
     """
     from stages.sources.open import open_log
 
@@ -167,8 +175,10 @@ def localize_log(
         prior_params = prior_params or PriorParams()
         qprior, prior_warnings = plan_prior(index, plan.stamps_ns, lmap, prior, prior_params)
         plan.warnings.extend(prior_warnings)
-        gated_all: list[tuple[np.ndarray, np.ndarray]] = []
         sequence = resolve_window(sequence, plan, lmap, on_window)
+        choice = choose_centring(plan.stamps_ns, lmap, centring, centring_min_s, gnss_prior=qprior is not None)
+        if on_centring is not None:
+            on_centring(choice)
         if on_total is not None:
             on_total(len(plan.cam_idx))
         K = np.asarray(index.camera_calibration.K, dtype=np.float64)
@@ -176,25 +186,48 @@ def localize_log(
         # the sequence filter weighs deeper per-image lists than the stored top-k
         k_search = min(lmap.manifest.keyframe_count, max(k, sequence.search_k)) if sequence and sequence.window > 0 else k
         refs = [index.camera[i] for i in plan.cam_idx]
-        scores_all, ids_all = [], []
         crops = query_crops(log, refs, K, crop_reference(index), fov, batch_size)
-        # pipelined over the executor's workers when the encoder is pooled (same bits per batch)
-        for n, d in encode_batches(encoder, "rgb", crops):
-            s, i = lmap.search(np.asarray(d, dtype=np.float32), k_search)
-            if qprior is not None:  # the same images, searched again inside each one's GNSS gate
-                rows = np.arange(len(s)) + sum(len(x) for x in ids_all)
-                radii = np.where(qprior.usable[rows], qprior.radius_m[rows], np.nan)
-                gated_all.append(gated_index(lmap).search(np.asarray(d, np.float32), qprior.xyz[rows], radii, k_search))
-            scores_all.append(s)
-            ids_all.append(i)
-            if on_progress is not None:
-                on_progress(n)
-    scores = np.concatenate(scores_all) if scores_all else np.zeros((0, k_search), np.float32)
-    ids = np.concatenate(ids_all) if ids_all else np.zeros((0, k_search), np.int64)
-    if len(ids) != len(plan.cam_idx):
-        raise InputError(f"{log_path}: read {len(ids)} of {len(plan.cam_idx)} query images; the log is truncated")
-    gated = (np.concatenate([g[0] for g in gated_all]), np.concatenate([g[1] for g in gated_all])) if gated_all else None
+        with descriptor_buffer(len(refs), int(encoder.descriptor_dim)) as desc:
+            done = 0
+            # pipelined over the executor's workers when the encoder is pooled (same bits per batch)
+            for n, d in encode_batches(encoder, "rgb", crops):
+                if done + n > len(desc):
+                    raise InputError(f"{log_path}: more camera images than the {len(desc)} planned queries; the log changed while read")
+                desc[done:done + n] = d
+                done += n
+                if on_progress is not None:
+                    on_progress(n)
+            if done != len(refs):
+                raise InputError(f"{log_path}: read {done} of {len(refs)} query images; the log is truncated")
+            scores, ids, gated = search_drive(lmap, desc, choice.centred, k_search, qprior, search_batch)
     return columns_with_prior(plan, lmap, scores, ids, gated, qprior, prior_params, sequence, k, result_columns), plan.warnings
+
+
+def search_drive(lmap: LoadedMap, desc: np.ndarray, centred: bool, k: int, qprior=None, batch: int = 1024):
+    """(scores, ids, gated or None) of one drive's (Q, D) query descriptors: the map's top-``k`` of each,
+    and with a GNSS prior the top-``k`` inside each query's gate; ``centred``: both searches centred by
+    the drive's mean (stages/index/centred.py)."""
+    from stages.index.centred import CentredIndex
+
+    mean = drive_mean(desc) if centred else None
+    gate = gated_index(lmap, centred) if qprior is not None else None
+    scores_all, ids_all, gated_all = [], [], []
+    for s0 in range(0, len(desc), batch):
+        q = np.asarray(desc[s0:s0 + batch], np.float32)
+        if centred:
+            q = CentredIndex.queries(q, mean)
+        s, i = lmap.search(q, k, centred=centred)
+        scores_all.append(s)
+        ids_all.append(i)
+        if gate is not None:  # the same images, searched again inside each one's GNSS gate
+            rows = np.arange(s0, s0 + len(q))
+            radii = np.where(qprior.usable[rows], qprior.radius_m[rows], np.nan)
+            gated_all.append(gate.search(q, qprior.xyz[rows], radii, k))
+    kk = int(max(1, min(k, lmap.index.ntotal)))
+    scores = np.concatenate(scores_all) if scores_all else np.zeros((0, kk), np.float32)
+    ids = np.concatenate(ids_all) if ids_all else np.zeros((0, kk), np.int64)
+    gated = (np.concatenate([g[0] for g in gated_all]), np.concatenate([g[1] for g in gated_all])) if gated_all else None
+    return scores, ids, gated
 
 
 def query_crops(log, refs: list, K: np.ndarray, T_cam_ref: np.ndarray | None, fov: FovConfig, batch_size: int):
@@ -350,11 +383,13 @@ def concat_columns(parts: list[dict[str, list]]) -> dict[str, list]:
 
 
 def build_poses_table(columns: dict[str, list], lmap: LoadedMap, top_k: int, sequence_window: int = 0,
-                      sequence_mode: str = "", sequence_windows: dict[str, int] | None = None):
+                      sequence_mode: str = "", sequence_windows: dict[str, int] | None = None,
+                      centred_drives: dict[str, bool] | None = None):
     """The poses table with file metadata (map name, version, keyframes, asked top-k, sequence window and mode).
 
     ``sequence_windows``: the window each drive used (derived ones differ with the frame rate); the
-    ``sequence_window`` entry is then the largest of them.
+    ``sequence_window`` entry is then the largest of them. ``centred_drives``: per drive, whether it was
+    searched centred by its own mean (its scores are then cosines of centred descriptors).
     """
     import json
 
@@ -366,4 +401,6 @@ def build_poses_table(columns: dict[str, list], lmap: LoadedMap, top_k: int, seq
             "sequence_mode": sequence_mode}
     if sequence_windows:
         meta["sequence_windows"] = json.dumps(sequence_windows, sort_keys=True)
+    if centred_drives:
+        meta["centred_drives"] = json.dumps(centred_drives, sort_keys=True)
     return poses_table(columns, meta)

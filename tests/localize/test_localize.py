@@ -124,6 +124,32 @@ def test_localize_smooths_by_default_with_a_window_from_the_frame_rate(env, run_
     assert read_poses(p).column("image_match_id").null_count == 12
 
 
+def test_localize_centres_long_drives_only(env, run_cli):
+    """A drive is searched centred by its own mean only when its queries span localize.drive_centring_min_s."""
+    root, ws, log = env
+    run_cli("build-map", "--workspace", str(ws), "--drives", "d0", "--model", "m0", "--name", "one",
+            "--set", "map.view_yaws_deg=[0]")
+    p = root / "centring.parquet"
+    code, out, err = run_cli("localize", str(log), "--workspace", str(ws), "--map", "one", "--out", str(p), "--sequence", "0")
+    assert code == 0, err
+    assert "searched uncentred (queries span 6 s < localize.drive_centring_min_s)" in out  # 12 frames at 2 Hz
+    raw = read_poses(p)
+    assert poses_metadata(raw)["centred_drives"] == '{"q1": false}'
+    code, out, err = run_cli("localize", str(log), "--workspace", str(ws), "--map", "one", "--out", str(p), "--sequence", "0",
+                             "--set", "localize.drive_centring_min_s=5")
+    assert code == 0 and "searched centred by the drive's mean" in out, err
+    t = read_poses(p)
+    assert poses_metadata(t)["centred_drives"] == '{"q1": true}'
+    assert t.column("match_keyframe_index").to_pylist() == list(range(12))
+    # the centred scores are cosines of centred descriptors: lower than the raw ones (> 0.99), still the best
+    raw_s, cen_s = np.asarray(raw.column("score").to_pylist()), np.asarray(t.column("score").to_pylist())
+    assert np.all(cen_s < raw_s) and np.all(cen_s > 0.5)
+    code, out, err = run_cli("localize", str(log), "--workspace", str(ws), "--map", "one", "--out", str(p), "--sequence", "0",
+                             "--set", "localize.drive_centring=false", "--set", "localize.drive_centring_min_s=5")
+    assert code == 0 and "centred" not in out, err
+    np.testing.assert_allclose(read_poses(p).column("score").to_pylist(), raw_s, atol=1e-6)
+
+
 def test_localize_every_keyframes_and_same_traversal(env, run_cli):
     root, ws, log = env
     code, out, err = run_cli("build-map", "--workspace", str(ws), "--drives", "q1", "--model", "m0", "--name", "self")
