@@ -99,8 +99,10 @@ def bench_localize(work_dir: Path = Path("bench-out") / "localize", quick: bool 
             for v in dict.fromkeys([(0.0,), tuple(views)]):
                 runs.append((f"{p}_{len(v)}view", enc, _random_map(enc.descriptor_dim, map_keyframes, views=v), fov))
     smoother = sequence_params(LocalizeConfig(), DERIVED)
-    cases = [(name, how, enc, lmap, fov, seq) for name, enc, lmap, fov in runs
-             for how, seq in (("per_image", None), ("smoothed", smoother))]
+    # "smoothed_centred": the smoother on the drive's centred search (stages/index/centred.py), which
+    # long drives without GNSS get; the bench's short drive is centred on purpose (no minimum span)
+    kinds = (("per_image", None, False), ("smoothed", smoother, False), ("smoothed_centred", smoother, True))
+    cases = [(name, how, enc, lmap, fov, seq, centred) for name, enc, lmap, fov in runs for how, seq, centred in kinds]
     times: dict[tuple[str, str], list[tuple[float, float]]] = {(c[0], c[1]): [] for c in cases}
     counts: dict[str, int] = {}
     for name, _enc, lmap, fov in runs:
@@ -108,20 +110,23 @@ def bench_localize(work_dir: Path = Path("bench-out") / "localize", quick: bool 
             lmap.manifest.fov = {"out_width": fov.out_width, "out_height": fov.out_height}
     # interleaved repeats: a shared, loaded machine drifts; each repeat times every case once
     for _ in range(repeats):
-        for name, how, enc, lmap, fov, seq in cases:
+        for name, how, enc, lmap, fov, seq, centred in cases:
             t0, c0 = time.perf_counter(), time.process_time()
-            cols, _w = localize_log(log, lmap, enc, fov=fov, batch_size=batch_size, sequence=seq)
+            cols, _w = localize_log(log, lmap, enc, fov=fov, batch_size=batch_size, sequence=seq, centring=centred,
+                                    centring_min_s=0.0)
             times[(name, how)].append((time.perf_counter() - t0, time.process_time() - c0))
             counts[name] = len(cols["stamp_ns"])
     for name, enc, lmap, _fov in runs:
         row: dict = {"descriptor_dim": int(enc.descriptor_dim), "map_rows": int(lmap.manifest.keyframe_count),
                      "views": len(set(np.asarray(lmap.view_yaw_deg).tolist()))}
         n = counts[name]
-        for how in ("per_image", "smoothed"):
+        for how, _seq, _centred in kinds:
             wall = float(np.median([t[0] for t in times[(name, how)]]))
             cpu = float(np.median([t[1] for t in times[(name, how)]]))
             row[how] = {"images": n, "wall_s": wall, "images_per_s": n / wall if wall > 0 else None,
                         "ms_per_query": 1e3 * wall / n if n else None, "cpu_ms_per_query": 1e3 * cpu / n if n else None}
+        row["centred_vs_uncentred_smoothed_ms_per_query"] = (row["smoothed_centred"]["ms_per_query"] / row["smoothed"]["ms_per_query"]
+                                                             if row["smoothed"]["ms_per_query"] else None)
         out[name] = row
     _ratios(out, presets, len(views))
     if not workspace:
