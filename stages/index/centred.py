@@ -35,13 +35,20 @@ class CentredIndex:
         return normalise(np.asarray(descriptors, np.float32) - np.asarray(drive_mean, np.float32)[None])
 
 
+def centrable(index) -> bool:
+    """Whether a map's faiss ``index`` holds its rows as stored (flat), so that they can be centred."""
+    import faiss
+
+    return isinstance(faiss.downcast_index(index), faiss.IndexFlat)
+
+
 def centred_index(index) -> CentredIndex | None:
     """The :class:`CentredIndex` of an opened flat map's faiss ``index``; None for a compact map."""
     import faiss
 
-    flat = faiss.downcast_index(index)
-    if not isinstance(flat, faiss.IndexFlat):
+    if not centrable(index):
         return None
+    flat = faiss.downcast_index(index)
     d, n = int(index.d), int(index.ntotal)
     rows = faiss.rev_swig_ptr(flat.get_xb(), n * d).reshape(n, d)
     mean = rows.mean(axis=0, dtype=np.float64).astype(np.float32)

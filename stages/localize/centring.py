@@ -15,6 +15,8 @@ from typing import Iterator
 
 import numpy as np
 
+from stages.index.centred import centrable
+
 IN_MEMORY_BYTES = 1 << 30  # a drive's descriptors above this go to a temporary file (memory-mapped)
 
 
@@ -41,7 +43,8 @@ def choose_centring(stamps_ns: np.ndarray, lmap, enabled: bool, min_s: float, gn
         return CentringChoice(False, span, "off")
     if gnss_prior:
         return CentringChoice(False, span, "GNSS prior")
-    if lmap.centred_index() is None:
+    # the map's kind from its index type: the centred rows are only built for a drive that uses them
+    if not centrable(lmap.index):
         return CentringChoice(False, span, "compact map")
     if len(stamps) < 2 or span < min_s:
         return CentringChoice(False, span, "short drive")

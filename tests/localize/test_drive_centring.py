@@ -97,8 +97,10 @@ def test_choice_follows_the_drive_span_the_map_kind_and_the_switch():
     flat, compact = _map(rows), _map(rows, "compact")
     stamps = np.arange(0, 121) * 500_000_000  # 60 s at 2 Hz
     assert choose_centring(stamps, flat, True, 60.0).centred
-    short = choose_centring(stamps[:-1], flat, True, 60.0)
+    short_map = _map(rows)
+    short = choose_centring(stamps[:-1], short_map, True, 60.0)
     assert not short.centred and short.reason == "short drive" and short.span_s == pytest.approx(59.5)
+    assert short_map._centred is False  # a drive that is not centred does not build the centred rows
     assert choose_centring(stamps[:1], flat, True, 0.0).reason == "short drive"  # one image: no mean
     assert choose_centring(stamps, flat, False, 60.0).reason == "off"
     assert choose_centring(stamps, flat, True, 60.0, gnss_prior=True).reason == "GNSS prior"
