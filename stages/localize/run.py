@@ -159,9 +159,9 @@ def localize_log(
     """Localize one drive log's camera images; returns poses columns (see schemas/poses.py) and warnings.
 
     ``sequence.window`` -1 is derived from this drive's query rate (``on_window`` hears the choice).
-    All images are encoded before any is searched: with ``centring`` a drive whose queries span at least
-    ``centring_min_s`` seconds and no GNSS prior is searched centred by its own mean
-    (stages/localize/centring.py; ``on_centring`` hears the choice).
+    With ``centring`` a drive whose queries span at least ``centring_min_s`` seconds and no GNSS prior is
+    searched centred by its own mean (stages/localize/centring.py; ``on_centring`` hears the choice): its
+    images are all encoded before any is searched. Other drives are searched batch by batch as encoded.
     """
     from stages.sources.open import open_log
 
@@ -187,45 +187,56 @@ def localize_log(
         k_search = min(lmap.manifest.keyframe_count, max(k, sequence.search_k)) if sequence and sequence.window > 0 else k
         refs = [index.camera[i] for i in plan.cam_idx]
         crops = query_crops(log, refs, K, crop_reference(index), fov, batch_size)
-        with descriptor_buffer(len(refs), int(encoder.descriptor_dim)) as desc:
-            done = 0
-            # pipelined over the executor's workers when the encoder is pooled (same bits per batch)
-            for n, d in encode_batches(encoder, "rgb", crops):
-                if done + n > len(desc):
-                    raise InputError(f"{log_path}: more camera images than the {len(desc)} planned queries; the log changed while read")
-                desc[done:done + n] = d
-                done += n
-                if on_progress is not None:
-                    on_progress(n)
-            if done != len(refs):
-                raise InputError(f"{log_path}: read {done} of {len(refs)} query images; the log is truncated")
-            scores, ids, gated = search_drive(lmap, desc, choice.centred, k_search, qprior, search_batch)
+        # pipelined over the executor's workers when the encoder is pooled (same bits per batch)
+        encoded = _counted(encode_batches(encoder, "rgb", crops), on_progress)
+        if choice.centred:  # the drive's mean first: every image encoded, then searched
+            with descriptor_buffer(len(refs), int(encoder.descriptor_dim)) as desc:
+                done = 0
+                for d in encoded:
+                    if done + len(d) > len(desc):
+                        raise InputError(f"{log_path}: more camera images than the {len(desc)} planned queries; the log changed while read")
+                    desc[done:done + len(d)] = d
+                    done += len(d)
+                mean = drive_mean(desc[:done])
+                scores, ids, gated = search_drive(lmap, (desc[s:s + search_batch] for s in range(0, done, search_batch)),
+                                                  k_search, qprior, mean)
+        else:  # each batch searched as it is encoded
+            scores, ids, gated = search_drive(lmap, encoded, k_search, qprior)
+    if len(ids) != len(plan.cam_idx):
+        raise InputError(f"{log_path}: read {len(ids)} of {len(plan.cam_idx)} query images; the log is truncated")
     return columns_with_prior(plan, lmap, scores, ids, gated, qprior, prior_params, sequence, k, result_columns), plan.warnings
 
 
-def search_drive(lmap: LoadedMap, desc: np.ndarray, centred: bool, k: int, qprior=None, batch: int = 1024):
-    """(scores, ids, gated or None) of one drive's (Q, D) query descriptors: the map's top-``k`` of each,
-    and with a GNSS prior the top-``k`` inside each query's gate; ``centred``: both searches centred by
-    the drive's mean (stages/index/centred.py)."""
+def _counted(encoded, on_progress: Callable[[int], None] | None):
+    """The descriptor batches of ``encode_batches``, reporting each batch's size to ``on_progress``."""
+    for n, d in encoded:
+        if on_progress is not None:
+            on_progress(n)
+        yield d
+
+
+def search_drive(lmap: LoadedMap, batches, k: int, qprior=None, mean: np.ndarray | None = None):
+    """(scores, ids, gated or None) of one drive's query descriptors, given as consecutive (n, D) batches:
+    the map's top-``k`` of each, and with a GNSS prior the top-``k`` inside each query's gate. With
+    ``mean`` (the drive's mean descriptor) both searches are centred by it (stages/index/centred.py)."""
     from stages.index.centred import CentredIndex
 
-    mean = drive_mean(desc) if centred else None
+    centred = mean is not None
     gate = gated_index(lmap, centred) if qprior is not None else None
     scores_all, ids_all, gated_all = [], [], []
-    for s0 in range(0, len(desc), batch):
-        q = np.asarray(desc[s0:s0 + batch], np.float32)
-        if centred:
-            q = CentredIndex.queries(q, mean)
+    done = 0
+    for b in batches:
+        q = CentredIndex.queries(b, mean) if centred else np.asarray(b, np.float32)
         s, i = lmap.search(q, k, centred=centred)
         scores_all.append(s)
         ids_all.append(i)
         if gate is not None:  # the same images, searched again inside each one's GNSS gate
-            rows = np.arange(s0, s0 + len(q))
+            rows = np.arange(done, done + len(q))
             radii = np.where(qprior.usable[rows], qprior.radius_m[rows], np.nan)
             gated_all.append(gate.search(q, qprior.xyz[rows], radii, k))
-    kk = int(max(1, min(k, lmap.index.ntotal)))
-    scores = np.concatenate(scores_all) if scores_all else np.zeros((0, kk), np.float32)
-    ids = np.concatenate(ids_all) if ids_all else np.zeros((0, kk), np.int64)
+        done += len(q)
+    scores = np.concatenate(scores_all) if scores_all else np.zeros((0, k), np.float32)
+    ids = np.concatenate(ids_all) if ids_all else np.zeros((0, k), np.int64)
     gated = (np.concatenate([g[0] for g in gated_all]), np.concatenate([g[1] for g in gated_all])) if gated_all else None
     return scores, ids, gated
 

@@ -79,7 +79,8 @@ def test_search_drive_centres_the_gated_search_too():
     n = len(queries)
     prior = QueryPrior(xyz=lmap.positions[truth] + [2.0, 0, 0], radius_m=np.full(n, 30.0), usable=np.ones(n, bool),
                        scale_m=np.full(n, 10.0))
-    s, i, gated = search_drive(lmap, queries, True, 10, prior, batch=64)  # several batches: one drive mean
+    batches = [queries[s:s + 64] for s in range(0, n, 64)]  # several batches: one drive mean
+    s, i, gated = search_drive(lmap, batches, 10, prior, drive_mean(queries))
     q = normalise(queries - queries.mean(0))
     ref = q @ normalise(rows - rows.mean(0)).T
     np.testing.assert_array_equal(i[:, 0], ref.argmax(1))
@@ -88,7 +89,7 @@ def test_search_drive_centres_the_gated_search_too():
     best = np.where(near, ref, -np.inf).argmax(1)
     np.testing.assert_array_equal(g_i[:, 0], best)
     np.testing.assert_allclose(g_s[:, 0], ref[np.arange(n), best], atol=2e-6)
-    s0, i0, _ = search_drive(lmap, queries, False, 10)
+    s0, i0, _ = search_drive(lmap, batches, 10)
     np.testing.assert_array_equal(i0[:, 0], (queries @ rows.T).argmax(1))
 
 
