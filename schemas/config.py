@@ -259,6 +259,9 @@ class LocalizeConfig:
     # uncentred.
     drive_centring: bool = True
     drive_centring_min_s: float = 60.0
+    # poses.parquet's ``margin`` (stages/localize/margin.py): a match's rivals are the listed matches more
+    # than this far from it (nearer ones are the same place through a neighbouring keyframe or view)
+    margin_radius_m: float = 20.0
     # GNSS prior (stages/localize/prior.py): "auto" = on when the log has GNSS and the map is georeferenced
     prior: Literal["auto", "gnss", "none"] = "auto"
     prior_radius_m: float = 50.0  # smallest search gate around the fix, m (urban-canyon GNSS is off by 20-50 m)
@@ -277,6 +280,8 @@ class LocalizeConfig:
     prior_sequence_jump: float = 4.0
 
     def __post_init__(self):
+        if not self.margin_radius_m > 0:
+            raise ConfigError(f"localize.margin_radius_m {self.margin_radius_m}: give a radius > 0 m")
         if not self.sequence_link_radius_keyframes >= 0:
             raise ConfigError(f"localize.sequence_link_radius_keyframes {self.sequence_link_radius_keyframes}: "
                               "give >= 0 keyframe spacings (0: no links between mapped drives)")

@@ -37,6 +37,11 @@ Version history:
            baseline) and ``noprior_error_m`` (the image's global top-1 error: recall without the prior);
            all nullable, absent in older files. With the prior, scores are descriptor score minus the
            prior's cost (stages/localize/prior.py).
+    1.4 -- ``margin``: how distinct the estimate is, its score minus the best score of a listed match more
+           than ``localize.margin_radius_m`` from it (stages/localize/margin.py; in the units of
+           ``score``), and ``image_margin`` the same for the image's own ranking (null when the estimate
+           is the image's). ``evaluate`` ranks queries by them for its precision-recall figures. Both
+           nullable, absent in older files (which then have no precision-recall figures).
 """
 from __future__ import annotations
 
@@ -44,7 +49,7 @@ import pyarrow as pa
 
 from schemas.versioning import ContractVersion
 
-POSES_CONTRACT = ContractVersion("modalink.poses", 1, 3)
+POSES_CONTRACT = ContractVersion("modalink.poses", 1, 4)
 
 PROTOCOL_REVISIT = "revisit"
 PROTOCOL_SAME = "same-traversal"
@@ -100,6 +105,9 @@ POSES_SCHEMA = pa.schema(
         pa.field("gnss_estimate_m", _f64, nullable=True),
         pa.field("gnss_error_m", _f64, nullable=True),
         pa.field("noprior_error_m", _f64, nullable=True),
+        # 1.4: how distinct the estimate (and the image's own match) is: stages/localize/margin.py
+        pa.field("margin", _f64, nullable=True),
+        pa.field("image_margin", _f64, nullable=True),
     ],
     metadata=POSES_CONTRACT.metadata(),
 )
@@ -110,5 +118,7 @@ PRIOR_COLS = ("prior_used", "prior_radius_m", "gnss_x", "gnss_y", "gnss_z", "gns
               "noprior_error_m")
 HEADING_COLS = ("view_yaw_deg", "heading_deg", "gt_heading_deg", "heading_error_deg", "gt_heading_to_map_deg",
                 "image_view_yaw_deg", "image_heading_deg", "image_heading_error_deg")
-#: columns every readable poses file has (1.0); the 1.1 ``image_*``, 1.2 heading and 1.3 prior columns may be absent
-REQUIRED_COLS = tuple(f.name for f in POSES_SCHEMA if f.name not in IMAGE_COLS + HEADING_COLS + PRIOR_COLS)
+MARGIN_COLS = ("margin", "image_margin")
+#: columns every readable poses file has (1.0); the 1.1 ``image_*``, 1.2 heading, 1.3 prior and 1.4 margin
+#: columns may be absent
+REQUIRED_COLS = tuple(f.name for f in POSES_SCHEMA if f.name not in IMAGE_COLS + HEADING_COLS + PRIOR_COLS + MARGIN_COLS)

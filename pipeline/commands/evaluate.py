@@ -34,6 +34,7 @@ def command(ui, poses: Path, out_dir: Path | None, threshold_m: float) -> None:
         rows.append([proto, r["queries"], r["evaluable"], r["excluded_no_gt"] + r["excluded_unmapped"],
                      _pct(r["recall@1"]), _pct(r["recall@5"]), _pct(r["recall@10"]), f"{_pct(r['recall@1%'])} (N={r['one_percent_n']})"])
     ui.table(["protocol", "queries", "evaluable", "excluded", "R@1", "R@5", "R@10", "R@1%"], rows)
+    _print_precision(ui, ranked)
     from pipeline.recall_report import HEADING_HEADERS, heading_rows
 
     h_rows, notes = heading_rows(metrics)
@@ -49,6 +50,19 @@ def command(ui, poses: Path, out_dir: Path | None, threshold_m: float) -> None:
                  [[f"{s['threshold_m']:g}", s["evaluable"], _pct(s["recall@1"]), _pct(s["recall@5"]), _pct(s["recall@1%"])] for s in r["sweep"]])
     _print_prior(ui, metrics.get("gnss_prior"), threshold_m)
     ui.info(f"\nwrote {res.metrics_json}, {res.recall_plot.name}, {res.trajectory_plot.name}")
+
+
+def _print_precision(ui, ranked: list[tuple[str, dict]]) -> None:
+    """Precision-recall with estimates kept by their margin (poses >= 1.4): every query counts, off-map ones as false."""
+    from stages.evaluate.precision import PRECISION_LEVELS
+
+    rows = [[proto, _pct(p["ap"]), *[_pct(p[f"recall_at_p{round(x * 100)}"]) for x in PRECISION_LEVELS]]
+            for proto, p in ((proto, r.get("precision")) for proto, r in ranked) if p]
+    if not rows:
+        return
+    ui.info("\nkeeping only confident estimates (ranked by margin; an off-map query kept counts as wrong): "
+            "average precision, recall at a precision")
+    ui.table(["protocol", "AP", *[f"R@P{round(x * 100)}" for x in PRECISION_LEVELS]], rows)
 
 
 def _print_prior(ui, p: dict | None, threshold_m: float) -> None:

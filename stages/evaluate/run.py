@@ -8,7 +8,8 @@ import pyarrow as pa
 
 from schemas.errors import InputError
 from stages.evaluate.heading import heading_metrics
-from stages.evaluate.metrics import SWEEP_THRESHOLDS_M, evaluate_queries, match_distances, correct_at
+from stages.evaluate.metrics import SWEEP_THRESHOLDS_M, correct_at, evaluable, evaluate_queries, match_distances
+from stages.evaluate.precision import precision_recall
 from stages.evaluate.prior import prior_summary
 from stages.localize.poses_io import poses_metadata
 
@@ -83,8 +84,25 @@ def _per_protocol(a: dict[str, np.ndarray], map_n: int, threshold_m: float, thre
         res["drives"] = sorted(set(a["drive"][sel]))
         if table is not None:  # split by heading against the map (same direction, opposite, crossing)
             res["heading"] = heading_metrics(table, a, sel, map_n, threshold_m, prefix)
+            pr = margin_precision(table, a, sel, threshold_m, prefix)
+            if pr is not None:
+                res["precision"] = pr
         res_all[proto] = res
     return res_all
+
+
+def margin_precision(table: pa.Table, a: dict[str, np.ndarray], sel: np.ndarray, threshold_m: float,
+                     prefix: str = "") -> dict | None:
+    """Precision-recall of the rows ``sel`` ranked by their ``margin`` (stages/evaluate/precision.py);
+    None for files without margins (poses < 1.4). Rows without ground truth are left out."""
+    name = f"{prefix}margin"
+    if name not in table.column_names or table.column(name).null_count == table.num_rows:
+        return None
+    margin = np.asarray(table.column(name).to_pylist(), dtype=np.float64)
+    margin = np.where(np.isfinite(margin), margin, np.nan)
+    judged = sel & np.isfinite(a["nearest"])
+    correct = correct_at(match_distances(a["gt"][judged], a["topk"][judged, :1]), 1, threshold_m)
+    return precision_recall(margin[judged], correct, int(evaluable(a["nearest"][judged], threshold_m).sum()))
 
 
 def correct_mask(table: pa.Table, threshold_m: float = 10.0) -> tuple[np.ndarray, np.ndarray]:

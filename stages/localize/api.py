@@ -92,7 +92,8 @@ def localize(cfg: ModalinkConfig, paths: LocalizePaths, encoder: Any | None = No
                                       keyframes_m=spacing, top_k=lc.top_k, batch_size=lc.batch_size, sequence=seq,
                                       prior=lc.prior, prior_params=prior_params(lc), on_progress=progress,
                                       on_window=chosen.append, centring=lc.drive_centring,
-                                      centring_min_s=lc.drive_centring_min_s, on_centring=centrings.append)
+                                      centring_min_s=lc.drive_centring_min_s, on_centring=centrings.append,
+                                      margin_radius_m=lc.margin_radius_m)
         errs = sorted(e for e in cols["error_m"] if e is not None)
         summary = LogSummary(Path(log), cols["drive"][0] if cols["drive"] else "", len(cols["stamp_ns"]),
                              cols["protocol"][0] if cols["protocol"] else "",

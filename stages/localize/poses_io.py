@@ -7,7 +7,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from schemas.errors import InputError
-from schemas.poses import HEADING_COLS, IMAGE_COLS, POSES_CONTRACT, POSES_SCHEMA, PRIOR_COLS, REQUIRED_COLS
+from schemas.poses import HEADING_COLS, IMAGE_COLS, MARGIN_COLS, POSES_CONTRACT, POSES_SCHEMA, PRIOR_COLS, REQUIRED_COLS
 from schemas.versioning import read_metadata_version
 from stages.io.atomic import atomic_path
 
@@ -15,10 +15,10 @@ from stages.io.atomic import atomic_path
 def poses_table(columns: dict, metadata: dict[str, str]) -> pa.Table:
     """Build a poses table from column lists, with ``modalink.*`` file metadata added.
 
-    The optional ``image_*`` (sequence filter only) and heading columns are null when not given.
+    The optional ``image_*`` (sequence filter only), heading, prior and margin columns are null when not given.
     """
     n = len(next(iter(columns.values()))) if columns else 0
-    columns = {**{c: [None] * n for c in IMAGE_COLS + HEADING_COLS + PRIOR_COLS}, **columns}
+    columns = {**{c: [None] * n for c in IMAGE_COLS + HEADING_COLS + PRIOR_COLS + MARGIN_COLS}, **columns}
     meta = {**POSES_SCHEMA.metadata, **{f"modalink.{k}".encode(): str(v).encode() for k, v in metadata.items()}}
     return pa.table(columns, schema=POSES_SCHEMA.with_metadata(meta))
 

@@ -12,13 +12,14 @@ interpolated ``T_world_cam`` and the error of the estimate; otherwise those colu
 from __future__ import annotations
 
 from dataclasses import dataclass, field, fields
+from functools import partial
 from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np
 from scipy.spatial import cKDTree
 
-from schemas.config import FovConfig, SourceConfig
+from schemas.config import FovConfig, LocalizeConfig, SourceConfig
 from schemas.errors import CalibrationError, ConfigError, InputError
 from schemas.poses import GT_COLS, IMAGE_COLS, POSE_COLS, PROTOCOL_REVISIT, PROTOCOL_SAME
 from schemas.recall import one_percent_n
@@ -30,10 +31,14 @@ from stages.localize.poses_io import poses_table
 from stages.localize.prior import PriorParams, columns_with_prior, gated_index, plan_prior
 from stages.localize.centring import CentringChoice, choose_centring, descriptor_buffer, drive_mean
 from stages.localize.links import with_links
+from stages.localize.margin import match_margins
 from stages.localize.sequence import SequenceParams, filter_matches, map_chains
 from stages.localize.window import DERIVED, WindowChoice, derived_window
 from stages.poses.camera_track import camera_poses, camera_stamps_ns, spaced_frames
 
+
+
+MARGIN_RADIUS_M = LocalizeConfig().margin_radius_m
 
 
 @dataclass
@@ -155,6 +160,7 @@ def localize_log(
     centring_min_s: float = 60.0,
     on_centring: Callable[[CentringChoice], None] | None = None,
     search_batch: int = 1024,
+    margin_radius_m: float = MARGIN_RADIUS_M,
 ) -> tuple[dict[str, list], list[str]]:
     """Localize one drive log's camera images; returns poses columns (see schemas/poses.py) and warnings.
 
@@ -162,6 +168,7 @@ def localize_log(
     With ``centring`` a drive whose queries span at least ``centring_min_s`` seconds and no GNSS prior is
     searched centred by its own mean (stages/localize/centring.py; ``on_centring`` hears the choice): its
     images are all encoded before any is searched. Other drives are searched batch by batch as encoded.
+    ``margin_radius_m``: the ``margin`` columns' radius (stages/localize/margin.py).
     """
     from stages.sources.open import open_log
 
@@ -204,7 +211,8 @@ def localize_log(
             scores, ids, gated = search_drive(lmap, encoded, k_search, qprior)
     if len(ids) != len(plan.cam_idx):
         raise InputError(f"{log_path}: read {len(ids)} of {len(plan.cam_idx)} query images; the log is truncated")
-    return columns_with_prior(plan, lmap, scores, ids, gated, qprior, prior_params, sequence, k, result_columns), plan.warnings
+    columns = partial(result_columns, margin_radius_m=margin_radius_m)
+    return columns_with_prior(plan, lmap, scores, ids, gated, qprior, prior_params, sequence, k, columns), plan.warnings
 
 
 def _counted(encoded, on_progress: Callable[[int], None] | None):
@@ -312,18 +320,23 @@ def sequence_filter(plan: QueryPlan, lmap: LoadedMap, scores: np.ndarray, ids: n
 
 
 def result_columns(plan: QueryPlan, lmap: LoadedMap, scores: np.ndarray, ids: np.ndarray,
-                   sequence: SequenceParams | None = None, keep: int | None = None) -> dict[str, list]:
+                   sequence: SequenceParams | None = None, keep: int | None = None,
+                   margin_radius_m: float = MARGIN_RADIUS_M) -> dict[str, list]:
     """Poses columns from search results (pure: arrays in, columns out).
 
     With ``sequence`` (window > 0) the estimate and ``topk_*`` come from the sequence filter and the
     ``image_*`` columns keep the per-image results; otherwise ``image_*`` are null. ``keep``: ranked
-    matches stored per row (default: all given).
+    matches stored per row (default: all given). ``margin`` / ``image_margin`` are taken over the whole
+    lists given (deeper than ``keep``), rivals more than ``margin_radius_m`` from the best match.
     """
     q = len(ids)
     image = None
+    image_margin = None
     if sequence is not None and sequence.window > 0 and q:
         image = (scores[:, :keep], ids[:, :keep])
+        image_margin = match_margins(lmap.positions, scores, ids, margin_radius_m)
         scores, ids = sequence_filter(plan, lmap, scores, ids, sequence)
+    margin = match_margins(lmap.positions, scores, ids, margin_radius_m)
     scores, ids = scores[:, :keep], ids[:, :keep]
     best = ids[:, 0] if q else np.zeros(0, np.int64)
     est = lmap.pose[best] if q else np.zeros((0, 7))
@@ -360,6 +373,8 @@ def result_columns(plan: QueryPlan, lmap: LoadedMap, scores: np.ndarray, ids: np
         for c in (*GT_COLS, "error_m", "gt_nearest_map_m"):
             cols[c] = [None] * q
     cols.update(_image_columns(lmap, image, gt, q))
+    cols["margin"] = _nullable(margin)
+    cols["image_margin"] = [None] * q if image_margin is None else _nullable(image_margin)
     cols.update(heading_columns(lmap.pose, lmap.view_yaw_deg, best, gt, None if image is None else image[1][:, 0]))
     return cols
 

@@ -12,7 +12,7 @@ FAR = (1000.0, 1000.0, 0.0)
 def make_table(queries: list[dict], map_keyframes: int, k: int = 10, map_name: str = "m", version: str = "v0001",
                extra_meta: dict | None = None):
     """``queries``: dicts with gt (xyz or None), topk (list of xyz, padded to k with FAR), nearest (m or None),
-    protocol, drive."""
+    protocol, drive, and optionally margin (the estimate's; null when no query has one)."""
     cols: dict[str, list] = {c: [] for c in ("stamp_ns", "query_index", "frame_index", "drive", *POSE_COLS, "match_id",
                                              "match_drive", "match_keyframe_index", "score", "distance", "topk_ids",
                                              "topk_scores", "topk_x", "topk_y", "topk_z", "map_name", "map_version",
@@ -43,6 +43,8 @@ def make_table(queries: list[dict], map_keyframes: int, k: int = 10, map_name: s
             cols[c].append(v)
         cols["error_m"].append(float(np.linalg.norm(np.subtract(est, g))) if g is not None else None)
         cols["gt_nearest_map_m"].append(q.get("nearest"))
+    if any("margin" in q for q in queries):
+        cols["margin"] = [q.get("margin") for q in queries]
     return poses_table(cols, {"map_name": map_name, "map_version": version, "map_keyframes": map_keyframes, "top_k": k,
                               **(extra_meta or {})})
 

@@ -56,7 +56,12 @@ def test_build_map_cli_then_localize_revisit(env, run_cli):
     assert np.all(np.asarray(t.column("score").to_pylist()) > 0.99)
     meta = poses_metadata(t)
     assert (meta["map_name"], meta["map_version"], meta["map_keyframes"], meta["top_k"]) == ("default", "v0001", "12", "3")
-    assert pq.ParquetFile(poses).schema_arrow.metadata[b"modalink.schema_version"] == b"1.3"
+    assert pq.ParquetFile(poses).schema_arrow.metadata[b"modalink.schema_version"] == b"1.4"
+    # margin: best score minus the best listed score more than 20 m away (the stored list is the whole one here)
+    for margin, scores, xs, ys in zip(*(t.column(c).to_pylist() for c in ("margin", "topk_scores", "topk_x", "topk_y"))):
+        far = [s for s, x, y in zip(scores, xs, ys) if np.hypot(x - xs[0], y - ys[0]) > 20.0]
+        assert margin == pytest.approx(scores[0] - far[0], abs=1e-6) and margin >= 0
+    assert t.column("image_margin").null_count == 12  # the estimate is the image's own match
     # one view per keyframe, the real camera's: heading along +x (0 deg) for map and query alike
     assert set(t.column("view_yaw_deg").to_pylist()) == {0.0}
     np.testing.assert_allclose(t.column("heading_deg").to_pylist(), 0.0, atol=1e-6)
@@ -77,10 +82,15 @@ def test_build_map_cli_then_localize_revisit(env, run_cli):
     assert s.column("match_keyframe_index").to_pylist() == list(range(12))
     assert s.column("image_match_id").to_pylist() == t.column("match_id").to_pylist()
     np.testing.assert_allclose(s.column("image_error_m").to_pylist(), np.hypot(0.5, 1.5), atol=1e-6)
+    # the image's own margin is the plain search's; the smoothed estimate's is in the smoother's units
+    np.testing.assert_allclose(s.column("image_margin").to_pylist(), t.column("margin").to_pylist(), atol=1e-6)
+    assert s.column("margin").null_count == 0 and min(s.column("margin").to_pylist()) > 0
     assert (poses_metadata(s)["sequence_window"], poses_metadata(s)["sequence_mode"]) == ("4", "smooth")
     code, out, err = run_cli("evaluate", str(seq), "--out", str(root / "ev-seq"))
     assert code == 0, err
     assert "revisit (sequence smoothed, ~4 frames)" in out and "revisit (each image alone)" in out
+    assert "keeping only confident estimates" in out  # every estimate right: AP and recall at any precision 100 %
+    assert out.split("keeping only confident estimates")[1].splitlines()[3].split()[-4:] == ["100.0%"] * 4
     code, out, err = run_cli("localize", str(log), "--workspace", str(ws), "--out", str(seq), "--sequence", "4",
                              "--sequence-mode", "causal")
     assert code == 0 and "sequence filter over ~4 frames" in out, err
