@@ -208,6 +208,27 @@ def _strip_summary(path: Path) -> None:
     path.write_bytes(bytes(data))
 
 
+def write_messages_ros1_mcap(path: Path, messages) -> Path:
+    """Write (topic, msgtype, log_time_ns, msg) ROS 1 messages into an MCAP as ``mcap convert drive.bag``
+    does: profile ros1, ``ros1msg`` schemas named ``pkg/Type``, ROS 1 message encoding (mcap's own writer)."""
+    from mcap.writer import Writer
+
+    store = store_for(True)
+    path = Path(path)
+    with open(path, "wb") as f:
+        w = Writer(f)
+        w.start(profile="ros1", library="modalink-tests")
+        channels: dict[str, int] = {}
+        for topic, msgtype, stamp, msg in messages:
+            if topic not in channels:
+                text, _ = store.generate_msgdef(msgtype, ros_version=1)
+                schema = w.register_schema(msgtype.replace("/msg/", "/"), "ros1msg", text.encode())
+                channels[topic] = w.register_channel(topic, "ros1", schema)
+            w.add_message(channels[topic], log_time=stamp, publish_time=stamp, data=bytes(store.serialize_ros1(msg, msgtype)))
+        w.finish()
+    return path
+
+
 def write_mcap_drive(path: Path, n_frames: int = 10, compression: str = "none", chunk_size: int = 1 << 20,
                      index: bool = True, heavy_chunks: bool = False, crcs: bool = True, **kw) -> Path:
     """A tiny drive as an MCAP file (ROS 2 CDR). ``kw`` go to :func:`drive_messages`."""

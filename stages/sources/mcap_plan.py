@@ -37,6 +37,7 @@ class IndexPass:
         self.light_ids = {c for c, t in names.items() if t in light} - self.info_ids
         self.heavy_ids = {c for c, t in names.items() if t in heavy}
         self.heavy: list[_Heavy] = []
+        self.light: list[tuple[int, int, str, object]] = []  # (log time, file position, topic, decoded message)
         self.first_info: tuple[int, int] | None = None  # (log time, chunk) of the camera_info used
         self.keep: set[int] = set()  # chunks read here and kept for the keyframe reads
 
@@ -51,8 +52,13 @@ class IndexPass:
             else:
                 self._stamp_unread(ci, idx)
         self._fill_estimates()
+        # MCAP's order is log time, not file position: a writer may put messages out of log-time order
+        # (the spec allows it; readers sort). Each stream reaches the builder in log-time order, ties in
+        # file order, so the stamp rule (stamp_order.py) judges the clock, not where the writer put it.
+        for log_time, _, topic, msg in sorted(self.light, key=lambda m: (m[0], m[1])):
+            self.b.add_light(topic, log_time, msg)
         ordinal: dict[str, int] = {}
-        for h in sorted(self.heavy, key=lambda h: (h.ci, h.offset)):
+        for h in sorted(self.heavy, key=lambda h: (h.log_time, h.ci, h.offset)):
             k = ordinal[h.topic] = ordinal.get(h.topic, -1) + 1
             self.b.add_heavy(h.topic, k, h.stamp_ns, ChunkMessage(h.ci, h.offset, h.log_time, h.estimated), h.frame_id)
 
@@ -104,8 +110,8 @@ class IndexPass:
             cid = rec.channel_id
             if cid in self.light_ids or (cid in self.info_ids and self.first_info
                                          and (rec.log_time, ci) == self.first_info):
-                self.b.add_light(log.channels[cid].topic, rec.log_time,
-                                 log._deserialize(cid, rec.data, rec.log_time))
+                self.light.append((rec.log_time, len(self.light), log.channels[cid].topic,
+                                   log._deserialize(cid, rec.data, rec.log_time)))
             elif cid in self.heavy_ids:
                 self.heavy.append(self._from_prefix(cid, ci, off, rec.log_time, rec.data[:_PREFIX]))
 

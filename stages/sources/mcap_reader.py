@@ -107,7 +107,7 @@ class McapDriveLog(McapTypes, ClosingReader):
         self.chunks: list[ChunkIndex] = []
         self._cache: dict[int, bytes] = {}
         self._uses: dict[int, int] = {}  # chunk -> registered reads still to come
-        self._typestore = None
+        self._typestores = None
         self.unverified_chunks = 0  # chunks read that were written without a CRC
         self._indexed = self._read_summary()
         self._msg_indexes: list[dict[int, list[tuple[int, int]]]] | None = None
@@ -300,7 +300,8 @@ class McapDriveLog(McapTypes, ClosingReader):
         self.unverified_chunks = 0
         if not self._indexed:
             light, heavy, ordinal = b.light_topics(), b.heavy_topics(), {}
-            for seq, cid, lt, data in self._stream_scan()[1]:
+            # log-time order, ties in file order (see IndexPass.run)
+            for seq, cid, lt, data in sorted(self._stream_scan()[1], key=lambda m: (m[2], m[0])):
                 topic = self.channels[cid].topic
                 if topic in light:
                     b.add_light(topic, lt, self._deserialize(cid, data, lt))

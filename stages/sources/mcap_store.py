@@ -13,16 +13,22 @@ class McapTypes:
     schemas: dict
     channels: dict
     name: str
-    _typestore = None
+    _typestores: dict | None = None
 
-    def _store(self):
-        if self._typestore is None:
+    def _store(self, ros1: bool = False):
+        """The typestore for a channel's encoding: ROS 2 Humble's types for CDR, ROS 1 Noetic's for ROS 1
+        (``mcap convert`` of a bag): the two differ in layout (ROS 1 headers carry ``seq``), so a ROS 1
+        message must never be read through a ROS 2 definition of the same name. Types the base store
+        lacks come from the file's own schemas."""
+        if self._typestores is None:
+            self._typestores = {}
+        if ros1 not in self._typestores:
             from rosbags.typesys import Stores, TypesysError, get_typestore, get_types_from_idl, get_types_from_msg
 
-            store = get_typestore(Stores.ROS2_HUMBLE)
+            store = get_typestore(Stores.ROS1_NOETIC if ros1 else Stores.ROS2_HUMBLE)
             for s in self.schemas.values():
                 name = dec.normalize_msgtype(s.name)
-                if name in store.fielddefs:
+                if name in store.fielddefs or (ros1 and s.encoding != "ros1msg"):
                     continue
                 try:
                     text = s.data.decode("utf-8")
@@ -36,8 +42,8 @@ class McapTypes:
                 # broken schema only matters if its topic is used (then deserialising it names the topic).
                 except (TypesysError, SyntaxError, UnicodeDecodeError, IndexError):
                     pass
-            self._typestore = store
-        return self._typestore
+            self._typestores[ros1] = store
+        return self._typestores[ros1]
 
     def msgtype(self, channel_id: int) -> str:
         """Normalised message type name of a channel ('' when it has no schema)."""
@@ -57,7 +63,7 @@ class McapTypes:
         mt = self.msgtype(channel_id)
         try:
             if ch.message_encoding == "ros1":
-                return self._store().deserialize_ros1(data, mt)
+                return self._store(ros1=True).deserialize_ros1(data, mt)
             if ch.message_encoding != "cdr":
                 raise InputError(f"{self.name}: topic {ch.topic} has message encoding {ch.message_encoding!r}; "
                                  "modalink reads ROS 2 CDR (and ROS 1) encoded MCAP channels")

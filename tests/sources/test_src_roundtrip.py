@@ -5,7 +5,8 @@ import numpy as np
 import pytest
 
 from fixtures_logs import (K_DEFAULT, T0_NS, T_BASE_CAM, T_BASE_LIDAR, expected_cloud, expected_image,
-                           write_mcap_drive, write_ros1_bag_drive, write_ros2_bag_drive)
+                           drive_messages, write_mcap_drive, write_messages_ros1_mcap, write_ros1_bag_drive,
+                           write_ros2_bag_drive)
 from schemas.config import SourceConfig
 from stages.sources.mcap_reader import McapDriveLog
 from stages.sources.open import drive_id_for, open_log
@@ -15,6 +16,7 @@ WRITERS = {
     "mcap_zstd": lambda d: write_mcap_drive(d / "z.mcap", n_frames=12, compression="zstd", chunk_size=2000),
     "mcap_small_chunks": lambda d: write_mcap_drive(d / "s.mcap", n_frames=12, chunk_size=1500),
     "mcap_no_summary": lambda d: write_mcap_drive(d / "n.mcap", n_frames=12, index=False),
+    "mcap_ros1": lambda d: write_messages_ros1_mcap(d / "r1.mcap", drive_messages(ros1=True, n_frames=12)),
     "ros1": lambda d: write_ros1_bag_drive(d / "drive.bag", n_frames=12),
     "ros2_sqlite3": lambda d: write_ros2_bag_drive(d / "bag_sqlite", n_frames=12, storage="sqlite3"),
     "ros2_mcap": lambda d: write_ros2_bag_drive(d / "bag_mcap", n_frames=12, storage="mcap"),

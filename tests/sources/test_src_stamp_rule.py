@@ -104,3 +104,28 @@ def test_navsatfix_follows_the_same_rule(tmp_path):
     msgs.sort(key=lambda m: m[2])
     with pytest.raises(InputError, match=r"^/fix: 1 pose stamp\(s\) go backwards, the first at message 4, 0.300 s"):
         index_log(write_messages_mcap(tmp_path / "gps.mcap", msgs))
+
+
+@pytest.mark.parametrize("index", [True, False])
+def test_mcap_written_out_of_log_time_order_reads_as_in_order(tmp_path, index):
+    """MCAP's order is log time; a writer may put messages anywhere in the file (the spec allows it)."""
+    from fixtures_logs import expected_image
+    from stages.sources.open import open_log
+
+    msgs = drive_messages(n_frames=12)
+    ref = index_log(write_messages_mcap(tmp_path / "in_order.mcap", msgs))
+    shuffled = list(msgs)
+    for topic in ("/odom", "/camera/image_raw", "/lidar/points"):
+        at = [i for i, m in enumerate(shuffled) if m[0] == topic]
+        for a, b in ((at[3], at[4]), (at[7], at[9])):  # file order only: each keeps its log time and stamp
+            shuffled[a], shuffled[b] = shuffled[b], shuffled[a]
+    path = write_messages_mcap(tmp_path / "shuffled.mcap", shuffled, index=index)
+    idx = index_log(path)
+    np.testing.assert_array_equal(idx.poses.stamps_ns, ref.poses.stamps_ns)
+    np.testing.assert_array_equal(idx.poses.T_world_body, ref.poses.T_world_body)
+    assert [r.stamp_ns for r in idx.camera] == [r.stamp_ns for r in ref.camera]
+    assert [r.stamp_ns for r in idx.lidar] == [r.stamp_ns for r in ref.lidar]
+    assert idx.skipped == {}
+    with open_log(path) as log:
+        for r, rgb in log.read_images(log.index(build_config("tiny", None, []).source).camera):
+            np.testing.assert_array_equal(rgb, expected_image(r.index))  # ordinals in log-time order
