@@ -7,6 +7,7 @@ import cv2
 import numpy as np
 
 from schemas.shard import MASK_INTERPOLATED, MASK_MEASURED, KeyframeRecord
+from stages.sources.rectify import rectified_images
 
 
 def depth_colormap(depth_m: np.ndarray, max_m: float = 60.0) -> np.ndarray:
@@ -52,7 +53,8 @@ def preview_from_log(log, index, cfg, n_frames: int = 3) -> np.ndarray:
     cam_refs = [index.camera[plan.cam_idx[i]] for i in picks]
     lidar_refs = [index.lidar[plan.lidar_idx[i]] for i in picks]
     records = []
-    for (cam_ref, rgb), (_, xyz) in zip(log.read_images(cam_refs), log.read_clouds(lidar_refs)):
+    images = rectified_images(log.read_images(cam_refs), index.camera_calibration)
+    for (cam_ref, rgb), (_, xyz) in zip(images, log.read_clouds(lidar_refs)):
         fov = fov_transform(rgb, xyz, index.camera_calibration.K, index.T_cam_lidar, cfg.fov)
         records.append(KeyframeRecord(
             drive_id="", keyframe_index=0, frame_index=cam_ref.index, stamp_ns=cam_ref.stamp_ns, lidar_stamp_ns=0,

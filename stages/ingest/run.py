@@ -45,6 +45,7 @@ from stages.shards.verify import describe_parts
 from stages.shards.writer import ShardSink, record_to_row
 from stages.sources.open import open_log
 from stages.sources.records import DriveIndex, PlannedStampMismatch
+from stages.sources.rectify import rectified_images
 
 
 @dataclass
@@ -262,7 +263,7 @@ def _write_planned(log_path: Path, shard_dir: Path, cfg: ModalinkConfig, drive_i
         write_json_atomic(shard_dir / PROGRESS, progress)
         parts = _Parts(shard_dir, progress, rows_per_part)
         start = done[-1]["plan_end"] if done else 0  # resume after the last finished part
-        images = log.read_images([index.camera[i] for i in plan.cam_idx[start:]])
+        images = rectified_images(log.read_images([index.camera[i] for i in plan.cam_idx[start:]]), index.camera_calibration)
         clouds = log.read_clouds([index.lidar[i] for i in plan.lidar_idx[start:]])
         # A reader whose reads may run on another thread than its index pass reads ahead on its own thread.
         frames = Prefetch(zip(images, clouds), 2 * _workers()) if getattr(log, "reads_off_thread", False) \

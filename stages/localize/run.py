@@ -188,12 +188,11 @@ def localize_log(
             on_centring(choice)
         if on_total is not None:
             on_total(len(plan.cam_idx))
-        K = np.asarray(index.camera_calibration.K, dtype=np.float64)
         k = stored_k(top_k, map_places(lmap), lmap.manifest.keyframe_count)
         # the sequence filter weighs deeper per-image lists than the stored top-k
         k_search = min(lmap.manifest.keyframe_count, max(k, sequence.search_k)) if sequence and sequence.window > 0 else k
         refs = [index.camera[i] for i in plan.cam_idx]
-        crops = query_crops(log, refs, K, crop_reference(index), fov, batch_size)
+        crops = query_crops(log, refs, index.camera_calibration, crop_reference(index), fov, batch_size)
         # pipelined over the executor's workers when the encoder is pooled (same bits per batch)
         encoded = _counted(encode_batches(encoder, "rgb", crops), on_progress)
         if choice.centred:  # the drive's mean first: every image encoded, then searched
@@ -249,12 +248,15 @@ def search_drive(lmap: LoadedMap, batches, k: int, qprior=None, mean: np.ndarray
     return scores, ids, gated
 
 
-def query_crops(log, refs: list, K: np.ndarray, T_cam_ref: np.ndarray | None, fov: FovConfig, batch_size: int):
-    """``(n, (n, h, w, 3) uint8)`` batches of the camera images ``refs``, cut to the map's FoV crop."""
+def query_crops(log, refs: list, calib, T_cam_ref: np.ndarray | None, fov: FovConfig, batch_size: int):
+    """``(n, (n, h, w, 3) uint8)`` batches of the camera images ``refs`` (rectified as ``calib`` says), cut
+    to the map's FoV crop."""
     from stages.fov.transform import crop_camera_image
+    from stages.sources.rectify import rectified_images
 
+    K = np.asarray(calib.K, dtype=np.float64)
     batch: list[np.ndarray] = []
-    for _ref, rgb in log.read_images(refs):
+    for _ref, rgb in rectified_images(log.read_images(refs), calib):
         batch.append(crop_camera_image(rgb, K, T_cam_ref, fov)[0])
         if len(batch) >= batch_size:
             yield len(batch), np.stack(batch)

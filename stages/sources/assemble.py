@@ -225,7 +225,7 @@ class IndexBuilder:
             raise CalibrationError(
                 f"{self.log_name}: no sensor_msgs/CameraInfo for camera {r.camera}; the intrinsics K are "
                 "needed: record the camera_info topic (or pass --camera-info-topic)")
-        calib = dec.camera_info_to_calibration(self.camera_info)
+        calib = dec.camera_info_to_calibration(self.camera_info, r.camera or "", f"{self.log_name}: {r.camera_info}")
         if calib.width <= 0 or calib.height <= 0 or not np.isfinite(calib.K).all() or calib.K[0, 0] <= 0:
             raise CalibrationError(
                 f"{self.log_name}: {r.camera_info} has no usable intrinsics (K={calib.K.reshape(-1).tolist()}, "

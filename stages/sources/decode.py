@@ -156,22 +156,28 @@ def decode_compressed_image(msg, topic: str = "", stamp_ns: int = 0) -> np.ndarr
     return np.ascontiguousarray(img[:, :, ::-1])
 
 
-def camera_info_to_calibration(msg) -> CameraCalibration:
-    """sensor_msgs/CameraInfo -> CameraCalibration. Uses P[:3,:3] (rectified) when P is set, else K.
+def camera_info_to_calibration(msg, topic: str = "", where: str = "") -> CameraCalibration:
+    """sensor_msgs/CameraInfo of the camera ``topic`` -> CameraCalibration in the pinhole the images are
+    used in: ``P[:3, :3]`` for a rectified topic, the raw pinhole or a rectification of raw images
+    otherwise (stages/sources/rectify.py).
 
-    Accepts ROS 2 (``k``, ``p``, ``d``) and ROS 1 (``K``, ``P``, ``D``) field names.
+    Accepts ROS 2 (``k``, ``d``, ``r``, ``p``) and ROS 1 (``K``, ``D``, ``R``, ``P``) field names.
+    ``where`` names the log and CameraInfo topic in errors.
     """
+    from stages.sources.rectify import plan_rectification
+
     k = _first_attr(msg, "k", "K")
     p = _first_attr(msg, "p", "P")
     d = _first_attr(msg, "d", "D")
-    K = np.asarray(k, dtype=np.float64).reshape(3, 3)
-    if p is not None:
-        P = np.asarray(p, dtype=np.float64).reshape(3, 4)
-        if P[0, 0] > 0 and P[1, 1] > 0:
-            K = P[:, :3].copy()
+    r = _first_attr(msg, "r", "R")
     frame = normalize_frame(msg.header.frame_id) if getattr(msg, "header", None) is not None else ""
     dist = np.asarray(d, dtype=np.float64).reshape(-1) if d is not None and len(d) else None
-    return CameraCalibration(K=K, width=int(msg.width), height=int(msg.height), frame_id=frame, distortion=dist)
+    model = str(getattr(msg, "distortion_model", "") or "")
+    width, height = int(msg.width), int(msg.height)
+    K, rect = plan_rectification(k, dist, model, None if r is None else np.asarray(r, np.float64), p, width, height,
+                                 topic, where or topic or "camera_info")
+    return CameraCalibration(K=K, width=width, height=height, frame_id=frame, distortion=dist,
+                             distortion_model=model, rectification=rect)
 
 
 def _first_attr(obj, *names):

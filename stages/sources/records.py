@@ -62,13 +62,16 @@ class PoseSamples:
 
 @dataclass
 class CameraCalibration:
-    """Pinhole intrinsics of the raw camera image (rectified images assumed, as KITTI and ROS rect)."""
+    """Pinhole intrinsics of the camera images as used: rectified ones (KITTI, ROS ``image_rect``), or raw
+    ones with ``rectification``, the remap that brings them into ``K`` (stages/sources/rectify.py)."""
 
     K: np.ndarray  # (3, 3)
     width: int
     height: int
     frame_id: str = ""
-    distortion: np.ndarray | None = None
+    distortion: np.ndarray | None = None  # the raw camera's coefficients, as recorded
+    distortion_model: str = ""
+    rectification: object | None = None  # stages.sources.rectify.Rectification, or None: images used as read
 
 
 @dataclass

@@ -1,0 +1,109 @@
+"""Raw camera images into the pinhole model the depth images are projected with.
+
+A ROS CameraInfo describes the *raw* camera: intrinsics ``K``, distortion ``D`` (``distortion_model``),
+rectification rotation ``R`` and the projection ``P`` of the rectified image (``image_proc``'s
+``image_rect``). modalink projects LiDAR points through a pinhole camera, so a camera image and its
+depth image agree only when the image is rectified:
+
+- a topic named ``*rect*`` is already rectified: its pinhole is ``P[:3, :3]`` and nothing is remapped;
+- a raw topic whose ``D`` is zero, ``R`` the identity and ``P[:3, :3]`` equal to ``K`` (or unset) is a
+  pinhole already (``K``): nothing is remapped (the simulator's and most rectified-at-source drivers');
+- any other raw topic is rectified here, image by image, with OpenCV's maps from ``(K, D, R)`` to
+  ``P[:3, :3]`` (``K`` when ``P`` is unset): ``plumb_bob`` / ``rational_polynomial`` through
+  ``cv2.initUndistortRectifyMap``, ``equidistant`` (fisheye) through ``cv2.fisheye``. Other models with a
+  non-zero ``D`` are refused: a depth image in the wrong camera model would be silently wrong.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from schemas.errors import CalibrationError, InputError
+
+PINHOLE_MODELS = ("plumb_bob", "rational_polynomial", "")
+FISHEYE_MODELS = ("equidistant", "fisheye", "kannala_brandt")
+
+
+@dataclass
+class Rectification:
+    """Per-image remap of raw images (``width`` x ``height``) into the pinhole ``K_rect``."""
+
+    K_raw: np.ndarray  # (3, 3)
+    D: np.ndarray  # distortion coefficients, the model's order
+    model: str
+    R: np.ndarray  # (3, 3) rectification rotation
+    K_rect: np.ndarray  # (3, 3) the pinhole the rectified image follows
+    width: int
+    height: int
+    _maps: tuple | None = field(default=None, repr=False)
+
+    def maps(self) -> tuple[np.ndarray, np.ndarray]:
+        """OpenCV's (map1, map2) for ``cv2.remap``, built once."""
+        if self._maps is None:
+            import cv2
+
+            size = (self.width, self.height)
+            if self.model in FISHEYE_MODELS:
+                self._maps = cv2.fisheye.initUndistortRectifyMap(self.K_raw, self.D[:4], self.R, self.K_rect, size, cv2.CV_16SC2)
+            else:
+                self._maps = cv2.initUndistortRectifyMap(self.K_raw, self.D, self.R, self.K_rect, size, cv2.CV_16SC2)
+        return self._maps
+
+    def apply(self, rgb: np.ndarray) -> np.ndarray:
+        """The rectified (H, W, 3) uint8 image of a raw one (bilinear; pixels from outside the raw image black)."""
+        import cv2
+
+        m1, m2 = self.maps()
+        return cv2.remap(rgb, m1, m2, interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+
+
+def plan_rectification(K: np.ndarray, D: np.ndarray | None, model: str, R: np.ndarray | None, P: np.ndarray | None,
+                       width: int, height: int, topic: str, where: str) -> tuple[np.ndarray, Rectification | None]:
+    """(pinhole K of the images as used, the remap for raw images or None) from a CameraInfo's fields.
+
+    Raises:
+        CalibrationError: a distortion model OpenCV cannot rectify with a non-zero ``D``, or a camera
+            that must be rectified without its image size.
+    """
+    K = np.asarray(K, np.float64).reshape(3, 3)
+    P3 = None
+    if P is not None:
+        Pm = np.asarray(P, np.float64).reshape(3, 4)
+        if Pm[0, 0] > 0 and Pm[1, 1] > 0:
+            P3 = Pm[:, :3].copy()
+    if "rect" in topic.lower():
+        return (P3 if P3 is not None else K), None
+    D = np.zeros(0) if D is None else np.asarray(D, np.float64).reshape(-1)
+    R = np.eye(3) if R is None or not np.any(R) else np.asarray(R, np.float64).reshape(3, 3)
+    K_rect = P3 if P3 is not None else K
+    model = (model or "").strip().lower()
+    if not np.any(D) and np.allclose(R, np.eye(3), atol=1e-9) and np.allclose(K_rect, K, rtol=1e-9, atol=1e-9):
+        return K, None
+    if np.any(D) and model not in PINHOLE_MODELS + FISHEYE_MODELS:
+        raise CalibrationError(
+            f"{where}: distortion model {model!r} with non-zero coefficients cannot be rectified (supported: plumb_bob, "
+            f"rational_polynomial, equidistant); record rectified images (image_proc's image_rect) and pass --camera-topic")
+    if model in FISHEYE_MODELS and len(D) < 4:
+        raise CalibrationError(f"{where}: distortion model {model!r} needs 4 coefficients, CameraInfo has {len(D)}")
+    if width <= 0 or height <= 0:
+        raise CalibrationError(f"{where}: CameraInfo has no image size ({width}x{height}) and its images must be "
+                               "rectified; record a complete CameraInfo")
+    return K_rect, Rectification(K_raw=K, D=D, model=model, R=R, K_rect=K_rect, width=int(width), height=int(height))
+
+
+def rectified_images(images, calib, where: str = ""):
+    """``(ref, rgb)`` pairs with each image checked against the calibration's size and rectified when its
+    calibration says so (``calib.rectification``).
+
+    Raises:
+        InputError: an image whose size is not the CameraInfo's (K would not apply to it).
+    """
+    rect = getattr(calib, "rectification", None)
+    w, h = int(getattr(calib, "width", 0) or 0), int(getattr(calib, "height", 0) or 0)
+    for ref, rgb in images:
+        if w > 0 and h > 0 and rgb.shape[:2] != (h, w):
+            raise InputError(
+                f"{where or ref.topic}: image at {ref.stamp_ns} ns is {rgb.shape[1]}x{rgb.shape[0]} but its CameraInfo "
+                f"says {w}x{h}; the intrinsics do not apply to it (a binned or cropped stream needs its own CameraInfo)")
+        yield ref, (rect.apply(rgb) if rect is not None else rgb)
