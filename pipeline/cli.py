@@ -2,6 +2,7 @@
 when invoked, so ``modalink --help`` stays instant (no torch / faiss / trimesh import)."""
 from __future__ import annotations
 
+import errno
 import importlib
 import logging
 import sys
@@ -76,6 +77,28 @@ def cli(ctx: click.Context, debug: bool, verbose: int, quiet: bool) -> None:
 
 EXIT_USAGE = 64  # sysexits.h EX_USAGE: the command line itself is wrong (click's own default, 2, is InputError's)
 EXIT_INTERNAL = 70  # sysexits.h EX_SOFTWARE: a bug, not the user's input
+EXIT_OS = 74  # sysexits.h EX_IOERR: the machine refused a read or write (permissions, read-only, disk full)
+# OS refusals that are the machine's state, not a bug: one line naming the path, not "internal error"
+_OS_REFUSALS = {errno.EACCES: "check its permissions", errno.EPERM: "check its permissions",
+                errno.EROFS: "the file system is read-only; write somewhere else",
+                errno.ENOSPC: "the disk is full; free space or write somewhere else",
+                errno.EDQUOT: "the disk quota is used up; free space or write somewhere else",
+                errno.ENOTDIR: "a part of the path is a file, not a folder",
+                errno.EISDIR: "it is a folder; give a file's path"}
+
+
+def _os_where(filename) -> str:
+    """The path an OS refusal names; for a writer's temp file (stages/io/atomic.py) the final file's."""
+    from pathlib import Path
+
+    from stages.io.atomic import TMP_PREFIX
+
+    if filename is None:
+        return "a file"
+    p = Path(str(filename))
+    if p.name.startswith(TMP_PREFIX):  # .tmp-<final name>.<pid>.<random>
+        return str(p.parent / p.name[len(TMP_PREFIX):].rsplit(".", 2)[0])
+    return str(p)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -104,6 +127,15 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         click.echo("modalink: interrupted; rerun the same command to resume", err=True)
         return 130
+    except OSError as exc:
+        if debug or exc.errno not in _OS_REFUSALS:
+            if debug:
+                raise
+            click.echo(f"modalink: internal error: {type(exc).__name__}: {exc} (rerun with --debug for a traceback)", err=True)
+            return EXIT_INTERNAL
+        where = _os_where(exc.filename)
+        click.echo(f"modalink: error: {where}: {exc.strerror}; {_OS_REFUSALS[exc.errno]}", err=True)
+        return EXIT_OS
     except Exception as exc:  # noqa: BLE001 - last resort: one line unless --debug
         if debug:
             raise

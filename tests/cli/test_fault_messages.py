@@ -130,3 +130,36 @@ def test_maps_list_shows_a_broken_version_and_lists_the_rest(run_cli, tmp_path):
     code, out, err = run_cli("maps", "list")
     assert code == 0 and "names v0009, which is not a complete version" in err and err.count("\n") == 1
     assert out.splitlines()[2].split()[:3] == ["k", "v0001", str(m["keyframe_count"])]
+
+
+def test_a_refused_write_is_one_line_naming_the_final_file(monkeypatch, capsys):
+    import errno
+
+    import pipeline.cli as cli_mod
+
+    def refuse(*_a, **_k):
+        raise OSError(errno.EROFS, "Read-only file system", "/mnt/ro/.tmp-poses.parquet.4242.x1y2z3")
+
+    monkeypatch.setattr(cli_mod.cli, "main", refuse)
+    assert cli_mod.main(["localize", "x.mcap"]) == 74
+    assert capsys.readouterr().err == ("modalink: error: /mnt/ro/poses.parquet: Read-only file system; the file "
+                                       "system is read-only; write somewhere else\n")
+
+    def bug(*_a, **_k):
+        raise OSError(errno.ENOENT, "No such file or directory", "/x")
+
+    monkeypatch.setattr(cli_mod.cli, "main", bug)
+    assert cli_mod.main(["localize", "x.mcap"]) == 70  # not a refusal of the machine: still reported as a bug
+
+
+def test_an_output_folder_under_a_file_is_one_line(run_cli, tmp_path):
+    from tests.evaluate.poses_fixtures import HAND_MADE, make_table
+    from stages.localize.poses_io import write_poses
+
+    poses = tmp_path / "p.parquet"
+    write_poses(make_table(HAND_MADE, map_keyframes=100), poses)
+    (tmp_path / "afile").write_text("x")
+    code, out, err = run_cli("evaluate", str(poses), "--out", str(tmp_path / "afile" / "ev"))
+    assert code == 74, err
+    assert err.strip().splitlines() == [f"modalink: error: {tmp_path / 'afile' / 'ev'}: Not a directory; a part of "
+                                        "the path is a file, not a folder"]
