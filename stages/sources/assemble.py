@@ -36,6 +36,7 @@ class IndexBuilder:
         self.gnss_msgs: list[tuple[int, object]] = []
         self.skipped: dict[str, int] = {}
         self.warnings: list[str] = []
+        self.bad_tf: dict[tuple[str, str], tuple[str, int]] = {}  # (parent, child) -> (topic, stamp) of its first non-finite sample
         self.stamp_policy = "error"  # source.backwards_stamps, set by finish()
         self.gnss_sigma_m = 3.0  # source.gnss_sigma_m, set by finish()
 
@@ -58,7 +59,12 @@ class IndexBuilder:
         if topic in r.tf_topics:
             static = "static" in topic
             for stamp, parent, child, T in dec.tf_message_edges(msg):
-                self.tf.add(parent, child, T, stamp if stamp > 0 else log_time_ns, static=static)
+                stamp = stamp if stamp > 0 else log_time_ns
+                if not np.isfinite(T).all():  # NaN/inf, or a zero quaternion: never used as a transform
+                    self.skipped["tf_non_finite"] = self.skipped.get("tf_non_finite", 0) + 1
+                    self.bad_tf.setdefault((parent, child), (topic, stamp))
+                    continue
+                self.tf.add(parent, child, T, stamp, static=static)
         if topic == r.camera_info and self.camera_info is None:
             self.camera_info = msg
         if topic == r.pose and r.pose_kind != tp.TF:
@@ -207,13 +213,28 @@ class IndexBuilder:
         try:
             return self.tf.lookup(target, source, stamp_ns)
         except CalibrationError as exc:
-            raise CalibrationError(f"{self.log_name}: {exc}") from None
+            raise CalibrationError(f"{self.log_name}: {exc}{self._bad_tf_note()}") from None
+
+    def _bad_tf_first(self) -> str:
+        """'the first <topic> <parent> -> <child> at <stamp> ns' of the TF transforms dropped as non-finite."""
+        (parent, child), (topic, stamp) = next(iter(self.bad_tf.items()))
+        return f"the first {topic} {parent} -> {child} at {stamp} ns"
+
+    def _bad_tf_note(self) -> str:
+        """Why a TF edge may be missing: the transforms dropped as non-finite, if any."""
+        if not self.bad_tf:
+            return ""
+        return (f" ({self.skipped['tf_non_finite']} non-finite TF transform(s) dropped, {self._bad_tf_first()}; "
+                "re-record the transform)")
 
     def finish(self, log_path: Path, drive_id: str, config, need_lidar: bool = True) -> DriveIndex:
         """Resolve everything and return the DriveIndex (raises on what cannot be resolved)."""
         r = self.roles
         self.stamp_policy = getattr(config, "backwards_stamps", "error")
         self.gnss_sigma_m = float(getattr(config, "gnss_sigma_m", self.gnss_sigma_m))
+        if self.bad_tf:
+            self.warnings.append(f"{self.skipped['tf_non_finite']} TF transform(s) with NaN/inf or a zero rotation "
+                                 f"dropped, {self._bad_tf_first()}")
         camera = self._clean_refs(r.camera, "camera")
         if not camera:
             raise InputError(f"{self.log_name}: camera topic {r.camera} has no messages")
@@ -247,6 +268,12 @@ class IndexBuilder:
             calib_source = "/tf_static" if self.tf.chain_is_static(cam_frame, lidar_frame) else "/tf"
 
         poses = self._pose_samples(cam_frame, first)
+        if poses is not None and poses.stamps_ns.size == 0 and self.pose_msgs and need_lidar:
+            bad = self.skipped.get("pose_non_finite", 0)
+            raise InputError(
+                f"{self.log_name}: pose topic {r.pose} has {len(self.pose_msgs)} message(s) but no usable pose "
+                f"({bad} with a NaN/inf position or a zero or non-finite orientation, the rest dropped by the stamp "
+                "rule); re-record the pose source or choose another with --pose-topic")
         if poses is None or poses.stamps_ns.size == 0:
             if need_lidar:
                 raise InputError(

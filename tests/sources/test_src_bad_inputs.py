@@ -201,3 +201,39 @@ def test_kitti_date_folder_and_missing_calibration(tmp_path, kitti_drive):
                                                r"calib_velo_to_cam.txt, calib_imu_to_velo.txt; put the date folder's "
                                                r"calib_\*.txt next to the drive folder"):
         open_log(fake).index(None)
+
+
+def _replace_first(msgs, topic, fn):
+    out, done = [], False
+    for t, mt, s, m in msgs:
+        if t == topic and not done:
+            m, done = fn(m), True
+        out.append((t, mt, s, m))
+    return out
+
+
+def test_a_non_finite_static_transform_is_named_where_it_is_needed(tmp_path):
+    import dataclasses as dc
+
+    def nan_lidar_edge(m):  # the base_link -> lidar transform (the second of /tf_static) gets a NaN
+        t0 = m.transforms[1]
+        tr = dc.replace(t0.transform, translation=dc.replace(t0.transform.translation, x=float("nan")))
+        return dc.replace(m, transforms=[m.transforms[0], dc.replace(t0, transform=tr), *m.transforms[2:]])
+
+    path = write_messages_mcap(tmp_path / "tf_nan.mcap", _replace_first(drive_messages(n_frames=6), "/tf_static", nan_lidar_edge))
+    with pytest.raises(CalibrationError, match=r"\(1 non-finite TF transform\(s\) dropped, the first /tf_static "
+                                               r"base_link -> lidar at \d+ ns; re-record the transform\)$"):
+        index_log(path)
+
+
+def test_a_pose_topic_with_no_usable_pose_says_so(tmp_path):
+    import dataclasses as dc
+
+    def nan_pose(m):
+        p = m.pose.pose
+        return dc.replace(m, pose=dc.replace(m.pose, pose=dc.replace(p, position=dc.replace(p.position, x=float("nan")))))
+
+    msgs = [(t, mt, s, nan_pose(m) if t == "/odom" else m) for t, mt, s, m in drive_messages(n_frames=6)]
+    with pytest.raises(InputError, match=r"^tf_nan.mcap: pose topic /odom has 14 message\(s\) but no usable pose "
+                                         r"\(14 with a NaN/inf position"):
+        index_log(write_messages_mcap(tmp_path / "tf_nan.mcap", msgs))
