@@ -53,6 +53,7 @@ def evaluate_table(table: pa.Table, threshold_m: float = 10.0, thresholds_m=SWEE
     except (KeyError, ValueError):
         raise InputError(f"{where}: no map keyframe count in the file metadata; re-run `modalink localize`") from None
     a = query_arrays(table)
+    _check_estimate_is_first_match(a, where)
     if not np.isfinite(a["nearest"]).any():
         raise InputError(f"{where}: no query has ground truth in the map's world frame; nothing to evaluate "
                          "(the query drive needs poses in the map's frame)")
@@ -73,6 +74,20 @@ def evaluate_table(table: pa.Table, threshold_m: float = 10.0, thresholds_m=SWEE
     if prior is not None:
         out["gnss_prior"] = prior
     return out
+
+
+def _check_estimate_is_first_match(a: dict[str, np.ndarray], where: str) -> None:
+    """Refuse a table whose estimate (x, y, z) is not its first ranked match: recall is counted from the
+    ranking, exports write the estimate, so an edited file would make them disagree."""
+    if not len(a["est"]) or a["topk"].shape[1] == 0:
+        return
+    off = np.abs(a["est"] - a["topk"][:, 0, :])
+    with np.errstate(invalid="ignore"):
+        bad = ~(off <= 1e-6 * np.maximum(1.0, np.abs(a["est"]))).all(axis=1)
+    if bad.any():
+        i = int(np.flatnonzero(bad)[0])
+        raise InputError(f"{where}: row {i} (and {int(bad.sum()) - 1} more): the estimate x, y, z is not the first "
+                         "ranked match's position; the file was edited: re-run `modalink localize`")
 
 
 def _per_protocol(a: dict[str, np.ndarray], map_n: int, threshold_m: float, thresholds_m, table: pa.Table | None = None,

@@ -42,6 +42,11 @@ def read_poses(path: Path) -> pa.Table:
     missing = [c for c in REQUIRED_COLS if c not in table.column_names]
     if missing:
         raise InputError(f"{path}: poses file lacks columns {', '.join(missing)}; re-run `modalink localize`")
+    for f in table.schema:
+        if f.name in POSES_SCHEMA.names and not f.type.equals(POSES_SCHEMA.field(f.name).type) \
+                and not pa.types.is_null(f.type):  # an all-null optional column may be written untyped
+            raise InputError(f"{path}: column {f.name} is {f.type}, the poses contract has "
+                             f"{POSES_SCHEMA.field(f.name).type}; the file was not written by `modalink localize`")
     return table
 
 

@@ -50,3 +50,25 @@ def test_evaluate_counts_off_map_queries_as_wrong_and_skips_old_files():
     pr = evaluate_table(make_table(right_first, map_keyframes=100))["protocols"]["revisit"]["precision"]
     assert pr["ap"] == pytest.approx(1 / 3) and pr["recall_at_p99"] == pytest.approx(1 / 3)
     assert "precision" not in evaluate_table(make_table(HAND_MADE, map_keyframes=100))["protocols"]["revisit"]
+
+
+def test_an_edited_estimate_or_a_retyped_column_is_refused(tmp_path):
+    import pyarrow as pa
+    import pyarrow.compute as pc
+    import pyarrow.parquet as pq
+
+    from schemas.errors import InputError
+    from stages.evaluate.api import EvaluatePaths, evaluate
+    from stages.localize.poses_io import write_poses
+
+    table = make_table(HAND_MADE, map_keyframes=100)
+    shifted = table.set_column(table.column_names.index("x"), "x", pc.add(table["x"], 1000.0))
+    write_poses(shifted, tmp_path / "shifted.parquet")
+    with pytest.raises(InputError, match=r"shifted.parquet: row 0 \(and 4 more\): the estimate x, y, z is not the first "
+                                         r"ranked match's position; the file was edited"):
+        evaluate(EvaluatePaths(tmp_path / "shifted.parquet", tmp_path / "ev"))
+    i = table.column_names.index("error_m")
+    retyped = table.set_column(i, pa.field("error_m", pa.string()), pa.array(["a"] * table.num_rows))
+    pq.write_table(retyped.replace_schema_metadata(table.schema.metadata), tmp_path / "retyped.parquet")
+    with pytest.raises(InputError, match=r"retyped.parquet: column error_m is string, the poses contract has double"):
+        evaluate(EvaluatePaths(tmp_path / "retyped.parquet", tmp_path / "ev"))
