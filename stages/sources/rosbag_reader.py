@@ -52,6 +52,12 @@ def bag_errors() -> tuple[type[BaseException], ...]:
     return errors + (apsw.Error,)
 
 
+def _one_line(exc: Exception, limit: int = 200) -> str:
+    """An exception's text on one line (a YAML parser's message spans several, with a caret line)."""
+    text = " ".join(str(exc).split())
+    return text if len(text) <= limit else text[:limit - 3] + "..."
+
+
 class RosbagDriveLog(ClosingReader):
     """A ROS 1 bag file or a ROS 2 bag directory (a context manager); a ref's handle is its position in its topic."""
 
@@ -73,7 +79,7 @@ class RosbagDriveLog(ClosingReader):
             self._reader = AnyReader([self.path], default_typestore=store)
             self._reader.open()
         except bag_errors() as exc:
-            raise InputError(f"{self.name}: cannot read this {kind} ({exc}); the file is corrupt or not a "
+            raise InputError(f"{self.name}: cannot read this {kind} ({_one_line(exc)}); the file is corrupt or not a "
                              f"{kind}: re-record it, or repair it with `rosbag reindex` (ROS 1) / "
                              "`ros2 bag reindex` (ROS 2)") from None
         self._bytes = 0
@@ -88,7 +94,7 @@ class RosbagDriveLog(ClosingReader):
                 self._bytes += len(raw)
                 yield conn, t, raw
         except bag_errors() as exc:
-            raise InputError(f"{self.name}: error while reading messages ({type(exc).__name__}: {exc}); "
+            raise InputError(f"{self.name}: error while reading messages ({type(exc).__name__}: {_one_line(exc)}); "
                              "the bag is corrupt or truncated: re-record or reindex it") from None
 
     def _deserialize(self, raw: bytes, conn, stamp: int):
@@ -96,7 +102,7 @@ class RosbagDriveLog(ClosingReader):
             return self._reader.deserialize(raw, conn.msgtype)
         except bag_errors() as exc:
             raise InputError(f"{self.name}: cannot deserialise {conn.msgtype} on {conn.topic} at {stamp} ns "
-                             f"({exc}); the message is corrupt") from None
+                             f"({_one_line(exc)}); the message is corrupt") from None
 
     def topics(self, spans: bool = True) -> list[TopicInfo]:
         """Topics with types and counts; ``spans`` also reads every message's time for first/last/rate."""

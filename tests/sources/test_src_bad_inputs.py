@@ -237,3 +237,14 @@ def test_a_pose_topic_with_no_usable_pose_says_so(tmp_path):
     with pytest.raises(InputError, match=r"^tf_nan.mcap: pose topic /odom has 14 message\(s\) but no usable pose "
                                          r"\(14 with a NaN/inf position"):
         index_log(write_messages_mcap(tmp_path / "tf_nan.mcap", msgs))
+
+
+def test_a_garbled_ros2_metadata_file_is_one_line(tmp_path):
+    from fixtures_logs import write_ros2_bag_drive
+
+    bag = write_ros2_bag_drive(tmp_path / "bag", n_frames=4)
+    (bag / "metadata.yaml").write_text("rosbag2_bagfile_information: [[[ :\n  - x\n")
+    with pytest.raises(InputError) as exc:
+        open_log(bag)
+    line = str(exc.value)
+    assert "\n" not in line and line.startswith("bag: cannot read this ROS 2 bag (") and "re-record it" in line
