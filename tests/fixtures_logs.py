@@ -89,6 +89,12 @@ def image_msg(store, ros1: bool, stamp_ns: int, rgb: np.ndarray, encoding: str =
         px = np.concatenate([rgb[:, :, ::-1], np.full((h, w, 1), 255, np.uint8)], axis=2)
     elif encoding == "mono8":
         px = rgb[:, :, :1]
+    elif encoding.startswith("bayer_"):  # each pixel keeps the one colour its filter passes
+        pattern = encoding[len("bayer_"):len("bayer_") + 4]
+        px = np.zeros((h, w, 1), np.uint8)
+        for k, c in enumerate(pattern):
+            r, col = divmod(k, 2)
+            px[r::2, col::2, 0] = rgb[r::2, col::2, "rgb".index(c)]
     else:
         px = rgb
     rows = px.reshape(h, -1)

@@ -21,7 +21,15 @@ IMAGE_ENCODINGS: dict[str, tuple[int, str]] = {
     "rgba8": (4, "rgba"),
     "bgra8": (4, "bgra"),
     "mono8": (1, "mono"),
+    # raw colour-filter mosaics (camera drivers' unprocessed output), demosaiced with OpenCV
+    "bayer_rggb8": (1, "bayer_rggb"),
+    "bayer_bggr8": (1, "bayer_bggr"),
+    "bayer_gbrg8": (1, "bayer_gbrg"),
+    "bayer_grbg8": (1, "bayer_grbg"),
 }
+# OpenCV names a Bayer pattern by the second row's second and third pixels, so ROS rggb is its "BG"
+_BAYER_TO_RGB = {"bayer_rggb": "COLOR_BayerBG2RGB", "bayer_bggr": "COLOR_BayerRG2RGB",
+                 "bayer_gbrg": "COLOR_BayerGR2RGB", "bayer_grbg": "COLOR_BayerGB2RGB"}
 
 # the image type decoded with cv2 (jpeg / png) instead of from raw pixels
 COMPRESSED_IMAGE = "sensor_msgs/msg/CompressedImage"
@@ -140,6 +148,10 @@ def decode_image(msg, topic: str = "", stamp_ns: int = 0) -> np.ndarray:
         return np.ascontiguousarray(view[:, :, :3])
     if order == "bgra":
         return np.ascontiguousarray(view[:, :, 2::-1])
+    if order in _BAYER_TO_RGB:
+        import cv2
+
+        return cv2.cvtColor(np.ascontiguousarray(view[:, :, 0]), getattr(cv2, _BAYER_TO_RGB[order]))
     return np.ascontiguousarray(np.repeat(view, 3, axis=2))
 
 

@@ -40,8 +40,8 @@ def test_image_short_data_names_topic_and_stamp():
 
 def test_unknown_encoding_lists_supported():
     msg = image_msg(ROS2, False, 0, expected_image(0, 4, 2), "rgb8")
-    msg.encoding = "bayer_rggb8"
-    with pytest.raises(InputError, match=r"unsupported image encoding 'bayer_rggb8'; supported: rgb8, bgr8, rgba8, bgra8, mono8"):
+    msg.encoding = "16UC1"
+    with pytest.raises(InputError, match=r"unsupported image encoding '16UC1'; supported: rgb8, bgr8, rgba8, bgra8, mono8"):
         dec.decode_image(msg, "/cam", 5)
 
 
@@ -145,3 +145,12 @@ def test_local_enu_from_fixes():
     np.testing.assert_allclose(enu[0], 0, atol=1e-9)
     assert abs(enu[1, 1] - 111.25) < 0.1 and abs(enu[1, 0]) < 1e-3
     assert abs(enu[2, 0] - 73.18) < 0.1 and abs(enu[2, 2] - 1.0) < 1e-3
+
+
+@pytest.mark.parametrize("encoding", ["bayer_rggb8", "bayer_bggr8", "bayer_gbrg8", "bayer_grbg8"])
+def test_bayer_mosaics_demosaic_to_their_colour(encoding):
+    rgb = np.zeros((8, 10, 3), np.uint8)
+    rgb[:] = (200, 100, 30)  # a flat colour: every demosaicing method returns it away from the border
+    out = dec.decode_image(image_msg(ROS2, False, 0, rgb, encoding, pad=3), "/cam", 0)
+    assert out.shape == (8, 10, 3)
+    np.testing.assert_array_equal(out[2:-2, 2:-2], rgb[2:-2, 2:-2])
