@@ -21,6 +21,28 @@ from stages.sources.stamp_order import keep_in_order
 from stages.sources.tf_tree import TfBuffer
 
 
+MAX_POSE_SPEED_MPS = 200.0  # faster than any road vehicle: between two samples, a broken pose, not motion
+MIN_POSE_JUMP_M = 50.0  # ... over at least this distance (a few samples' jitter at a high rate is not a jump)
+
+
+def _refuse_teleports(stamps_ns: np.ndarray, T: np.ndarray, where: str) -> None:
+    """Refuse a trajectory that jumps: travelled distance (keyframes, every metre after) would be wrong.
+
+    Raises:
+        InputError: two consecutive samples more than MIN_POSE_JUMP_M apart at over MAX_POSE_SPEED_MPS.
+    """
+    if len(stamps_ns) < 2:
+        return
+    step = np.linalg.norm(np.diff(T[:, :3, 3], axis=0), axis=1)
+    dt = np.maximum(np.diff(stamps_ns).astype(np.float64) * 1e-9, 1e-9)
+    bad = (step > MIN_POSE_JUMP_M) & (step / dt > MAX_POSE_SPEED_MPS)
+    if bad.any():
+        i = int(np.flatnonzero(bad)[0])
+        raise InputError(f"{where}: the pose jumps {step[i]:.4g} m in {dt[i]:.3f} s at stamp {int(stamps_ns[i + 1])} ns "
+                         f"({int(bad.sum())} such jump(s)); the pose source is broken there (a reset or a corrupt "
+                         "sample): re-record it or choose another with --pose-topic")
+
+
 class IndexBuilder:
     """Collects one index pass; ``finish()`` returns the DriveIndex."""
 
@@ -206,6 +228,7 @@ class IndexBuilder:
             self.warnings.append(f"{source}: {int((~finite).sum())} pose(s) with NaN dropped")
         st, T = st[finite], T[finite]
         keep = keep_in_order(st, source, self.stamp_policy, self.skipped, self.warnings, "pose", what="pose")
+        _refuse_teleports(st[keep], T[keep], f"{self.log_name}: {source}")
         return PoseSamples(stamps_ns=st[keep], T_world_body=T[keep], world_frame=world, body_frame=body,
                            source=source)
 

@@ -248,3 +248,20 @@ def test_a_garbled_ros2_metadata_file_is_one_line(tmp_path):
         open_log(bag)
     line = str(exc.value)
     assert "\n" not in line and line.startswith("bag: cannot read this ROS 2 bag (") and "re-record it" in line
+
+
+def test_a_pose_that_jumps_is_refused_naming_where(tmp_path):
+    import dataclasses as dc
+
+    odom = iter(range(10**6))
+
+    def far(m):
+        if next(odom) != 6:
+            return m
+        p = m.pose.pose
+        return dc.replace(m, pose=dc.replace(m.pose, pose=dc.replace(p, position=dc.replace(p.position, x=1e12))))
+
+    msgs = [(t, mt, s, far(m) if t == "/odom" else m) for t, mt, s, m in drive_messages(n_frames=6)]
+    with pytest.raises(InputError, match=r"^jump.mcap: /odom: the pose jumps 1e\+12 m in 0.050 s at stamp \d+ ns "
+                                         r"\(2 such jump\(s\)\); the pose source is broken there"):
+        index_log(write_messages_mcap(tmp_path / "jump.mcap", msgs))
