@@ -2,9 +2,11 @@
 
 Layout: ``<date>/<date>_drive_NNNN_sync/{image_02,velodyne_points,oxts}/{data/*, timestamps.txt}`` with
 ``calib_cam_to_cam.txt``, ``calib_velo_to_cam.txt``, ``calib_imu_to_velo.txt`` in the date folder (or the
-drive folder). Line k of a ``timestamps.txt`` belongs to the k-th file of ``data/`` (sorted by name), so a
-copy that keeps only some frames (e.g. every second one) reads correctly; the frame number in the file
-name is kept in each ref's handle.
+drive folder). Data files are named by frame number; line k of a ``timestamps.txt`` belongs to the k-th
+file of ``data/`` in frame-number order, so a full drive (frames 0..N-1, N lines) and a copy that keeps
+only some frames and their lines (e.g. every second one) both read correctly; the frame number is kept in
+each ref's handle. In a synced drive (any folder not named ``*_extract``) image_02, velodyne_points and
+oxts must hold the same frame numbers; a file set that differs is refused, never paired by position.
 
 Frames: T_cam2_velo = [I | t2] · R_rect_00 · T_cam0_velo, where P_rect_02 = K2 [I | t2] (t2 = K2⁻¹ P[:, 3],
 the offset of rectified camera 2 from rectified camera 0). Then K2 · (T_cam2_velo X) reproduces the
@@ -15,6 +17,7 @@ first oxts pose, as T_world_imu.
 from __future__ import annotations
 
 import math
+import re
 from pathlib import Path
 from typing import Iterator, NamedTuple
 
@@ -49,6 +52,65 @@ def read_calib_file(path: Path) -> dict[str, np.ndarray]:
         except ValueError:
             continue
     return out
+
+
+def few(numbers: list[int], k: int = 5) -> str:
+    """The first ``k`` numbers and the count, for an error line: ``'72, 74 (2 in all)'``."""
+    head = ", ".join(str(n) for n in numbers[:k])
+    return f"{head}{', ...' if len(numbers) > k else ''} ({len(numbers)} in all)"
+
+
+def numbered_files(data_dir: Path, ext: str) -> tuple[list[int], list[Path]]:
+    """(frame numbers, files) of ``data_dir/*.ext`` in frame-number order.
+
+    Raises:
+        InputError: a file name is not a frame number, or two files are the same frame.
+    """
+    by_number: dict[int, Path] = {}
+    for f in data_dir.glob(f"*.{ext}"):
+        if not re.fullmatch(r"[0-9]+", f.stem):
+            raise InputError(f"{f}: not a KITTI frame file; KITTI names each data file by its frame number "
+                             f"(e.g. 0000000042.{ext}): rename or remove it")
+        n = int(f.stem)
+        if n in by_number:
+            raise InputError(f"{data_dir}: {by_number[n].name} and {f.name} are both frame {n}; keep one of them")
+        by_number[n] = f
+    numbers = sorted(by_number)
+    return numbers, [by_number[n] for n in numbers]
+
+
+def check_stamp_lines(sensor_dir: Path, numbers: list[int], n_lines: int) -> None:
+    """One timestamp line per data file, or an error naming the frames without a file or without a line."""
+    if len(numbers) == n_lines:
+        return
+    missing = sorted(set(range(n_lines)) - set(numbers))
+    past = [n for n in numbers if n >= n_lines]
+    detail = ""
+    if missing and not past:
+        detail = f": no file for frame(s) {few(missing)}"
+    elif past and not missing:
+        detail = f": frame(s) {few(past)} have no timestamp line"
+    raise InputError(f"{sensor_dir}: {len(numbers)} data file(s) but {n_lines} timestamp line(s){detail}; KITTI "
+                     "numbers frames by their timestamps.txt line (a copy that keeps some frames keeps one line per "
+                     "kept file, in order): restore the missing files or lines")
+
+
+def check_same_frames(drive: Path, frames: dict[str, list[int]]) -> None:
+    """In a synced drive every sensor folder holds the same frame numbers (checked against the first one).
+
+    Raises:
+        InputError: naming both folders and the first frame numbers only one of them has, with counts.
+    """
+    (ref, ref_numbers), *others = frames.items()
+    for sub, numbers in others:
+        only_ref = sorted(set(ref_numbers) - set(numbers))
+        only_sub = sorted(set(numbers) - set(ref_numbers))
+        if only_ref or only_sub:
+            parts = [f"frame(s) {few(nums)} only in {name}/data"
+                     for name, nums in ((ref, only_ref), (sub, only_sub)) if nums]
+            raise InputError(f"{drive}: {ref} and {sub} hold different frames: {'; '.join(parts)}; a synced KITTI "
+                             "drive has each frame in every sensor folder (frames are paired by number): restore or "
+                             "remove files so the frame numbers match")
 
 
 def parse_timestamps(path: Path) -> np.ndarray:
@@ -122,29 +184,35 @@ class KittiDriveLog(ClosingReader):
         self._bytes = 0
 
     def _sensor(self, sub: str, ext: str, required: bool = True) -> tuple[list[Path], np.ndarray] | None:
+        """(files in frame-number order, their stamps) of one sensor folder; None if it is absent and optional."""
         d = self.path / sub
         if not d.is_dir():
             if required:
                 raise InputError(f"{self.path}: KITTI folder has no {sub}/ (needs {', '.join(SENSOR_DIRS)})")
             return None
-        files = sorted((d / "data").glob(f"*.{ext}"))
+        numbers, files = numbered_files(d / "data", ext)
+        stamps = self._stamps(d)
+        check_stamp_lines(d, numbers, len(stamps))
+        return files, stamps
+
+    def _stamps(self, d: Path) -> np.ndarray:
+        """A sensor folder's stamps: timestamps.txt, else the middle of each sweep (timestamps_start/_end)."""
         ts_path = d / "timestamps.txt"
         start, end = d / "timestamps_start.txt", d / "timestamps_end.txt"
         if ts_path.is_file():
-            stamps = parse_timestamps(ts_path)
             self._bytes += ts_path.stat().st_size
-        elif start.is_file() and end.is_file():
-            # a scan's stamp is the middle of its sweep
+            return parse_timestamps(ts_path)
+        if start.is_file() and end.is_file():
             a, b = parse_timestamps(start), parse_timestamps(end)
             if a.shape != b.shape:
                 raise InputError(f"{d}: timestamps_start.txt and timestamps_end.txt have {a.size} and {b.size} lines")
-            stamps = a + (b - a) // 2
-        else:
-            raise InputError(f"{d}: timestamps.txt missing; KITTI raw needs one stamp line per data file")
-        if len(files) != len(stamps):
-            raise InputError(f"{d}: {len(files)} data file(s) but {len(stamps)} timestamp line(s); "
-                             "line k of timestamps.txt must belong to the k-th data file")
-        return files, stamps
+            return a + (b - a) // 2
+        raise InputError(f"{d}: timestamps.txt missing; KITTI raw needs one stamp line per data file")
+
+    def _check_frames(self, sensors: dict[str, list[Path]]) -> None:
+        """Refuse a synced drive whose sensor folders hold different frame numbers."""
+        if not self.path.name.endswith("_extract"):
+            check_same_frames(self.path, {sub: [int(f.stem) for f in files] for sub, files in sensors.items()})
 
     def topics(self) -> list[TopicInfo]:
         """The three sensors as pseudo-topics with counts and spans."""
@@ -179,6 +247,12 @@ class KittiDriveLog(ClosingReader):
             lid_files, lid_st = self._sensor("velodyne_points", "bin")
             lidar = self._refs("velodyne_points", lid_files, lid_st, skipped, warnings, policy)
         ox = self._sensor("oxts", "txt", required=need_lidar)
+        sensors = {"image_02": cam_files}
+        if need_lidar:
+            sensors["velodyne_points"] = lid_files
+        if ox is not None:
+            sensors["oxts"] = ox[0]
+        self._check_frames(sensors)
         poses = gnss = None
         if ox is not None:
             ox_files, ox_st = ox

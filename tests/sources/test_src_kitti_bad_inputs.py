@@ -1,0 +1,105 @@
+"""Bad KITTI raw folders (synthetic, written here; one on a copy of the real drive): one clear refusal each,
+never a silent wrong pairing or an internal error."""
+from __future__ import annotations
+
+import shutil
+
+import pytest
+
+from schemas.errors import InputError
+from stages.sources.kitti_reader import parse_timestamps
+from stages.sources.open import open_log
+from tests.kitti_folder import stamp_line, write_drive, write_frame
+
+
+def _numbers(refs) -> list[int]:
+    return [r.handle.number for r in refs]
+
+
+def test_frames_pair_by_number_in_a_full_drive_and_a_reduced_copy(tmp_path):
+    for frames in (range(6), range(0, 12, 2)):
+        drive = write_drive(tmp_path / str(len(frames) * frames.step), frames=frames)
+        idx = open_log(drive).index(None)
+        assert _numbers(idx.camera) == _numbers(idx.lidar) == list(frames)
+        cam = parse_timestamps(drive / "image_02" / "timestamps.txt")
+        lid = parse_timestamps(drive / "velodyne_points" / "timestamps.txt")
+        assert [r.stamp_ns for r in idx.camera] == cam.tolist() and [r.stamp_ns for r in idx.lidar] == lid.tolist()
+        # the image and the scan of one frame number are 4 ms apart: the same frame
+        assert {c.stamp_ns - s.stamp_ns for c, s in zip(idx.camera, idx.lidar)} == {4_000_000}
+        assert idx.poses.stamps_ns.size == len(frames)
+
+
+def test_image_gap_with_an_extra_frame_is_refused_not_shifted(tmp_path):
+    drive = write_drive(tmp_path, frames=range(10))
+    data = drive / "image_02" / "data"
+    (data / "0000000004.png").unlink()
+    (data / "0000000005.png").unlink()
+    write_frame(data / "0000000010.png", 10)
+    write_frame(data / "0000000011.png", 11)
+    with pytest.raises(InputError, match=r"^\S+2011_09_26_drive_0001_sync: image_02 and velodyne_points hold different "
+                                         r"frames: frame\(s\) 10, 11 \(2 in all\) only in image_02/data; frame\(s\) 4, 5 "
+                                         r"\(2 in all\) only in velodyne_points/data; a synced KITTI drive has each frame "
+                                         r"in every sensor folder \(frames are paired by number\): restore or remove "
+                                         r"files so the frame numbers match$"):
+        open_log(drive).index(None)
+
+
+def test_oxts_frames_are_checked_in_a_camera_only_read(tmp_path):
+    drive = write_drive(tmp_path, frames=range(8))
+    (drive / "oxts" / "data" / "0000000003.txt").rename(drive / "oxts" / "data" / "0000000008.txt")
+    with pytest.raises(InputError, match=r"image_02 and oxts hold different frames: frame\(s\) 3 \(1 in all\) only in "
+                                         r"image_02/data; frame\(s\) 8 \(1 in all\) only in oxts/data;"):
+        open_log(drive).index(None, need_lidar=False)
+
+
+def test_an_extract_drive_numbers_each_sensor_on_its_own(tmp_path):
+    drive = write_drive(tmp_path, frames=range(6), name="2011_09_26_drive_0001_extract")
+    shutil.rmtree(drive / "oxts")
+    (drive / "oxts" / "data").mkdir(parents=True)
+    (drive / "oxts" / "timestamps.txt").write_text("".join(stamp_line(k / 10, 0.0) for k in range(51)))
+    for k in range(51):
+        write_frame(drive / "oxts" / "data" / f"{k:010d}.txt", k / 10)
+    idx = open_log(drive).index(None)
+    assert _numbers(idx.camera) == _numbers(idx.lidar) == list(range(6)) and idx.poses.stamps_ns.size == 51
+
+
+@pytest.mark.parametrize("frames, lines, detail", [
+    (list(range(7)) + [8], range(9), r": no file for frame\(s\) 7 \(1 in all\)"),
+    (range(10), range(9), r": frame\(s\) 9 \(1 in all\) have no timestamp line"),
+    ([0, 2, 4, 6], [0, 2, 4], ""),
+])
+def test_files_without_a_stamp_line_or_lines_without_a_file(tmp_path, frames, lines, detail):
+    drive = write_drive(tmp_path, frames=frames, lines=lines)
+    n, m = len(list(frames)), len(list(lines))
+    with pytest.raises(InputError, match=rf"image_02: {n} data file\(s\) but {m} timestamp line\(s\){detail}; KITTI "
+                                         r"numbers frames by their timestamps.txt line \(a copy that keeps some frames "
+                                         r"keeps one line per kept file, in order\): restore the missing files or lines$"):
+        open_log(drive).index(None)
+
+
+def test_a_file_not_named_by_frame_number(tmp_path):
+    drive = write_drive(tmp_path, frames=range(3))
+    write_frame(drive / "velodyne_points" / "data" / "0000000002 (copy).bin", 2)
+    with pytest.raises(InputError, match=r"0000000002 \(copy\).bin: not a KITTI frame file; KITTI names each data file "
+                                         r"by its frame number \(e.g. 0000000042.bin\): rename or remove it$"):
+        open_log(drive).index(None)
+    (drive / "velodyne_points" / "data" / "0000000002 (copy).bin").rename(drive / "velodyne_points" / "data" / "2.bin")
+    with pytest.raises(InputError, match=r"velodyne_points/data: (0000000002.bin and 2.bin|2.bin and 0000000002.bin) "
+                                         r"are both frame 2; keep one of them$"):
+        open_log(drive).index(None)
+
+
+def test_real_drive_with_a_gap_and_an_extra_image_is_refused(tmp_path, kitti_drive):
+    date = tmp_path / "2011_09_26"
+    shutil.copytree(kitti_drive.parent, date, ignore=shutil.ignore_patterns("*.bin", "*.png"))
+    drive = date / kitti_drive.name
+    for sub, ext in (("image_02", "png"), ("velodyne_points", "bin")):
+        for f in (kitti_drive / sub / "data").glob(f"*.{ext}"):
+            write_frame(drive / sub / "data" / f.name, int(f.stem))  # the index reads names, not pixels
+    data = drive / "image_02" / "data"
+    (data / "0000000072.png").unlink()
+    shutil.copy(data / "0000000142.png", data / "0000000144.png")
+    with pytest.raises(InputError, match=r"image_02 and velodyne_points hold different frames: frame\(s\) 144 \(1 in "
+                                         r"all\) only in image_02/data; frame\(s\) 72 \(1 in all\) only in "
+                                         r"velodyne_points/data;"):
+        open_log(drive).index(None)
