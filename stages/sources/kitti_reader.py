@@ -26,13 +26,16 @@ from scipy.spatial.transform import Rotation
 
 from schemas.errors import CalibrationError, InputError
 from stages.sources.decode import make_T
-from stages.sources.gnss import oxts_fixes
+from stages.sources.gnss import GnssFixes, oxts_fixes
 from stages.sources.records import CameraCalibration, ClosingReader, DriveIndex, PoseSamples, SensorRef, TopicInfo
 from stages.sources.stamp_order import keep_in_order
 
 SENSOR_DIRS = ("image_02", "velodyne_points", "oxts")
 CALIB_FILES = ("calib_cam_to_cam.txt", "calib_velo_to_cam.txt", "calib_imu_to_velo.txt")
 EARTH_RADIUS_M = 6378137.0
+OXTS_FIELDS = ("lat", "lon", "alt", "roll", "pitch", "yaw", "vn", "ve", "vf", "vl", "vu", "ax", "ay", "az", "af", "al",
+               "au", "wx", "wy", "wz", "wf", "wl", "wu", "pos_accuracy", "vel_accuracy", "navstat", "numsats",
+               "posmode", "velmode", "orimode")
 
 
 def is_kitti_drive(path: Path) -> bool:
@@ -120,6 +123,29 @@ def parse_timestamps(path: Path) -> np.ndarray:
         return np.array([np.datetime64(ln.replace(" ", "T"), "ns").astype(np.int64) for ln in lines], dtype=np.int64)
     except ValueError as exc:
         raise InputError(f"{path}: unreadable timestamp ({exc}); expected 'YYYY-MM-DD HH:MM:SS.nnnnnnnnn' lines") from None
+
+
+def parse_oxts_record(path: Path, text: str) -> list[float]:
+    """The 30 numbers of one KITTI oxts record (oxts/dataformat.txt); lat..yaw must be finite.
+
+    Raises:
+        InputError: another count of values, or a value that is not a number, named by line and field.
+    """
+    tokens = [(ln, tok) for ln, line in enumerate(text.splitlines(), 1) for tok in line.split()]
+    fix = "restore the file from the KITTI download (one line of 30 numbers, see oxts/dataformat.txt)"
+    if len(tokens) != len(OXTS_FIELDS):
+        raise InputError(f"{path}: oxts record has {len(tokens)} values, expected {len(OXTS_FIELDS)}; {fix}")
+    values = []
+    for i, (ln, tok) in enumerate(tokens):
+        try:
+            values.append(float(tok))
+        except ValueError:
+            raise InputError(f"{path}: line {ln}, value {i + 1} ({OXTS_FIELDS[i]}) is {tok!r}, not a number; "
+                             f"{fix}") from None
+        if i < 6 and not math.isfinite(values[-1]):
+            raise InputError(f"{path}: line {ln}, value {i + 1} ({OXTS_FIELDS[i]}) is {tok!r}; the pose needs "
+                             f"finite lat, lon, alt, roll, pitch, yaw: {fix}")
+    return values
 
 
 def oxts_to_poses(oxts: np.ndarray) -> np.ndarray:
@@ -255,23 +281,7 @@ class KittiDriveLog(ClosingReader):
         self._check_frames(sensors)
         poses = gnss = None
         if ox is not None:
-            ox_files, ox_st = ox
-            rows = []
-            for f in ox_files:
-                txt = f.read_text()
-                self._bytes += len(txt)
-                vals = txt.split()
-                if len(vals) < 6:
-                    raise InputError(f"{f}: oxts record has {len(vals)} values, expected 30")
-                rows.append([float(v) for v in vals])
-            T = oxts_to_poses(np.asarray([r[:6] for r in rows]))
-            keep = keep_in_order(ox_st, "oxts/timestamps.txt", policy, skipped, warnings, "pose", what="record")
-            st, T = ox_st[keep], T[keep]
-            poses = PoseSamples(stamps_ns=st[keep], T_world_body=T[keep], world_frame="kitti_oxts_first",
-                                body_frame="imu", source="oxts")
-            gnss = oxts_fixes(ox_st, rows)
-            if gnss.warning():
-                warnings.append(gnss.warning())
+            poses, gnss = self._poses(*ox, policy, skipped, warnings)
         calib_dir = self.path.parent if (self.path.parent / CALIB_FILES[0]).is_file() else self.path
         calib, T_cam2_velo, T_velo_imu = kitti_calibration(calib_dir)
         T_body_cam = np.linalg.inv(T_cam2_velo @ T_velo_imu)  # T_imu_cam2
@@ -282,6 +292,23 @@ class KittiDriveLog(ClosingReader):
             # the calibration files are there either way: a camera-only read (localize) crops like ingest
             T_cam_lidar=T_cam2_velo, skipped=skipped, warnings=warnings,
             calibration_source="calib_cam_to_cam.txt + calib_velo_to_cam.txt + calib_imu_to_velo.txt", gnss=gnss)
+
+    def _poses(self, files: list[Path], stamps: np.ndarray, policy: str, skipped: dict,
+               warnings: list) -> tuple[PoseSamples, GnssFixes]:
+        """The oxts trajectory (T_world_imu, in stamp order under the stamp rule) and its GNSS fixes."""
+        rows = []
+        for f in files:
+            txt = f.read_text()
+            self._bytes += len(txt)
+            rows.append(parse_oxts_record(f, txt))
+        T = oxts_to_poses(np.asarray([r[:6] for r in rows]))
+        keep = keep_in_order(stamps, "oxts/timestamps.txt", policy, skipped, warnings, "pose", what="record")
+        poses = PoseSamples(stamps_ns=stamps[keep], T_world_body=T[keep], world_frame="kitti_oxts_first",
+                            body_frame="imu", source="oxts")
+        gnss = oxts_fixes(stamps, rows)
+        if gnss.warning():
+            warnings.append(gnss.warning())
+        return poses, gnss
 
     def read_images(self, refs: list[SensorRef]) -> Iterator[tuple[SensorRef, np.ndarray]]:
         """Yield ``(ref, rgb)`` (H, W, 3) uint8 from the PNGs."""

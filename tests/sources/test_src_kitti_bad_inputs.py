@@ -103,3 +103,56 @@ def test_real_drive_with_a_gap_and_an_extra_image_is_refused(tmp_path, kitti_dri
                                          r"all\) only in image_02/data; frame\(s\) 72 \(1 in all\) only in "
                                          r"velodyne_points/data;"):
         open_log(drive).index(None)
+
+
+def _cut_oxts(drive, frame: int, text: str):
+    path = drive / "oxts" / "data" / f"{frame:010d}.txt"
+    path.write_text(text)
+    return path
+
+
+@pytest.mark.parametrize("keep", [0, 10, 29])
+def test_an_oxts_record_of_other_than_30_values_is_refused(tmp_path, keep):
+    drive = write_drive(tmp_path, frames=range(4))
+    values = (drive / "oxts" / "data" / "0000000002.txt").read_text().split()
+    _cut_oxts(drive, 2, " ".join(values[:keep]) + "\n")
+    with pytest.raises(InputError, match=rf"oxts/data/0000000002.txt: oxts record has {keep} values, expected 30; "
+                                         r"restore the file from the KITTI download \(one line of 30 numbers, see "
+                                         r"oxts/dataformat.txt\)$"):
+        open_log(drive).index(None)
+
+
+@pytest.mark.parametrize("field, token, why", [(0, "abc", "not a number"), (5, "nan", "the pose needs finite"),
+                                               (26, "8x", "not a number")])
+def test_an_oxts_value_that_is_no_number_names_line_and_field(tmp_path, field, token, why):
+    from stages.sources.kitti_reader import OXTS_FIELDS
+
+    drive = write_drive(tmp_path, frames=range(4))
+    values = (drive / "oxts" / "data" / "0000000001.txt").read_text().split()
+    values[field] = token
+    _cut_oxts(drive, 1, " ".join(values) + "\n")
+    with pytest.raises(InputError, match=rf"oxts/data/0000000001.txt: line 1, value {field + 1} \({OXTS_FIELDS[field]}\) "
+                                         rf"is '{token}'[,;] {why}"):
+        open_log(drive).index(None)
+
+
+def test_bad_oxts_exits_2_in_inspect_and_ingest(tmp_path, run_cli):
+    drive = write_drive(tmp_path, frames=range(4))
+    _cut_oxts(drive, 3, "abc " + " ".join(["0.5"] * 29))
+    for cmd in ("inspect", "ingest"):
+        code, _out, err = run_cli(cmd, drive)
+        assert code == 2, err
+        assert err.strip().splitlines()[-1].endswith("oxts/data/0000000003.txt: line 1, value 1 (lat) is 'abc', not a "
+                                                     "number; restore the file from the KITTI download (one line of 30 "
+                                                     "numbers, see oxts/dataformat.txt)")
+
+
+def test_a_duplicate_oxts_stamp_drops_that_record(tmp_path):
+    drive = write_drive(tmp_path, frames=range(5))
+    ts = drive / "oxts" / "timestamps.txt"
+    lines = ts.read_text().splitlines()
+    ts.write_text("\n".join(lines[:3] + [lines[2]] + lines[4:]) + "\n")
+    idx = open_log(drive).index(None)
+    kept = parse_timestamps(ts)[[0, 1, 2, 4]]
+    assert idx.poses.stamps_ns.tolist() == kept.tolist() and idx.poses.T_world_body.shape == (4, 4, 4)
+    assert idx.skipped == {"pose_duplicate_stamp": 1}
