@@ -43,9 +43,10 @@ def is_kitti_drive(path: Path) -> bool:
     return path.is_dir() and sum((path / d).is_dir() for d in SENSOR_DIRS) >= 2
 
 
-def read_calib_file(path: Path) -> dict[str, np.ndarray]:
-    """'key: v1 v2 ...' lines -> {key: float array}; non-numeric lines (calib_time) are skipped."""
-    out = {}
+def read_calib_file(path: Path) -> dict[str, np.ndarray | None]:
+    """'key: v1 v2 ...' lines -> {key: float array}; a key whose values are not all numbers (calib_time) maps
+    to None."""
+    out: dict[str, np.ndarray | None] = {}
     for line in path.read_text().splitlines():
         if ":" not in line:
             continue
@@ -53,8 +54,76 @@ def read_calib_file(path: Path) -> dict[str, np.ndarray]:
         try:
             out[key.strip()] = np.array([float(x) for x in val.split()], dtype=np.float64)
         except ValueError:
-            continue
+            out[key.strip()] = None
     return out
+
+
+def calib_entry(calib: dict, path: Path, key: str, size: int) -> np.ndarray:
+    """``key``'s ``size`` finite numbers from a parsed calib file.
+
+    Raises:
+        CalibrationError: the key is absent, not numeric, of another length, or holds NaN/inf.
+    """
+    fix = "restore the file from KITTI's calibration download for this date"
+    v = calib.get(key)
+    if v is None:
+        what = "missing" if key not in calib else "not numeric"
+        raise CalibrationError(f"{path}: {key} {what}; need {size} numbers; {fix}")
+    if v.size != size:
+        raise CalibrationError(f"{path}: {key} has {v.size} values, need {size}; {fix}")
+    if not np.isfinite(v).all():
+        raise CalibrationError(f"{path}: {key} holds NaN or infinite values; {fix}")
+    return v
+
+
+def rotation_entry(calib: dict, path: Path, key: str) -> np.ndarray:
+    """``key`` as a 3x3 rotation (orthonormal within 1e-3, determinant +1).
+
+    Raises:
+        CalibrationError: naming the file and key, with how far the matrix is from a rotation.
+    """
+    R = calib_entry(calib, path, key, 9).reshape(3, 3)
+    err, det = float(np.abs(R @ R.T - np.eye(3)).max()), float(np.linalg.det(R))
+    if err > 1e-3 or det <= 0:
+        raise CalibrationError(f"{path}: {key} is not a rotation matrix (max |R·Rᵀ - I| {err:.3g}, determinant "
+                               f"{det:.3g}); restore the file from KITTI's calibration download for this date")
+    return R
+
+
+def projection_entry(calib: dict, path: Path, key: str) -> np.ndarray:
+    """``key`` as a 3x4 rectified projection P = K [I | t] with an invertible K (fx, fy > 0).
+
+    Raises:
+        CalibrationError: naming the file and key, with fx, fy and K's condition number.
+    """
+    P = calib_entry(calib, path, key, 12).reshape(3, 4)
+    K = P[:, :3]
+    cond = float(np.linalg.cond(K))
+    if not (K[0, 0] > 0 and K[1, 1] > 0 and K[2, 2] > 0 and cond < 1e12):
+        raise CalibrationError(f"{path}: {key} has no usable intrinsics (fx {K[0, 0]:.6g}, fy {K[1, 1]:.6g}, "
+                               f"condition number of its 3x3 part {cond:.3g}; need fx, fy > 0 and an invertible "
+                               "matrix); restore the file from KITTI's calibration download for this date")
+    return P
+
+
+def calib_paths(drive: Path) -> dict[str, Path]:
+    """Each of the three calibration files: in the date folder (the drive's parent), else in the drive folder.
+
+    Raises:
+        CalibrationError: naming only the missing files and the date folder they belong in.
+    """
+    found, missing = {}, []
+    for name in CALIB_FILES:
+        where = [d / name for d in (drive.parent, drive) if (d / name).is_file()]
+        if where:
+            found[name] = where[0]
+        else:
+            missing.append(name)
+    if missing:
+        raise CalibrationError(f"{drive.parent}: KITTI calibration file(s) missing: {', '.join(missing)}; put "
+                               f"{'it' if len(missing) == 1 else 'them'} in this date folder, next to "
+                               f"{drive.name}/ (KITTI ships the calib_*.txt files in each date's <date>_calib.zip)")
+    return found
 
 
 def few(numbers: list[int], k: int = 5) -> str:
@@ -165,28 +234,21 @@ def oxts_to_poses(oxts: np.ndarray) -> np.ndarray:
     return np.linalg.inv(T[0])[None] @ T
 
 
-def kitti_calibration(calib_dir: Path) -> tuple[CameraCalibration, np.ndarray, np.ndarray]:
-    """(camera_02 calibration, T_cam2_velo, T_velo_imu) from the three calib files in ``calib_dir``."""
-    missing = [f for f in CALIB_FILES if not (calib_dir / f).is_file()]
-    if missing:
-        raise CalibrationError(f"{calib_dir}: KITTI calibration file(s) missing: {', '.join(missing)}; "
-                               "put the date folder's calib_*.txt next to the drive folder")
-    c2c = read_calib_file(calib_dir / "calib_cam_to_cam.txt")
-    v2c = read_calib_file(calib_dir / "calib_velo_to_cam.txt")
-    i2v = read_calib_file(calib_dir / "calib_imu_to_velo.txt")
-    try:
-        P2 = c2c["P_rect_02"].reshape(3, 4)
-        R0 = c2c["R_rect_00"].reshape(3, 3)
-        size = c2c["S_rect_02"]
-        T_cam0_velo = make_T(v2c["R"], v2c["T"])
-        T_velo_imu = make_T(i2v["R"], i2v["T"])
-    except (KeyError, ValueError) as exc:
-        raise CalibrationError(f"{calib_dir}: KITTI calibration entry {exc} missing or malformed "
-                               "(need P_rect_02, R_rect_00, S_rect_02, and R/T in the velo and imu files)") from None
+def kitti_calibration(paths: dict[str, Path]) -> tuple[CameraCalibration, np.ndarray, np.ndarray]:
+    """(camera_02 calibration, T_cam2_velo, T_velo_imu) from the three calib files (:func:`calib_paths`)."""
+    c2c_path, v2c_path, i2v_path = (paths[f] for f in CALIB_FILES)
+    c2c, v2c, i2v = read_calib_file(c2c_path), read_calib_file(v2c_path), read_calib_file(i2v_path)
+    P2 = projection_entry(c2c, c2c_path, "P_rect_02")
+    R0 = rotation_entry(c2c, c2c_path, "R_rect_00")
+    size = calib_entry(c2c, c2c_path, "S_rect_02", 2)
+    if not (size >= 1).all():
+        raise CalibrationError(f"{c2c_path}: S_rect_02 is {size[0]:g} x {size[1]:g}; need the image width and "
+                               "height in pixels")
+    T_cam0_velo = make_T(rotation_entry(v2c, v2c_path, "R"), calib_entry(v2c, v2c_path, "T", 3))
+    T_velo_imu = make_T(rotation_entry(i2v, i2v_path, "R"), calib_entry(i2v, i2v_path, "T", 3))
     K = P2[:, :3].copy()
     T_cam2_rect0 = make_T(np.eye(3), np.linalg.solve(K, P2[:, 3]))
-    R_rect = make_T(R0, np.zeros(3))
-    T_cam2_velo = T_cam2_rect0 @ R_rect @ T_cam0_velo
+    T_cam2_velo = T_cam2_rect0 @ make_T(R0, np.zeros(3)) @ T_cam0_velo
     calib = CameraCalibration(K=K, width=int(round(size[0])), height=int(round(size[1])), frame_id="camera_02")
     return calib, T_cam2_velo, T_velo_imu
 
@@ -282,8 +344,7 @@ class KittiDriveLog(ClosingReader):
         poses = gnss = None
         if ox is not None:
             poses, gnss = self._poses(*ox, policy, skipped, warnings)
-        calib_dir = self.path.parent if (self.path.parent / CALIB_FILES[0]).is_file() else self.path
-        calib, T_cam2_velo, T_velo_imu = kitti_calibration(calib_dir)
+        calib, T_cam2_velo, T_velo_imu = kitti_calibration(calib_paths(self.path))
         T_body_cam = np.linalg.inv(T_cam2_velo @ T_velo_imu)  # T_imu_cam2
         return DriveIndex(
             log_path=self.path, drive_id=self.drive_id, camera_topic="image_02",

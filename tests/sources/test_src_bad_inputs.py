@@ -197,9 +197,11 @@ def test_kitti_date_folder_and_missing_calibration(tmp_path, kitti_drive):
         (fake / sub / "timestamps.txt").write_text("2011-01-01 00:00:00.000000000\n")
         (fake / sub / "data" / f"0000000000.{ext}").write_bytes(b"")
     (fake / "oxts" / "data" / "0000000000.txt").write_text(" ".join(["0.5"] * 30))
-    with pytest.raises(CalibrationError, match=r"KITTI calibration file\(s\) missing: calib_cam_to_cam.txt, "
-                                               r"calib_velo_to_cam.txt, calib_imu_to_velo.txt; put the date folder's "
-                                               r"calib_\*.txt next to the drive folder"):
+    with pytest.raises(CalibrationError, match=r"^\S+test_kitti_date_folder_and_mis\d+: KITTI calibration file\(s\) "
+                                               r"missing: calib_cam_to_cam.txt, calib_velo_to_cam.txt, "
+                                               r"calib_imu_to_velo.txt; put them in this date folder, next to "
+                                               r"2011_01_01_drive_0001_sync/ \(KITTI ships the calib_\*.txt files in "
+                                               r"each date's <date>_calib.zip\)$"):
         open_log(fake).index(None)
 
 

@@ -2,14 +2,15 @@
 never a silent wrong pairing or an internal error."""
 from __future__ import annotations
 
+import re
 import shutil
 
 import pytest
 
-from schemas.errors import InputError
+from schemas.errors import CalibrationError, InputError
 from stages.sources.kitti_reader import parse_timestamps
 from stages.sources.open import open_log
-from tests.kitti_folder import stamp_line, write_drive, write_frame
+from tests.kitti_folder import CAM_TO_CAM, IMU_TO_VELO, VELO_TO_CAM, stamp_line, write_calib, write_drive, write_frame
 
 
 def _numbers(refs) -> list[int]:
@@ -156,3 +157,73 @@ def test_a_duplicate_oxts_stamp_drops_that_record(tmp_path):
     kept = parse_timestamps(ts)[[0, 1, 2, 4]]
     assert idx.poses.stamps_ns.tolist() == kept.tolist() and idx.poses.T_world_body.shape == (4, 4, 4)
     assert idx.skipped == {"pose_duplicate_stamp": 1}
+
+
+CALIB_FIX = r"restore the file from KITTI's calibration download for this date$"
+BAD_CALIB = [
+    ("calib_cam_to_cam.txt", CAM_TO_CAM, "P_rect_02", "0 0 0 0 0 0 0 0 0 0 1 0",
+     r"P_rect_02 has no usable intrinsics \(fx 0, fy 0, condition number of its 3x3 part inf; need fx, fy > 0 and an "
+     r"invertible matrix\); "),
+    ("calib_cam_to_cam.txt", CAM_TO_CAM, "P_rect_02", "700 0 600 0 0 700 180 0 700 0 600 0",
+     r"P_rect_02 has no usable intrinsics \(fx 700, fy 700, condition number of its 3x3 part inf; need fx, fy > 0 "
+     r"and an invertible matrix\); "),
+    ("calib_cam_to_cam.txt", CAM_TO_CAM, "P_rect_02", "700 0 600 nan 0 700 180 0 0 0 1 0",
+     r"P_rect_02 holds NaN or infinite values; "),
+    ("calib_cam_to_cam.txt", CAM_TO_CAM, "R_rect_00", "1 0 0 0 1 0 0 0 0",
+     r"R_rect_00 is not a rotation matrix \(max \|R·Rᵀ - I\| 1, determinant 0\); "),
+    ("calib_cam_to_cam.txt", CAM_TO_CAM, "R_rect_00", "1 0 0 0 inf 0 0 0 1", r"R_rect_00 holds NaN or infinite values; "),
+    ("calib_cam_to_cam.txt", CAM_TO_CAM, "S_rect_02", "1242", r"S_rect_02 has 1 values, need 2; "),
+    ("calib_velo_to_cam.txt", VELO_TO_CAM, "R", "0 0 0 0 0 0 0 0 0",
+     r"R is not a rotation matrix \(max \|R·Rᵀ - I\| 1, determinant 0\); "),
+    ("calib_velo_to_cam.txt", VELO_TO_CAM, "T", "0 0 abc", r"T not numeric; need 3 numbers; "),
+    ("calib_imu_to_velo.txt", IMU_TO_VELO, "R", "1 0 0 0 1 0 0 0 -1",
+     r"R is not a rotation matrix \(max \|R·Rᵀ - I\| 0, determinant -1\); "),
+    ("calib_imu_to_velo.txt", IMU_TO_VELO, "R", "nan 0 0 0 1 0 0 0 1", r"R holds NaN or infinite values; "),
+    ("calib_imu_to_velo.txt", IMU_TO_VELO, "T", None, r"T missing; need 3 numbers; "),
+]
+
+
+@pytest.mark.parametrize("need_lidar", [True, False])
+@pytest.mark.parametrize("name, entries, key, value, why", BAD_CALIB)
+def test_unusable_calibration_entries_name_file_and_key(tmp_path, name, entries, key, value, why, need_lidar):
+    drive = write_drive(tmp_path, frames=range(3))
+    bad = {k: v for k, v in entries.items() if k != key or value is not None}
+    if value is not None:
+        bad[key] = value
+    write_calib(drive.parent / name, bad)
+    with pytest.raises(CalibrationError, match=rf"^{re.escape(str(drive.parent / name))}: {why}{CALIB_FIX}"):
+        open_log(drive).index(None, need_lidar=need_lidar)
+
+
+def test_singular_projection_exits_3_in_inspect_ingest_and_localize(tmp_path, run_cli):
+    from tests.index.map_fixtures import workspace_of_drives
+
+    ws = workspace_of_drives(tmp_path / "ws", {"d0": list(range(6))})
+    assert run_cli("build-map", "--drives", "d0", "--model", "m0")[0] == 0
+    drive = write_drive(tmp_path, frames=range(3))
+    write_calib(drive.parent / "calib_cam_to_cam.txt", {**CAM_TO_CAM, "P_rect_02": "0 0 0 0 0 0 0 0 0 0 1 0"})
+    for cmd in (["inspect"], ["ingest"], ["localize", "--out", ws / "poses.parquet"]):
+        code, _out, err = run_cli(cmd[0], drive, *cmd[1:])
+        assert code == 3, err
+        assert err.strip().splitlines()[-1].startswith(f"modalink: error: {drive.parent}/calib_cam_to_cam.txt: "
+                                                       "P_rect_02 has no usable intrinsics (fx 0, fy 0,")
+
+
+@pytest.mark.parametrize("gone", [("calib_cam_to_cam.txt",), ("calib_velo_to_cam.txt", "calib_imu_to_velo.txt")])
+def test_a_missing_calib_file_is_named_alone_with_the_date_folder(tmp_path, gone):
+    drive = write_drive(tmp_path, frames=range(3))
+    for name in gone:
+        (drive.parent / name).unlink()
+    it = "it" if len(gone) == 1 else "them"
+    with pytest.raises(CalibrationError, match=rf"^{re.escape(str(drive.parent))}: KITTI calibration file\(s\) missing: "
+                                               rf"{', '.join(gone)}; put {it} in this date folder, next to "
+                                               r"2011_09_26_drive_0001_sync/ \(KITTI ships the calib_\*.txt files in "
+                                               r"each date's <date>_calib.zip\)$"):
+        open_log(drive).index(None)
+
+
+def test_calib_files_in_the_drive_folder_are_read_too(tmp_path):
+    drive = write_drive(tmp_path, frames=range(3))
+    (drive.parent / "calib_cam_to_cam.txt").rename(drive / "calib_cam_to_cam.txt")
+    idx = open_log(drive).index(None)
+    assert idx.camera_calibration.K[0, 0] == pytest.approx(721.5377) and idx.camera_calibration.width == 1242
