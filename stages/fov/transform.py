@@ -122,10 +122,12 @@ def render_view(
 
 
 def cloud_in_view(points_lidar: np.ndarray, K_crop: np.ndarray, T_cam_lidar: np.ndarray, out_w: int, out_h: int,
-                  cfg: FovConfig) -> np.ndarray:
-    """The points of a scan that land in the real camera's cropped image (within ``max_depth_m``), float32."""
+                  cfg: FovConfig | None) -> np.ndarray:
+    """The points of a scan that land in the real camera's cropped image (within ``max_depth_m``; ``cfg``
+    None: at any range), float32."""
     p = _cloud(points_lidar)
-    hit = project_lidar(p, K_crop, T_cam_lidar, int(out_w), int(out_h), max_range_m=cfg.max_depth_m).in_image
+    max_range_m = float("inf") if cfg is None else cfg.max_depth_m
+    hit = project_lidar(p, K_crop, T_cam_lidar, int(out_w), int(out_h), max_range_m=max_range_m).in_image
     return np.ascontiguousarray(p[hit], dtype=np.float32)
 
 

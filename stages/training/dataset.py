@@ -25,9 +25,6 @@ PIXEL_COLUMNS = ["rgb_png", "depth_png", "depth_scale_m", "scan_u16", "scan_rang
 SCAN_COLUMNS = ("scan_u16", "scan_range_unit_m")
 
 
-_NO_RANGE_BOUND = FovConfig(max_depth_m=float("inf"))
-
-
 @dataclass
 class Keyframe:
     """One keyframe at model input size (what training needs)."""
@@ -51,7 +48,7 @@ def _scan_views(table: dict, r: int, K_shard: np.ndarray, yaws_deg: tuple[float,
     T_cam_lidar = np.asarray(table["T_cam_lidar"][r], np.float64).reshape(4, 4)
     w, h = int(table["width"][r]), int(table["height"][r])
     # Range bound: the stored scan is already within the ingest's max depth.
-    cloud = cloud_in_view(scan, K_shard, T_cam_lidar, w, h, _NO_RANGE_BOUND)
+    cloud = cloud_in_view(scan, K_shard, T_cam_lidar, w, h, None)  # the stored scan, at any range
     views = tuple(resize_depth_min(render_view(scan, K_shard, T_cam_lidar, w, h, fov, yaw_deg=y)[0], *size)
                   for y in yaws_deg)
     return cloud, views
