@@ -6,11 +6,49 @@ output manifest can embed ``asdict(config)``. Presets (``paper``, ``tiny``) and 
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field, asdict
 from typing import Any, Literal
 
 from schemas.config_validation import apply_values
 from schemas.errors import ConfigError
+
+
+# --- range checks: one ConfigError line naming the key, the value and what is allowed ----------------------
+# Written as ``not (lo <= x ...)`` so that NaN (every comparison false) is refused too.
+
+def _refuse(key: str, value: Any, allowed: str) -> None:
+    raise ConfigError(f"{key} {value}: {allowed}")
+
+
+def check_positive(key: str, value: float, what: str = "a number", unit: str = "") -> None:
+    """``value`` is finite and > 0."""
+    if not (0 < value < math.inf):
+        _refuse(key, value, f"give {what} > 0{unit}")
+
+
+def check_non_negative(key: str, value: float, what: str = "a number", unit: str = "", zero: str = "") -> None:
+    """``value`` is finite and >= 0 (``zero`` says what 0 means)."""
+    if not (0 <= value < math.inf):
+        _refuse(key, value, f"give {what} >= 0{unit}" + (f" ({zero})" if zero else ""))
+
+
+def check_fraction(key: str, value: float, what: str = "a probability", upper_open: bool = False) -> None:
+    """``value`` in [0, 1] (or [0, 1) with ``upper_open``)."""
+    if not (0 <= value < 1 if upper_open else 0 <= value <= 1):
+        _refuse(key, value, f"give {what} in [0, 1{')' if upper_open else ']'}")
+
+
+def check_count(key: str, value: int, least: int = 1, note: str = "") -> None:
+    """An integer count >= ``least``."""
+    if not (value >= least):
+        _refuse(key, value, f"give an integer >= {least}" + (f" ({note})" if note else ""))
+
+
+def check_finite(key: str, value: float) -> None:
+    """``value`` is a finite number."""
+    if not math.isfinite(value):
+        _refuse(key, value, "give a finite number")
 
 
 @dataclass(frozen=True)
@@ -29,12 +67,19 @@ class SourceConfig:
     # keyframe is read); "header" reads every header (decompresses every chunk) for logs whose offset drifts
     heavy_stamps: Literal["auto", "header"] = "auto"
 
+    def __post_init__(self):
+        check_non_negative("source.sync_tolerance_ms", self.sync_tolerance_ms, "a pairing window", " ms")
+        check_positive("source.gnss_sigma_m", self.gnss_sigma_m, "a sigma", " m")
+
 
 @dataclass(frozen=True)
 class KeyframeConfig:
     """Keyframe rule: the first paired frame, then each frame >= spacing_m travelled since the last."""
 
     spacing_m: float = 5.0
+
+    def __post_init__(self):
+        check_positive("keyframes.spacing_m", self.spacing_m, "a spacing", " m")
 
 
 @dataclass(frozen=True)
@@ -55,6 +100,14 @@ class FovConfig:
     ego_box_m: tuple[float, ...] = (-3.0, 2.0, -1.1, 1.1, -2.0, 0.3)
 
     def __post_init__(self):
+        if not (-90 < self.lidar_max_elevation_deg <= 90):
+            _refuse("fov.lidar_max_elevation_deg", self.lidar_max_elevation_deg, "give an elevation in (-90, 90] deg")
+        check_count("fov.out_width", self.out_width)
+        check_count("fov.out_height", self.out_height)
+        check_count("fov.completion_search_px", self.completion_search_px, 0, "0: no depth completion")
+        check_non_negative("fov.completion_sigma_m", self.completion_sigma_m, "a sigma", " m")
+        check_positive("fov.max_depth_m", self.max_depth_m, "a depth", " m")
+        check_positive("fov.depth_scale_m", self.depth_scale_m, "a depth unit", " m")
         box = tuple(self.ego_box_m)
         if len(box) != 6 or not all(lo < hi for lo, hi in zip(box[0::2], box[1::2])):
             raise ConfigError(f"fov.ego_box_m: expected [x_min, x_max, y_min, y_max, z_min, z_max] with each min < max, got {list(box)}")
@@ -89,9 +142,23 @@ class ModelConfig:
     pooled_dim: int = 256
 
     def __post_init__(self):
-        if not self.pooled_weight >= 0:
-            raise ConfigError(f"model.pooled_weight {self.pooled_weight}: must be >= 0 (0 = the paper's descriptor alone)")
-        if self.pooled_dim < 1:
+        check_count("model.width", self.width)
+        blocks = tuple(self.blocks)
+        if len(blocks) != 3 or not all(b >= 1 for b in blocks):
+            _refuse("model.blocks", list(blocks), "give 3 block counts >= 1 (layer1..layer3 of the ResNet trunk), e.g. [3, 4, 6]")
+        # the trunk's stride is 16: a smaller input has no full feature cell
+        check_count("model.input_width", self.input_width, 16, "the trunk's stride")
+        check_count("model.input_height", self.input_height, 16, "the trunk's stride")
+        check_count("model.nmf_components", self.nmf_components)
+        check_count("model.nmf_iterations", self.nmf_iterations, 0, "0: the start P alone")
+        check_count("model.netvlad_clusters", self.netvlad_clusters)
+        check_non_negative("model.depth_min_m", self.depth_min_m, "a depth", " m")
+        if not (self.depth_min_m < self.depth_max_m < math.inf):
+            _refuse("model.depth_max_m", self.depth_max_m, f"give a finite depth > model.depth_min_m ({self.depth_min_m} m)")
+        check_finite("model.depth_empty_value", self.depth_empty_value)
+        if not (0 <= self.pooled_weight < math.inf):
+            raise ConfigError(f"model.pooled_weight {self.pooled_weight}: must be >= 0 and finite (0 = the paper's descriptor alone)")
+        if not self.pooled_dim >= 1:
             raise ConfigError(f"model.pooled_dim {self.pooled_dim}: must be >= 1")
 
     @property
@@ -163,6 +230,51 @@ class TrainConfig:
     # 'auto' (bf16 where the CPU has AMX/AVX512-BF16 or on CUDA, else fp32)
     precision: Literal["fp32", "bf16", "auto"] = "fp32"
 
+    def __post_init__(self):
+        check_count("train.epochs", self.epochs)
+        # in-batch InfoNCE (the loss, and the trunk warm-up whatever the loss) has no negative in a batch of one
+        # pair: its loss is 0 and nothing trains (stages/training/loop.py, train_step_infonce)
+        if self.loss == "infonce" or self.warmup_fraction > 0:
+            check_count("train.batch_size", self.batch_size, 2, "in-batch InfoNCE needs another pair as negative")
+        else:
+            check_count("train.batch_size", self.batch_size)
+        check_count("train.negatives", self.negatives)
+        check_fraction("train.hard_fraction", self.hard_fraction, "a share")
+        check_non_negative("train.margin", self.margin, "a margin")
+        check_positive("train.positive_radius_m", self.positive_radius_m, "a radius", " m")
+        if not (self.positive_radius_m <= self.negative_radius_m < math.inf):
+            _refuse("train.negative_radius_m", self.negative_radius_m,
+                    f"give a finite radius >= train.positive_radius_m ({self.positive_radius_m} m)")
+        check_positive("train.lr", self.lr, "a learning rate")
+        check_count("train.lr_step_epochs", self.lr_step_epochs)
+        check_positive("train.lr_gamma", self.lr_gamma, "a factor")
+        check_non_negative("train.weight_decay", self.weight_decay, "a weight decay")
+        check_count("train.cache_refresh_steps", self.cache_refresh_steps, 0, "0: the mining cache is never refreshed")
+        check_fraction("train.val_fraction", self.val_fraction, "a share", upper_open=True)
+        check_positive("train.val_threshold_m", self.val_threshold_m, "a distance", " m")
+        if not (0 <= self.augment_rotation_deg <= 180):
+            _refuse("train.augment_rotation_deg", self.augment_rotation_deg, "give an angle in [0, 180] deg")
+        check_non_negative("train.augment_shift_m", self.augment_shift_m, "a shift", " m")
+        if not (0 <= self.seed <= 2**32 - 1):
+            _refuse("train.seed", self.seed, f"give an integer in [0, {2**32 - 1}]")
+        check_count("train.num_threads", self.num_threads, 0, "0: auto")
+        check_non_negative("train.max_minutes", self.max_minutes, "a time budget", " minutes", "0: no budget")
+        check_fraction("train.augment_prob", self.augment_prob)
+        check_count("train.cache_rows", self.cache_rows)
+        check_count("train.init_samples", self.init_samples)
+        check_count("train.val_block", self.val_block)
+        check_count("train.val_every_epochs", self.val_every_epochs)
+        check_positive("train.temperature", self.temperature, "a temperature")
+        if not (0 <= self.positive_max_angle_deg <= 180):
+            _refuse("train.positive_max_angle_deg", self.positive_max_angle_deg, "give an angle in [0, 180] deg (0: any view)")
+        check_positive("train.view_positive_radius_m", self.view_positive_radius_m, "a radius", " m")
+        check_fraction("train.warmup_fraction", self.warmup_fraction, "a share of training", upper_open=True)
+        check_non_negative("train.aux_weight", self.aux_weight, "a weight")
+        check_fraction("train.augment_flip", self.augment_flip)
+        check_non_negative("train.augment_photometric", self.augment_photometric, "a strength", zero="0: off")
+        check_fraction("train.augment_shadow", self.augment_shadow)
+        check_fraction("train.augment_relight", self.augment_relight)
+
 
 def check_view_yaws(yaws_deg: tuple[float, ...], where: str) -> None:
     """A view list must be non-empty, each yaw in [-180, 360) degrees, no two the same heading (mod 360)."""
@@ -192,6 +304,10 @@ class MapConfig:
     view_empty_warn_excess: float = 0.3
 
     def __post_init__(self):
+        check_count("map.compact_dim", self.compact_dim)
+        check_count("map.batch_size", self.batch_size)
+        check_non_negative("map.view_empty_warn_excess", self.view_empty_warn_excess, "a share of pixels",
+                           zero="above 1: no view is reported")
         check_view_yaws(self.view_yaws_deg, "map.view_yaws_deg")
         object.__setattr__(self, "view_yaws_deg", tuple(float(v) for v in self.view_yaws_deg))
 
@@ -280,20 +396,45 @@ class LocalizeConfig:
     prior_sequence_jump: float = 4.0
 
     def __post_init__(self):
-        if not self.margin_radius_m > 0:
+        check_count("localize.top_k", self.top_k)
+        check_count("localize.every", self.every)
+        check_non_negative("localize.keyframes_m", self.keyframes_m, "a distance", " m", "0: every Nth frame")
+        check_count("localize.batch_size", self.batch_size)
+        if not self.sequence_window >= -1:
+            _refuse("localize.sequence_window", self.sequence_window, "give -1 (derived per drive), 0 (each image alone) or >= 1 frames")
+        check_positive("localize.sequence_window_keyframes", self.sequence_window_keyframes, "a number of keyframe spacings")
+        check_positive("localize.sequence_typical_speed_mps", self.sequence_typical_speed_mps, "a speed", " m/s")
+        # a view at least this empty on average gives no evidence: 0 would leave every view out; above 1, none
+        check_positive("localize.sequence_max_view_empty", self.sequence_max_view_empty, "a share of pixels",
+                       " (above 1: no view is left out)")
+        check_non_negative("localize.sequence_jump", self.sequence_jump, "a cost")
+        check_positive("localize.sequence_max_speed_mps", self.sequence_max_speed_mps, "a speed", " m/s")
+        check_non_negative("localize.sequence_step_cost", self.sequence_step_cost, "a cost")
+        check_count("localize.sequence_search_k", self.sequence_search_k)
+        check_non_negative("localize.sequence_speed_cost", self.sequence_speed_cost, "a cost")
+        check_count("localize.sequence_speed_window", self.sequence_speed_window, 0, "queries on each side")
+        check_positive("localize.prior_radius_m", self.prior_radius_m, "a radius", " m")
+        check_non_negative("localize.prior_sigma_k", self.prior_sigma_k, "a number of sigmas")
+        check_non_negative("localize.prior_weight", self.prior_weight, "a weight")
+        check_positive("localize.prior_scale_floor_m", self.prior_scale_floor_m, "a distance", " m")
+        check_non_negative("localize.prior_fallback_margin", self.prior_fallback_margin, "a score margin")
+        check_non_negative("localize.prior_outlier_m", self.prior_outlier_m, "a distance", " m", "0: 2 x the gate radius")
+        check_positive("localize.prior_outside_m", self.prior_outside_m, "a distance", " m")
+        check_non_negative("localize.prior_sequence_jump", self.prior_sequence_jump, "a cost")
+        if not (0 < self.margin_radius_m < math.inf):
             raise ConfigError(f"localize.margin_radius_m {self.margin_radius_m}: give a radius > 0 m")
-        if not self.sequence_link_radius_keyframes >= 0:
+        if not (0 <= self.sequence_link_radius_keyframes < math.inf):
             raise ConfigError(f"localize.sequence_link_radius_keyframes {self.sequence_link_radius_keyframes}: "
                               "give >= 0 keyframe spacings (0: no links between mapped drives)")
         if not 0 < self.sequence_link_max_angle_deg <= 180:
             raise ConfigError(f"localize.sequence_link_max_angle_deg {self.sequence_link_max_angle_deg}: give an angle in (0, 180]")
-        if not self.sequence_link_cost >= 0:
+        if not (0 <= self.sequence_link_cost < math.inf):
             raise ConfigError(f"localize.sequence_link_cost {self.sequence_link_cost}: give a cost >= 0")
         if not 0 <= self.sequence_view_share <= 1:
             raise ConfigError(f"localize.sequence_view_share {self.sequence_view_share}: give a weight in [0, 1]")
-        if not self.sequence_reverse_cost >= 0:
+        if not (0 <= self.sequence_reverse_cost < math.inf):
             raise ConfigError(f"localize.sequence_reverse_cost {self.sequence_reverse_cost}: give a cost >= 0")
-        if not self.drive_centring_min_s >= 0:
+        if not (0 <= self.drive_centring_min_s < math.inf):
             raise ConfigError(f"localize.drive_centring_min_s {self.drive_centring_min_s}: give a duration >= 0 s")
 
 

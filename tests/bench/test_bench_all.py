@@ -26,7 +26,7 @@ def test_missing_and_failing_stages_are_recorded():
     nofn = run_entry(Entry("x", "stages.bench.completion", "bench_nothing"), quick=True)
     assert nofn == {"status": "not available", "reason": "stages.bench.completion has no function bench_nothing"}
     failed = run_entry(Entry("x", "stages.bench.completion", "time_completion", quick={"width": -5}), quick=True)
-    assert failed["status"] == "failed" and failed["error"].startswith("ValueError")
+    assert failed["status"] == "failed" and failed["error"].startswith("ConfigError: fov.out_width -5")
 
 
 def test_an_option_the_function_does_not_take_fails_the_entry():

@@ -92,7 +92,7 @@ def test_bounded_scan_matches_the_row_wise_reference(seed, dtype):
 
 def test_bounded_scan_with_an_unbounded_range_still_drops_non_finite_points():
     cloud = _cloud(3)
-    cfg = FovConfig(out_width=160, out_height=40, max_depth_m=float("inf"))
+    cfg = FovConfig(out_width=160, out_height=40, max_depth_m=1e12)  # the config refuses inf: 1e12 m is as far
     got = bounded_scan(cloud, cfg)
     np.testing.assert_array_equal(got, _bounded_reference(cloud, cfg))
     assert np.isfinite(got).all() and len(got) > 0.9 * len(cloud)

@@ -106,7 +106,8 @@ def test_build_map_cli_then_localize_revisit(env, run_cli):
     assert code != 0 and "--sequence 'many': expected a number of frames or 'auto'" in err
     code, out, err = run_cli("localize", str(log), "--workspace", str(ws), "--out", str(seq),
                              "--set", "localize.sequence_window=-5")
-    assert code != 0 and "localize.sequence_window must be >= 0 frames or 'auto' (-1), got -5" in err
+    assert code == 5 and err.strip().splitlines() == [
+        "modalink: error: localize.sequence_window -5: give -1 (derived per drive), 0 (each image alone) or >= 1 frames"]
 
 
 def test_localize_smooths_by_default_with_a_window_from_the_frame_rate(env, run_cli):

@@ -30,8 +30,8 @@ def test_every_setting_comes_through():
 
 
 def test_a_gate_of_no_radius_is_refused():
-    with pytest.raises(ConfigError, match=r"^localize.prior_radius_m must be > 0 m, got 0.0$"):
-        prior_params(replace(LocalizeConfig(), prior_radius_m=0.0))
+    with pytest.raises(ConfigError, match=r"^localize.prior_radius_m 0.0: give a radius > 0 m$"):
+        prior_params(replace(LocalizeConfig(), prior_radius_m=0.0))  # refused as the config is made
 
 
 def test_a_view_share_outside_0_1_is_refused(run_cli):
