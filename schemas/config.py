@@ -300,6 +300,13 @@ class MapConfig:
     # Headings (deg about the vehicle's up axis, 0 = the real camera, positive = turned left) each keyframe
     # is rendered at from its 360 deg scan, so drives in the other direction or across find the place too.
     view_yaws_deg: tuple[float, ...] = (0.0, 180.0)
+    # Each view's descriptor is the weighted mean of the descriptors of its depth image and of two more
+    # rendered this many degrees to either side (weights 1/2, 1/4, 1/4; stages/index/view_jitter.py): a
+    # camera never looks exactly the way the map's did. 0 = the view's own image only (encoding cost x1
+    # instead of x3). Per-image recall@1 (centred, --prior none), drives 1 / 2 / 6, mean of five demo-recipe
+    # models (30-70 epochs), 0 -> 10 deg: 40.9 / 21.7 / 19.1 -> 43.9 / 24.3 / 19.5 %; 10 deg with equal
+    # weights 43.0 / 24.2 / 18.8 %; renders at 0, +-10 and +-20 deg, equal weights, 41.0 / 25.4 / 18.5 %.
+    view_jitter_deg: float = 10.0
     # A view whose mean empty-pixel share exceeds the real view's by this much is reported (LiDAR not 360 deg).
     view_empty_warn_excess: float = 0.3
 
@@ -309,6 +316,8 @@ class MapConfig:
         check_non_negative("map.view_empty_warn_excess", self.view_empty_warn_excess, "a share of pixels",
                            zero="above 1: no view is reported")
         check_view_yaws(self.view_yaws_deg, "map.view_yaws_deg")
+        if not 0 <= self.view_jitter_deg < 90:
+            raise ConfigError(f"map.view_jitter_deg {self.view_jitter_deg}: give an angle in [0, 90) deg (0: no jitter)")
         object.__setattr__(self, "view_yaws_deg", tuple(float(v) for v in self.view_yaws_deg))
 
 

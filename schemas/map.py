@@ -39,6 +39,8 @@ Version history:
     modalink.map 3.0 -- one rows file per drive (``drive_files``, ``drive_rows``), ``index.faiss`` only for
         compact maps and without vectors, one code file per drive (``code_files``); ``files`` names only
         ``index``. A 2.x reader cannot find the rows, hence the major version. 1.x and 2.x maps still read.
+    modalink.map 3.1 -- ``view_jitter_deg``: each view's descriptor is pooled over depth images rendered
+        that far to either side (stages/index/view_jitter.py); absent (0) in 3.0 manifests.
     modalink.descriptors 1.0 -- first version.
     modalink.descriptors 2.0 -- one row per (keyframe, view): ``view_yaw_deg``; the pose columns are the
         view's camera pose. 1.x files read as one view at yaw 0.
@@ -56,7 +58,7 @@ import pyarrow as pa
 from schemas.errors import InputError
 from schemas.versioning import ContractVersion
 
-MAP_CONTRACT = ContractVersion("modalink.map", 3, 0)
+MAP_CONTRACT = ContractVersion("modalink.map", 3, 1)
 DESCRIPTORS_CONTRACT = ContractVersion("modalink.descriptors", 2, 1)
 CODES_CONTRACT = ContractVersion("modalink.codes", 1, 0)
 
@@ -142,6 +144,8 @@ class MapManifest:
     fingerprint: str  # sha256 over model checksum + shard-set hashes + index request
     # headings (deg about the vehicle's up axis, 0 = the real camera) each keyframe is rendered at
     view_yaws_deg: list[float] = field(default_factory=lambda: [0.0])
+    # 3.1: each view's descriptor pooled over renders this far (deg) to either side; 0 = its own image only
+    view_jitter_deg: float = 0.0
     # drive -> str(yaw) -> mean share of empty depth pixels of that view (a LiDAR that is not 360 deg)
     view_empty_fraction: dict[str, dict[str, float]] = field(default_factory=dict)
     # 2.1: the map frame on WGS84 (stages.index.georef.Georef.to_dict), or georeferenced false and why

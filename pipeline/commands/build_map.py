@@ -78,6 +78,7 @@ def command(ui, workspace, drives, model, map_name, index_kind, no_verify, add_d
         result = build_map(sets, encoder, ws.map_dir(map_name), map_name=map_name, model_name=model_name,
                            index_kind=kind, compact_dim=cfg.map.compact_dim, batch_size=cfg.map.batch_size,
                            fov=asdict(cfg.fov), on_progress=update, view_yaws_deg=views,
+                           view_jitter_deg=cfg.map.view_jitter_deg,
                            view_empty_warn_excess=cfg.map.view_empty_warn_excess, rebuild=rebuild,
                            retrain_index=retrain_index, parent_version=inputs.base.version if inputs.base else None)
     for line in result.warnings:

@@ -57,7 +57,7 @@ def build_map_version(cfg: ModalinkConfig, paths: BuildMapPaths, encoder: Any | 
     model = model_name or model_name_of(paths.model)
     res = build_map(sets, encoder, Path(paths.map_dir), map_name=name, model_name=model, index_kind=cfg.map.index,
                     compact_dim=cfg.map.compact_dim, batch_size=cfg.map.batch_size, fov=asdict(cfg.fov),
-                    on_progress=on_progress, view_yaws_deg=cfg.map.view_yaws_deg,
+                    on_progress=on_progress, view_yaws_deg=cfg.map.view_yaws_deg, view_jitter_deg=cfg.map.view_jitter_deg,
                     view_empty_warn_excess=cfg.map.view_empty_warn_excess, rebuild=rebuild, retrain_index=retrain_index)
     return BuildMapResult(res.version, Path(paths.map_dir) / res.version, res.created, res.switched,
                           sum(shard_rows(s.parts) for s in sets), tuple(cfg.map.view_yaws_deg),

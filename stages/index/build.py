@@ -18,6 +18,7 @@ from stages.index.georef import map_georef
 from stages.index.incremental import drive_added, drive_reuse_key, plan_reuse, plan_trained_index
 from stages.index.version_writer import Reservoir, write_compact, write_rows
 from stages.index.store import ANY_PARENT, PublishResult, base_version, fingerprint, publish_version
+from stages.index.view_jitter import pooled_descriptors, render_offsets
 from stages.index.view_render import EmptyShare, empty_view_warnings, fov_config, iter_view_batches
 from stages.shards.reader import open_part
 from stages.shards.verify import verify_shard_set
@@ -82,9 +83,11 @@ def _shard_fov(sets: list[ShardSet], fallback: dict[str, Any]) -> dict[str, Any]
 
 
 def iter_depth_batches(sets: list[ShardSet], batch_size: int, view_yaws_deg: tuple[float, ...] = (0.0,),
-                       fov: FovConfig | None = None, empty: EmptyShare | None = None) -> Iterator[tuple[dict[str, list], np.ndarray]]:
-    """Stream (metadata columns, depth_m (B,H,W) float32) batches over all drives' (keyframe, view) rows."""
-    return iter_view_batches(sets, view_yaws_deg, fov or FovConfig(), batch_size, empty)
+                       fov: FovConfig | None = None, empty: EmptyShare | None = None,
+                       view_jitter_deg: float = 0.0) -> Iterator[tuple[dict[str, list], np.ndarray]]:
+    """Stream (metadata columns, depth_m (B * n, H, W) float32) batches over all drives' (keyframe, view)
+    rows, n depth images per view (:func:`stages.index.view_jitter.render_offsets`)."""
+    return iter_view_batches(sets, view_yaws_deg, fov or FovConfig(), batch_size, empty, render_offsets(view_jitter_deg))
 
 
 def _view_empty(empty: EmptyShare, reuse) -> dict[str, dict[str, float]]:
@@ -97,7 +100,7 @@ def _view_empty(empty: EmptyShare, reuse) -> dict[str, dict[str, float]]:
 
 def _version_manifest(version: str, sets: list[ShardSet], files, trained, reuse, parent: MapManifest | None, *,
                       map_name: str, model_name: str, model_checksum: str, model_cfg: dict[str, Any], dim: int, index_spec,
-                      n_total: int, shard_fov: dict[str, Any], yaws: tuple[float, ...], view_empty: dict, shas: dict[str, str],
+                      n_total: int, shard_fov: dict[str, Any], yaws: tuple[float, ...], jitter: float, view_empty: dict, shas: dict[str, str],
                       fp: str, keys: dict[str, str]) -> MapManifest:
     """The manifest of map version ``version``: its inputs (drives, model, shard sets), what was written
     (rows files, index), what was reused from ``parent`` and when each drive joined the map."""
@@ -110,7 +113,7 @@ def _version_manifest(version: str, sets: list[ShardSet], files, trained, reuse,
         preset=str(model_cfg.get("preset", "")), descriptor_dim=dim, index=spec_dict(index_spec),
         keyframe_count=n_total, drives=drives, world_frame=next(iter(frames)),
         fov=shard_fov, shard_sets={s.drive: s.manifest for s in sets},
-        view_yaws_deg=list(yaws), view_empty_fraction=view_empty,
+        view_yaws_deg=list(yaws), view_jitter_deg=jitter, view_empty_fraction=view_empty,
         shard_set_sha256=shas, fingerprint=fp, georef=map_georef({s.drive: s.manifest for s in sets}),
         **files.manifest_fields(),
         parent_version=parent.version if parent else None, drive_reuse_keys=keys,
@@ -132,6 +135,7 @@ def build_map(
     fov: dict[str, Any] | None = None,
     on_progress: Callable[[int], None] | None = None,
     view_yaws_deg: tuple[float, ...] = (0.0,),
+    view_jitter_deg: float = 0.0,
     view_empty_warn_excess: float = 0.3,
     rebuild: bool = False,
     retrain_index: bool = False,
@@ -145,6 +149,8 @@ def build_map(
         map_dir: ``<workspace>/maps/<name>``.
         on_progress: called with the number of rows (keyframe views) encoded or copied in each batch.
         view_yaws_deg: the headings each keyframe is rendered at (``stages.index.view_render``).
+        view_jitter_deg: each view's descriptor pooled over renders this far to either side
+            (``stages.index.view_jitter``; 0 = the view's own image only).
         rebuild: encode every drive (no rows copied from CURRENT) and publish even for known inputs.
         retrain_index: train the compact index afresh instead of keeping CURRENT's PCA / IVF.
         parent_version: the version CURRENT named when the caller chose ``sets`` (default: read it now);
@@ -165,12 +171,15 @@ def build_map(
     dim = int(encoder.descriptor_dim)
     spec = plan_index(index_kind, n_total, dim, compact_dim)
     shas = {s.drive: s.sha256 for s in sets}
-    fp = fingerprint(encoder.checksum, shas, {**spec.request(), "view_yaws_deg": list(yaws)})
+    jitter = float(view_jitter_deg)
+    n_renders = len(render_offsets(jitter))
+    views_request = {"view_yaws_deg": list(yaws), **({"view_jitter_deg": jitter} if jitter else {})}
+    fp = fingerprint(encoder.checksum, shas, {**spec.request(), **views_request})
     model_cfg = _config_dict(getattr(encoder, "config", {}))
     # how rows are made beyond model and shards (a drive whose request is unchanged keeps its rows)
     # (batch size too: a batch's split changes the last bits of some descriptors)
     render = {"fov": fov or {}, "batch_size": batch_size, "precision": str(getattr(encoder, "precision", "fp32")),
-              "view_yaws_deg": list(yaws)}
+              **views_request}
     parent = base_version(Path(map_dir), parent_version)
     keys = {s.drive: drive_reuse_key(encoder.checksum, s.sha256, render) for s in sets}
     reuse = plan_reuse(*parent, keys, enabled=not rebuild)
@@ -183,7 +192,8 @@ def build_map(
         reservoir = Reservoir(spec.pca_train_samples, dim) if spec.kind == "compact" and trained.index is None else None
 
         def encode(todo: list[ShardSet]):  # a batch never spans two drives: reused rows = rebuilt rows
-            return encode_batches(encoder, "depth", iter_depth_batches(todo, batch_size, yaws, fov_config(shard_fov), empty))
+            batches = iter_depth_batches(todo, batch_size, yaws, fov_config(shard_fov), empty, jitter)
+            return pooled_descriptors(encode_batches(encoder, "depth", batches), n_renders)
 
         files = write_rows(tmp, sets, reuse, encode, dim, {d: c * len(yaws) for d, c in counts.items()}, reservoir, on_progress)
         frames = files.frames
@@ -193,7 +203,7 @@ def build_map(
         manifest = _version_manifest(
             version, sets, files, trained, reuse, parent[1], map_name=map_name, model_name=model_name,
             model_checksum=encoder.checksum, model_cfg=model_cfg, dim=dim, index_spec=index_spec, n_total=n_total,
-            shard_fov=shard_fov, yaws=yaws, view_empty=_view_empty(empty, reuse), shas=shas, fp=fp, keys=keys)
+            shard_fov=shard_fov, yaws=yaws, jitter=jitter, view_empty=_view_empty(empty, reuse), shas=shas, fp=fp, keys=keys)
         (tmp / MANIFEST_NAME).write_text(json.dumps(manifest.to_dict(), indent=2, sort_keys=True) + "\n")
 
     try:

@@ -18,6 +18,7 @@ from schemas.config import FovConfig
 from schemas.errors import ConfigError, InputError
 from stages.fov.transform import render_view
 from stages.fov.views import T_world_view
+from stages.index.view_jitter import USED_KEY, renders_used
 from stages.shards.codec import decode_scan
 from stages.shards.reader import decode_cell, iter_located_batches
 
@@ -80,16 +81,23 @@ def empty_view_warnings(fractions: dict[str, dict[str, float]], excess: float) -
 
 
 def iter_view_batches(sets: Sequence[_ShardSet], yaws_deg: Sequence[float], fov: FovConfig, batch_size: int,
-                      empty: EmptyShare | None = None) -> Iterator[tuple[dict[str, list], np.ndarray]]:
-    """Stream (metadata columns, depth_m (B, H, W) float32) over all (keyframe, view) rows.
+                      empty: EmptyShare | None = None,
+                      offsets_deg: Sequence[float] = (0.0,)) -> Iterator[tuple[dict[str, list], np.ndarray]]:
+    """Stream (metadata columns, depth_m (B * n, H, W) float32) over all (keyframe, view) rows.
 
     Metadata: ``drive``, ``keyframe_index``, ``view_yaw_deg``, ``stamp_ns``, ``T_world_cam`` (the view's
-    camera pose, 16 floats row-major), ``world_frame``.
+    camera pose, 16 floats row-major), ``world_frame``. ``offsets_deg`` (n of them, 0 first): each view's
+    depth images at its yaw plus each offset, consecutive in the batch, and (n > 1) metadata
+    ``view_jitter.USED_KEY``: which of them join the view's pool (stages/index/view_jitter.py);
+    ``batch_size`` counts views. The empty share is the view's own image's.
     """
     yaws = [float(y) for y in yaws_deg]
-    render = any(not is_real_view(y) for y in yaws)
+    offsets = [float(o) for o in offsets_deg]
+    render = any(not is_real_view(y + o) for y in yaws for o in offsets)
     columns = _META + (_RENDER if render else [])
     keys = ("drive", "keyframe_index", "view_yaw_deg", "stamp_ns", "T_world_cam", "world_frame")
+    if len(offsets) > 1:
+        keys = (*keys, USED_KEY)
     meta: dict[str, list] = {k: [] for k in keys}
     depths: list[np.ndarray] = []
 
@@ -103,27 +111,31 @@ def iter_view_batches(sets: Sequence[_ShardSet], yaws_deg: Sequence[float], fov:
     for s in sets:
         for part, group, batch in iter_located_batches(s.parts, columns=columns):
             for row in batch.to_pylist():
-                for yaw, depth, T_world_cam in _keyframe_views(row, yaws, fov, render, (part, group)):
+                for yaw, views, T_world_cam in _keyframe_views(row, yaws, fov, render, (part, group), offsets):
                     meta["drive"].append(row["drive_id"])
                     meta["keyframe_index"].append(int(row["keyframe_index"]))
                     meta["view_yaw_deg"].append(yaw)
                     meta["stamp_ns"].append(int(row["stamp_ns"]))
                     meta["T_world_cam"].append(T_world_cam)
                     meta["world_frame"].append(row["world_frame"])
-                    depths.append(depth)
+                    depths.extend(views)
+                    if len(offsets) > 1:
+                        meta[USED_KEY].extend(renders_used(views))
                     if empty is not None:
-                        empty.add(row["drive_id"], yaw, depth)
-                    if len(depths) >= batch_size:
+                        empty.add(row["drive_id"], yaw, views[0])
+                    if len(meta["drive"]) >= batch_size:
                         yield flush()
     if depths:
         yield flush()
 
 
-def _keyframe_views(row: dict, yaws: list[float], fov: FovConfig, render: bool, where: tuple[Path, int]):
-    """(yaw, depth_m, T_world_view as 16 floats) of each view of one shard row (``where``: part, row group)."""
+def _keyframe_views(row: dict, yaws: list[float], fov: FovConfig, render: bool, where: tuple[Path, int],
+                    offsets: list[float] = (0.0,)):
+    """(yaw, [depth_m at yaw + each offset], T_world_view as 16 floats) of each view of one shard row
+    (``where``: part, row group)."""
     T_world_cam = np.asarray(row["T_world_cam"], np.float64).reshape(4, 4)
     stored = None
-    if any(is_real_view(y) for y in yaws):
+    if any(is_real_view(y + o) for y in yaws for o in offsets):
         stored = decode_cell(row["depth_png"], where[0], "depth_png", where[1]).astype(np.float32) * float(row["depth_scale_m"])
     if render:
         scan = decode_scan(row["scan_u16"], float(row["scan_range_unit_m"]))
@@ -131,8 +143,7 @@ def _keyframe_views(row: dict, yaws: list[float], fov: FovConfig, render: bool, 
         T_cam_lidar = np.asarray(row["T_cam_lidar"], np.float64).reshape(4, 4)
         w, h = int(row["width"]), int(row["height"])
     for yaw in yaws:
-        if is_real_view(yaw):
-            yield yaw, stored, row["T_world_cam"]
-            continue
-        depth, _, _ = render_view(scan, K, T_cam_lidar, w, h, fov, yaw_deg=yaw)
-        yield yaw, depth, T_world_view(T_world_cam, T_cam_lidar, yaw).reshape(-1).tolist()
+        views = [stored if is_real_view(yaw + o) else render_view(scan, K, T_cam_lidar, w, h, fov, yaw_deg=yaw + o)[0]
+                 for o in offsets]
+        pose = row["T_world_cam"] if is_real_view(yaw) else T_world_view(T_world_cam, T_cam_lidar, yaw).reshape(-1).tolist()
+        yield yaw, views, pose

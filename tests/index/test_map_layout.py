@@ -168,7 +168,7 @@ def test_a_2_2_map_reads_and_its_next_version_copies_its_rows_once(ws, kind, cap
 
     v2 = _build(root, Counting(), f"old-{kind}", ["a", "b", "n"], **kw)
     m2 = read_manifest(v2)
-    assert sum(calls) == 4 and m2.reused_drives == ["a", "b"] and m2.schema_version == "3.0"
+    assert sum(calls) == 4 and m2.reused_drives == ["a", "b"] and m2.schema_version == "3.1"
     assert m2.drive_files == {d: f"rows-{d}.parquet" for d in "abn"} and not (v2 / DESCRIPTORS_NAME).exists()
     assert (m2.index_trained_by == "v0001") == (kind == "compact")
     r_old, r_new = read_rows(old, read_manifest(old)), read_rows(v2, m2)
