@@ -111,6 +111,9 @@ def iter_view_batches(sets: Sequence[_ShardSet], yaws_deg: Sequence[float], fov:
     for s in sets:
         for part, group, batch in iter_located_batches(s.parts, columns=columns):
             for row in batch.to_pylist():
+                if row["drive_id"] != s.drive:
+                    raise InputError(f"{part}: holds keyframes of drive {row['drive_id']!r}, but its shard set is drive "
+                                     f"{s.drive!r} (a copied or renamed shard folder); ingest the log again as {s.drive!r}")
                 for yaw, views, T_world_cam in _keyframe_views(row, yaws, fov, render, (part, group), offsets):
                     meta["drive"].append(row["drive_id"])
                     meta["keyframe_index"].append(int(row["keyframe_index"]))

@@ -74,3 +74,21 @@ def test_build_map_rows_are_the_pooled_renders(workspace):  # noqa: F811
 def test_a_jitter_out_of_range_is_a_config_error(value):
     with pytest.raises(ConfigError, match="map.view_jitter_deg"):
         MapConfig(view_jitter_deg=value)
+
+
+def test_a_shard_set_whose_parts_hold_another_drive_is_refused(workspace, tmp_path):  # noqa: F811
+    import json
+    import shutil
+
+    from schemas.errors import InputError
+
+    root, enc = workspace
+    copy = tmp_path / "shards" / "copy"
+    shutil.copytree(root / "shards" / "d360", copy)
+    m = json.loads((copy / "manifest.json").read_text())
+    m["drive_id"] = "copy"
+    (copy / "manifest.json").write_text(json.dumps(m) + "\n")
+    with pytest.raises(InputError, match=r"part-\S+: holds keyframes of drive 'd360', but its shard set is drive "
+                                         r"'copy' \(a copied or renamed shard folder\)"):
+        build_map([open_shard_set("copy", copy)], enc, tmp_path / "maps" / "c", map_name="c", model_name="m")
+    assert not (tmp_path / "maps" / "c").exists() or not any((tmp_path / "maps" / "c").glob("v*"))
