@@ -127,18 +127,12 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         click.echo("modalink: interrupted; rerun the same command to resume", err=True)
         return 130
-    except OSError as exc:
-        if debug or exc.errno not in _OS_REFUSALS:
-            if debug:
-                raise
-            click.echo(f"modalink: internal error: {type(exc).__name__}: {exc} (rerun with --debug for a traceback)", err=True)
-            return EXIT_INTERNAL
-        where = _os_where(exc.filename)
-        click.echo(f"modalink: error: {where}: {exc.strerror}; {_OS_REFUSALS[exc.errno]}", err=True)
-        return EXIT_OS
     except Exception as exc:  # noqa: BLE001 - last resort: one line unless --debug
         if debug:
             raise
+        if isinstance(exc, OSError) and exc.errno in _OS_REFUSALS:
+            click.echo(f"modalink: error: {_os_where(exc.filename)}: {exc.strerror}; {_OS_REFUSALS[exc.errno]}", err=True)
+            return EXIT_OS
         click.echo(f"modalink: internal error: {type(exc).__name__}: {exc} (rerun with --debug for a traceback)", err=True)
         return EXIT_INTERNAL
     return 0

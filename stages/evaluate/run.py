@@ -113,8 +113,7 @@ def margin_precision(table: pa.Table, a: dict[str, np.ndarray], sel: np.ndarray,
     name = f"{prefix}margin"
     if name not in table.column_names or table.column(name).null_count == table.num_rows:
         return None
-    margin = np.asarray(table.column(name).to_pylist(), dtype=np.float64)
-    margin = np.where(np.isfinite(margin), margin, np.nan)
+    margin = np.asarray(table.column(name).to_pylist(), dtype=np.float64)  # nulls -> NaN: never accepted
     judged = sel & np.isfinite(a["nearest"])
     correct = correct_at(match_distances(a["gt"][judged], a["topk"][judged, :1]), 1, threshold_m)
     return precision_recall(margin[judged], correct, int(evaluable(a["nearest"][judged], threshold_m).sum()))
@@ -122,8 +121,6 @@ def margin_precision(table: pa.Table, a: dict[str, np.ndarray], sel: np.ndarray,
 
 def correct_mask(table: pa.Table, threshold_m: float = 10.0) -> tuple[np.ndarray, np.ndarray]:
     """(correct@1, evaluable) per row, for the trajectory plot."""
-    from stages.evaluate.metrics import evaluable
-
     a = query_arrays(table)
     dist = match_distances(a["gt"], a["topk"])
     return correct_at(dist, 1, threshold_m), evaluable(a["nearest"], threshold_m)

@@ -133,7 +133,7 @@ def iter_view_batches(sets: Sequence[_ShardSet], yaws_deg: Sequence[float], fov:
 
 
 def _keyframe_views(row: dict, yaws: list[float], fov: FovConfig, render: bool, where: tuple[Path, int],
-                    offsets: list[float] = (0.0,)):
+                    offsets: Sequence[float] = (0.0,)):
     """(yaw, [depth_m at yaw + each offset], T_world_view as 16 floats) of each view of one shard row
     (``where``: part, row group)."""
     T_world_cam = np.asarray(row["T_world_cam"], np.float64).reshape(4, 4)
