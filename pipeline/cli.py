@@ -6,6 +6,7 @@ import errno
 import importlib
 import logging
 import sys
+import traceback
 
 import click
 
@@ -120,8 +121,8 @@ def main(argv: list[str] | None = None) -> int:
         click.echo("modalink: aborted", err=True)
         return 130
     except ModalinkError as exc:
-        if debug:
-            raise
+        if debug:  # the traceback, then the same line and exit status as without --debug
+            traceback.print_exc()
         click.echo(f"modalink: error: {exc}", err=True)
         return exc.exit_code
     except KeyboardInterrupt:
@@ -129,11 +130,12 @@ def main(argv: list[str] | None = None) -> int:
         return 130
     except Exception as exc:  # noqa: BLE001 - last resort: one line unless --debug
         if debug:
-            raise
+            traceback.print_exc()
         if isinstance(exc, OSError) and exc.errno in _OS_REFUSALS:
             click.echo(f"modalink: error: {_os_where(exc.filename)}: {exc.strerror}; {_OS_REFUSALS[exc.errno]}", err=True)
             return EXIT_OS
-        click.echo(f"modalink: internal error: {type(exc).__name__}: {exc} (rerun with --debug for a traceback)", err=True)
+        hint = "" if debug else " (rerun with --debug for a traceback)"
+        click.echo(f"modalink: internal error: {type(exc).__name__}: {exc}{hint}", err=True)
         return EXIT_INTERNAL
     return 0
 

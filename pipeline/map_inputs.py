@@ -17,6 +17,7 @@ class MapInputs:
     model: str | None  # --model as given, or CURRENT's model for an incremental change
     index_kind: str | None  # --index as given, or CURRENT's kind for an incremental change
     base: MapManifest | None  # CURRENT when the inputs were read
+    base_name: str | None = None  # its version (also when --rebuild repairs a CURRENT whose manifest is refused)
 
 
 def _split(items: tuple[str, ...]) -> list[str]:
@@ -30,12 +31,13 @@ def map_inputs(ws: Workspace, map_name: str, drives: tuple[str, ...], add: tuple
     An incremental change (and ``--rebuild`` without ``--drives``: a rebuild of CURRENT) keeps CURRENT's
     drives, model and index kind unless ``--model`` / ``--index`` say otherwise.
     """
-    from stages.index.store import base_version
+    from stages.index.store import base_or_damaged
 
     wanted, add_l, remove_l = _split(drives), _split(add), _split(remove)
-    _folder, base = base_version(ws.map_dir(map_name))
+    # --rebuild --drives ...: a CURRENT whose manifest is refused is replaced, not read
+    (_folder, base), base_name = base_or_damaged(ws.map_dir(map_name), rebuild=rebuild and bool(wanted))
     if not (add_l or remove_l or (rebuild and base is not None and not wanted)):
-        return MapInputs(ws.require_drives(wanted), model, index_kind, base)
+        return MapInputs(ws.require_drives(wanted), model, index_kind, base, base_name)
     if wanted:
         raise ConfigError("use either --drives (the whole drive list) or --add-drives / --remove-drives (changes to CURRENT), not both")
     both = sorted(set(add_l) & set(remove_l))
@@ -56,7 +58,7 @@ def map_inputs(ws: Workspace, map_name: str, drives: tuple[str, ...], add: tuple
         model = base.model_name
     if index_kind is None and base is not None:
         index_kind = base.index.get("kind")
-    return MapInputs(out, model, index_kind, base)
+    return MapInputs(out, model, index_kind, base, base_name)
 
 
 def open_input_sets(ws: Workspace, inputs: MapInputs, model_path: Path, verify_sha256: bool, rebuild: bool) -> list:

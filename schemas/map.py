@@ -41,6 +41,8 @@ Version history:
         ``index``. A 2.x reader cannot find the rows, hence the major version. 1.x and 2.x maps still read.
     modalink.map 3.1 -- ``view_jitter_deg``: each view's descriptor is pooled over depth images rendered
         that far to either side (stages/index/view_jitter.py); absent (0) in 3.0 manifests.
+    modalink.map 3.2 -- ``content_sha256``: the manifest's own content hash (schemas.versioning.seal); a
+        3.2 manifest whose content differs from it (a hand edit) is refused. 3.1 and older read unchecked.
     modalink.descriptors 1.0 -- first version.
     modalink.descriptors 2.0 -- one row per (keyframe, view): ``view_yaw_deg``; the pose columns are the
         view's camera pose. 1.x files read as one view at yaw 0.
@@ -50,15 +52,16 @@ Version history:
 from __future__ import annotations
 
 import re
+from pathlib import PurePath
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import pyarrow as pa
 
 from schemas.errors import InputError
-from schemas.versioning import ContractVersion
+from schemas.versioning import ContractVersion, check_seal, seal
 
-MAP_CONTRACT = ContractVersion("modalink.map", 3, 1)
+MAP_CONTRACT = ContractVersion("modalink.map", 3, 2)
 DESCRIPTORS_CONTRACT = ContractVersion("modalink.descriptors", 2, 1)
 CODES_CONTRACT = ContractVersion("modalink.codes", 1, 0)
 
@@ -163,10 +166,11 @@ class MapManifest:
     sha256: dict[str, str] = field(default_factory=dict)  # file name -> sha256
     schema: str = MAP_CONTRACT.name
     schema_version: str = str(MAP_CONTRACT)
+    content_sha256: str = ""  # 3.2: the seal over everything else (set by to_dict)
 
     def to_dict(self) -> dict[str, Any]:
-        """JSON-ready dict."""
-        return asdict(self)
+        """JSON-ready dict, sealed (``content_sha256`` over the rest)."""
+        return seal(asdict(self))
 
     @classmethod
     def from_dict(cls, data: dict[str, Any], where: str) -> "MapManifest":
@@ -178,7 +182,11 @@ class MapManifest:
         """
         if not isinstance(data, dict) or data.get("schema") != MAP_CONTRACT.name:
             raise InputError(f"{where}: not a modalink map manifest; rebuild the map with `modalink build-map`")
-        MAP_CONTRACT.check(data.get("schema_version", ""), where)
+        if MAP_CONTRACT.check(data.get("schema_version", ""), where) >= (3, 2):
+            name = PurePath(where).parent.parent.name or "MAP"  # <workspace>/maps/<name>/vNNNN/manifest.json
+            drives = data.get("drives")
+            drives = ",".join(drives) if isinstance(drives, list) and all(isinstance(d, str) for d in drives) else "DRIVES"
+            check_seal(data, where, f"rebuild the map: `modalink build-map --name {name} --drives {drives} --rebuild`")
         known = {f for f in cls.__dataclass_fields__}
         missing = [k for k in ("name", "version", "model_checksum", "descriptor_dim", "index", "keyframe_count", "files") if k not in data]
         if missing:

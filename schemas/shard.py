@@ -34,7 +34,8 @@ import pyarrow as pa
 from schemas.versioning import ContractVersion
 
 SHARD_CONTRACT = ContractVersion("modalink.shard", 2, 0)
-SHARD_SET_CONTRACT = ContractVersion("modalink.shard_set", 1, 0)
+# 1.1: ``content_sha256`` seals the manifest (schemas.versioning.seal): an edited 1.1 manifest is refused
+SHARD_SET_CONTRACT = ContractVersion("modalink.shard_set", 1, 1)
 
 MASK_EMPTY = 0
 MASK_MEASURED = 1

@@ -52,3 +52,36 @@ def read_metadata_version(metadata: dict[bytes, bytes] | None, contract: Contrac
     if name != contract.name:
         raise InputError(f"{where}: not a {contract.name} file (schema {name or 'missing'}); point at a file modalink wrote")
     return contract.check(metadata.get(b"modalink.schema_version", b"").decode(), where)
+
+
+SEAL_KEY = "content_sha256"
+
+
+def content_sha256(doc: dict) -> str:
+    """SHA-256 of a JSON document's content without its seal: key-sorted, compact, so the same content
+    hashes the same whatever the indentation it was written with."""
+    import hashlib
+    import json
+
+    body = {k: v for k, v in doc.items() if k != SEAL_KEY}
+    return hashlib.sha256(json.dumps(body, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
+
+
+def seal(doc: dict) -> dict:
+    """``doc`` with ``content_sha256`` set over the rest of it (what :func:`check_seal` verifies)."""
+    return {**{k: v for k, v in doc.items() if k != SEAL_KEY}, SEAL_KEY: content_sha256(doc)}
+
+
+def check_seal(doc: dict, where: str, remedy: str) -> None:
+    """Refuse a manifest whose content no longer matches its seal: a hand edit (a changed georef, view list or
+    hash) would otherwise be used silently, since the manifest's own hashes cover its data files, not itself.
+
+    Raises:
+        InputError: the seal is missing or differs; names ``where`` and ``remedy``.
+    """
+    found = doc.get(SEAL_KEY)
+    if not isinstance(found, str):
+        raise InputError(f"{where}: has no {SEAL_KEY} (edited, or written by another tool); {remedy}")
+    if found != content_sha256(doc):
+        raise InputError(f"{where}: its content does not match its {SEAL_KEY} (the file was edited after it was "
+                         f"written); {remedy}")

@@ -80,7 +80,7 @@ def command(ui, workspace, drives, model, map_name, index_kind, no_verify, add_d
                            fov=asdict(cfg.fov), on_progress=update, view_yaws_deg=views,
                            view_jitter_deg=cfg.map.view_jitter_deg,
                            view_empty_warn_excess=cfg.map.view_empty_warn_excess, rebuild=rebuild,
-                           retrain_index=retrain_index, parent_version=inputs.base.version if inputs.base else None)
+                           retrain_index=retrain_index, parent_version=inputs.base_name)
     for line in result.warnings:
         ui.warn(line)
     if not result.created and not result.switched:

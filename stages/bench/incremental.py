@@ -31,6 +31,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from schemas.shard import MASK_EMPTY, MASK_MEASURED, SHARD_SET_CONTRACT, KeyframeRecord
+from schemas.versioning import seal
 from stages.bench.search import _Places
 from stages.index.build import build_map, open_shard_set
 from stages.index.loaded import open_map
@@ -81,7 +82,7 @@ def _manifest(folder: Path, drive: str, n: int) -> None:
 
     doc = {"parts": describe_parts(sorted(folder.glob("part-*.parquet"))), "schema": SHARD_SET_CONTRACT.name, "schema_version": str(SHARD_SET_CONTRACT), "drive_id": drive,
            "config": {"fov": {"out_width": W, "out_height": H}}, "world_frame": "map", "counts": {"keyframes": n}}
-    (folder / "manifest.json").write_text(json.dumps(doc, indent=2, sort_keys=True) + "\n")
+    (folder / "manifest.json").write_text(json.dumps(seal(doc), indent=2, sort_keys=True) + "\n")
 
 
 def _fleet_drive(shards: Path, template: pa.Table, drive: str, index: int, n: int) -> None:

@@ -17,7 +17,7 @@ from stages.index.faiss_index import plan_index, spec_dict
 from stages.index.georef import map_georef
 from stages.index.incremental import drive_added, drive_reuse_key, plan_reuse, plan_trained_index
 from stages.index.version_writer import Reservoir, write_compact, write_rows
-from stages.index.store import ANY_PARENT, PublishResult, base_version, fingerprint, publish_version
+from stages.index.store import ANY_PARENT, PublishResult, base_or_damaged, fingerprint, publish_version
 from stages.index.view_jitter import pooled_descriptors, render_offsets
 from stages.index.view_render import EmptyShare, empty_view_warnings, fov_config, iter_view_batches
 from stages.shards.reader import open_part
@@ -98,7 +98,8 @@ def _view_empty(empty: EmptyShare, reuse) -> dict[str, dict[str, float]]:
     return dict(sorted(out.items()))
 
 
-def _version_manifest(version: str, sets: list[ShardSet], files, trained, reuse, parent: MapManifest | None, *,
+def _version_manifest(version: str, sets: list[ShardSet], files, trained, reuse, parent: MapManifest | None,
+                      parent_name: str | None, *,
                       map_name: str, model_name: str, model_checksum: str, model_cfg: dict[str, Any], dim: int, index_spec,
                       n_total: int, shard_fov: dict[str, Any], yaws: tuple[float, ...], jitter: float, view_empty: dict, shas: dict[str, str],
                       fp: str, keys: dict[str, str]) -> MapManifest:
@@ -116,7 +117,7 @@ def _version_manifest(version: str, sets: list[ShardSet], files, trained, reuse,
         view_yaws_deg=list(yaws), view_jitter_deg=jitter, view_empty_fraction=view_empty,
         shard_set_sha256=shas, fingerprint=fp, georef=map_georef({s.drive: s.manifest for s in sets}),
         **files.manifest_fields(),
-        parent_version=parent.version if parent else None, drive_reuse_keys=keys,
+        parent_version=parent_name, drive_reuse_keys=keys,
         reused_drives=sorted(reuse.drives), drive_added=drive_added(parent, reuse.drives, drives, version, created),
         index_trained_by=trained.trained_by or version, index_trained_keyframes=trained.trained_keyframes,
     )
@@ -180,7 +181,7 @@ def build_map(
     # (batch size too: a batch's split changes the last bits of some descriptors)
     render = {"fov": fov or {}, "batch_size": batch_size, "precision": str(getattr(encoder, "precision", "fp32")),
               **views_request}
-    parent = base_version(Path(map_dir), parent_version)
+    parent, parent_name = base_or_damaged(Path(map_dir), parent_version, rebuild)
     keys = {s.drive: drive_reuse_key(encoder.checksum, s.sha256, render) for s in sets}
     reuse = plan_reuse(*parent, keys, enabled=not rebuild)
 
@@ -201,13 +202,13 @@ def build_map(
             raise InputError(f"drives {', '.join(counts)} are in different world frames ({', '.join(sorted(frames))}); map them separately with --drives")
         index_spec = write_compact(files, spec, trained, reuse, reservoir.sample() if reservoir else None) if spec.kind == "compact" else spec
         manifest = _version_manifest(
-            version, sets, files, trained, reuse, parent[1], map_name=map_name, model_name=model_name,
+            version, sets, files, trained, reuse, parent[1], parent_name, map_name=map_name, model_name=model_name,
             model_checksum=encoder.checksum, model_cfg=model_cfg, dim=dim, index_spec=index_spec, n_total=n_total,
             shard_fov=shard_fov, yaws=yaws, jitter=jitter, view_empty=_view_empty(empty, reuse), shas=shas, fp=fp, keys=keys)
         (tmp / MANIFEST_NAME).write_text(json.dumps(manifest.to_dict(), indent=2, sort_keys=True) + "\n")
 
     try:
-        result = publish_version(Path(map_dir), fp, write, parent=parent[1].version if parent[1] else None,
+        result = publish_version(Path(map_dir), fp, write, parent=parent_name,
                                  force=rebuild or (retrain_index and spec.kind == "compact"))
     finally:
         reuse.close()

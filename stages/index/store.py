@@ -28,6 +28,7 @@ from schemas.errors import ConfigError, InputError, WorkspaceError
 from schemas.map import (
     CURRENT_NAME, MANIFEST_NAME, VERSION_RE, MapManifest, version_name, version_number,
 )
+from schemas.versioning import SEAL_KEY, seal
 from stages.index.locks import publish_lock
 from stages.io.atomic import fsync_dir, remove_stale_temps, temp_prefix, write_bytes_atomic
 
@@ -80,6 +81,20 @@ def base_version(map_dir: Path, expect: Any = ANY_PARENT) -> tuple[Path | None, 
     if ver is None:
         return None, None
     return Path(map_dir) / ver, read_manifest(Path(map_dir) / ver)
+
+
+def base_or_damaged(map_dir: Path, expect: Any = ANY_PARENT, rebuild: bool = False) -> tuple[tuple[Path | None, MapManifest | None], str | None]:
+    """(CURRENT's folder and manifest, its version name). With ``rebuild``, a CURRENT whose manifest is refused
+    (edited, corrupt) is still the parent by name: a full rebuild takes nothing from it, and this is how a
+    damaged map is repaired."""
+    try:
+        folder, manifest = base_version(map_dir, expect)
+    except InputError:
+        if not rebuild:
+            raise
+        name = current_version(map_dir)
+        return (None, None), name
+    return (folder, manifest), (manifest.version if manifest else None)
 
 
 def set_current(map_dir: Path, version: str) -> None:
@@ -260,4 +275,6 @@ def _restamp_manifest(tmp: Path, old: str, new: str) -> None:
 
     path = Path(tmp) / MANIFEST_NAME
     data = swap(json.loads(path.read_text()))
+    if SEAL_KEY in data:
+        data = seal(data)
     write_bytes_atomic(path, (json.dumps(data, indent=2, sort_keys=True) + "\n").encode())

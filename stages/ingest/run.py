@@ -31,6 +31,7 @@ import numpy as np
 from schemas.config import ModalinkConfig
 from schemas.errors import CalibrationError, InputError
 from schemas.shard import ROWS_PER_PART, SHARD_CONTRACT, SHARD_SET_CONTRACT, KeyframeRecord, scan_unit_for
+from schemas.versioning import seal
 from stages.fov.transform import fov_transform
 from stages.ingest.fingerprint import log_fingerprint
 from stages.ingest.gnss_track import gnss_track
@@ -314,7 +315,7 @@ def _set_manifest(shard_dir: Path, cfg: ModalinkConfig, drive_id: str, key: dict
     }
     if track is not None:
         manifest["gnss_track"] = track  # build-map georeferences the map with it
-    return manifest
+    return seal(manifest)
 
 
 def _workers() -> int:

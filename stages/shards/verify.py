@@ -19,6 +19,8 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from schemas.errors import InputError
+from schemas.shard import SHARD_SET_CONTRACT
+from schemas.versioning import check_seal
 from stages.io.atomic import sha256_file
 
 MANIFEST = "manifest.json"
@@ -58,6 +60,16 @@ def read_shard_manifest(folder: Path, drive: str) -> tuple[dict[str, Any], str]:
     return data, hashlib.sha256(raw).hexdigest()
 
 
+def check_set_manifest(manifest: dict[str, Any], where: Path, drive: str) -> None:
+    """The manifest is a shard-set manifest of a version this reader knows, and (1.1 on) its content is what
+    ingest wrote: an edited GNSS track or part list would otherwise be mapped silently."""
+    remedy = f"re-ingest the drive: `modalink ingest LOG --drive-id {drive}`"
+    if manifest.get("schema", SHARD_SET_CONTRACT.name) != SHARD_SET_CONTRACT.name:
+        raise InputError(f"{where}: not a modalink shard-set manifest (schema {manifest.get('schema')!r}); {remedy}")
+    if SHARD_SET_CONTRACT.check(manifest.get("schema_version", "1.0"), str(where)) >= (1, 1):
+        check_seal(manifest, str(where), remedy)
+
+
 def part_rows(path: Path) -> int:
     """Row count of a Parquet part from its footer (InputError naming the file when unreadable)."""
     try:
@@ -81,6 +93,7 @@ def verify_shard_set(folder: Path, drive: str | None = None, check_sha256: bool 
     folder = Path(folder)
     drive = drive or folder.name
     manifest, manifest_sha = read_shard_manifest(folder, drive)
+    check_set_manifest(manifest, folder / MANIFEST, drive)
     if manifest.get("drive_id", drive) != drive:
         raise _fail(drive, folder, f"the manifest is drive {manifest.get('drive_id')!r}'s")
     listed = manifest.get("parts")

@@ -45,8 +45,13 @@ def test_debug_shows_the_traceback(tmp_path):
     bad.write_text("[train\n")
     res = subprocess.run([sys.executable, "-m", "pipeline.cli", "--debug", "config", "--config", str(bad)],
                          capture_output=True, text=True, timeout=60)
-    assert res.returncode != 0
+    assert res.returncode == 5  # the error's own exit status, as without --debug
     assert "Traceback" in res.stderr and "ConfigError" in res.stderr
+    assert res.stderr.rstrip().splitlines()[-1].startswith(f"modalink: error: {bad}: invalid TOML")
+    missing = tmp_path / "none.parquet"
+    res = subprocess.run([sys.executable, "-m", "pipeline.cli", "--debug", "evaluate", str(missing)],
+                         capture_output=True, text=True, timeout=60)
+    assert res.returncode == 2 and "Traceback" in res.stderr and "none.parquet: not found" in res.stderr
 
 
 def test_usage_error_exit_64_apart_from_input_errors(run_cli, tmp_path):

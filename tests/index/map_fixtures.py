@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from schemas.shard import MASK_EMPTY, MASK_MEASURED, SHARD_SET_CONTRACT, KeyframeRecord
+from schemas.versioning import seal
 from stages.shards.writer import write_records
 
 W, H = 320, 64  # the tiny preset's input size
@@ -67,7 +68,7 @@ def write_drive(shards_dir: Path, drive: str, places: list[int], world_frame: st
     manifest = {"parts": manifest_parts(parts), "schema": SHARD_SET_CONTRACT.name, "schema_version": str(SHARD_SET_CONTRACT), "drive_id": drive,
                 "config": {"fov": fov or {"out_width": W, "out_height": H}}, "world_frame": world_frame,
                 "counts": {"keyframes": len(places)}}
-    (folder / "manifest.json").write_text(json.dumps(manifest, indent=2, sort_keys=True) + "\n")
+    (folder / "manifest.json").write_text(json.dumps(seal(manifest), indent=2, sort_keys=True) + "\n")
     return folder
 
 

@@ -13,6 +13,7 @@ import pytest
 
 from schemas.errors import InputError
 from schemas.map import DESCRIPTORS_NAME, INDEX_NAME, IndexSpec, descriptors_schema
+from schemas.versioning import seal
 from stages.index.build import build_map, open_shard_set
 from stages.index.faiss_index import assemble_compact, build_compact, reduce_descriptors, save_index, train_inner, train_pca
 from stages.index.layout import add_codes, read_rows
@@ -168,7 +169,7 @@ def test_a_2_2_map_reads_and_its_next_version_copies_its_rows_once(ws, kind, cap
 
     v2 = _build(root, Counting(), f"old-{kind}", ["a", "b", "n"], **kw)
     m2 = read_manifest(v2)
-    assert sum(calls) == 4 and m2.reused_drives == ["a", "b"] and m2.schema_version == "3.1"
+    assert sum(calls) == 4 and m2.reused_drives == ["a", "b"] and m2.schema_version == "3.2"
     assert m2.drive_files == {d: f"rows-{d}.parquet" for d in "abn"} and not (v2 / DESCRIPTORS_NAME).exists()
     assert (m2.index_trained_by == "v0001") == (kind == "compact")
     r_old, r_new = read_rows(old, read_manifest(old)), read_rows(v2, m2)
@@ -200,6 +201,10 @@ def test_verify_catches_a_tampered_linked_file_and_missing_pieces(ws, capsys):
     doc = json.loads((bad / "v0001" / "manifest.json").read_text())
     doc["sha256"].pop("rows-b.parquet")
     (bad / "v0001" / "manifest.json").write_text(json.dumps(doc))
+    with pytest.raises(InputError, match=r"v0001/manifest\.json: its content does not match its content_sha256 "
+                                         r"\(the file was edited after it was written\); rebuild the map"):
+        open_map(bad / "v0001")
+    (bad / "v0001" / "manifest.json").write_text(json.dumps(seal(doc)))  # resealed: the table itself is checked
     with pytest.raises(InputError, match=r"no sha256 for rows-b\.parquet; the map is corrupt, rebuild it"):
         open_map(bad / "v0001")
     (bad / "v0002" / "rows-n.parquet").unlink()

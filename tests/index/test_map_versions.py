@@ -14,6 +14,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from schemas.errors import InputError, WorkspaceError
+from schemas.versioning import seal
 from stages.index.build import build_map, open_shard_set
 from stages.index.layout import read_rows
 from stages.index.loaded import open_map, read_descriptors_meta
@@ -162,7 +163,7 @@ def test_manifests_cannot_point_outside_their_folder(ws, tmp_path):
     (evil / "CURRENT").write_text("v0001\n")
     m = json.loads((evil / "v0001" / "manifest.json").read_text())
     m["drive_files"]["d0"] = "../../../etc/passwd"
-    (evil / "v0001" / "manifest.json").write_text(json.dumps(m))
+    (evil / "v0001" / "manifest.json").write_text(json.dumps(seal(m)))  # resealed: a crafted file, not an edit
     with pytest.raises(InputError, match=r"file name '\.\./\.\./\.\./etc/passwd' in the manifest points outside the map folder"):
         open_map(evil / "v0001")
     (evil / "CURRENT").write_text("../default/v0001\n")

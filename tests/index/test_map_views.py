@@ -12,6 +12,7 @@ from pipeline.config import build_config
 from schemas.config import FovConfig
 from schemas.errors import ConfigError
 from schemas.shard import SHARD_CONTRACT, SHARD_SET_CONTRACT, KeyframeRecord
+from schemas.versioning import seal
 from stages.encoder.api import load_encoder
 from stages.fov.transform import fov_transform, render_view
 from stages.fov.views import T_world_view
@@ -51,7 +52,7 @@ def _write_drive(shards: Path, drive: str, front_only: bool = False, count: int 
     manifest = {"parts": manifest_parts(parts), "schema": SHARD_SET_CONTRACT.name, "schema_version": str(SHARD_SET_CONTRACT), "drive_id": drive,
                 "config": {"fov": {**FOV, "ego_box_m": list(cfg.ego_box_m)}}, "world_frame": "map",
                 "counts": {"keyframes": count}}
-    (folder / "manifest.json").write_text(json.dumps(manifest) + "\n")
+    (folder / "manifest.json").write_text(json.dumps(seal(manifest)) + "\n")
     return folder
 
 
@@ -157,6 +158,8 @@ def test_cli_prints_the_warning_and_refuses_old_shards(workspace, tmp_path, run_
                    old / "part-00000.parquet")
     manifest = json.loads((old / "manifest.json").read_text())
     manifest["parts"], manifest["drive_id"] = manifest_parts(sorted(old.glob("part-*.parquet"))), "dold"
+    manifest["schema_version"] = "1.0"  # that ingest's set manifest: no seal
+    manifest.pop("content_sha256")
     (old / "manifest.json").write_text(json.dumps(manifest) + "\n")
     code, out, err = run_cli("build-map", "--model", "m", "--name", "o", "--drives", "dold")
     assert code != 0 and len(err.strip().splitlines()) == 1 and "Traceback" not in err

@@ -48,7 +48,7 @@ def test_build_map_rows_are_the_pooled_renders(workspace):  # noqa: F811
     out = build_map(sets, enc, root / "maps" / "j", map_name="j", model_name="m", view_yaws_deg=(0.0, 180.0),
                     view_jitter_deg=10.0)
     rows, manifest = _table(root, "j", out.version)
-    assert manifest["view_jitter_deg"] == 10.0 and manifest["schema_version"] == "3.1"
+    assert manifest["view_jitter_deg"] == 10.0 and manifest["schema_version"] == "3.2"
     assert rows["view_yaw_deg"] == [0.0, 180.0] * 3  # one row per view still
     rec = next(iter(iter_records(list_parts(root / "shards" / "d360"))))
     fov = FovConfig(**FOV)
@@ -81,6 +81,7 @@ def test_a_shard_set_whose_parts_hold_another_drive_is_refused(workspace, tmp_pa
     import shutil
 
     from schemas.errors import InputError
+    from schemas.versioning import seal
 
     root, enc = workspace
     copy = tmp_path / "shards" / "copy"
@@ -88,6 +89,9 @@ def test_a_shard_set_whose_parts_hold_another_drive_is_refused(workspace, tmp_pa
     m = json.loads((copy / "manifest.json").read_text())
     m["drive_id"] = "copy"
     (copy / "manifest.json").write_text(json.dumps(m) + "\n")
+    with pytest.raises(InputError, match=r"copy/manifest\.json: its content does not match its content_sha256"):
+        open_shard_set("copy", copy)
+    (copy / "manifest.json").write_text(json.dumps(seal(m)) + "\n")  # resealed: the parts themselves are checked
     with pytest.raises(InputError, match=r"part-\S+: holds keyframes of drive 'd360', but its shard set is drive "
                                          r"'copy' \(a copied or renamed shard folder\)"):
         build_map([open_shard_set("copy", copy)], enc, tmp_path / "maps" / "c", map_name="c", model_name="m")

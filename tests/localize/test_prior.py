@@ -8,6 +8,7 @@ import json
 import numpy as np
 import pytest
 
+from schemas.versioning import seal
 from stages.index.georef import enu_to_geodetic
 from stages.localize.poses_io import read_poses
 from tests.fixtures_logs import (CAMERA_INFO_TOPIC, CAMERA_TOPIC, ODOM_TOPIC, T0_NS, T_BASE_CAM, _header, camera_info_msg,
@@ -65,7 +66,7 @@ def env(tmp_path_factory):
         m = json.loads((folder / "manifest.json").read_text())
         if gnss:
             m["gnss_track"] = _track(5.0 * np.arange(20), 0.5)
-        (folder / "manifest.json").write_text(json.dumps(m))
+        (folder / "manifest.json").write_text(json.dumps(seal(m)))  # as ingest writes a drive with GNSS
     tiny_model(ws / "models" / "m0" / "model.pt", seed=0)
     return root, ws
 
@@ -138,3 +139,36 @@ def test_refusals_and_warnings(env, run_cli):
     assert code == 0, err
     assert "this drive is not inside map geo" in err and "searching the whole map without the prior" in err
     assert _cols(p, "prior_used")["prior_used"] == [False] * 6
+
+
+def test_a_hand_edited_georef_is_refused_and_a_rebuild_recovers(env, run_cli, tmp_path):
+    import shutil
+
+    root, ws = env
+    code, out, err = run_cli("build-map", "--workspace", str(ws), "--drives", "d0", "--model", "m0", "--name", "geo")
+    assert code == 0, err
+    edited = ws / "maps" / "geo-edited"
+    shutil.copytree(ws / "maps" / "geo", edited)
+    version = (edited / "CURRENT").read_text().strip()
+    path = edited / version / "manifest.json"
+    m = json.loads(path.read_text())
+    assert m["georef"]["georeferenced"] and len(m["content_sha256"]) == 64
+    m["georef"]["origin_lat_deg"] += 0.01  # the map moved by ~1 km on the globe: the prior would search elsewhere
+    path.write_text(json.dumps(m, indent=2, sort_keys=True) + "\n")
+    log = query_log(root / "edited.mcap", first_place=10, n=4)
+    out_path = tmp_path / "p.parquet"
+    code, out, err = run_cli("localize", str(log), "--workspace", str(ws), "--map", "geo-edited", "--out", str(out_path))
+    assert code == 2 and not out_path.exists()
+    assert f"{version}/manifest.json: its content does not match its content_sha256 (the file was edited after it " \
+           f"was written); rebuild the map: `modalink build-map --name geo-edited --drives d0 --rebuild`" in err and "Traceback" not in err
+    code, out, err = run_cli("maps", "verify", "geo-edited", "--workspace", str(ws))
+    assert code == 2 and "content_sha256" in err
+    code, out, err = run_cli("build-map", "--workspace", str(ws), "--drives", "d0", "--model", "m0", "--name",
+                             "geo-edited", "--rebuild")
+    assert code == 0, err
+    fresh = (edited / "CURRENT").read_text().strip()
+    assert fresh != version
+    m2 = json.loads((edited / fresh / "manifest.json").read_text())
+    assert m2["georef"]["origin_lat_deg"] == pytest.approx(m["georef"]["origin_lat_deg"] - 0.01, abs=1e-12)
+    code, out, err = run_cli("localize", str(log), "--workspace", str(ws), "--map", "geo-edited", "--out", str(out_path))
+    assert code == 0, err

@@ -20,6 +20,7 @@ from stages.index.faiss_index import (
 )
 from stages.index.geometry import pose_columns
 from stages.index.layout import read_rows
+from schemas.versioning import seal
 from stages.index.store import publish_version, read_manifest
 from stages.io.atomic import sha256_file
 
@@ -75,6 +76,6 @@ def add_back_views(version_dir: Path, encoder, back_depth_m: list[np.ndarray] | 
                "drive_files": {}, "drive_rows": {}, "code_files": {},
                "files": {"descriptors": DESCRIPTORS_NAME, "index": INDEX_NAME},
                "sha256": {DESCRIPTORS_NAME: sha256_file(tmp / DESCRIPTORS_NAME), INDEX_NAME: sha256_file(tmp / INDEX_NAME)}}
-        (tmp / MANIFEST_NAME).write_text(json.dumps(doc, indent=2, sort_keys=True) + "\n")
+        (tmp / MANIFEST_NAME).write_text(json.dumps(seal(doc), indent=2, sort_keys=True) + "\n")
 
     return publish_version(version_dir.parent, f"{m.fingerprint}-{tag}", write).version
