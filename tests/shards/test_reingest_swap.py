@@ -173,3 +173,24 @@ def test_set_made_before_versions_were_recorded_is_remade(tmp_path):
     res = ingest_log(log, shard_dir, CFG, "d")
     assert not res.up_to_date
     assert res.remade_reason == f"it was made by shard code version 1, this version is {ingest_state.SHARD_CODE_VERSION}"
+
+
+def test_set_with_an_edited_manifest_is_refused_then_remade(tmp_path):
+    import json
+
+    from stages.shards.verify import verify_shard_set
+
+    log = fx.write_mcap_drive(tmp_path / "d.mcap", n_frames=23)
+    shard_dir = tmp_path / "ws" / "shards" / "d"
+    first = ingest_log(log, shard_dir, CFG, "d")
+    manifest = json.loads((shard_dir / "manifest.json").read_text())
+    assert manifest["schema_version"] == "1.1" and len(manifest["content_sha256"]) == 64
+    manifest["drive_length_m"] += 100.0
+    (shard_dir / "manifest.json").write_text(json.dumps(manifest, indent=2, sort_keys=True) + "\n")
+    with pytest.raises(InputError, match=r"shards/d/manifest\.json: its content does not match its content_sha256 \(the "
+                                         r"file was edited after it was written\); re-ingest the drive: "
+                                         r"`modalink ingest LOG --drive-id d`"):
+        verify_shard_set(shard_dir, "d")
+    again = ingest_log(log, shard_dir, CFG, "d")  # the remedy the line names
+    assert not again.up_to_date and "does not match its content_sha256" in again.remade_reason
+    assert again.keyframes == first.keyframes and verify_shard_set(shard_dir, "d").manifest == first.manifest
