@@ -10,8 +10,6 @@ from __future__ import annotations
 
 import json
 from collections import deque
-import zipfile
-import pickle
 from pathlib import Path
 from typing import Any, Iterable, Iterator
 
@@ -27,10 +25,11 @@ from stages.io.atomic import atomic_path, sha256_file
 
 
 def read_checkpoint(path: Path) -> dict[str, Any]:
-    """Load a checkpoint dict with ``weights_only=True`` and check its format and contract version.
+    """Load a checkpoint dict with ``weights_only=True`` and check its format, contract version and contents.
 
     Raises:
-        InputError: missing, unreadable or not a modalink model file.
+        InputError: missing, unreadable or not a modalink model file; a model_config that is not valid; weights
+            that are not tensors or hold NaN / inf.
         SchemaVersionError: written by a newer major version of the model contract.
     """
     path = Path(path)
@@ -38,7 +37,7 @@ def read_checkpoint(path: Path) -> dict[str, Any]:
         raise InputError(f"model checkpoint {path} not found; train one with `modalink train`")
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    except (RuntimeError, EOFError, OSError, zipfile.BadZipFile, pickle.UnpicklingError, ValueError) as exc:
+    except Exception as exc:  # noqa: BLE001 - foreign bytes make the safe unpickler raise anything (KeyError, ...)
         raise InputError(f"{path}: not a readable model checkpoint ({type(exc).__name__}); retrain or copy it again") from None
     if not isinstance(ckpt, dict) or ckpt.get("format") != MODEL_CONTRACT.name:
         raise InputError(f"{path}: not a modalink model checkpoint (no format {MODEL_CONTRACT.name!r})")
@@ -46,7 +45,35 @@ def read_checkpoint(path: Path) -> dict[str, Any]:
     missing = [k for k in REQUIRED_KEYS if k not in ckpt]
     if missing:
         raise InputError(f"{path}: model checkpoint lacks {', '.join(missing)}; it is incomplete, retrain")
+    check_model_config(path, ckpt["model_config"])
+    check_weights(path, ckpt["state_dict"])
     return ckpt
+
+
+def check_model_config(path: Path, model_config: Any) -> ModelConfig:
+    """The checkpoint's ``model_config`` as a valid ModelConfig. A bad value is the file's fault, not the user's
+    config: an InputError naming the file (exit 2), not a ConfigError (exit 5)."""
+    if not isinstance(model_config, dict):
+        raise InputError(f"{path}: model checkpoint's model_config is {type(model_config).__name__}, not a table; "
+                         "the file is damaged, retrain or copy it again")
+    try:
+        return model_config_from_dict(model_config)
+    except ConfigError as exc:
+        why = str(exc).removeprefix("checkpoint model_config: ")
+        raise InputError(f"{path}: bad model_config in the checkpoint ({why}); the file is damaged, retrain or copy "
+                         "it again") from None
+
+
+def check_weights(path: Path, state_dict: Any) -> None:
+    """Refuse weights that are not a table of tensors or hold NaN / inf: such a network encodes NaN
+    descriptors, and a map or poses computed from them would look like results."""
+    if not isinstance(state_dict, dict) or not all(isinstance(v, torch.Tensor) for v in state_dict.values()):
+        raise InputError(f"{path}: model checkpoint's state_dict is not a table of tensors; the file is damaged, "
+                         "retrain or copy it again")
+    bad = next((k for k, v in state_dict.items() if v.is_floating_point() and not bool(torch.isfinite(v).all())), None)
+    if bad is not None:
+        raise InputError(f"{path}: model weight {bad} holds NaN or inf (a diverged training or a damaged file); "
+                         "retrain or copy it again")
 
 
 def save_checkpoint(path: Path, ckpt: dict[str, Any]) -> str:
@@ -144,6 +171,21 @@ class Encoder:
         return self._encode(depth_to_input(depth_m, self.config), DEPTH)
 
 
+MANIFEST_FIELDS = ("format", "version", "model_config", "train_config", "epoch", "metrics", "shard_sets")
+
+
+def checksum_mismatch(path: Path, ckpt: dict[str, Any], manifest: dict, checksum: str) -> str:
+    """The line for a model.pt whose sha256 is not the one its manifest records. Training writes model.pt, then
+    the manifest: a run killed between the two leaves a newer checkpoint than the manifest, which resuming
+    repairs; any other difference is a damaged or replaced file."""
+    head = f"{path}: sha256 {checksum[:12]} is not the {str(manifest.get('checksum'))[:12]} its manifest records"
+    epochs = ckpt.get("epoch"), manifest.get("epoch")
+    if all(isinstance(e, int) for e in epochs) and epochs[0] > epochs[1]:
+        return (f"{head} (a training stopped after saving epoch {epochs[0]}, before its manifest); finish it with "
+                "`modalink train --resume` and the same options")
+    return f"{head}: the file was damaged or replaced after training; retrain or copy the model and its manifest again"
+
+
 def net_from_checkpoint(ckpt: dict[str, Any]) -> tuple[ModaLinkNet, ModelConfig]:
     """Build the network of a checkpoint dict and load its weights."""
     cfg = model_config_from_dict(ckpt["model_config"])
@@ -171,24 +213,42 @@ def load_encoder(path: Path, device: str = "cpu", precision: str = "fp32") -> En
     """
     path = Path(path)
     ckpt = read_checkpoint(path)
+    checksum = sha256_file(path)
+    manifest = model_manifest(path, ckpt, checksum)
     try:
         net, cfg = net_from_checkpoint(ckpt)
     except (RuntimeError, TypeError, KeyError) as exc:
         raise InputError(f"{path}: model weights do not match its config ({str(exc).splitlines()[0]}); retrain") from None
-    checksum = sha256_file(path)
-    manifest_path = path.parent / MANIFEST_FILE
-    manifest: dict
-    if manifest_path.is_file():
-        try:
-            manifest = json.loads(manifest_path.read_text())
-        except (OSError, json.JSONDecodeError):
-            manifest = {}
-    else:
-        manifest = {}
-    if not manifest:
-        manifest = {k: ckpt.get(k) for k in ("format", "version", "model_config", "train_config", "epoch", "metrics", "shard_sets")}
-    manifest = dict(manifest, checksum=checksum)
     return Encoder(net, cfg, checksum, manifest, device=pick_device(device), precision=precision)
+
+
+def model_manifest(path: Path, ckpt: dict[str, Any], checksum: str) -> dict:
+    """The ``manifest.json`` beside ``path`` (with ``checksum`` added), checked to describe this very file.
+
+    Training writes the checkpoint's sha256 into it, so a model.pt that was damaged, replaced or retrained
+    apart from its manifest is refused here, before a map is built from it. Without a manifest (a model file
+    copied on its own) the checkpoint's own metadata stands in.
+
+    Raises:
+        InputError: the manifest is unreadable, or it names this file with another sha256.
+    """
+    mpath = Path(path).parent / MANIFEST_FILE
+    if not mpath.is_file():
+        return dict({k: ckpt.get(k) for k in MANIFEST_FIELDS}, checksum=checksum)
+    try:
+        manifest = json.loads(mpath.read_bytes())
+    except (OSError, ValueError) as exc:  # ValueError: bad JSON or bytes that are not UTF-8
+        raise InputError(f"{mpath}: not a readable model manifest ({type(exc).__name__}); retrain or copy "
+                         f"{Path(path).name} and its manifest again") from None
+    if not isinstance(manifest, dict):
+        raise InputError(f"{mpath}: not a model manifest (a {type(manifest).__name__}, not a table); retrain or copy "
+                         f"{Path(path).name} and its manifest again")
+    if manifest.get("format") != MODEL_CONTRACT.name or manifest.get("file", Path(path).name) != Path(path).name:
+        # another file's manifest (a model.pt copied into a foreign folder): the checkpoint's own metadata stands in
+        return dict({k: ckpt.get(k) for k in MANIFEST_FIELDS}, checksum=checksum)
+    if manifest.get("checksum") != checksum:
+        raise InputError(checksum_mismatch(path, ckpt, manifest, checksum))
+    return dict(manifest, checksum=checksum)
 
 
 def encode_batches(encoder: Any, modality: str, items: Iterable[tuple[Any, np.ndarray]]) -> Iterator[tuple[Any, np.ndarray]]:
