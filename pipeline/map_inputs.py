@@ -3,6 +3,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from pipeline.workspace import Workspace
 from schemas.errors import ConfigError, InputError, WorkspaceError
@@ -17,7 +18,8 @@ class MapInputs:
     model: str | None  # --model as given, or CURRENT's model for an incremental change
     index_kind: str | None  # --index as given, or CURRENT's kind for an incremental change
     base: MapManifest | None  # CURRENT when the inputs were read
-    base_name: str | None = None  # its version (also when --rebuild repairs a CURRENT whose manifest is refused)
+    base_name: Any = None  # its version (also when --rebuild repairs a CURRENT whose manifest is refused), or
+    # stages.index.store.DAMAGED_CURRENT when --rebuild replaces a CURRENT that names no version
 
 
 def _split(items: tuple[str, ...]) -> list[str]:

@@ -202,7 +202,8 @@ def build_map(
             raise InputError(f"drives {', '.join(counts)} are in different world frames ({', '.join(sorted(frames))}); map them separately with --drives")
         index_spec = write_compact(files, spec, trained, reuse, reservoir.sample() if reservoir else None) if spec.kind == "compact" else spec
         manifest = _version_manifest(
-            version, sets, files, trained, reuse, parent[1], parent_name, map_name=map_name, model_name=model_name,
+            version, sets, files, trained, reuse, parent[1], parent_name if isinstance(parent_name, str) else None,
+            map_name=map_name, model_name=model_name,
             model_checksum=encoder.checksum, model_cfg=model_cfg, dim=dim, index_spec=index_spec, n_total=n_total,
             shard_fov=shard_fov, yaws=yaws, jitter=jitter, view_empty=_view_empty(empty, reuse), shas=shas, fp=fp, keys=keys)
         (tmp / MANIFEST_NAME).write_text(json.dumps(manifest.to_dict(), indent=2, sort_keys=True) + "\n")

@@ -52,15 +52,26 @@ def list_versions(map_dir: Path) -> list[str]:
 
 
 def current_version(map_dir: Path) -> str | None:
-    """The version ``CURRENT`` names (validated: a bare ``vNNNN`` that exists), or None."""
+    """The version ``CURRENT`` names (validated: a bare ``vNNNN`` that exists), or None.
+
+    Raises:
+        InputError: CURRENT is not text, not a version name, or names no complete version; the line says how
+            ``build-map --rebuild`` replaces it.
+    """
     path = Path(map_dir) / CURRENT_NAME
     try:
-        name = path.read_text().strip()
+        raw = path.read_bytes()
     except FileNotFoundError:
         return None
-    version_number(name, str(path))
+    repair = f"rebuild the map: `modalink build-map --name {Path(map_dir).name} --drives DRIVES --rebuild`"
+    try:
+        name = raw.decode("ascii").strip()
+    except UnicodeDecodeError:
+        raise InputError(f"{path}: not a version name ({len(raw)} bytes that are not text); {repair}") from None
+    if not VERSION_RE.match(name):
+        raise InputError(f"{path}: {name[:40]!r} is not a map version (expected vNNNN, e.g. v0001); {repair}")
     if not (Path(map_dir) / name / MANIFEST_NAME).is_file():
-        raise InputError(f"{path}: names {name}, which is not a complete version; run `modalink build-map` again")
+        raise InputError(f"{path}: names {name}, which is not a complete version; {repair}")
     return name
 
 
@@ -70,6 +81,14 @@ class _Any:  # a sentinel
 
 
 ANY_PARENT = _Any()  # publish without a compare-and-swap of CURRENT (the caller did not read it)
+
+
+class _Damaged:  # a sentinel
+    def __repr__(self):
+        return "DAMAGED"
+
+
+DAMAGED_CURRENT = _Damaged()  # the parent of a --rebuild whose CURRENT is unreadable: it names no version
 
 
 def base_version(map_dir: Path, expect: Any = ANY_PARENT) -> tuple[Path | None, MapManifest | None]:
@@ -83,16 +102,23 @@ def base_version(map_dir: Path, expect: Any = ANY_PARENT) -> tuple[Path | None, 
     return Path(map_dir) / ver, read_manifest(Path(map_dir) / ver)
 
 
-def base_or_damaged(map_dir: Path, expect: Any = ANY_PARENT, rebuild: bool = False) -> tuple[tuple[Path | None, MapManifest | None], str | None]:
+def base_or_damaged(map_dir: Path, expect: Any = ANY_PARENT, rebuild: bool = False) -> tuple[tuple[Path | None, MapManifest | None], Any]:
     """(CURRENT's folder and manifest, its version name). With ``rebuild``, a CURRENT whose manifest is refused
     (edited, corrupt) is still the parent by name: a full rebuild takes nothing from it, and this is how a
-    damaged map is repaired."""
+    damaged map is repaired. A CURRENT that names no version at all (garbage, a lost version) is the parent
+    :data:`DAMAGED_CURRENT`: the rebuild replaces it if it is still that damaged file when it publishes."""
+    if expect is DAMAGED_CURRENT:
+        _check_parent(map_dir, expect)  # raises if CURRENT was repaired meanwhile
+        return (None, None), DAMAGED_CURRENT
     try:
         folder, manifest = base_version(map_dir, expect)
     except InputError:
         if not rebuild:
             raise
-        name = current_version(map_dir)
+        try:
+            name = current_version(map_dir)
+        except InputError:
+            return (None, None), DAMAGED_CURRENT
         return (None, None), name
     return (folder, manifest), (manifest.version if manifest else None)
 
@@ -115,10 +141,10 @@ def read_manifest(version_dir: Path) -> MapManifest:
     """Read and validate ``vNNNN/manifest.json``."""
     path = Path(version_dir) / MANIFEST_NAME
     try:
-        data = json.loads(path.read_text())
+        data = json.loads(path.read_bytes())
     except FileNotFoundError:
         raise InputError(f"{path}: missing; the map version is incomplete, run `modalink build-map` again") from None
-    except json.JSONDecodeError as exc:
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:  # text that is not JSON, bytes that are not text
         raise InputError(f"{path}: not valid JSON ({exc}); the map is corrupt, rebuild it") from None
     manifest = MapManifest.from_dict(data, str(path))
     if manifest.version != Path(version_dir).name:
@@ -245,6 +271,12 @@ def publish_version(map_dir: Path, fp: str, write: Callable[[Path, str], None], 
 
 def _check_parent(map_dir: Path, parent: Any) -> str | None:
     """CURRENT (under the publish lock); raises when it no longer names ``parent``."""
+    if parent is DAMAGED_CURRENT:
+        try:
+            current = current_version(map_dir)
+        except InputError:
+            return None  # still the damaged CURRENT this rebuild replaces
+        raise WorkspaceError(f"map {Path(map_dir).name} moved to {current} while this build ran; run again")
     current = current_version(map_dir) if (Path(map_dir) / CURRENT_NAME).exists() else None
     if parent is not ANY_PARENT and current != parent:
         raise WorkspaceError(f"map {Path(map_dir).name} moved to {current} while this build ran; run again")
