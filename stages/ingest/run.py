@@ -38,7 +38,7 @@ from stages.ingest.gnss_track import gnss_track
 from stages.ingest.prefetch import Prefetch
 from stages.ingest.set_state import MANIFEST, PROGRESS, inputs_key, resumable_parts, set_state
 from stages.ingest.swap import drive_lock, recover_interrupted_swap, staging_dir, swap_in
-from stages.io.atomic import write_json_atomic
+from stages.io.atomic import sha256_file, write_json_atomic
 from stages.io.in_order import in_order
 from stages.poses.camera_track import camera_poses, camera_stamps_ns, spaced_frames
 from stages.poses.sync import pair_nearest
@@ -197,7 +197,9 @@ class _Parts:
         self.written += 1
         if self.sink.rows_in_part >= self.rows_per_part:
             self.sink.flush()
-            self.progress["parts"].append({"plan_end": k + 1, "empty_clouds": self.empty_clouds})
+            # its sha256: a resume keeps the part only if it still has these bytes (not damaged meanwhile)
+            self.progress["parts"].append({"plan_end": k + 1, "empty_clouds": self.empty_clouds,
+                                           "sha256": sha256_file(self.sink.paths[-1])})
             write_json_atomic(self.shard_dir / PROGRESS, self.progress)
 
 

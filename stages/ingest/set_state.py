@@ -14,7 +14,7 @@ from schemas.config import ModalinkConfig
 from schemas.errors import InputError
 from schemas.shard import SHARD_CONTRACT
 from stages.ingest.code_version import SHARD_CODE_VERSION
-from stages.io.atomic import remove_stale_temps
+from stages.io.atomic import remove_stale_temps, sha256_file
 from stages.shards.verify import verify_shard_set
 from stages.shards.writer import part_name
 
@@ -66,23 +66,40 @@ def set_state(shard_dir: Path, key: dict, verify: bool) -> tuple[str | None, dic
     return None, manifest
 
 
+def recorded_parts(progress: Path, key: dict, rows_per_part: int) -> list[dict]:
+    """The finished parts ``.progress.json`` records for these inputs; [] when it is absent, for other inputs
+    or not what an ingest writes (damaged, edited): the set is then written from its first part again."""
+    try:
+        saved = json.loads(progress.read_bytes())
+    except (OSError, ValueError):  # absent or unreadable; not JSON, or bytes that are not text
+        return []
+    if not isinstance(saved, dict) or saved.get("inputs_key") != key or saved.get("rows_per_part") != rows_per_part:
+        return []
+    parts = saved.get("parts")
+    if not isinstance(parts, list) or not all(_part_entry(p) for p in parts):
+        return []
+    ends = [p["plan_end"] for p in parts]
+    if ends != sorted(set(ends)) or any(b - a < rows_per_part for a, b in zip([0] + ends, ends)):
+        return []  # each part ends later, after at least rows_per_part plan positions
+    return parts
+
+
+def _part_entry(entry) -> bool:
+    """One ``parts`` entry as `_Parts.add` records it: plan_end and empty_clouds counts, the part's sha256."""
+    return (isinstance(entry, dict) and isinstance(entry.get("sha256"), str)
+            and all(type(entry.get(k)) is int and entry[k] >= 0 for k in ("plan_end", "empty_clouds")))
+
+
 def resumable_parts(shard_dir: Path, key: dict, rows_per_part: int) -> list[dict]:
     """The finished parts an interrupted run with these inputs left (from .progress.json); clears the rest."""
     remove_stale_temps(shard_dir)
     if not shard_dir.is_dir():
         return []
-    done: list[dict] = []
-    progress = shard_dir / PROGRESS
-    if progress.is_file():
-        try:
-            saved = json.loads(progress.read_text())
-            if saved.get("inputs_key") == key and saved.get("rows_per_part") == rows_per_part:
-                done = list(saved.get("parts", []))
-        except (json.JSONDecodeError, OSError):
-            done = []
-    # Keep the longest prefix of recorded parts that are all still on disk.
+    done = recorded_parts(shard_dir / PROGRESS, key, rows_per_part)
+    # Keep the longest prefix of recorded parts that are all still on disk with the bytes recorded: a part
+    # damaged after the interruption is written again, never sealed into the new set's manifest.
     n = 0
-    while n < len(done) and (shard_dir / part_name(n)).is_file():
+    while n < len(done) and (shard_dir / part_name(n)).is_file() and sha256_file(shard_dir / part_name(n)) == done[n]["sha256"]:
         n += 1
     done = done[:n]
     (shard_dir / MANIFEST).unlink(missing_ok=True)  # the set is being rewritten: not complete any more
