@@ -6,6 +6,7 @@ from typing import Iterator, Sequence
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from schemas.errors import InputError, SchemaVersionError
@@ -39,10 +40,18 @@ def open_part(path: Path) -> pq.ParquetFile:
     return pf
 
 
+# Numbers a keyframe is useless without: poses, calibration and the distance travelled must be finite, and the
+# scales that turn stored integers into metres finite and > 0. A crafted or damaged part can hold NaN, inf or 0
+# in a valid Parquet with a resealed manifest; caught here, it is one line, not a NaN map or a LinAlgError.
+_FINITE_COLUMNS = ("travelled_m", "T_world_cam", "T_world_lidar", "T_cam_lidar", "K", "K_source")
+_POSITIVE_COLUMNS = ("depth_scale_m", "scan_range_unit_m")
+
+
 def read_row_group(pf: pq.ParquetFile, path: Path, group: int, columns: list[str] | None = None) -> pa.Table:
-    """Row group ``group`` of an open part; a corrupt page is an InputError naming file, column and row group."""
+    """Row group ``group`` of an open part; a corrupt page or a non-finite pose, calibration or scale is an
+    InputError naming file, column and row group."""
     try:
-        return pf.read_row_group(group, columns=columns)
+        table = pf.read_row_group(group, columns=columns)
     except (pa.ArrowException, OSError) as exc:
         # Read the columns one by one to name the one whose pages are corrupt.
         bad = "?"
@@ -54,6 +63,27 @@ def read_row_group(pf: pq.ParquetFile, path: Path, group: int, columns: list[str
                 break
         raise InputError(f"{path}: column {bad}, row group {group}: corrupt data ({_first_line(exc)}); "
                          f"re-ingest the drive") from None
+    check_numbers(table, path, group)
+    return table
+
+
+def check_numbers(table: pa.Table, path: Path, group: int) -> None:
+    """Raise InputError on the first row of ``table`` whose pose, calibration or scale is not a usable number."""
+    for name in (*_FINITE_COLUMNS, *_POSITIVE_COLUMNS):
+        if name not in table.column_names:
+            continue
+        col = table.column(name).combine_chunks()
+        if pa.types.is_list(col.type) or pa.types.is_fixed_size_list(col.type):
+            values = col.flatten().to_numpy(zero_copy_only=False).astype(np.float64)
+            rows = pc.list_parent_indices(col).to_numpy(zero_copy_only=False)
+        else:
+            values = col.to_numpy(zero_copy_only=False).astype(np.float64)
+            rows = np.arange(len(values))
+        bad = ~np.isfinite(values) if name in _FINITE_COLUMNS else ~(np.isfinite(values) & (values > 0))
+        if bad.any():
+            want = "NaN or inf" if name in _FINITE_COLUMNS else "a value that is not a number > 0"
+            raise InputError(f"{path}: column {name}, row group {group}, row {int(rows[np.argmax(bad)])}: {want} "
+                             f"(a damaged or crafted part); re-ingest the drive")
 
 
 def decode_cell(data: bytes, path: Path, column: str, group: int, color: bool = False) -> np.ndarray:
