@@ -1,0 +1,61 @@
+"""A poses.parquet with a flipped bit in its values is refused (each page carries its CRC), not evaluated or
+exported as other numbers; a file written without CRCs (older modalink) still reads."""
+from __future__ import annotations
+
+import pyarrow.parquet as pq
+import pytest
+
+from schemas.errors import InputError
+from stages.localize.poses_io import read_poses, write_poses
+from tests.evaluate.poses_fixtures import HAND_MADE, make_table
+
+
+def _chunk(path, column: str) -> tuple[int, int]:
+    """(first byte, length) of ``column``'s column chunk in row group 0 (page headers and values)."""
+    meta = pq.ParquetFile(path).metadata
+    i = meta.schema.to_arrow_schema().get_field_index(column)
+    col = meta.row_group(0).column(i)
+    start = col.dictionary_page_offset or col.data_page_offset
+    return start, col.total_compressed_size
+
+
+@pytest.mark.parametrize("column", ["gt_x", "topk_scores"])
+def test_no_flipped_bit_of_a_column_chunk_reads_as_other_values(tmp_path, column):
+    path = tmp_path / "poses.parquet"
+    write_poses(make_table(HAND_MADE, map_keyframes=150), path)
+    good, want = path.read_bytes(), read_poses(path).to_pydict()
+    start, size = _chunk(path, column)
+    bad = tmp_path / "bad.parquet"
+    refused = 0
+    for at in range(start, start + size):
+        data = bytearray(good)
+        data[at] ^= 0x01
+        bad.write_bytes(bytes(data))
+        try:
+            got = read_poses(bad).to_pydict()
+        except InputError as exc:
+            assert str(exc).startswith(f"{bad}: "), exc
+            refused += 1
+            continue
+        assert got == want, at - start  # a flip in a page header field nobody reads (statistics) may pass
+    assert refused > size // 3
+
+
+def test_a_flipped_value_is_one_line_for_evaluate_and_export(tmp_path, run_cli):
+    path = tmp_path / "poses.parquet"
+    write_poses(make_table(HAND_MADE, map_keyframes=150), path)
+    start, size = _chunk(path, "gt_x")
+    data = bytearray(path.read_bytes())
+    data[start + size - 2] ^= 0x01  # in the last page's values
+    path.write_bytes(bytes(data))
+    for args in (("evaluate", path, "--out", tmp_path / "ev"), ("export", path, "--tum", tmp_path / "p.tum")):
+        code, out, err = run_cli(*args)
+        assert code == 2 and err.count("\n") == 1, err
+        assert err.startswith(f"modalink: error: {path}: not a readable Parquet file (") and "re-run `modalink localize`" in err
+    assert not (tmp_path / "ev").exists() and not (tmp_path / "p.tum").exists()
+
+
+def test_a_file_without_page_crcs_still_reads(tmp_path):
+    path = tmp_path / "old.parquet"
+    pq.write_table(make_table(HAND_MADE, map_keyframes=150), path, compression="zstd")
+    assert read_poses(path).num_rows == len(HAND_MADE)
