@@ -152,25 +152,35 @@ def training_minutes(cap_minutes: float, budget_minutes: float, elapsed_s: float
 def _training_minutes(ui, out_dir: Path, cap_minutes: float, budget_minutes: float, elapsed_s: float) -> float:
     """The demo's training budget, fixed the first time training starts (kept in ``BUDGET_FILE``) so that a
     rerun resumes the same training instead of stretching it by the time the skipped stages saved."""
-    import json
-
     from stages.io.atomic import write_json_atomic
 
     path = out_dir / BUDGET_FILE
     asked = {"train_minutes": cap_minutes, "budget_minutes": budget_minutes}
-    if path.is_file():
-        try:
-            kept = json.loads(path.read_text())
-            if {k: kept.get(k) for k in asked} == asked:
-                return float(kept["chosen_train_minutes"])
-        except (ValueError, KeyError, TypeError):
-            pass  # unreadable or from other options: choose again
+    kept = _kept_minutes(path, asked)
+    if kept is not None:
+        return kept
     minutes = training_minutes(cap_minutes, budget_minutes, elapsed_s)
     if minutes < cap_minutes:
         ui.info(f"\n== training budget {minutes:g} min (not {cap_minutes:g}): the stages before it took {elapsed_s:.0f} s "
                 f"of the {budget_minutes:g}-minute demo budget")
     write_json_atomic(path, {**asked, "chosen_train_minutes": minutes, "elapsed_before_s": round(elapsed_s, 1)})
     return minutes
+
+
+def _kept_minutes(path: Path, asked: dict) -> float | None:
+    """The training minutes ``BUDGET_FILE`` keeps for these options; None when it is absent, unreadable, from
+    other options or not a budget this demo could have chosen (0 < minutes <= the cap): then choose again."""
+    import json
+    import math
+
+    try:
+        kept = json.loads(path.read_bytes())
+        if not isinstance(kept, dict) or {k: kept.get(k) for k in asked} != asked:
+            return None
+        minutes = float(kept["chosen_train_minutes"])
+    except (OSError, ValueError, KeyError, TypeError):  # absent, not JSON or not text, no number
+        return None
+    return minutes if math.isfinite(minutes) and 0 < minutes <= asked["train_minutes"] else None
 
 
 def _side_by_side(ui, evaluated: list[tuple[str, Path]]) -> None:

@@ -133,3 +133,20 @@ def test_training_budget_is_chosen_once_and_kept_for_a_rerun(tmp_path):
     # an unreadable file is chosen again, not an error
     (tmp_path / BUDGET_FILE).write_text("{not json")
     assert _training_minutes(_Lines(), tmp_path, 4.5, 9.5, 100.0) == 4.5
+
+
+@pytest.mark.parametrize("content", [b"[1, 2]", b'"x"', bytes(range(128, 160)),
+                                     b'{"train_minutes": 4.5, "budget_minutes": 9.5, "chosen_train_minutes": NaN}',
+                                     b'{"train_minutes": 4.5, "budget_minutes": 9.5, "chosen_train_minutes": -1}',
+                                     b'{"train_minutes": 4.5, "budget_minutes": 9.5, "chosen_train_minutes": 1e9}'],
+                         ids=["a-list", "a-string", "not-text", "nan", "negative", "above-the-cap"])
+def test_a_budget_file_the_demo_could_not_have_written_is_chosen_again(tmp_path, content):
+    """A garbage demo_budget.json (not a table, not text, a budget outside 0 < minutes <= cap) is not an
+    internal error nor a training of NaN or 1e9 minutes: the budget is chosen again and the file rewritten."""
+    import json
+
+    from pipeline.commands.demo import BUDGET_FILE, _training_minutes
+
+    (tmp_path / BUDGET_FILE).write_bytes(content)
+    assert _training_minutes(_Lines(), tmp_path, 4.5, 9.5, 100.0) == 4.5
+    assert json.loads((tmp_path / BUDGET_FILE).read_text())["chosen_train_minutes"] == 4.5
