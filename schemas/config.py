@@ -39,10 +39,16 @@ def check_fraction(key: str, value: float, what: str = "a probability", upper_op
         _refuse(key, value, f"give {what} in [0, 1{')' if upper_open else ']'}")
 
 
-def check_count(key: str, value: int, least: int = 1, note: str = "") -> None:
-    """An integer count >= ``least``."""
+MAX_IMAGE_PX = 8192  # a side of an encoded image: beyond any camera's crop; a larger value is a typo or a crafted file
+MAX_LAYER_WIDTH = 1024  # channels of the trunk's stem (ResNet34: 64); a larger network does not fit in memory
+
+
+def check_count(key: str, value: int, least: int = 1, note: str = "", most: int | None = None) -> None:
+    """An integer count >= ``least`` (and <= ``most`` when given: sizes that would exhaust memory)."""
     if not (value >= least):
         _refuse(key, value, f"give an integer >= {least}" + (f" ({note})" if note else ""))
+    if most is not None and not (value <= most):
+        _refuse(key, value, f"give an integer <= {most}")
 
 
 def check_finite(key: str, value: float) -> None:
@@ -102,8 +108,8 @@ class FovConfig:
     def __post_init__(self):
         if not (-90 < self.lidar_max_elevation_deg <= 90):
             _refuse("fov.lidar_max_elevation_deg", self.lidar_max_elevation_deg, "give an elevation in (-90, 90] deg")
-        check_count("fov.out_width", self.out_width)
-        check_count("fov.out_height", self.out_height)
+        check_count("fov.out_width", self.out_width, most=MAX_IMAGE_PX)
+        check_count("fov.out_height", self.out_height, most=MAX_IMAGE_PX)
         check_count("fov.completion_search_px", self.completion_search_px, 0, "0: no depth completion")
         check_non_negative("fov.completion_sigma_m", self.completion_sigma_m, "a sigma", " m")
         check_positive("fov.max_depth_m", self.max_depth_m, "a depth", " m")
@@ -142,16 +148,16 @@ class ModelConfig:
     pooled_dim: int = 256
 
     def __post_init__(self):
-        check_count("model.width", self.width)
+        check_count("model.width", self.width, most=MAX_LAYER_WIDTH)
         blocks = tuple(self.blocks)
         if len(blocks) != 3 or not all(b >= 1 for b in blocks):
             _refuse("model.blocks", list(blocks), "give 3 block counts >= 1 (layer1..layer3 of the ResNet trunk), e.g. [3, 4, 6]")
         # the trunk's stride is 16: a smaller input has no full feature cell
-        check_count("model.input_width", self.input_width, 16, "the trunk's stride")
-        check_count("model.input_height", self.input_height, 16, "the trunk's stride")
-        check_count("model.nmf_components", self.nmf_components)
+        check_count("model.input_width", self.input_width, 16, "the trunk's stride", most=MAX_IMAGE_PX)
+        check_count("model.input_height", self.input_height, 16, "the trunk's stride", most=MAX_IMAGE_PX)
+        check_count("model.nmf_components", self.nmf_components, most=MAX_LAYER_WIDTH)
         check_count("model.nmf_iterations", self.nmf_iterations, 0, "0: the start P alone")
-        check_count("model.netvlad_clusters", self.netvlad_clusters)
+        check_count("model.netvlad_clusters", self.netvlad_clusters, most=MAX_LAYER_WIDTH)
         check_non_negative("model.depth_min_m", self.depth_min_m, "a depth", " m")
         if not (self.depth_min_m < self.depth_max_m < math.inf):
             _refuse("model.depth_max_m", self.depth_max_m, f"give a finite depth > model.depth_min_m ({self.depth_min_m} m)")

@@ -111,6 +111,9 @@ def test_a_crafted_model_config_is_the_files_fault(run_cli, ws):
     _resave(path, model_config={**config, "width": -4})  # exit 2 naming the file, not a config error (5)
     _refused(run_cli, ws, f"{path}: bad model_config in the checkpoint (model.width -4: give an integer >= 1); "
                           "the file is damaged, retrain or copy it again")
+    _resave(path, model_config={**config, "input_height": 1_000_000})  # would be out of memory, not a line
+    _refused(run_cli, ws, f"{path}: bad model_config in the checkpoint (model.input_height 1000000: give an integer "
+                          "<= 8192); the file is damaged")
 
 
 def test_nan_weights_and_non_tensor_weights_are_refused(run_cli, ws):
