@@ -17,6 +17,7 @@ from schemas.shard import MASK_MEASURED, SHARD_CONTRACT  # noqa: E402
 from stages.ingest.run import ingest_log  # noqa: E402
 from stages.ingest.swap import staging_dir  # noqa: E402
 from stages.shards.reader import iter_records, list_parts  # noqa: E402
+from tests.ingest.interrupt import interrupt_ingest  # noqa: E402
 
 # Output at the source resolution (16 x 8) keeps depth values exact: no resize, crop only.
 CFG = build_config("tiny", None, ["fov.out_width=16", "fov.out_height=8", "fov.lidar_max_elevation_deg=60"])
@@ -85,16 +86,8 @@ def test_finished_rerun_is_a_byte_identical_noop(tmp_path):
 def test_interrupted_run_resumes_to_identical_output(tmp_path):
     log = fx.write_mcap_drive(tmp_path / "d.mcap", n_frames=31)  # keyframes at 0,5,...,30: 7
     clean = ingest_log(log, tmp_path / "clean" / "d", CFG, "d", rows_per_part=2)
-    calls = {"n": 0}
-
-    def crash_after_five() -> None:
-        calls["n"] += 1
-        if calls["n"] == 6:
-            raise KeyboardInterrupt
-
     target = tmp_path / "resumed" / "d"
-    with pytest.raises(KeyboardInterrupt):
-        ingest_log(log, target, CFG, "d", on_keyframe=crash_after_five, rows_per_part=2)
+    interrupt_ingest(log, target, CFG, after_keyframes=5)
     assert not target.exists()  # nothing visible until the set is complete
     staged = staging_dir(target)
     assert sorted(p.name for p in staged.glob("part-*")) == ["part-00000.parquet", "part-00001.parquet"]

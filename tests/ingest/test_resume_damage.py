@@ -17,6 +17,7 @@ from stages.ingest.run import ingest_log  # noqa: E402
 from stages.ingest.set_state import PROGRESS  # noqa: E402
 from stages.ingest.swap import staging_dir  # noqa: E402
 from stages.shards.verify import verify_shard_set  # noqa: E402
+from tests.ingest.interrupt import interrupt_ingest  # noqa: E402
 
 CFG = build_config("tiny", None, ["fov.out_width=16", "fov.out_height=8", "fov.lidar_max_elevation_deg=60"])
 
@@ -26,16 +27,8 @@ def interrupted(tmp_path):
     """(log, clean shard folder, target folder) with the target's ingest killed after two finished parts."""
     log = fx.write_mcap_drive(tmp_path / "d.mcap", n_frames=31)  # 7 keyframes, parts of 2
     clean = ingest_log(log, tmp_path / "clean" / "d", CFG, "d", rows_per_part=2).shard_dir
-    calls = {"n": 0}
-
-    def crash_after_five() -> None:
-        calls["n"] += 1
-        if calls["n"] == 6:
-            raise KeyboardInterrupt
-
     target = tmp_path / "resumed" / "d"
-    with pytest.raises(KeyboardInterrupt):
-        ingest_log(log, target, CFG, "d", on_keyframe=crash_after_five, rows_per_part=2)
+    interrupt_ingest(log, target, CFG, after_keyframes=5)
     assert sorted(p.name for p in staging_dir(target).glob("part-*")) == ["part-00000.parquet", "part-00001.parquet"]
     return log, clean, target
 
