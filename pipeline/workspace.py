@@ -99,3 +99,16 @@ class Workspace:
         if not self.maps_dir.is_dir():
             return []
         return sorted(p.name for p in self.maps_dir.iterdir() if (p / "CURRENT").is_file())
+
+
+def foreign_map_note(folder: Path, manifest_name: str) -> str | None:
+    """The warning for a map version whose manifest names another map than the folder it lives in (a
+    version folder copied from another map, or a map folder renamed by hand): its rows are that map's, and
+    the poses and reports name that map. None when the names agree."""
+    here = Path(folder).parent.name
+    if manifest_name == here:
+        return None
+    return (f"map {here} {Path(folder).name} was built as map {manifest_name!r} (a copied or renamed map folder); "
+            f"its rows are map {manifest_name}'s, and outputs name it so; rebuild it with "
+            f"`modalink build-map --name {here} --drives ... --rebuild` to make it map {here}'s own")
+

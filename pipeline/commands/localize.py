@@ -7,7 +7,7 @@ import click
 
 from pipeline.config import config_from_options, config_options, workspace_option
 from pipeline.executors.cli_options import executor_options
-from pipeline.workspace import Workspace
+from pipeline.workspace import Workspace, foreign_map_note
 from schemas.errors import ConfigError, WorkspaceError
 
 
@@ -109,6 +109,8 @@ def command(ui, logs, workspace, map_ref, out, every, keyframes, top_k, sequence
                           sequence_mode, prior, camera_topic)
     ws = Workspace.resolve(workspace)
     folder, m = resolve(ws.maps_dir, map_ref)  # CURRENT read once: later switches do not affect this run
+    if (note := foreign_map_note(folder, m.name)) is not None:
+        ui.warn(note)
     if model is None:
         if not (ws.model_dir(m.model_name) / "model.pt").is_file():
             raise WorkspaceError(f"map {m.name} {m.version} was built with model {m.model_name!r}, not in {ws.models_dir}; pass it with --model FILE")

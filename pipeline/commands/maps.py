@@ -6,7 +6,7 @@ import json
 import click
 
 from pipeline.config import workspace_option
-from pipeline.workspace import Workspace
+from pipeline.workspace import Workspace, foreign_map_note
 
 
 @click.group(name="maps")
@@ -56,6 +56,8 @@ def show_cmd(ui, workspace, ref: str, as_json: bool) -> None:
 
     ws = Workspace.resolve(workspace)
     folder, m = resolve(ws.maps_dir, ref)
+    if (note := foreign_map_note(folder, m.name)) is not None:
+        ui.warn(note)
     if as_json:
         click.echo(json.dumps(m.to_dict(), indent=2, sort_keys=True))
         return

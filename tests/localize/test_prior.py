@@ -172,3 +172,20 @@ def test_a_hand_edited_georef_is_refused_and_a_rebuild_recovers(env, run_cli, tm
     assert m2["georef"]["origin_lat_deg"] == pytest.approx(m["georef"]["origin_lat_deg"] - 0.01, abs=1e-12)
     code, out, err = run_cli("localize", str(log), "--workspace", str(ws), "--map", "geo-edited", "--out", str(out_path))
     assert code == 0, err
+
+
+def test_a_copied_map_folder_says_whose_rows_it_holds(env, run_cli, tmp_path):
+    import shutil
+
+    root, ws = env
+    code, out, err = run_cli("build-map", "--workspace", str(ws), "--drives", "d0", "--model", "m0", "--name", "geo")
+    assert code == 0, err
+    shutil.copytree(ws / "maps" / "geo", ws / "maps" / "copied")
+    version = (ws / "maps" / "copied" / "CURRENT").read_text().strip()
+    log = query_log(root / "copied.mcap", first_place=2, n=4)
+    code, out, err = run_cli("localize", str(log), "--workspace", str(ws), "--map", "copied", "--out", str(tmp_path / "p.parquet"))
+    assert code == 0, err
+    assert f"map copied {version} was built as map 'geo' (a copied or renamed map folder); its rows are map geo's" in err
+    assert f"against map geo {version}" in out
+    code, out, err = run_cli("maps", "show", "geo", "--workspace", str(ws))
+    assert code == 0 and "copied or renamed" not in err  # a map in its own folder: nothing to say
