@@ -100,8 +100,11 @@ def projection_entry(calib: dict, path: Path, key: str) -> np.ndarray:
     K = P[:, :3]
     cond = float(np.linalg.cond(K))
     if not (K[0, 0] > 0 and K[1, 1] > 0 and K[2, 2] > 0 and cond < 1e12):
+        # A singular K gives inf or ~1e16-1e17 by the SVD's last rounding (CPU- and BLAS-dependent): both
+        # are singular, and say so the same way everywhere.
+        shown = "inf" if not cond < 1e15 else f"{cond:.3g}"
         raise CalibrationError(f"{path}: {key} has no usable intrinsics (fx {K[0, 0]:.6g}, fy {K[1, 1]:.6g}, "
-                               f"condition number of its 3x3 part {cond:.3g}; need fx, fy > 0 and an invertible "
+                               f"condition number of its 3x3 part {shown}; need fx, fy > 0 and an invertible "
                                "matrix); restore the file from KITTI's calibration download for this date")
     return P
 
