@@ -313,3 +313,21 @@ def index_log(path: Path, **source_cfg):
         return log.index(SourceConfig(**source_cfg))
     finally:
         log.close()
+
+
+def kitti2mcap_log(out: Path, kitti_drive: Path, frames: int, capsys=None) -> Path:
+    """The first ``frames`` frames of the real KITTI drive converted to MCAP (ROS 2 CDR) by kitti2mcap, a
+    third-party converter (test extra, Python >= 3.11: the test skips without it)."""
+    import sys
+
+    import pytest
+    from needs_extra import require_extra
+
+    if sys.version_info < (3, 11):
+        pytest.skip("kitti2mcap (test extra) needs Python 3.11")
+    kitti2mcap = require_extra("kitti2mcap.cli", "test")
+    assert kitti2mcap.main(["--date", "2011_09_26", "--drive", "0013", "--kitti-dir", str(kitti_drive.parents[1]),
+                            "--output", str(out), "--frames", str(frames)]) == 0
+    if capsys is not None:
+        capsys.readouterr()  # its progress lines
+    return out

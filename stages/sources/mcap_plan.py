@@ -9,7 +9,6 @@ from mcap.exceptions import McapError
 from mcap.opcode import Opcode
 from mcap.records import Channel, Message, Schema
 
-from stages.sources import decode as dec
 from stages.sources.assemble import IndexBuilder
 from stages.sources.mcap_reader import _MSG_HEAD, _PREFIX, ChunkMessage, McapDriveLog, _messages_in
 
@@ -113,7 +112,7 @@ class IndexPass:
                 self.light.append((rec.log_time, len(self.light), log.channels[cid].topic,
                                    log._deserialize(cid, rec.data, rec.log_time)))
             elif cid in self.heavy_ids:
-                self.heavy.append(self._from_prefix(cid, ci, off, rec.log_time, rec.data[:_PREFIX]))
+                self.heavy.append(self._from_prefix(cid, ci, off, rec.log_time, rec.data))
 
     def _records(self, ci: int, data: bytes):
         try:
@@ -122,8 +121,9 @@ class IndexPass:
             raise self.log._corrupt(f"unreadable records inside an MCAP chunk ({exc})",
                                     self.log.chunks[ci].chunk_start_offset) from None
 
-    def _from_prefix(self, cid: int, ci: int, off: int, log_time: int, prefix: bytes) -> _Heavy:
-        stamp, frame = dec.prefix_stamp(prefix, log_time, ros1=self.log.channels[cid].message_encoding == "ros1")
+    def _from_prefix(self, cid: int, ci: int, off: int, log_time: int, data: bytes) -> _Heavy:
+        """A heavy message stamped from its data (whole, or the prefix of an unread chunk)."""
+        stamp, frame = self.log.heavy_stamp(cid, data, log_time)
         return _Heavy(self.log.channels[cid].topic, ci, off, log_time, stamp, frame)
 
     def _stamp_unread(self, ci: int, idx: dict[int, list[tuple[int, int]]]) -> None:
@@ -167,4 +167,4 @@ class IndexPass:
                                        self.log.chunks[ci].message_start_time)
                 for off, rec in self._records(ci, data):
                     if isinstance(rec, Message) and rec.channel_id in self.heavy_ids:
-                        self.heavy.append(self._from_prefix(rec.channel_id, ci, off, rec.log_time, rec.data[:_PREFIX]))
+                        self.heavy.append(self._from_prefix(rec.channel_id, ci, off, rec.log_time, rec.data))

@@ -42,13 +42,13 @@ from stages.sources import decode as dec
 from stages.sources import topics as tp
 from stages.sources.assemble import IndexBuilder
 from stages.sources.counting_file import CountingFile, RawCounting
-from stages.sources.mcap_store import McapTypes
+from stages.sources.foxglove import cloud_in_frame
+from stages.sources.mcap_store import PREFIX_LEN as _PREFIX, McapTypes
 from stages.sources.records import ClosingReader, DriveIndex, PlannedStampMismatch, SensorRef, TopicInfo
 
 MAGIC = b"\x89MCAP0\r\n"
 _FOOTER_LEN = 1 + 8 + 8 + 8 + 4
 _MSG_HEAD = 1 + 8 + 2 + 4 + 8 + 8  # opcode, length, channel, sequence, log_time, publish_time
-_PREFIX = 96  # bytes of a heavy message's data that hold its header stamp and frame_id
 _CACHE_MAX = 8  # decompressed chunks held at most, whatever the registered uses say
 
 
@@ -307,8 +307,8 @@ class McapDriveLog(McapTypes, ClosingReader):
                     b.add_light(topic, lt, self._deserialize(cid, data, lt))
                 elif topic in heavy:
                     k = ordinal[topic] = ordinal.get(topic, -1) + 1
-                    hdr = dec.parse_header_prefix(data, ros1=self.channels[cid].message_encoding == "ros1")
-                    b.add_heavy(topic, k, hdr[0] if hdr and hdr[0] > 0 else lt, StreamMessage(seq), hdr[1] if hdr else None)
+                    stamp, frame = self.heavy_stamp(cid, data, lt)
+                    b.add_heavy(topic, k, stamp, StreamMessage(seq), frame)
             return b.finish(self.path, self.drive_id, config, need_lidar)
         IndexPass(self, b, getattr(config, "heavy_stamps", "auto")).run()
         if self.unverified_chunks:
@@ -340,7 +340,7 @@ class McapDriveLog(McapTypes, ClosingReader):
             yield r, msg.channel_id, msg.data
 
     def _confirm_stamp(self, r: SensorRef, loc: ChunkMessage, msg: Message) -> None:
-        stamp, _ = dec.prefix_stamp(msg.data[:_PREFIX], msg.log_time, ros1=self.channels[msg.channel_id].message_encoding == "ros1")
+        stamp, _ = self.heavy_stamp(msg.channel_id, msg.data[:_PREFIX], msg.log_time)
         if stamp == r.stamp_ns:
             return
         if loc.estimated:
@@ -363,7 +363,7 @@ class McapDriveLog(McapTypes, ClosingReader):
 
         def gen():
             for r, cid, payload in self._read_refs(refs):
-                yield r, dec.decode_any_image(self._deserialize(cid, payload, r.stamp_ns), self.msgtype(cid), r.topic, r.stamp_ns)
+                yield r, dec.decode_any_image(self._deserialize(cid, payload, r.stamp_ns), self.role_type(cid), r.topic, r.stamp_ns)
         return gen()
 
     def read_clouds(self, refs: list[SensorRef]) -> Iterator[tuple[SensorRef, object]]:
@@ -372,7 +372,8 @@ class McapDriveLog(McapTypes, ClosingReader):
 
         def gen():
             for r, cid, payload in self._read_refs(refs):
-                yield r, dec.decode_pointcloud2(self._deserialize(cid, payload, r.stamp_ns), r.topic, r.stamp_ns)
+                msg = self._deserialize(cid, payload, r.stamp_ns)
+                yield r, cloud_in_frame(msg, dec.decode_pointcloud2(msg, r.topic, r.stamp_ns))
         return gen()
 
     def bytes_read(self) -> int:

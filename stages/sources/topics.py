@@ -9,6 +9,7 @@ from dataclasses import dataclass
 
 from schemas.errors import InputError
 from stages.sources.decode import COMPRESSED_IMAGE, normalize_msgtype
+from stages.sources.foxglove import FOXGLOVE_AS_ROS
 from stages.sources.records import TopicInfo
 
 IMAGE = "sensor_msgs/msg/Image"
@@ -20,8 +21,9 @@ POSE_STAMPED = "geometry_msgs/msg/PoseStamped"
 NAVSATFIX = "sensor_msgs/msg/NavSatFix"
 IMU = "sensor_msgs/msg/Imu"
 
-# old ROS 1 bags publish tf/tfMessage, field-for-field the same as tf2_msgs/TFMessage
-ALIASES = {"tf/msg/tfMessage": TF}
+# old ROS 1 bags publish tf/tfMessage, field-for-field the same as tf2_msgs/TFMessage; Foxglove's schemas
+# take the role of their ROS counterparts (stages/sources/foxglove.py gives them its shape)
+ALIASES = {"tf/msg/tfMessage": TF, **FOXGLOVE_AS_ROS}
 CAMERA_TYPES = (IMAGE, COMPRESSED_IMAGE)
 HEAVY_TYPES = (IMAGE, COMPRESSED_IMAGE, POINTCLOUD2)
 LIGHT_TYPES = (CAMERA_INFO, TF, ODOMETRY, POSE_STAMPED, NAVSATFIX, IMU)

@@ -4,13 +4,11 @@ from __future__ import annotations
 
 import json
 import re
-import sys
 from pathlib import Path
 
 import fixtures_logs as fx
 import numpy as np
 import pytest
-from needs_extra import require_extra
 
 from pipeline.config import build_config
 from schemas.errors import InputError
@@ -175,13 +173,7 @@ def test_cli_verify_and_crc_error_line(tmp_path, run_cli):
 
 
 def test_kitti2mcap_recording_reads_at_keyframe_cost_with_full_read_shards(tmp_path, capsys, kitti_drive):
-    if sys.version_info < (3, 11):
-        pytest.skip("kitti2mcap (test extra) needs Python 3.11")
-    kitti2mcap = require_extra("kitti2mcap.cli", "test")
-    log = tmp_path / "kitti.mcap"
-    assert kitti2mcap.main(["--date", "2011_09_26", "--drive", "0013", "--kitti-dir", str(kitti_drive.parents[1]),
-                            "--output", str(log), "--frames", "12"]) == 0
-    capsys.readouterr()
+    log = fx.kitti2mcap_log(tmp_path / "kitti.mcap", kitti_drive, 12, capsys)
     cfg = build_config("tiny", None, [])
     header = build_config("tiny", None, ["source.heavy_stamps=header"])
     fast = ingest_log(log, tmp_path / "a", cfg, "k")
