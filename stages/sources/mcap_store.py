@@ -77,13 +77,16 @@ class McapTypes:
                 return self._store(ros1=True).deserialize_ros1(data, mt)
             if ch.message_encoding == "protobuf":
                 return self._protobuf_schemas().decode(self._schema(channel_id), ch.topic, data, log_time)
-            if ch.message_encoding != "cdr":
-                raise InputError(f"{self.name}: topic {ch.topic} has message encoding {ch.message_encoding!r}; "
-                                 "modalink reads ROS 2 CDR, ROS 1 and protobuf (Foxglove schemas) MCAP channels")
+            self._check_encoding(ch)
             return self._store().deserialize_cdr(data, mt)
         except (SerdeError, KeyError) as exc:  # bad bytes; KeyError: a type no schema in the file defines
             raise InputError(f"{self.name}: cannot deserialise {mt} on {ch.topic} at log time {log_time} ns "
                              f"({type(exc).__name__}: {exc}); the message or its schema is corrupt") from None
+
+    def _check_encoding(self, ch) -> None:
+        if ch.message_encoding not in ("cdr", "ros1", "protobuf"):
+            raise InputError(f"{self.name}: topic {ch.topic} has message encoding {ch.message_encoding!r}; "
+                             "modalink reads ROS 2 CDR, ROS 1 and protobuf (Foxglove schemas) MCAP channels")
 
     def _schema(self, channel_id: int):
         ch = self.channels[channel_id]
@@ -103,6 +106,7 @@ class McapTypes:
         points: the header stamp from the first PREFIX_LEN bytes (the log time when unset), the frame id
         ('' when ``data`` is a prefix that ends before it)."""
         ch = self.channels[channel_id]
+        self._check_encoding(ch)  # refused before its bytes are taken for a ROS header
         if ch.message_encoding == "protobuf":
             stamp, frame = self._protobuf_schemas().stamp_and_frame(self._schema(channel_id), ch.topic, data, PREFIX_LEN)
             return (stamp if stamp > 0 else int(log_time)), frame

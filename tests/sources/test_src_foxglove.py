@@ -225,3 +225,28 @@ def test_real_kitti_drive_in_foxglove_schemas_gives_the_cdr_shards(tmp_path, cap
         assert x.stamp_ns == y.stamp_ns and x.lidar_stamp_ns == y.lidar_stamp_ns and y.source_width == 1242
         assert np.array_equal(x.rgb, y.rgb) and np.array_equal(x.depth_m, y.depth_m, equal_nan=True)
         assert np.array_equal(x.T_world_cam, y.T_world_cam)
+
+
+def test_json_encoded_camera_channel_is_named_with_its_encoding(tmp_path, foxglove, cdr_drive, run_cli):
+    from mcap.reader import make_reader
+    from mcap.writer import Writer
+
+    src, _ = cdr_drive
+    log = foxglove.foxglove_copy(src, tmp_path / "fox.mcap")
+    dst = tmp_path / "json.mcap"
+    with open(log, "rb") as fin, open(dst, "wb") as fout:
+        w = Writer(fout)
+        w.start(profile="", library="tests")
+        ids = {}
+        for schema, channel, message in make_reader(fin).iter_messages(log_time_order=True):
+            if channel.id not in ids:
+                enc = "json" if channel.topic == "/camera/image" else channel.message_encoding
+                ids[channel.id] = w.register_channel(channel.topic, enc, w.register_schema(schema.name, schema.encoding,
+                                                                                           schema.data))
+            w.add_message(ids[channel.id], log_time=message.log_time, publish_time=message.publish_time,
+                          data=message.data)
+        w.finish()
+    code, out, err = run_cli("ingest", dst, "--drive-id", "j")
+    assert code != 0 and err.count("\n") == 1 and "Traceback" not in err
+    assert "json.mcap: topic /camera/image has message encoding 'json'; modalink reads ROS 2 CDR, ROS 1 and " \
+           "protobuf (Foxglove schemas) MCAP channels" in err
