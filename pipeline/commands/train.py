@@ -54,7 +54,7 @@ def command(ui, workspace, drives, name, out_path, epochs, resume, backbone_weig
         for w in s.warnings:
             ui.warn(w)
         ui.info(f"training {cfg.preset} on {len(drive_ids)} drive(s): {s.train_keyframes} train / "
-                f"{s.val_keyframes} validation keyframes, device {s.device}"
+                f"{s.val_keyframes} validation keyframes, device {s.device}" + (f" ({s.compute})" if s.compute else "")
                 + (f", resuming at epoch {s.resumed_at_epoch}" if s.resumed_at_epoch is not None else ""))
         bar["cm"] = ui.progress(s.steps, "train", unit="step")
         bar["update"] = bar["cm"].__enter__()

@@ -12,6 +12,7 @@ import torch
 
 from schemas.config import ModalinkConfig
 from schemas.errors import ConfigError
+from stages.encoder.api import cpu_has_bf16, mkldnn_bf16_available
 from stages.encoder.model import RGB, ModaLinkNet
 from stages.training.loss import lazy_triplet_loss
 
@@ -39,14 +40,6 @@ def _variant(net: ModaLinkNet, x: torch.Tensor, channels_last: bool, bf16: bool)
     return run
 
 
-def bf16_supported() -> bool:
-    """Whether this CPU runs bf16 convolutions natively (AVX512-BF16 / AMX) through oneDNN."""
-    try:
-        return bool(torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported())
-    except (AttributeError, RuntimeError):
-        return False
-
-
 def bench_encode(preset: str = "paper", batch: int = 8, repeats: int = 5, quick: bool = False,
                  configs: dict[str, ModalinkConfig] | None = None, train: bool = True) -> dict:
     """Encode images/s of one preset (eager fp32, channels_last, bf16 where the CPU has it), same run, and
@@ -69,7 +62,9 @@ def bench_encode(preset: str = "paper", batch: int = 8, repeats: int = 5, quick:
     figures: dict = {"preset": cfg.preset, "input": f"{mc.input_width}x{mc.input_height}", "batch": batch,
                      "threads": torch.get_num_threads(), "descriptor_dim": mc.descriptor_dim, "encode": {}}
     variants = {"eager_fp32": (False, False), "channels_last_fp32": (True, False)}
-    if bf16_supported():
+    # measured wherever oneDNN runs bf16, emulated too: the figure shows what "auto" precision avoids
+    figures["bf16_native"] = cpu_has_bf16()
+    if mkldnn_bf16_available():
         variants["channels_last_bf16"] = (True, True)
     ref = None
     for name, (cl, bf) in variants.items():

@@ -9,6 +9,7 @@ Inputs of any HxW are resized to the model's input size here (RGB INTER_AREA, de
 from __future__ import annotations
 
 import json
+import platform
 from collections import deque
 from pathlib import Path
 from typing import Any, Iterable, Iterator
@@ -87,12 +88,31 @@ def save_checkpoint(path: Path, ckpt: dict[str, Any]) -> str:
 PRECISIONS = ("fp32", "bf16", "auto")
 
 
-def cpu_has_bf16() -> bool:
-    """True when this CPU runs bfloat16 convolutions natively (oneDNN with AVX512-BF16 or AMX)."""
+def mkldnn_bf16_available() -> bool:
+    """True when oneDNN runs bfloat16 convolutions on this CPU at all: natively, or emulated in AVX-512."""
     try:
         return bool(torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported())
     except (AttributeError, RuntimeError):
         return False
+
+
+def cpu_has_bf16() -> bool:
+    """True when this CPU runs bfloat16 convolutions natively (oneDNN with AVX512-BF16 or AMX on x86,
+    the BF16 extension on Arm).
+
+    Why not oneDNN's answer alone: it is also yes on x86 CPUs with AVX-512 but no bf16 instructions, where
+    bf16 is emulated; on a 2-core Xeon of that kind the tiny preset trained 279 images/s in bf16 against
+    465 in fp32.
+    """
+    if not mkldnn_bf16_available():
+        return False
+    if platform.machine().lower() not in ("x86_64", "amd64", "x86", "i386", "i686"):
+        return True  # oneDNN's check on Arm is the BF16 extension itself
+    native = [getattr(torch.cpu, name, None) for name in ("_is_avx512_bf16_supported", "_is_amx_tile_supported")]
+    native = [fn for fn in native if fn is not None]
+    if not native:  # a torch without these probes: trust oneDNN
+        return True
+    return any(bool(fn()) for fn in native)
 
 
 def wants_channels_last(device: str, bf16: bool) -> bool:

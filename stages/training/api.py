@@ -35,6 +35,7 @@ class TrainStart:
     resumed_at_epoch: int | None  # None: a new model
     steps: int  # optimiser steps left to the configured epochs
     warnings: list[str] = field(default_factory=list)  # from the shard sets
+    compute: str = ""  # how the trunk runs, e.g. "fp32, channels_last, 2 threads"
 
 
 @dataclass
@@ -87,7 +88,8 @@ def train(cfg: ModalinkConfig, paths: TrainPaths, resume: bool = False, verify_s
     if on_start:
         on_start(TrainStart(len(trainer.train_idx), len(trainer.val_idx), str(trainer.device),
                             trainer.epoch if trainer.resumed else None,
-                            (cfg.train.epochs - trainer.epoch) * trainer.steps_per_epoch, list(warnings)))
+                            (cfg.train.epochs - trainer.epoch) * trainer.steps_per_epoch, list(warnings),
+                            trainer.compute))
     run = trainer.run(on_step=on_step, on_epoch=on_epoch)
     result.epochs, result.history = int(run["epochs"]), list(run["history"])
     return result

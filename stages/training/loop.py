@@ -151,6 +151,14 @@ class Trainer:
         self.elapsed_s = float(warm.get("elapsed_s", 0.0))
 
     @property
+    def compute(self) -> str:
+        """How the trunk runs: precision, memory layout and (CPU) threads."""
+        parts = ["bf16" if self.bf16 else "fp32"] + (["channels_last"] if self.channels_last else [])
+        if self.device == "cpu":
+            parts.append(f"{self.threads} thread{'s' if self.threads != 1 else ''}")
+        return ", ".join(parts)
+
+    @property
     def budget_spent(self) -> bool:
         """The ``max_minutes`` budget is used up (by this run and the runs it resumes)."""
         return self.tc.max_minutes > 0 and self.elapsed_s >= self.tc.max_minutes * 60

@@ -6,7 +6,7 @@ import json
 import numpy as np
 import pytest
 
-from stages.encoder.api import load_encoder
+from stages.encoder.api import cpu_has_bf16, load_encoder
 from stages.training.augment import augmented_depth
 from pipeline.config import preset
 from synthetic import drive_records, make_street, write_drives
@@ -22,6 +22,8 @@ def test_train_command_writes_model_and_resumes(run_cli, tmp_path):
     code, out, err = run_cli("train", *SMALL, "--epochs", "1", "--drives", "a,b")
     assert code == 0, err
     assert "training tiny on 2 drive(s): 16 train / 8 validation keyframes, device cpu" in out
+    precision = "bf16" if cpu_has_bf16() else "fp32"  # "auto": bf16 only where the CPU has it natively
+    assert f"device cpu ({precision}, channels_last, " in out
     model = tmp_path / "ws" / "models" / "tiny" / "model.pt"
     manifest = json.loads((model.parent / "manifest.json").read_text())
     assert manifest["epoch"] == 1 and manifest["descriptor_dim"] == 1280 + 256
