@@ -111,4 +111,3 @@ def foreign_map_note(folder: Path, manifest_name: str) -> str | None:
     return (f"map {here} {Path(folder).name} was built as map {manifest_name!r} (a copied or renamed map folder); "
             f"its rows are map {manifest_name}'s, and outputs name it so; rebuild it with "
             f"`modalink build-map --name {here} --drives ... --rebuild` to make it map {here}'s own")
-

@@ -253,8 +253,9 @@ def model_manifest(path: Path, ckpt: dict[str, Any], checksum: str) -> dict:
         InputError: the manifest is unreadable, or it names this file with another sha256.
     """
     mpath = Path(path).parent / MANIFEST_FILE
+    own = dict({k: ckpt.get(k) for k in MANIFEST_FIELDS}, checksum=checksum)  # the checkpoint's own metadata
     if not mpath.is_file():
-        return dict({k: ckpt.get(k) for k in MANIFEST_FIELDS}, checksum=checksum)
+        return own
     try:
         manifest = json.loads(mpath.read_bytes())
     except (OSError, ValueError) as exc:  # ValueError: bad JSON or bytes that are not UTF-8
@@ -264,8 +265,7 @@ def model_manifest(path: Path, ckpt: dict[str, Any], checksum: str) -> dict:
         raise InputError(f"{mpath}: not a model manifest (a {type(manifest).__name__}, not a table); retrain or copy "
                          f"{Path(path).name} and its manifest again")
     if manifest.get("format") != MODEL_CONTRACT.name or manifest.get("file", Path(path).name) != Path(path).name:
-        # another file's manifest (a model.pt copied into a foreign folder): the checkpoint's own metadata stands in
-        return dict({k: ckpt.get(k) for k in MANIFEST_FIELDS}, checksum=checksum)
+        return own  # another file's manifest (a model.pt copied into a foreign folder)
     if manifest.get("checksum") != checksum:
         raise InputError(checksum_mismatch(path, ckpt, manifest, checksum))
     return dict(manifest, checksum=checksum)

@@ -12,6 +12,7 @@ from types import SimpleNamespace
 import numpy as np
 
 from schemas.errors import InputError
+from stages.sources.decode import pose_to_matrix
 
 # Foxglove schema -> the ROS 2 type whose role (and decoder) it takes
 FOXGLOVE_AS_ROS = {
@@ -203,8 +204,6 @@ def _point_cloud(msg, where: str) -> SimpleNamespace:
     n = data.size // stride if stride else 0
     T = None
     if msg.HasField("pose"):
-        from stages.sources.decode import pose_to_matrix
-
         T = pose_to_matrix(_pose(msg))
         if np.allclose(T, np.eye(4)):
             T = None

@@ -121,8 +121,10 @@ def test_prefix_gives_the_stamp_and_the_frame_only_where_it_reaches(foxglove):
     assert _wire_field(raw, frame_no) == b"cam_front"
 
 
-def _rewrite(src: Path, dst: Path, edit) -> Path:
-    """Copy an MCAP record by record (mcap's reader and writer), ``edit(schema_name, message)`` -> message."""
+def _rewrite(src: Path, dst: Path, edit=None, schema_data=None, encoding=None) -> Path:
+    """Copy an MCAP record by record (mcap's reader and writer), changing what the callbacks return:
+    ``edit(schema, message)`` -> message bytes, ``schema_data(schema)`` -> schema bytes,
+    ``encoding(channel)`` -> the channel's message encoding."""
     from mcap.reader import make_reader
     from mcap.writer import Writer
 
@@ -132,11 +134,13 @@ def _rewrite(src: Path, dst: Path, edit) -> Path:
         w.start(profile="", library="tests")
         schemas, channels = {}, {}
         for schema, channel, message in reader.iter_messages(log_time_order=True):
-            data = edit(schema, message)
             if schema.id not in schemas:
-                schemas[schema.id] = w.register_schema(schema.name, schema.encoding, schema.data)
+                data = schema_data(schema) if schema_data else schema.data
+                schemas[schema.id] = w.register_schema(schema.name, schema.encoding, data)
             if channel.id not in channels:
-                channels[channel.id] = w.register_channel(channel.topic, channel.message_encoding, schemas[schema.id])
+                enc = encoding(channel) if encoding else channel.message_encoding
+                channels[channel.id] = w.register_channel(channel.topic, enc, schemas[schema.id])
+            data = edit(schema, message) if edit else message.data
             w.add_message(channels[channel.id], log_time=message.log_time, publish_time=message.publish_time, data=data)
         w.finish()
     return dst
@@ -190,23 +194,8 @@ def test_unreadable_schema_and_garbage_message_name_the_topic(tmp_path, foxglove
                                          r"time \d+ ns .*the message or its schema is corrupt"):
         McapDriveLog(bad).index(CFG.source)
 
-    from mcap.reader import make_reader
-    from mcap.writer import Writer
-
-    dst = tmp_path / "s.mcap"
-    with open(log, "rb") as fin, open(dst, "wb") as fout:
-        reader = make_reader(fin)
-        w = Writer(fout)
-        w.start(profile="", library="tests")
-        ids = {}
-        for schema, channel, message in reader.iter_messages(log_time_order=True):
-            if channel.id not in ids:
-                data = b"\x0a\xff\xff" if schema.name == "foxglove.PointCloud" else schema.data
-                sid = w.register_schema(schema.name, schema.encoding, data)
-                ids[channel.id] = w.register_channel(channel.topic, channel.message_encoding, sid)
-            w.add_message(ids[channel.id], log_time=message.log_time, publish_time=message.publish_time,
-                          data=message.data)
-        w.finish()
+    dst = _rewrite(log, tmp_path / "s.mcap",
+                   schema_data=lambda schema: b"\x0a\xff\xff" if schema.name == "foxglove.PointCloud" else schema.data)
     with pytest.raises(InputError, match=r"s.mcap: the protobuf schema 'foxglove.PointCloud' of topic /lidar/points is "
                                          r"unreadable .*schema record is corrupt"):
         McapDriveLog(dst).index(CFG.source)
@@ -228,24 +217,10 @@ def test_real_kitti_drive_in_foxglove_schemas_gives_the_cdr_shards(tmp_path, cap
 
 
 def test_json_encoded_camera_channel_is_named_with_its_encoding(tmp_path, foxglove, cdr_drive, run_cli):
-    from mcap.reader import make_reader
-    from mcap.writer import Writer
-
     src, _ = cdr_drive
     log = foxglove.foxglove_copy(src, tmp_path / "fox.mcap")
-    dst = tmp_path / "json.mcap"
-    with open(log, "rb") as fin, open(dst, "wb") as fout:
-        w = Writer(fout)
-        w.start(profile="", library="tests")
-        ids = {}
-        for schema, channel, message in make_reader(fin).iter_messages(log_time_order=True):
-            if channel.id not in ids:
-                enc = "json" if channel.topic == "/camera/image" else channel.message_encoding
-                ids[channel.id] = w.register_channel(channel.topic, enc, w.register_schema(schema.name, schema.encoding,
-                                                                                           schema.data))
-            w.add_message(ids[channel.id], log_time=message.log_time, publish_time=message.publish_time,
-                          data=message.data)
-        w.finish()
+    dst = _rewrite(log, tmp_path / "json.mcap",
+                   encoding=lambda channel: "json" if channel.topic == "/camera/image" else channel.message_encoding)
     code, out, err = run_cli("ingest", dst, "--drive-id", "j")
     assert code != 0 and err.count("\n") == 1 and "Traceback" not in err
     assert "json.mcap: topic /camera/image has message encoding 'json'; modalink reads ROS 2 CDR, ROS 1 and " \
