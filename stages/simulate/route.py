@@ -177,6 +177,9 @@ def trajectory(path: LanePath, plan: DrivePlan, speed_mps: float = 10.0, length_
     idx = np.tile(np.arange(n), laps)
     s = (np.arange(laps)[:, None] * path.length_m + path.s[None]).ravel()
     keep = s <= length + SAMPLE_STEP_M
+    # a route that turns through a corner of zero length repeats a point: one sample per place, or the
+    # time steps below have a zero and the body's pitch (from the acceleration) is NaN
+    keep &= np.concatenate([[True], np.diff(s) > 1e-9])
     idx, s = idx[keep], s[keep]
     xy, kappa = path.xy[idx], path.curvature[idx]
     yaw = np.unwrap(path.yaw[idx])

@@ -74,3 +74,19 @@ def test_speed_profile_limits(town0):
     T = tr.at(np.array([0.0, 10.0, 50.0]))
     assert np.allclose(T[:, :3, :3] @ np.transpose(T[:, :3, :3], (0, 2, 1)), np.eye(3), atol=1e-9)
     assert np.all(np.abs(T[:, 2, 3]) < 1e-9)  # flat ground
+
+
+def test_every_drive_of_a_town_has_a_finite_strictly_timed_trajectory(town0):
+    # drives whose route turns through a corner of zero length repeat a path point (town 0: drives 7, 8,
+    # 10, 14, ... of the first 30); a repeated sample gave a zero time step, a NaN pitch and an SVD error
+    # in `modalink simulate`
+    repeated = 0
+    for drive in range(30):
+        plan, path = _path(town0, drive)
+        repeated += int((np.diff(path.s) <= 1e-9).any())
+        tr = trajectory(path, plan, length_m=2 * path.length_m)
+        assert np.all(np.diff(tr.t_s) > 0), drive
+        assert np.isfinite(tr.pitch).all() and np.isfinite(tr.roll).all(), drive
+        T = tr.at(np.linspace(0.0, tr.duration_s, 500))
+        assert np.isfinite(T).all() and np.allclose(np.linalg.det(T[:, :3, :3]), 1.0), drive
+    assert repeated >= 5  # the case is covered: these routes do repeat a point
