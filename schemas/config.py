@@ -382,6 +382,13 @@ class LocalizeConfig:
     # Smoothed recall@1 on random walks (drive 6) of three towns, --prior none, 0 / 0.5 / 1: town 0
     # 68.1 / 75.1 / 69.0 %, town 1 78.1 / 74.0 / 71.3 %, town 2 91.2 / 93.6 / 95.8 %.
     sequence_view_share: float = 0.5
+    # States per keyframe spacing along a chain (stages/localize/sequence.py): with 1 the path moves whole
+    # keyframes, and a car passing 0.8 spacings per frame is followed a keyframe ahead every few frames.
+    # Two demo models, --prior none, smoothed, drives 1 / 2 / 6 / 7 / 8, 1 -> 3: 95.8 -> 98.7, 92.6 -> 95.6,
+    # 45.5 -> 45.1, 78.6 -> 81.7, 65.3 -> 72.9 % and 96.1 -> 97.7, 92.3 -> 96.2, 46.0 -> 42.7, 73.3 -> 78.1,
+    # 73.7 -> 79.7 %; with the GNSS prior the same within 0.5. 5 lost the reversed drive (a path creeping
+    # along the wrong view's chain at a fifth of a keyframe per frame gathers each keyframe's evidence 5 times).
+    sequence_substeps: int = 3
     # Centred search (stages/index/centred.py): a drive's query descriptors minus their own mean against the
     # flat map's rows minus theirs, for drives localized without the GNSS prior. It needs a drive long
     # enough for its mean to average over many places: drives whose query images span fewer seconds are
@@ -427,6 +434,7 @@ class LocalizeConfig:
         check_non_negative("localize.sequence_step_cost", self.sequence_step_cost, "a cost")
         check_count("localize.sequence_search_k", self.sequence_search_k)
         check_non_negative("localize.sequence_speed_cost", self.sequence_speed_cost, "a cost")
+        check_count("localize.sequence_substeps", self.sequence_substeps, 1, "states per keyframe spacing", most=16)
         check_count("localize.sequence_speed_window", self.sequence_speed_window, 0, "queries on each side")
         check_positive("localize.prior_radius_m", self.prior_radius_m, "a radius", " m")
         check_non_negative("localize.prior_sigma_k", self.prior_sigma_k, "a number of sigmas")

@@ -168,18 +168,22 @@ def bench_smoother(n_keyframes: int = 100_000, views: tuple[float, ...] = (0.0, 
         rows = n_keyframes * len(v)
         pos = np.zeros((rows, 3))
         pos[:, 0] = 5.0 * np.repeat(np.arange(n_keyframes), len(v))
-        chains = map_chains(np.zeros(rows, np.int64).astype(str), np.repeat(np.arange(n_keyframes), len(v)), pos,
-                            gap=26, view_yaw_deg=np.tile(np.asarray(v, np.float32), n_keyframes))
+        layout = (np.zeros(rows, np.int64).astype(str), np.repeat(np.arange(n_keyframes), len(v)), pos)
+        chains = map_chains(*layout, gap=26, view_yaw_deg=np.tile(np.asarray(v, np.float32), n_keyframes),
+                            substeps=lc.sequence_substeps)
         rng = np.random.default_rng(seed)
         ids = np.stack([rng.choice(rows, lc.sequence_search_k, replace=False) for _ in range(queries)])
         scores = np.sort(rng.uniform(0.3, 0.9, ids.shape).astype(np.float32), axis=1)[:, ::-1]
         params = sequence_params(lc, derived_window(stamps, chains.spacing_m).frames)
         cases[len(v)] = (ids, scores, chains, params)
+        whole = map_chains(*layout, gap=26, view_yaw_deg=np.tile(np.asarray(v, np.float32), n_keyframes))
     many = f"{len(views)}view"
     ids, scores, chains, params = cases[len(views)]
     named = {f"{n}view": case for n, case in cases.items()}
     # the multi-view map once more with both directions along a chain free: what the reverse cost costs
     named[f"{many}_no_reverse_cost"] = (ids, scores, chains, replace(params, reverse_cost=0.0))
+    # ... and with one state per keyframe (localize.sequence_substeps = 1): what the in-between states cost
+    named[f"{many}_whole_keyframes"] = (ids, scores, whole, params)
     walls: dict[str, list[float]] = {name: [] for name in named}
     for _ in range(repeats):  # interleaved: drift on a shared machine hits all alike
         for name, case in named.items():
@@ -190,6 +194,8 @@ def bench_smoother(n_keyframes: int = 100_000, views: tuple[float, ...] = (0.0, 
     if len(views) > 1:
         out["ratio"] = out[f"{many}_cpu_ms_per_query"] / out["1view_cpu_ms_per_query"]
     out["reverse_cost_ratio"] = out[f"{many}_cpu_ms_per_query"] / out[f"{many}_no_reverse_cost_cpu_ms_per_query"]
+    out["substeps"] = lc.sequence_substeps
+    out["substeps_ratio"] = out[f"{many}_cpu_ms_per_query"] / out[f"{many}_whole_keyframes_cpu_ms_per_query"]
     out.update(fleet_links_figures(n_keyframes, views, stamps, (ids, scores), params, repeats))
     out.update({"map_keyframes": n_keyframes, "queries": queries, "repeats": repeats})
     return out
@@ -218,7 +224,7 @@ def fleet_links_figures(n_keyframes: int, views: tuple[float, ...], stamps: np.n
     # the car heads +x; a view yawed by y looks y deg to the left (optical axis z, image y down)
     base = Rotation.from_matrix(R_BASE_OPTICAL)
     quat = (Rotation.from_euler("z", yaw[:, None], degrees=True) * base).as_quat()
-    chains = map_chains(drive, kf, pos, gap=26, view_yaw_deg=yaw)
+    chains = map_chains(drive, kf, pos, gap=26, view_yaw_deg=yaw, substeps=params.substeps)
     t0 = time.process_time()
     linked = with_links(chains, pos, quat, params.link_radius_keyframes, params.link_max_angle_deg)
     build_s = time.process_time() - t0

@@ -157,6 +157,7 @@ def with_links(chains, positions_m: np.ndarray, quat_xyzw: np.ndarray, radius_ke
         return replace(chains, links=no_links())
     axes = Rotation.from_quat(np.asarray(quat_xyzw, np.float64)).as_matrix()[:, :, 2]
     radius_m = float(radius_keyframes) * chains.spacing_m
-    gap = int(math.ceil(radius_keyframes)) + 1  # nearer along one chain: the motion band reaches it anyway
+    # nearer along one chain: the motion band reaches it anyway (in slots: substeps per keyframe)
+    gap = (int(math.ceil(radius_keyframes)) + 1) * chains.substeps
     return replace(chains, links=chain_links(chains.slot_of, chains.chain_of, np.asarray(positions_m, np.float64), axes,
                                              radius_m, max_angle_deg, gap, spacing_m=chains.spacing_m))

@@ -313,7 +313,8 @@ def sequence_filter(plan: QueryPlan, lmap: LoadedMap, scores: np.ndarray, ids: n
                     params: SequenceParams) -> tuple[np.ndarray, np.ndarray]:
     """The sequence filter's (scores, ids) for one drive's per-image search results (same shapes)."""
     band_gap = params.max_band + 1  # drives never touch: a band cannot reach across the gap
-    chains = map_chains(lmap.drive, lmap.keyframe_index, lmap.positions, gap=band_gap, view_yaw_deg=lmap.view_yaw_deg)
+    chains = map_chains(lmap.drive, lmap.keyframe_index, lmap.positions, gap=band_gap, view_yaw_deg=lmap.view_yaw_deg,
+                        substeps=params.substeps)
     chains = with_links(chains, lmap.positions, lmap.pose[:, 3:7], params.link_radius_keyframes, params.link_max_angle_deg)
     empty = empty_view_rows(lmap, params.max_view_empty)
     evidence_ids = np.where((ids >= 0) & ~empty[np.maximum(ids, 0)], ids, -1) if empty.any() else ids

@@ -52,6 +52,16 @@ or behind (10-15 m, just past the recall threshold) at no cost; a car does not c
 The speed comes from the path itself, not from odometry, so stops and speed changes are followed over
 the window. On the demo (four models, the same drive-1 queries) mean recall@1 rose 0.888 -> 0.931.
 
+With ``substeps`` R > 1 (``map_chains``) each keyframe spacing holds R states, so the path moves in
+steps of 1/R keyframe. Why: with whole keyframes the speed prior charges ``| |j| - v dt |`` per query,
+and for a car passing 0.8 spacings per query the cheapest path steps 1 keyframe every query and runs a
+keyframe ahead every five queries until evidence pulls it back (on the demo's reversed drive 27 of
+364 queries 10-30 m off). The costs are per keyframe at any R (divided by R per slot), an in-between
+state is the place of its nearer keyframe and takes that keyframe's evidence, and the output lists
+each keyframe once (its best state). Too many states per keyframe let a wrong path creep along a chain
+at a fraction of a keyframe per query and take each keyframe's evidence R times (R = 5 lost the
+reversed drive on two demo models; 3 is the default).
+
 The filter's own ranking (top-k of ``a_t``) replaces the per-image ranking; ``localize`` keeps the
 per-image best match in ``image_*`` columns so both can be evaluated.
 """
@@ -95,6 +105,7 @@ class SequenceParams:
     link_cost: float = _CONFIG.sequence_link_cost  # ... crossing one costs this (one query's evidence is at most 1)
     reverse_cost: float = _CONFIG.sequence_reverse_cost  # per keyframe moved against the way a chain's view looks
     view_share: float = _CONFIG.sequence_view_share  # weight of each view's own share of a query's list (0: the pooled list only)
+    substeps: int = _CONFIG.sequence_substeps  # states per keyframe spacing along a chain (map_chains)
 
 
 @dataclass
@@ -115,6 +126,9 @@ class MapChains:
     # (N,) per keyframe id, which of the map's view headings it is (0 .. n_views - 1, in yaw order); None:
     # one view per keyframe
     view_class: np.ndarray | None = None
+    # slots per keyframe spacing: keyframe i of a chain sits at its chain's first slot + i * substeps, and
+    # the slots between two keyframes are positions between them (``id_at``: the nearer keyframe's id)
+    substeps: int = 1
 
     @property
     def n_views(self) -> int:
@@ -123,14 +137,24 @@ class MapChains:
 
 
 def map_chains(drive: np.ndarray, keyframe_index: np.ndarray, positions: np.ndarray, gap: int,
-               view_yaw_deg: np.ndarray | None = None) -> MapChains:
-    """Lay map rows out as chains, one per (drive, view), each in keyframe-index order, ``gap`` empty slots apart.
+               view_yaw_deg: np.ndarray | None = None, substeps: int = 1) -> MapChains:
+    """Lay map rows out as chains, one per (drive, view), each in keyframe-index order, ``gap`` keyframe
+    spacings of empty slots apart.
 
     A view's chain is the mapped drive seen at that heading: a car driving the street against the mapped
     direction matches the 180 deg view at decreasing keyframe indices, which ``forward_step`` (-1 on that
     chain) makes as natural as moving forward along the 0 deg chain. ``view_yaw_deg`` None: one view per
     keyframe (1.x maps).
+
+    ``substeps`` R > 1 puts R slots on each keyframe spacing: a path can then stand between two keyframes,
+    so a car that passes, say, 0.8 spacings per query is followed at its own pace. With whole keyframes
+    the path moves 1 per query where the speed prior's cheapest step is 1, and runs a spacing ahead every
+    few queries (past the 10 m recall radius after a dozen). Each in-between slot is the place of its
+    nearer keyframe (``id_at``) and takes that keyframe's evidence.
     """
+    R = int(substeps)
+    if R < 1:
+        raise ValueError(f"substeps {substeps}: give an integer >= 1")
     drive = np.asarray(drive).astype(str)
     views = np.zeros(len(drive), np.float64) if view_yaw_deg is None else np.asarray(view_yaw_deg, np.float64)
     _, drive_rank = np.unique(drive, return_inverse=True)
@@ -140,20 +164,26 @@ def map_chains(drive: np.ndarray, keyframe_index: np.ndarray, positions: np.ndar
     starts = np.concatenate([[False], (keys[1:] != keys[:-1]).any(axis=1)]) if len(order) else np.zeros(0, bool)
     rank = np.cumsum(starts)
     slot_of = np.empty(len(order), np.int64)
-    slot_of[order] = np.arange(len(order)) + gap * rank  # vectorised: maps of 1M keyframes too
-    id_at = np.full(len(order) + gap * (int(rank[-1]) if len(rank) else 0), -1, np.int64)
+    slot_of[order] = R * (np.arange(len(order)) + gap * rank)  # vectorised: maps of 1M keyframes too
+    # R slots per keyframe; the R - 1 after a chain's last keyframe are empty like the gap
+    id_at = np.full(R * (len(order) + gap * (int(rank[-1]) if len(rank) else 0)), -1, np.int64)
     id_at[slot_of[order]] = order
     same = ~starts[1:]  # consecutive keyframes of one chain
+    inner = slot_of[order[:-1]][same]  # slots of the keyframes that have a next one on their chain
+    for r in range(1, R):  # in-between slots: the nearer keyframe's place (the left one at the midpoint)
+        id_at[inner + r] = order[:-1][same] if 2 * r <= R else order[1:][same]
     all_steps = np.linalg.norm(np.diff(np.asarray(positions)[order], axis=0), axis=1)[same]
     spacing = float(np.median(all_steps[all_steps > 0])) if (all_steps > 0).any() else 5.0
     chain_of = np.empty(len(order), np.int64)
     chain_of[order] = rank
     forward_step = np.zeros(len(id_at), np.int8)
     forward_step[slot_of] = view_forward_step(views)
+    for r in range(1, R):  # one chain, one view: the keyframe's way holds between it and the next
+        forward_step[inner + r] = forward_step[inner]
     _, view_class = np.unique(np.round(views % 360.0, 6), return_inverse=True)
     return MapChains(slot_of=slot_of, id_at=id_at, spacing_m=spacing,
                      loops=_loops(np.asarray(positions)[order], slot_of[order], starts, spacing), chain_of=chain_of,
-                     forward_step=forward_step, view_class=view_class.ravel().astype(np.int64))
+                     forward_step=forward_step, view_class=view_class.ravel().astype(np.int64), substeps=R)
 
 
 def view_forward_step(view_yaw_deg: np.ndarray) -> np.ndarray:
@@ -271,22 +301,24 @@ def reverse_costs(forward_step: np.ndarray | None, cost: float) -> Reverse | Non
 
 def band_max_loops(a: np.ndarray, out: np.ndarray, loops: tuple[tuple[int, int], ...], band: int, step_cost: float,
                    speed_cost: float = 0.0, expect: float = 0.0,
-                   reverse: Reverse | None = None) -> np.ndarray:
+                   reverse: Reverse | None = None, substeps: int = 1) -> np.ndarray:
     """``out`` (``band_max`` of ``a``) also over the wrap of each closed chain: the last slots of a loop
-    reach its first ones and back, at the same cost per keyframe as along the chain."""
+    reach its first ones and back, at the same cost per keyframe as along the chain (``substeps`` slots
+    from its last keyframe to its first, as between any two)."""
     if band <= 0 or not loops:
         return out
+    pad = substeps - 1  # the in-between slots across the wrap: none stored, NEG (no state there)
     for s0, s1 in loops:
         w = min(band, s1 - s0 + 1)
 
-        def wrap(x):  # tail then head: contiguous across the wrap
-            return np.concatenate([x[s1 - w + 1:s1 + 1], x[s0:s0 + w]])
+        def wrap(x, fill):  # tail then head: contiguous across the wrap
+            return np.concatenate([x[s1 - w + 1:s1 + 1], np.full(pad, fill, x.dtype), x[s0:s0 + w]])
 
-        seg = wrap(a)
+        seg = wrap(a, NEG)
         m = band_max(seg, band, step_cost, speed_cost, expect,
-                     None if reverse is None else (wrap(reverse[0]), wrap(reverse[1]), reverse[2]))
+                     None if reverse is None else (wrap(reverse[0], False), wrap(reverse[1], False), reverse[2]))
         np.maximum(out[s1 - w + 1:s1 + 1], m[:w], out=out[s1 - w + 1:s1 + 1])
-        np.maximum(out[s0:s0 + w], m[w:], out=out[s0:s0 + w])
+        np.maximum(out[s0:s0 + w], m[w + pad:], out=out[s0:s0 + w])
     return out
 
 
@@ -321,8 +353,11 @@ class _Recursion:
         self.valid = chains.id_at >= 0
         self.gaps = np.flatnonzero(~self.valid)  # few slots (between chains): set to NEG in place
         self.L = len(chains.id_at)
-        self.speed: np.ndarray | None = None  # (Q,) keyframes/s: the speed prior's, once known
-        self.reverse = reverse_costs(chains.forward_step, params.reverse_cost)
+        self.speed: np.ndarray | None = None  # (Q,) slots/s: the speed prior's, once known
+        # costs per keyframe spacing -> per slot (a path moving one keyframe pays the same at any substeps)
+        self.R = R = chains.substeps
+        self.step_cost, self.speed_cost = params.step_cost / R, params.speed_cost / R
+        self.reverse = reverse_costs(chains.forward_step, params.reverse_cost / R)
         self._link_costs: dict[bool, np.ndarray] = {}
         # each query's (slots, evidence), once: every pass and block recomputation reads it again
         self._listed = []
@@ -339,15 +374,19 @@ class _Recursion:
         return self._link_costs[backward]
 
     def band(self, dt_s: float) -> int:
-        """How many keyframes the car can pass in ``dt_s`` seconds (the motion band)."""
+        """How many slots the car can pass in ``dt_s`` seconds (the motion band)."""
         p = self.p
-        return int(min(p.max_band, np.ceil(p.max_speed_mps * dt_s / max(self.chains.spacing_m, 1e-3))))
+        return int(min(p.max_band * self.R, np.ceil(p.max_speed_mps * dt_s * self.R / max(self.chains.spacing_m, 1e-3))))
 
     def evidence(self, q: int) -> np.ndarray:
-        """(L,) evidence of query q on the laid-out slots."""
+        """(L,) evidence of query q on the laid-out slots (in-between slots: their nearer keyframe's)."""
         e = np.zeros(self.L)
         slots, value = self._listed[q]
         e[slots] = value  # straight onto the slots: no (N,) array per query and pass
+        for r in range(1, self.R // 2 + 1):  # out to the midpoints, which take the better of their two
+            for side in (slots + r, slots - r):
+                ok = (side >= 0) & (side < self.L)  # past a chain's end lies an empty slot (NEG in the step)
+                np.maximum.at(e, side[ok], value[ok])
         return e
 
     def step(self, a: np.ndarray | None, q: int, prev: int | None, backward: bool = False) -> np.ndarray:
@@ -362,9 +401,9 @@ class _Recursion:
         speed_prior = self.speed is not None and p.speed_cost > 0
         if speed_prior:
             expect = 0.5 * (self.speed[q] + self.speed[prev]) * dt
-            costs = (p.step_cost, p.speed_cost, expect)
+            costs = (self.step_cost, self.speed_cost, expect)
         else:
-            costs = (p.step_cost,)
+            costs = (self.step_cost,)
         # backwards in time the car's motion runs the other way along the chain: the two costs swap
         reverse = self.reverse
         if reverse is not None and backward:
@@ -372,13 +411,13 @@ class _Recursion:
         stay = band_max(a, band, *costs, reverse=reverse)
         if stay is a:
             stay = a.copy()
-        band_max_loops(a, stay, self.chains.loops, band, *costs, reverse=reverse)
+        band_max_loops(a, stay, self.chains.loops, band, *costs, reverse=reverse, substeps=self.R)
         links = self.chains.links
         if links is not None and len(links.targets):
             # onto another drive's chain where the two meet, paying for the move the link makes
             cost = self.link_costs(backward)
             if speed_prior:
-                speed = links.speed_costs(p.speed_cost, expect, backward)
+                speed = links.speed_costs(p.speed_cost, expect / self.R, backward)  # links count keyframes
                 cost = np.add(speed, cost, out=speed)
             links.apply(a, stay, cost)
         # in place on the fresh array (no masked copies: a map of several views per keyframe has many slots)
@@ -398,7 +437,17 @@ class _Recursion:
             yield prev, a
 
 
-def _top(score: np.ndarray, valid: np.ndarray, id_at: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+def _top(score: np.ndarray, valid: np.ndarray, id_at: np.ndarray, k: int,
+         chains: MapChains | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """The k best keyframe ids by ``score`` (L,) over the slots; with substeps, each keyframe by the best of
+    its own slot and the in-between slots nearer to it (``chains``), so no id is listed twice."""
+    if chains is not None and chains.substeps > 1:
+        half = chains.substeps // 2
+        per_id = maximum_filter1d(score, size=2 * half + 1, mode="constant", cval=NEG)[chains.slot_of]
+        n = len(per_id)
+        top = np.argpartition(-per_id, min(k, n - 1))[:k] if n > k else np.arange(n)
+        top = top[np.argsort(-per_id[top], kind="stable")]
+        return top.astype(np.int64), per_id[top]
     L = len(score)
     top = np.argpartition(-score, min(k, L - 1))[:k] if L > k else np.arange(L)
     top = top[np.argsort(-score[top], kind="stable")]
@@ -425,7 +474,7 @@ def filter_matches(topk_ids: np.ndarray, topk_scores: np.ndarray, stamps_ns: np.
     out_scores = np.zeros((Q, k), np.float32)
 
     def emit(q: int, score: np.ndarray) -> None:
-        ids, sc = _top(score, rec.valid, chains.id_at, k)
+        ids, sc = _top(score, rec.valid, chains.id_at, k, chains)
         out_ids[q, : len(ids)] = ids
         out_scores[q, : len(ids)] = sc
 

@@ -22,10 +22,10 @@ def test_defaults_are_the_configs():
 
 def test_every_setting_comes_through():
     lc = replace(LocalizeConfig(), sequence_jump=2.5, sequence_search_k=7, sequence_max_view_empty=0.5, sequence_reverse_cost=0.3,
-                 sequence_view_share=0.25, prior_radius_m=30.0, prior_scale_floor_m=4.0)
+                 sequence_view_share=0.25, sequence_substeps=2, prior_radius_m=30.0, prior_scale_floor_m=4.0)
     seq, prior = sequence_params(lc, 12, "causal"), prior_params(lc)
     assert (seq.window, seq.mode, seq.jump, seq.search_k, seq.max_view_empty, seq.max_band, seq.reverse_cost,
-            seq.view_share) == (12, "causal", 2.5, 7, 0.5, 25, 0.3, 0.25)
+            seq.view_share, seq.substeps) == (12, "causal", 2.5, 7, 0.5, 25, 0.3, 0.25, 2)
     assert (prior.radius_m, prior.scale_floor_m, prior.weight) == (30.0, 4.0, 0.1)
 
 
@@ -39,3 +39,12 @@ def test_a_view_share_outside_0_1_is_refused(run_cli):
         LocalizeConfig(sequence_view_share=1.5)
     code, _out, err = run_cli("config", "--set", "localize.sequence_view_share=-0.1")
     assert code != 0 and "localize.sequence_view_share -0.1" in err and "Traceback" not in err
+
+
+def test_substeps_outside_1_16_are_refused(run_cli):
+    assert SequenceParams().substeps == LocalizeConfig().sequence_substeps == 3
+    for bad in (0, 17):
+        with pytest.raises(ConfigError, match=rf"^localize.sequence_substeps {bad}: give an integer"):
+            LocalizeConfig(sequence_substeps=bad)
+    code, _out, err = run_cli("config", "--set", "localize.sequence_substeps=0")
+    assert code != 0 and "localize.sequence_substeps 0" in err and "Traceback" not in err

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from stages.localize.sequence import SequenceParams, band_max, evidence, filter_matches, map_chains, path_speed
 
@@ -29,6 +30,58 @@ def test_chains_order_drives_and_spacing():
     # drive a: ids 0,2,4,6,8 in slots 0..4; 3 empty slots; drive b: ids 1,3,.. in slots 8..12
     assert ch.id_at.tolist() == [0, 2, 4, 6, 8, -1, -1, -1, 1, 3, 5, 7, 9]
     assert ch.slot_of[[0, 8, 1, 9]].tolist() == [0, 4, 8, 12]
+
+
+def test_substeps_put_states_between_keyframes():
+    drive, kf, pos = _map(5)
+    ch = map_chains(drive, kf, pos, gap=3, substeps=3)
+    assert ch.substeps == 3 and ch.spacing_m == 5.0
+    # drive a: keyframes (ids 0, 2, .., 8) every 3rd slot from 0, the 2 slots after its last empty; 3 spacings
+    # of gap; drive b from slot 3 * (5 + 3) = 24
+    assert ch.slot_of[[0, 2, 8, 1, 9]].tolist() == [0, 3, 12, 24, 36]
+    assert len(ch.id_at) == 3 * (10 + 3)
+    # each in-between slot is its nearer keyframe's place
+    assert ch.id_at[:15].tolist() == [0, 0, 2, 2, 2, 4, 4, 4, 6, 6, 6, 8, 8, -1, -1]
+    assert (ch.id_at[15:24] == -1).all() and ch.id_at[24:27].tolist() == [1, 1, 3]
+    assert ch.forward_step[:15].tolist() == [1] * 13 + [0, 0]
+    # 180 deg views: their chain (in-between slots too) runs the other way
+    one = drive == "a"  # one drive of 5 keyframes, each with a 0 deg and a 180 deg view (ids 2k, 2k + 1)
+    views = map_chains(np.repeat(drive[one], 2), np.repeat(kf[one], 2), np.repeat(pos[one], 2, axis=0), gap=3,
+                       view_yaw_deg=np.tile([0.0, 180.0], 5), substeps=3)
+    back = views.forward_step[views.slot_of[1]:views.slot_of[9] + 1]
+    assert (back == -1).all() and len(back) == 13
+
+
+def _paced_drive(seed: int, substeps: int, pace: float = 0.7, noise: float = 0.5):
+    """One 600 m street of 5 m keyframes driven at ``pace`` spacings per query (2 Hz), each query's list the
+    10 best of a score that falls off with distance (4 m scale) plus noise -> the share of queries the
+    smoother places within half a spacing, and the same for each image alone."""
+    n, spacing = 120, 5.0
+    pos = np.zeros((n, 3))
+    pos[:, 0] = np.arange(n) * spacing
+    rng = np.random.default_rng(seed)
+    q = int(110 / pace)
+    x = 3.0 + pace * spacing * np.arange(q)
+    score = np.exp(-((pos[None, :, 0] - x[:, None]) / 4.0) ** 2) + noise * rng.standard_normal((q, n))
+    ids = np.argsort(-score, axis=1)[:, :10]
+    chains = map_chains(np.array(["a"] * n), np.arange(n), pos, gap=26, substeps=substeps)
+    out, _ = filter_matches(ids, np.take_along_axis(score, ids, 1).astype(np.float32),
+                            (np.arange(q) * 0.5e9).astype(np.int64), chains, SequenceParams(window=20, mode="smooth"))
+    assert all(len(set(row)) == len(row) for row in out.tolist())  # each keyframe listed once
+    near = lambda i: np.abs(pos[i, 0] - x) <= spacing / 2 + 1e-9  # noqa: E731
+    return near(out[:, 0]).mean(), near(ids[:, 0]).mean()
+
+
+def test_substeps_follow_a_car_between_keyframe_paces():
+    # a car passing 0.7 spacings per query: whole-keyframe states step 1 where the speed prior is cheapest
+    # and run ahead; 3 states per spacing follow it (measured over 30 seeds: +0.074 on average, never worse)
+    gains = []
+    for seed in range(8):
+        whole, image = _paced_drive(seed, 1)
+        thirds, _ = _paced_drive(seed, 3)
+        assert whole > image + 0.3  # the smoother itself works at either
+        gains.append(thirds - whole)
+    assert min(gains) >= 0.0 and np.mean(gains) >= 0.03, gains
 
 
 def test_evidence_scaled_per_query():
@@ -67,9 +120,10 @@ def _queries(truth_ids: np.ndarray, decoy_ids: np.ndarray, confuse: np.ndarray, 
     return ids, scores
 
 
-def test_filter_recovers_confused_frames_along_a_drive():
+@pytest.mark.parametrize("substeps", [1, 3])
+def test_filter_recovers_confused_frames_along_a_drive(substeps):
     drive, kf, pos = _map(40)
-    ch = map_chains(drive, kf, pos, gap=26)
+    ch = map_chains(drive, kf, pos, gap=26, substeps=substeps)
     # the car drives drive a's street at 10 m/s, one query each 0.5 s (one keyframe per query)
     truth = 2 * np.arange(30)  # ids of drive a's keyframes 0..29
     rng = np.random.default_rng(0)
@@ -290,7 +344,8 @@ def test_a_loop_drive_closes_its_chain_and_an_open_one_does_not():
     assert views.loops == ((0, 39), (66, 105))
 
 
-def test_filter_follows_a_drive_across_the_start_of_a_mapped_loop():
+@pytest.mark.parametrize("substeps", [1, 3])
+def test_filter_follows_a_drive_across_the_start_of_a_mapped_loop(substeps):
     drive, kf, pos = _loop_map()
     # the car drives the loop against its direction from keyframe 10 down through 0 on to 25 (one per query)
     truth = (10 - np.arange(26)) % 40
@@ -306,10 +361,41 @@ def test_filter_follows_a_drive_across_the_start_of_a_mapped_loop():
     assert (ids[:, 0] == truth).sum() == 22  # each image alone
     for mode in ("smooth", "causal"):
         params = _params(window=8, jump=1.0, mode=mode)
-        out, _ = filter_matches(ids, scores, stamps, map_chains(drive, kf, pos, gap=26), params)
+        out, _ = filter_matches(ids, scores, stamps, map_chains(drive, kf, pos, gap=26, substeps=substeps), params)
         assert (out[:, 0] == truth).all(), mode
         # without the link the chain's two ends are strangers: frames just past the wrap go wrong
-        open_chain = map_chains(drive, kf, pos, gap=26)
+        open_chain = map_chains(drive, kf, pos, gap=26, substeps=substeps)
         open_chain.loops = ()
         out_open, _ = filter_matches(ids, scores, stamps, open_chain, params)
         assert (out_open[:, 0] != truth).sum() == 2, mode
+
+
+def test_localize_lays_the_map_out_with_the_configured_substeps():
+    from types import SimpleNamespace
+
+    from stages.localize.links import with_links
+    from stages.localize.run import sequence_filter
+
+    n, spacing = 120, 5.0
+    pos = np.zeros((n, 3))
+    pos[:, 0] = np.arange(n) * spacing
+    quat = np.tile(np.array([0.5, -0.5, 0.5, -0.5]), (n, 1))  # optical axis along +x: the drive's heading
+    lmap = SimpleNamespace(drive=np.array(["a"] * n), keyframe_index=np.arange(n), positions=pos,
+                           view_yaw_deg=np.zeros(n), pose=np.hstack([pos, quat]),
+                           manifest=SimpleNamespace(view_empty_fraction=None))
+    rng = np.random.default_rng(3)
+    x = 3.0 + 0.7 * spacing * np.arange(150)
+    score = np.exp(-((pos[None, :, 0] - x[:, None]) / 4.0) ** 2) + 0.5 * rng.standard_normal((150, n))
+    ids = np.argsort(-score, axis=1)[:, :10]
+    scores = np.take_along_axis(score, ids, 1).astype(np.float32)
+    plan = SimpleNamespace(stamps_ns=(np.arange(150) * 0.5e9).astype(np.int64))
+    for substeps in (1, 3):
+        params = SequenceParams(window=20, mode="smooth", substeps=substeps)
+        _, got = sequence_filter(plan, lmap, scores, ids, params)
+        chains = with_links(map_chains(lmap.drive, lmap.keyframe_index, pos, gap=26, substeps=substeps), pos, quat,
+                            params.link_radius_keyframes, params.link_max_angle_deg)
+        want, _ = filter_matches(ids, scores, plan.stamps_ns, chains, params, k=10)
+        np.testing.assert_array_equal(got, want)
+        if substeps == 1:
+            whole = got
+    assert (whole[:, 0] != got[:, 0]).sum() > 5  # the two layouts do differ on this drive
