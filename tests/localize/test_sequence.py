@@ -399,3 +399,33 @@ def test_localize_lays_the_map_out_with_the_configured_substeps():
         if substeps == 1:
             whole = got
     assert (whole[:, 0] != got[:, 0]).sum() > 5  # the two layouts do differ on this drive
+
+
+def _gap_after_one_move(substeps: int, start: int, params: SequenceParams) -> float:
+    """Frame 0 sees keyframe ``start``, frame 1 keyframe 5 (keyframe 20 last in its list), one second apart,
+    on a 40-keyframe street: the smoothed score of keyframe 5 minus that of keyframe 20 at frame 1."""
+    n = 40
+    pos = np.zeros((n, 3))
+    pos[:, 0] = 5.0 * np.arange(n)
+    ids = np.array([[start, 39], [5, 20]], np.int64)
+    scores = np.array([[0.9, 0.4], [0.9, 0.4]], np.float32)
+    ch = map_chains(np.array(["a"] * n), np.arange(n), pos, gap=60, substeps=substeps)
+    out, sc = filter_matches(ids, scores, np.array([0, 1_000_000_000]), ch, params, k=40)
+    assert out[1, 0] == 5
+    rank = {int(i): float(s) for i, s in zip(out[1], sc[1])}
+    return rank[5] - rank[20]
+
+
+@pytest.mark.parametrize("substeps", [1, 3])
+def test_substeps_charge_per_keyframe_not_per_state(substeps):
+    # the path from keyframe 0 to 5 pays 5 keyframes of step cost at any substeps (a third of a spacing
+    # less at 3: keyframe 0's evidence also holds one state on, keyframe 5's one state before); charged
+    # per state it would cost 3x. Keyframe 20 is best reached by standing still (evidence 0 at frame 0).
+    gamma = 1.0 - 1.0 / 10
+    moved = 5.0 if substeps == 1 else 13 / 3
+    step = _params(window=10, jump=100.0, step_cost=0.1, max_speed_mps=200.0)
+    np.testing.assert_allclose(_gap_after_one_move(substeps, 0, step), 1.0 + gamma * (1.0 - 0.1 * moved), atol=1e-6)
+    # the same for the reverse cost: from keyframe 10 back to 5 against a 0 deg chain's way; keyframe 20
+    # is reached forwards for free
+    back = _params(window=10, jump=100.0, reverse_cost=0.1, max_speed_mps=200.0)
+    np.testing.assert_allclose(_gap_after_one_move(substeps, 10, back), 1.0 - gamma * 0.1 * moved, atol=1e-6)
