@@ -176,7 +176,8 @@ def bench_smoother(n_keyframes: int = 100_000, views: tuple[float, ...] = (0.0, 
         scores = np.sort(rng.uniform(0.3, 0.9, ids.shape).astype(np.float32), axis=1)[:, ::-1]
         params = sequence_params(lc, derived_window(stamps, chains.spacing_m).frames)
         cases[len(v)] = (ids, scores, chains, params)
-        whole = map_chains(*layout, gap=26, view_yaw_deg=np.tile(np.asarray(v, np.float32), n_keyframes))
+        if v == tuple(views):  # the same map with one state per keyframe, timed beside it below
+            whole = map_chains(*layout, gap=26, view_yaw_deg=np.tile(np.asarray(v, np.float32), n_keyframes))
     many = f"{len(views)}view"
     ids, scores, chains, params = cases[len(views)]
     named = {f"{n}view": case for n, case in cases.items()}

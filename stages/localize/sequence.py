@@ -170,16 +170,15 @@ def map_chains(drive: np.ndarray, keyframe_index: np.ndarray, positions: np.ndar
     id_at[slot_of[order]] = order
     same = ~starts[1:]  # consecutive keyframes of one chain
     inner = slot_of[order[:-1]][same]  # slots of the keyframes that have a next one on their chain
-    for r in range(1, R):  # in-between slots: the nearer keyframe's place (the left one at the midpoint)
-        id_at[inner + r] = order[:-1][same] if 2 * r <= R else order[1:][same]
     all_steps = np.linalg.norm(np.diff(np.asarray(positions)[order], axis=0), axis=1)[same]
     spacing = float(np.median(all_steps[all_steps > 0])) if (all_steps > 0).any() else 5.0
     chain_of = np.empty(len(order), np.int64)
     chain_of[order] = rank
     forward_step = np.zeros(len(id_at), np.int8)
     forward_step[slot_of] = view_forward_step(views)
-    for r in range(1, R):  # one chain, one view: the keyframe's way holds between it and the next
-        forward_step[inner + r] = forward_step[inner]
+    for r in range(1, R):  # in-between slots: the nearer keyframe's place (the left one at the midpoint),
+        id_at[inner + r] = order[:-1][same] if 2 * r <= R else order[1:][same]
+        forward_step[inner + r] = forward_step[inner]  # and its chain's way (one chain, one view)
     _, view_class = np.unique(np.round(views % 360.0, 6), return_inverse=True)
     return MapChains(slot_of=slot_of, id_at=id_at, spacing_m=spacing,
                      loops=_loops(np.asarray(positions)[order], slot_of[order], starts, spacing), chain_of=chain_of,
@@ -444,15 +443,18 @@ def _top(score: np.ndarray, valid: np.ndarray, id_at: np.ndarray, k: int,
     if chains is not None and chains.substeps > 1:
         half = chains.substeps // 2
         per_id = maximum_filter1d(score, size=2 * half + 1, mode="constant", cval=NEG)[chains.slot_of]
-        n = len(per_id)
-        top = np.argpartition(-per_id, min(k, n - 1))[:k] if n > k else np.arange(n)
-        top = top[np.argsort(-per_id[top], kind="stable")]
+        top = _best_first(per_id, k)  # one entry per keyframe id, all of them states
         return top.astype(np.int64), per_id[top]
-    L = len(score)
-    top = np.argpartition(-score, min(k, L - 1))[:k] if L > k else np.arange(L)
-    top = top[np.argsort(-score[top], kind="stable")]
+    top = _best_first(score, k)
     top = top[valid[top]][:k]
     return id_at[top], score[top]
+
+
+def _best_first(score: np.ndarray, k: int) -> np.ndarray:
+    """Indices of the k highest ``score`` entries, best first (ties in index order)."""
+    n = len(score)
+    top = np.argpartition(-score, min(k, n - 1))[:k] if n > k else np.arange(n)
+    return top[np.argsort(-score[top], kind="stable")]
 
 
 def filter_matches(topk_ids: np.ndarray, topk_scores: np.ndarray, stamps_ns: np.ndarray, chains: MapChains,

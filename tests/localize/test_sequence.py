@@ -52,10 +52,10 @@ def test_substeps_put_states_between_keyframes():
     assert (back == -1).all() and len(back) == 13
 
 
-def _paced_drive(seed: int, substeps: int, pace: float = 0.7, noise: float = 0.5):
+def _paced_lists(seed: int, pace: float = 0.7, noise: float = 0.5):
     """One 600 m street of 5 m keyframes driven at ``pace`` spacings per query (2 Hz), each query's list the
-    10 best of a score that falls off with distance (4 m scale) plus noise -> the share of queries the
-    smoother places within half a spacing, and the same for each image alone."""
+    10 best of a score that falls off with distance (4 m scale) plus noise -> (keyframe positions, the
+    car's x per query, ids, scores, stamps)."""
     n, spacing = 120, 5.0
     pos = np.zeros((n, 3))
     pos[:, 0] = np.arange(n) * spacing
@@ -64,11 +64,18 @@ def _paced_drive(seed: int, substeps: int, pace: float = 0.7, noise: float = 0.5
     x = 3.0 + pace * spacing * np.arange(q)
     score = np.exp(-((pos[None, :, 0] - x[:, None]) / 4.0) ** 2) + noise * rng.standard_normal((q, n))
     ids = np.argsort(-score, axis=1)[:, :10]
-    chains = map_chains(np.array(["a"] * n), np.arange(n), pos, gap=26, substeps=substeps)
-    out, _ = filter_matches(ids, np.take_along_axis(score, ids, 1).astype(np.float32),
-                            (np.arange(q) * 0.5e9).astype(np.int64), chains, SequenceParams(window=20, mode="smooth"))
+    scores = np.take_along_axis(score, ids, 1).astype(np.float32)
+    return pos, x, ids, scores, (np.arange(q) * 0.5e9).astype(np.int64)
+
+
+def _paced_drive(seed: int, substeps: int):
+    """``_paced_lists`` smoothed -> the share of queries the smoother places within half a spacing, and the
+    same for each image alone."""
+    pos, x, ids, scores, stamps = _paced_lists(seed)
+    chains = map_chains(np.array(["a"] * len(pos)), np.arange(len(pos)), pos, gap=26, substeps=substeps)
+    out, _ = filter_matches(ids, scores, stamps, chains, SequenceParams(window=20, mode="smooth"))
     assert all(len(set(row)) == len(row) for row in out.tolist())  # each keyframe listed once
-    near = lambda i: np.abs(pos[i, 0] - x) <= spacing / 2 + 1e-9  # noqa: E731
+    near = lambda i: np.abs(pos[i, 0] - x) <= 5.0 / 2 + 1e-9  # noqa: E731
     return near(out[:, 0]).mean(), near(ids[:, 0]).mean()
 
 
@@ -376,19 +383,13 @@ def test_localize_lays_the_map_out_with_the_configured_substeps():
     from stages.localize.links import with_links
     from stages.localize.run import sequence_filter
 
-    n, spacing = 120, 5.0
-    pos = np.zeros((n, 3))
-    pos[:, 0] = np.arange(n) * spacing
+    pos, _x, ids, scores, stamps = _paced_lists(3)
+    n = len(pos)
     quat = np.tile(np.array([0.5, -0.5, 0.5, -0.5]), (n, 1))  # optical axis along +x: the drive's heading
     lmap = SimpleNamespace(drive=np.array(["a"] * n), keyframe_index=np.arange(n), positions=pos,
                            view_yaw_deg=np.zeros(n), pose=np.hstack([pos, quat]),
                            manifest=SimpleNamespace(view_empty_fraction=None))
-    rng = np.random.default_rng(3)
-    x = 3.0 + 0.7 * spacing * np.arange(150)
-    score = np.exp(-((pos[None, :, 0] - x[:, None]) / 4.0) ** 2) + 0.5 * rng.standard_normal((150, n))
-    ids = np.argsort(-score, axis=1)[:, :10]
-    scores = np.take_along_axis(score, ids, 1).astype(np.float32)
-    plan = SimpleNamespace(stamps_ns=(np.arange(150) * 0.5e9).astype(np.int64))
+    plan = SimpleNamespace(stamps_ns=stamps)
     for substeps in (1, 3):
         params = SequenceParams(window=20, mode="smooth", substeps=substeps)
         _, got = sequence_filter(plan, lmap, scores, ids, params)
