@@ -31,6 +31,9 @@ from stages.simulate.scene import Scene
 from stages.simulate.town import Town, build_town, parked_cars
 
 T0_NS = 1_700_000_000_000_000_000  # 2023-11-14; drive N starts N days later
+# ROS time keeps seconds in an int32: a drive must start early enough to end before 2038-01-19, so town and
+# drive numbers are bounded (the last ~11 days stay free for the drive itself)
+_LAST_START_S = 2**31 - 1 - 1_000_000
 GPS_ORIGIN_DEG = (49.0110, 8.4160)  # lat, lon of the map origin (a plausible city, KITTI's)
 GPS_ORIGIN_ALT_M = 115.0  # ellipsoidal altitude of the map origin
 
@@ -72,6 +75,10 @@ class SimulateConfig:
     gnss_noise_m: float = 0.0  # > 0: GNSS bias RMS (m) with multipath jumps (stages/simulate/gnss.py); 0: ~1 m legacy error
     camera_offset_ms: float = 4.0
 
+    def start_s(self) -> int:
+        """The drive's first stamp in whole seconds since the epoch (town T, drive D: D days and T s past T0)."""
+        return T0_NS // 1_000_000_000 + self.drive * 86_400 + self.town
+
     def validate(self) -> "SimulateConfig":
         """Raise ConfigError on values the simulator cannot honour."""
         checks = [
@@ -84,6 +91,9 @@ class SimulateConfig:
             (0.05 <= self.azimuth_res_deg <= 5, f"--azimuth-res {self.azimuth_res_deg}: must be in [0.05, 5] deg"),
             (self.compression in ("none", "lz4", "zstd"), f"--compression {self.compression}: none, lz4 or zstd"),
             (self.town >= 0 and self.drive >= 0, "--town and --drive must be >= 0"),
+            (self.start_s() <= _LAST_START_S,
+             f"--town {self.town} --drive {self.drive}: the drive would start past ROS time's int32 seconds "
+             f"(town + 86400 x drive must be <= {_LAST_START_S - T0_NS // 1_000_000_000:,})"),
         ]
         for ok, msg in checks:
             if not ok:
@@ -139,7 +149,7 @@ def build_world(config: SimulateConfig, town: Town | None = None) -> DriveWorld:
     else:
         traj = trajectory(path, plan, c.speed_mps, length_m=c.length_m)
         duration = traj.duration_s
-    t0 = T0_NS + c.drive * 86_400 * 1_000_000_000 + c.town * 1_000_000_000
+    t0 = c.start_s() * 1_000_000_000
     period_ns = int(round(1e9 / c.rate_hz))
     first = 50_000_000
     n = max(0, int((duration * 1e9 - first - c.camera_offset_ms * 1e6) // period_ns) + 1)

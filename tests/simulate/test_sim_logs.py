@@ -124,6 +124,11 @@ def test_cli_simulate_writes_log_and_contact_sheet(tmp_path, run_cli):
     (["--out", "x.mcap", "--seconds", "0.01"],
      r"simulate: a 0.010 s drive holds no camera/LiDAR frame \(the first comes at 0.054 s\); make --seconds or "
      r"--length-m larger"),
+    # ROS time's seconds are an int32: drive D of town T starts D days and T s after 2023-11-14
+    (["--out", "x.mcap", "--town", "4294967296"],
+     r"simulate: --town 4294967296 --drive 0: the drive would start past ROS time's int32 seconds "
+     r"\(town \+ 86400 x drive must be <= 446,483,647\)"),
+    (["--out", "x.mcap", "--drive", "5168"], r"--town 0 --drive 5168: the drive would start past ROS time"),
 ])
 def test_cli_simulate_errors(tmp_path, run_cli, args, message):
     import re
