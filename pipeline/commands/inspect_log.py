@@ -116,8 +116,7 @@ def command(ui, log_path: Path, camera_topic, camera_info_topic, lidar_topic, po
         ui.info(f"calibration ({idx.calibration_source or 'camera_info'}):")
         ui.info(f"  camera frame {cal.frame_id or '-'}, image {cal.width}x{cal.height}")
         if cal.rectification is not None:
-            ui.info(f"  raw images, rectified when read ({cal.rectification.model or 'plumb_bob'} distortion "
-                    f"{np.round(cal.rectification.D, 5).tolist()}) into the pinhole K below")
+            ui.info(f"  {cal.rectification.describe()}")
         ui.info("  K =")
         for line in _matrix_lines(cal.K):
             ui.info(line)

@@ -5,13 +5,20 @@ rectification rotation ``R`` and the projection ``P`` of the rectified image (``
 ``image_rect``). modalink projects LiDAR points through a pinhole camera, so a camera image and its
 depth image agree only when the image is rectified:
 
-- a topic named ``*rect*`` is already rectified: its pinhole is ``P[:3, :3]`` and nothing is remapped;
-- a raw topic whose ``D`` is zero, ``R`` the identity and ``P[:3, :3]`` equal to ``K`` (or unset) is a
-  pinhole already (``K``): nothing is remapped (the simulator's and most rectified-at-source drivers');
-- any other raw topic is rectified here, image by image, with OpenCV's maps from ``(K, D, R)`` to
+- a topic named ``*rect*`` is already rectified: its pinhole is ``P[:3, :3]``; nothing is remapped
+  unless ``R`` is a rotation (a stereo camera's), see below;
+- a raw topic whose ``D`` is zero and ``P[:3, :3]`` equal to ``K`` (or unset) is a pinhole already
+  (``K``): nothing is remapped (the simulator's, most rectified-at-source drivers', and converters such
+  as kitti2mcap that put rectified images with KITTI's ``R_rect`` on ``image_raw``);
+- any other raw topic is undistorted here, image by image, with OpenCV's maps from ``(K, D)`` to
   ``P[:3, :3]`` (``K`` when ``P`` is unset): ``plumb_bob`` / ``rational_polynomial`` through
   ``cv2.initUndistortRectifyMap``, ``equidistant`` (fisheye) through ``cv2.fisheye``. Other models with a
   non-zero ``D`` are refused: a depth image in the wrong camera model would be silently wrong.
+
+The LiDAR points are projected in the camera's own frame (the CameraInfo's ``frame_id`` through /tf),
+so every image is brought into that frame, never into a stereo pair's rotated one: a raw image is
+undistorted without ``R``, and a rectified stereo image (``R`` not the identity, the frame ``R`` turns
+the camera's into) is turned back by ``R``'s inverse.
 """
 from __future__ import annotations
 
@@ -50,6 +57,14 @@ class Rectification:
                 self._maps = cv2.initUndistortRectifyMap(self.K_raw, self.D, self.R, self.K_rect, size, cv2.CV_16SC2)
         return self._maps
 
+    def describe(self) -> str:
+        """What the remap does, in words (``inspect`` prints it)."""
+        if not self.D.size and not np.allclose(self.R, np.eye(3), atol=1e-9):
+            angle = np.degrees(np.arccos(np.clip((np.trace(self.R) - 1.0) / 2.0, -1.0, 1.0)))
+            return f"rectified stereo images, turned back {angle:.2f} deg by R into the camera's frame when read"
+        return (f"raw images, rectified when read ({self.model or 'plumb_bob'} distortion "
+                f"{np.round(self.D, 5).tolist()}) into the pinhole K below")
+
     def apply(self, rgb: np.ndarray) -> np.ndarray:
         """The rectified (H, W, 3) uint8 image of a raw one (bilinear; pixels from outside the raw image black)."""
         import cv2
@@ -72,13 +87,21 @@ def plan_rectification(K: np.ndarray, D: np.ndarray | None, model: str, R: np.nd
         Pm = np.asarray(P, np.float64).reshape(3, 4)
         if Pm[0, 0] > 0 and Pm[1, 1] > 0:
             P3 = Pm[:, :3].copy()
-    if "rect" in topic.lower():
-        return (P3 if P3 is not None else K), None
-    D = np.zeros(0) if D is None else np.asarray(D, np.float64).reshape(-1)
     R = np.eye(3) if R is None or not np.any(R) else np.asarray(R, np.float64).reshape(3, 3)
+    if "rect" in topic.lower():
+        K_used = P3 if P3 is not None else K
+        if np.allclose(R, np.eye(3), atol=1e-9):
+            return K_used, None
+        if width <= 0 or height <= 0:
+            raise CalibrationError(f"{where}: CameraInfo has no image size ({width}x{height}) and its rectified images "
+                                   "must be turned back by R into the camera's frame; record a complete CameraInfo")
+        # x_rect = R x_cam: a camera-frame pixel's ray, turned by R, is where the rectified image holds it
+        return K_used, Rectification(K_raw=K_used, D=np.zeros(0), model="", R=R.T, K_rect=K_used,
+                                     width=int(width), height=int(height))
+    D = np.zeros(0) if D is None else np.asarray(D, np.float64).reshape(-1)
     K_rect = P3 if P3 is not None else K
     model = (model or "").strip().lower()
-    if not np.any(D) and np.allclose(R, np.eye(3), atol=1e-9) and np.allclose(K_rect, K, rtol=1e-9, atol=1e-9):
+    if not np.any(D) and np.allclose(K_rect, K, rtol=1e-9, atol=1e-9):
         return K, None
     if np.any(D) and model not in PINHOLE_MODELS + FISHEYE_MODELS:
         raise CalibrationError(
@@ -89,7 +112,9 @@ def plan_rectification(K: np.ndarray, D: np.ndarray | None, model: str, R: np.nd
     if width <= 0 or height <= 0:
         raise CalibrationError(f"{where}: CameraInfo has no image size ({width}x{height}) and its images must be "
                                "rectified; record a complete CameraInfo")
-    return K_rect, Rectification(K_raw=K, D=D, model=model, R=R, K_rect=K_rect, width=int(width), height=int(height))
+    # R is not applied: the depth images are projected in the camera's own frame, not a stereo pair's
+    return K_rect, Rectification(K_raw=K, D=D, model=model, R=np.eye(3), K_rect=K_rect, width=int(width),
+                                 height=int(height))
 
 
 def rectified_images(images, calib, where: str = ""):

@@ -189,6 +189,21 @@ def test_kitti2mcap_recording_reads_at_keyframe_cost_with_full_read_shards(tmp_p
     assert json.loads((fast.shard_dir / "manifest.json").read_text())["pose_source"] == "/tf"
 
 
+def test_kitti2mcap_images_are_the_kitti_folders_pixels(tmp_path, capsys, kitti_drive):
+    # kitti2mcap puts KITTI's rectified images on image_raw with D = 0, K = P[:3, :3] and R = R_rect_02 (a
+    # 0.9 deg rotation): they are used as read, as the folder reader uses them (turning them by R moved the
+    # source pixels up to 11.6 px and left RGB and depth apart)
+    log = fx.kitti2mcap_log(tmp_path / "kitti.mcap", kitti_drive, 12, capsys)
+    cfg = build_config("tiny", None, [])
+    mcap = {r.stamp_ns: r for r in _records(ingest_log(log, tmp_path / "a", cfg, "k").shard_dir)}
+    folder = {r.stamp_ns: r for r in _records(ingest_log(kitti_drive, tmp_path / "b", cfg, "f").shard_dir)}
+    common = sorted(set(mcap) & set(folder))
+    assert len(common) == len(mcap) >= 3
+    for s in common:
+        assert np.array_equal(mcap[s].rgb, folder[s].rgb), s
+        np.testing.assert_allclose(mcap[s].K_source, folder[s].K_source, rtol=1e-9)
+
+
 def test_drifting_log_time_offset_falls_back_to_header_stamps(tmp_path):
     # clouds logged 5 ns + k us after their stamps; 600-byte chunks leave most clouds in chunks of their own
     msgs = [(t, mt, lt + ((lt - fx.T0_NS) // 100_000_000) * 1000 if t == fx.LIDAR_TOPIC else lt, m)

@@ -76,6 +76,49 @@ def test_a_raw_image_goes_into_p_when_p_differs_from_k():
     np.testing.assert_allclose(_dot_centres(out, _pinhole(P[:, :3])), _pinhole(P[:, :3]), atol=0.8)
 
 
+def _rotation(deg_x: float, deg_y: float) -> np.ndarray:
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_euler("xy", [deg_x, deg_y], degrees=True).as_matrix()
+
+
+def test_a_raw_stereo_image_is_undistorted_in_its_own_frame_not_turned_by_r():
+    # the depth images are projected in the camera's frame (/tf): a raw image with a stereo R is undistorted
+    # into P without R; D = 0 and P = K leave it as read whatever R is (kitti2mcap's rectified images)
+    R = _rotation(1.5, -2.0)
+    D = np.array([-0.3, 0.09, 0.001, -0.002, 0.0])
+    P = np.hstack([K, np.zeros((3, 1))])
+    K_used, rect = plan_rectification(K, np.zeros(5), "plumb_bob", R, P, W, H, "/cam/image_raw", "t")
+    assert rect is None and np.array_equal(K_used, K)
+    raw, _ = cv2.projectPoints(POINTS, np.zeros(3), np.zeros(3), K, D)
+    K_used, rect = plan_rectification(K, D, "plumb_bob", R, P, W, H, "/cam/image_raw", "t")
+    out = rect.apply(_dot_image(raw.reshape(-1, 2)))
+    # where the undistorted camera-frame points lie; turned by R they would be 7-14 px away
+    expect = cv2.undistortPoints(np.rint(raw).reshape(-1, 1, 2), K, D, R=np.eye(3), P=K).reshape(-1, 2)
+    turned = (K @ R @ POINTS.T).T
+    assert np.linalg.norm(turned[:, :2] / turned[:, 2:] - _pinhole(K), axis=1).min() > 6
+    np.testing.assert_allclose(_dot_centres(out, expect), expect, atol=0.35)
+
+
+def test_a_rectified_stereo_image_is_turned_back_into_the_cameras_frame():
+    # stereo_image_proc's image_rect sits in the frame R turns the camera's into (x_rect = R x_cam)
+    R = _rotation(-1.0, 2.5)
+    P = np.hstack([np.array([[150.0, 0, 158], [0, 150.0, 102], [0, 0, 1]]), np.zeros((3, 1))])
+    seen = (P[:, :3] @ R @ POINTS.T).T
+    K_used, rect = plan_rectification(K, np.zeros(5), "plumb_bob", R, P, W, H, "/cam/left/image_rect", "t")
+    np.testing.assert_array_equal(K_used, P[:, :3])
+    out = rect.apply(_dot_image(seen[:, :2] / seen[:, 2:]))
+    # the dots sit on whole pixels of the rectified image: where their rays lie in the camera's frame
+    rays = np.linalg.inv(P[:, :3]) @ np.c_[np.rint(seen[:, :2] / seen[:, 2:]), np.ones(len(seen))].T
+    back = (P[:, :3] @ R.T @ rays).T
+    expect = back[:, :2] / back[:, 2:]
+    assert np.abs(expect - _pinhole(P[:, :3])).max() < 0.8
+    np.testing.assert_allclose(_dot_centres(out, expect), expect, atol=0.35)
+    assert "turned back" in rect.describe() and "deg by R" in rect.describe()
+    with pytest.raises(CalibrationError, match="no image size"):
+        plan_rectification(K, None, "", R, P, 0, 0, "/cam/left/image_rect", "t")
+
+
 def test_what_is_used_as_read():
     P = np.hstack([K * 0.9, np.zeros((3, 1))])
     P[2, 2] = 1.0
