@@ -188,14 +188,17 @@ def _serialize(store, msg, msgtype: str, ros1: bool) -> bytes:
 
 
 def write_messages_mcap(path: Path, messages, compression: str = "none", chunk_size: int = 1 << 20,
-                        index: bool = True, heavy_chunks: bool = False, crcs: bool = True) -> Path:
+                        index: bool = True, heavy_chunks: bool = False, crcs: bool = True,
+                        writer_options: dict | None = None) -> Path:
     """Write (topic, msgtype, log_time_ns, msg) ROS 2 messages into an MCAP with the simulator's sink.
 
     ``index=False``: the footer then points at no summary (a file read by streaming, like a live recording).
+    ``writer_options`` go to mcap's Writer (``index_types``, ``repeat_channels``, ...).
     """
     path = Path(path)
     with open(path, "wb") as f:
-        sink = McapSink(f, compression=compression, chunk_size=chunk_size, heavy_chunks=heavy_chunks, crcs=crcs)
+        sink = McapSink(f, compression=compression, chunk_size=chunk_size, heavy_chunks=heavy_chunks, crcs=crcs,
+                        writer_options=writer_options)
         for topic, msgtype, stamp, msg in messages:
             sink.write(topic, msgtype, stamp, msg)
         sink.finish()
@@ -236,10 +239,11 @@ def write_messages_ros1_mcap(path: Path, messages) -> Path:
 
 
 def write_mcap_drive(path: Path, n_frames: int = 10, compression: str = "none", chunk_size: int = 1 << 20,
-                     index: bool = True, heavy_chunks: bool = False, crcs: bool = True, **kw) -> Path:
+                     index: bool = True, heavy_chunks: bool = False, crcs: bool = True,
+                     writer_options: dict | None = None, **kw) -> Path:
     """A tiny drive as an MCAP file (ROS 2 CDR). ``kw`` go to :func:`drive_messages`."""
     return write_messages_mcap(path, drive_messages(ros1=False, n_frames=n_frames, **kw), compression,
-                               chunk_size, index, heavy_chunks, crcs)
+                               chunk_size, index, heavy_chunks, crcs, writer_options)
 
 
 def write_messages_ros1(path: Path, messages) -> Path:

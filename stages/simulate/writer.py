@@ -34,13 +34,14 @@ class McapSink:
     HEAVY_TYPES = ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage", "sensor_msgs/msg/PointCloud2")
 
     def __init__(self, stream, compression: str = "zstd", chunk_size: int = 1 << 20, heavy_chunks: bool = True,
-                 crcs: bool = True):
-        """``crcs=False`` writes chunks without CRCs, as some recorders do."""
+                 crcs: bool = True, writer_options: dict | None = None):
+        """``crcs=False`` writes chunks without CRCs, as some recorders do; ``writer_options`` go to mcap's
+        Writer (e.g. ``index_types``, ``repeat_channels``: the summaries other recorders write)."""
         from mcap.writer import CompressionType, Writer
 
         comp = {"none": CompressionType.NONE, "lz4": CompressionType.LZ4, "zstd": CompressionType.ZSTD}[compression]
         self.builder = MessageBuilder(ros1=False)
-        self._w = Writer(stream, chunk_size=chunk_size, compression=comp, enable_crcs=crcs)
+        self._w = Writer(stream, chunk_size=chunk_size, compression=comp, enable_crcs=crcs, **(writer_options or {}))
         self._w.start(profile="ros2", library=LIBRARY)
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}

@@ -155,16 +155,21 @@ class McapDriveLog(McapTypes, ClosingReader):
             if c.chunk_start_offset + c.chunk_length + c.message_index_length > size:
                 raise self._corrupt("MCAP chunk index points past the end of the file", c.chunk_start_offset)
         self.chunks.sort(key=lambda c: c.chunk_start_offset)
-        return bool(self.chunks)
+        # a summary without Channel records (a writer's repeat_channels=False) names no topic: the channels
+        # live in the data section only, so the file is read as a stream
+        return bool(self.chunks) and bool(self.channels)
 
     def _message_indexes(self) -> list[dict[int, list[tuple[int, int]]]]:
-        """Per chunk: channel -> [(log_time, record offset)], from the message index records."""
+        """Per chunk: channel -> [(log_time, record offset)], from the message index records (optional in
+        MCAP: a chunk written without them is read once here and indexed from its records)."""
         if self._msg_indexes is None:
             self._msg_indexes = []
-            for c in self.chunks:
+            for ci, c in enumerate(self.chunks):
                 start = c.chunk_start_offset + c.chunk_length
                 out: dict[int, list[tuple[int, int]]] = {}
-                if c.message_index_offsets:
+                if not c.message_index_offsets:
+                    out = self._index_chunk(ci)
+                else:
                     buf = self._f.pread(start, c.message_index_length)
                     try:
                         stream = ReadDataStream(io.BytesIO(buf))
@@ -179,6 +184,20 @@ class McapDriveLog(McapTypes, ClosingReader):
                         raise self._corrupt(f"unreadable MCAP message index ({type(exc).__name__})", start) from None
                 self._msg_indexes.append(out)
         return self._msg_indexes
+
+    def _index_chunk(self, ci: int) -> dict[int, list[tuple[int, int]]]:
+        """channel -> [(log_time, record offset)] of chunk ``ci``, from its own records (read and CRC-checked)."""
+        c = self.chunks[ci]
+        out: dict[int, list[tuple[int, int]]] = {}
+        try:
+            for off, rec in _messages_in(self._chunk(ci, "(a chunk without message index)", c.message_start_time)):
+                if isinstance(rec, Message):
+                    out.setdefault(rec.channel_id, []).append((rec.log_time, off))
+                else:
+                    (self.schemas if isinstance(rec, Schema) else self.channels).setdefault(rec.id, rec)
+        except (McapError, ValueError, struct.error, UnicodeDecodeError) as exc:
+            raise self._corrupt(f"unreadable records inside an MCAP chunk ({exc})", c.chunk_start_offset) from None
+        return out
 
     # ---- chunks ---------------------------------------------------------------------------------
 

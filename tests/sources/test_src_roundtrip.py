@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from mcap.writer import IndexType
 
 from fixtures_logs import (K_DEFAULT, T0_NS, T_BASE_CAM, T_BASE_LIDAR, expected_cloud, expected_image,
                            drive_messages, write_mcap_drive, write_messages_ros1_mcap, write_ros1_bag_drive,
@@ -16,6 +17,14 @@ WRITERS = {
     "mcap_zstd": lambda d: write_mcap_drive(d / "z.mcap", n_frames=12, compression="zstd", chunk_size=2000),
     "mcap_small_chunks": lambda d: write_mcap_drive(d / "s.mcap", n_frames=12, chunk_size=1500),
     "mcap_no_summary": lambda d: write_mcap_drive(d / "n.mcap", n_frames=12, index=False),
+    # message indexes are optional (the C++ writer's noMessageIndex, Go's SkipMessageIndexing): chunks are
+    # indexed from their records
+    "mcap_no_message_index": lambda d: write_mcap_drive(
+        d / "mi.mcap", n_frames=12, compression="zstd", chunk_size=1500,
+        writer_options={"index_types": IndexType.CHUNK | IndexType.ATTACHMENT | IndexType.METADATA}),
+    # a summary that does not repeat the channels: read as a stream
+    "mcap_summary_without_channels": lambda d: write_mcap_drive(
+        d / "nc.mcap", n_frames=12, writer_options={"repeat_channels": False, "repeat_schemas": False}),
     "mcap_ros1": lambda d: write_messages_ros1_mcap(d / "r1.mcap", drive_messages(ros1=True, n_frames=12)),
     "ros1": lambda d: write_ros1_bag_drive(d / "drive.bag", n_frames=12),
     "ros2_sqlite3": lambda d: write_ros2_bag_drive(d / "bag_sqlite", n_frames=12, storage="sqlite3"),
