@@ -43,6 +43,18 @@ def _refuse_teleports(stamps_ns: np.ndarray, T: np.ndarray, where: str) -> None:
                          "sample): re-record it or choose another with --pose-topic")
 
 
+def camera_info_is_calibrated(msg) -> bool:
+    """True when a CameraInfo (ROS 1 or 2 field names) has an image size and finite, positive focal lengths."""
+    k = getattr(msg, "k", None)
+    k = getattr(msg, "K", None) if k is None else k
+    try:
+        K = np.asarray(k, np.float64).reshape(3, 3)
+    except (TypeError, ValueError):
+        return False
+    return (int(getattr(msg, "width", 0) or 0) > 0 and int(getattr(msg, "height", 0) or 0) > 0
+            and bool(np.isfinite(K).all()) and K[0, 0] > 0 and K[1, 1] > 0)
+
+
 class IndexBuilder:
     """Collects one index pass; ``finish()`` returns the DriveIndex."""
 
@@ -52,7 +64,9 @@ class IndexBuilder:
         self.tf = TfBuffer()
         self.heavy: dict[str, list[SensorRef]] = {}
         self.heavy_frames: dict[str, str] = {}
-        self.camera_info = None
+        self.camera_info = None  # the first CameraInfo with usable intrinsics
+        self.uncalibrated_info = None  # the first one without (a driver before its calibration loads)
+        self.uncalibrated_infos = 0  # how many came before the usable one
         self.pose_msgs: list[tuple[int, object]] = []
         self.imu_msgs: list[tuple[int, object]] = []
         self.gnss_msgs: list[tuple[int, object]] = []
@@ -88,7 +102,11 @@ class IndexBuilder:
                     continue
                 self.tf.add(parent, child, T, stamp, static=static)
         if topic == r.camera_info and self.camera_info is None:
-            self.camera_info = msg
+            if camera_info_is_calibrated(msg):
+                self.camera_info = msg
+            else:
+                self.uncalibrated_infos += 1
+                self.uncalibrated_info = self.uncalibrated_info or msg
         if topic == r.pose and r.pose_kind != tp.TF:
             self.pose_msgs.append((dec.header_stamp_ns(msg, log_time_ns), msg))
         if topic == r.imu and r.pose_kind == tp.NAVSATFIX:
@@ -265,11 +283,15 @@ class IndexBuilder:
         if need_lidar and not lidar:
             raise InputError(f"{self.log_name}: lidar topic {r.lidar} has no messages")
 
-        if self.camera_info is None:
+        if self.camera_info is None and self.uncalibrated_info is None:
             raise CalibrationError(
                 f"{self.log_name}: no sensor_msgs/CameraInfo for camera {r.camera}; the intrinsics K are "
                 "needed: record the camera_info topic (or pass --camera-info-topic)")
-        calib = dec.camera_info_to_calibration(self.camera_info, r.camera or "", f"{self.log_name}: {r.camera_info}")
+        if self.camera_info is not None and self.uncalibrated_infos:
+            self.warnings.append(f"{r.camera_info}: the first {self.uncalibrated_infos} CameraInfo message(s) had no "
+                                 "usable intrinsics (K zero or a zero image size): the first calibrated one is used")
+        info = self.camera_info if self.camera_info is not None else self.uncalibrated_info
+        calib = dec.camera_info_to_calibration(info, r.camera or "", f"{self.log_name}: {r.camera_info}")
         if calib.width <= 0 or calib.height <= 0 or not np.isfinite(calib.K).all() or calib.K[0, 0] <= 0:
             raise CalibrationError(
                 f"{self.log_name}: {r.camera_info} has no usable intrinsics (K={calib.K.reshape(-1).tolist()}, "

@@ -37,7 +37,8 @@ class IndexPass:
         self.heavy_ids = {c for c, t in names.items() if t in heavy}
         self.heavy: list[_Heavy] = []
         self.light: list[tuple[int, int, str, object]] = []  # (log time, file position, topic, decoded message)
-        self.first_info: tuple[int, int] | None = None  # (log time, chunk) of the camera_info used
+        self.first_info: tuple[int, int] | None = None  # (log time, chunk) of the first camera_info
+        self.infos: list[tuple[int, int, int, int]] = []  # (log time, chunk, offset, channel) of every camera_info
         self.keep: set[int] = set()  # chunks read here and kept for the keyframe reads
 
     def run(self) -> None:
@@ -50,6 +51,7 @@ class IndexPass:
                 self._harvest(ci, whole[ci])
             else:
                 self._stamp_unread(ci, idx)
+        self._calibrated_info()
         self._fill_estimates()
         # MCAP's order is log time, not file position: a writer may put messages out of log-time order
         # (the spec allows it; readers sort). Each stream reaches the builder in log-time order, ties in
@@ -77,8 +79,10 @@ class IndexPass:
                 topic = log.channels[cid].topic if cid in log.channels else ""
                 if cid in self.light_ids:
                     whole.setdefault(ci, (topic, ents[0][0]))
-                elif cid in self.info_ids and (self.first_info is None or ents[0][0] < self.first_info[0]):
-                    self.first_info = (ents[0][0], ci)
+                elif cid in self.info_ids:
+                    self.infos.extend((t, ci, off, cid) for t, off in ents)
+                    if self.first_info is None or ents[0][0] < self.first_info[0]:
+                        self.first_info = (ents[0][0], ci)
                 elif cid in self.heavy_ids:
                     first_heavy.setdefault(topic, (ci, ents[0][0]))
                     last_heavy[topic] = (ci, ents[-1][0])
@@ -113,6 +117,22 @@ class IndexPass:
                                    log._deserialize(cid, rec.data, rec.log_time)))
             elif cid in self.heavy_ids:
                 self.heavy.append(self._from_prefix(cid, ci, off, rec.log_time, rec.data))
+
+    def _calibrated_info(self) -> None:
+        """Only the first camera_info is read with its chunk; one without usable intrinsics (a driver
+        before its calibration loads) has the next ones read, one at a time, until one is calibrated."""
+        from stages.sources.assemble import camera_info_is_calibrated
+
+        topic = self.b.roles.camera_info
+        decoded = [m for _, _, t, m in self.light if t == topic]
+        if not decoded or camera_info_is_calibrated(decoded[0]):
+            return
+        log = self.log
+        for log_time, ci, off, cid in sorted(self.infos)[1:]:
+            msg = log._deserialize(cid, log._record(log._chunk(ci, topic, log_time), off, ci).data, log_time)
+            self.light.append((log_time, len(self.light), topic, msg))
+            if camera_info_is_calibrated(msg):
+                return
 
     def _records(self, ci: int, data: bytes):
         try:

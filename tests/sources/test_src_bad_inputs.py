@@ -6,6 +6,7 @@ import os
 import numpy as np
 import pytest
 
+import fixtures_logs as fx
 from fixtures_logs import index_log, drive_messages, write_mcap_drive, write_messages_mcap, write_ros1_bag_drive
 from schemas.config import SourceConfig
 from schemas.errors import CalibrationError, InputError
@@ -267,3 +268,38 @@ def test_a_pose_that_jumps_is_refused_naming_where(tmp_path):
     with pytest.raises(InputError, match=r"^jump.mcap: /odom: the pose jumps 1e\+12 m in 0.050 s at stamp \d+ ns "
                                          r"\(2 such jump\(s\)\); the pose source is broken there"):
         index_log(write_messages_mcap(tmp_path / "jump.mcap", msgs))
+
+
+def _uncalibrated_first(ros1: bool, n_uncalibrated: int, calibrated: bool = True):
+    """The tiny drive whose first ``n_uncalibrated`` CameraInfos have K = 0 (camera_info_manager before its
+    calibration loads) and whose calibrated one comes after frame 3."""
+    store = fx.store_for(ros1)
+    out = []
+    for topic, mt, t, m in fx.drive_messages(ros1=ros1, n_frames=8):
+        if topic != fx.CAMERA_INFO_TOPIC:
+            out.append((topic, mt, t, m))
+            continue
+        for j in range(n_uncalibrated):
+            out.append((topic, mt, t + j * 200_000_000, fx.camera_info_msg(store, ros1, fx.T0_NS, np.zeros((3, 3)), 16, 8)))
+        if calibrated:
+            out.append((topic, mt, t + 350_000_000, m))
+    return sorted(out, key=lambda m: m[2])
+
+
+WRITE = {
+    "mcap": lambda p, m: fx.write_messages_mcap(p / "d.mcap", m, compression="zstd", chunk_size=600, heavy_chunks=True),
+    "mcap_streamed": lambda p, m: fx.write_messages_mcap(p / "s.mcap", m, index=False),
+    "ros1": lambda p, m: fx.write_messages_ros1(p / "d.bag", m),
+}
+
+
+@pytest.mark.parametrize("kind", sorted(WRITE))
+def test_camera_infos_before_the_calibration_loads_are_skipped(tmp_path, kind):
+    ros1 = kind == "ros1"
+    idx = fx.index_log(WRITE[kind](tmp_path, _uncalibrated_first(ros1, 2)))
+    np.testing.assert_allclose(idx.camera_calibration.K, fx.K_DEFAULT)
+    assert f"{fx.CAMERA_INFO_TOPIC}: the first 2 CameraInfo message(s) had no usable intrinsics (K zero or a zero " \
+           "image size): the first calibrated one is used" in idx.warnings
+    (tmp_path / "none").mkdir()
+    with pytest.raises(CalibrationError, match=rf"{fx.CAMERA_INFO_TOPIC} has no usable intrinsics \(K=\[0.0, 0.0"):
+        fx.index_log(WRITE[kind](tmp_path / "none", _uncalibrated_first(ros1, 3, calibrated=False)))
