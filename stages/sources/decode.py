@@ -186,10 +186,44 @@ def camera_info_to_calibration(msg, topic: str = "", where: str = "") -> CameraC
     dist = np.asarray(d, dtype=np.float64).reshape(-1) if d is not None and len(d) else None
     model = str(getattr(msg, "distortion_model", "") or "")
     width, height = int(msg.width), int(msg.height)
+    k, p, width, height = binned_window(msg, k, p, width, height)
     K, rect = plan_rectification(k, dist, model, None if r is None else np.asarray(r, np.float64), p, width, height,
                                  topic, where or topic or "camera_info")
     return CameraCalibration(K=K, width=width, height=height, frame_id=frame, distortion=dist,
                              distortion_model=model, rectification=rect)
+
+
+def binned_window(msg, k, p, width: int, height: int):
+    """(K, P, width, height) of the images a CameraInfo with binning or a region of interest describes.
+
+    REP 104: ``K``, ``P``, ``width`` and ``height`` are the full-resolution calibration; the images are its
+    ``roi`` (offsets in full-resolution pixels; all zero: the whole image) binned by ``binning_x/y`` (0 or 1:
+    none). As ``image_geometry``: cx -= x_offset, then row 0 of K and P / binning_x, row 1 / binning_y. The
+    distortion acts on normalised coordinates, which this leaves unchanged, so D still applies.
+    """
+    bx = max(int(getattr(msg, "binning_x", 0) or 0), 1)
+    by = max(int(getattr(msg, "binning_y", 0) or 0), 1)
+    roi = getattr(msg, "roi", None)
+    ox, oy, rw, rh = (int(getattr(roi, f, 0) or 0) for f in ("x_offset", "y_offset", "width", "height")) \
+        if roi is not None else (0, 0, 0, 0)
+    if rw <= 0 or rh <= 0:
+        ox = oy = 0  # no region: the whole image
+    if bx == 1 and by == 1 and ox == oy == 0 and (rw <= 0 or rh <= 0 or (rw, rh) == (width, height)):
+        return k, p, width, height
+
+    def window(m, cols):
+        if m is None or not len(m):
+            return m
+        a = np.asarray(m, np.float64).reshape(3, cols).copy()
+        a[0, 2] -= ox * a[2, 2]
+        a[1, 2] -= oy * a[2, 2]
+        a[0] /= bx
+        a[1] /= by
+        return a.reshape(-1)
+
+    w = rw if rw > 0 and rh > 0 else width
+    h = rh if rw > 0 and rh > 0 else height
+    return window(k, 3), window(p, 4), w // bx, h // by
 
 
 def _first_attr(obj, *names):

@@ -77,6 +77,38 @@ def test_camera_info_ros1_and_ros2_field_names():
         assert (cal.width, cal.height, cal.frame_id) == (640, 480, "cam_optical")
 
 
+@pytest.mark.parametrize("ros1", [False, True])
+def test_camera_info_with_binning_and_a_region_of_interest(ros1):
+    # REP 104: the full-resolution calibration with binning and an ROI; the images are the binned window
+    import dataclasses
+
+    from fixtures_logs import camera_info_msg
+
+    store = ROS1 if ros1 else ROS2
+    K = np.array([[800.0, 0, 640], [0, 780.0, 360], [0, 0, 1]])
+    full = camera_info_msg(store, ros1, 0, K, 1280, 720)
+    roi = store.types["sensor_msgs/msg/RegionOfInterest"](x_offset=100, y_offset=60, height=400, width=900,
+                                                           do_rectify=False)
+    for fields, want_K, size in [
+        (dict(binning_x=2, binning_y=2), [[400, 0, 320], [0, 390, 180], [0, 0, 1]], (640, 360)),
+        (dict(roi=roi), [[800, 0, 540], [0, 780, 300], [0, 0, 1]], (900, 400)),
+        (dict(roi=roi, binning_x=2, binning_y=4), [[400, 0, 270], [0, 195, 75], [0, 0, 1]], (450, 100)),
+        (dict(binning_x=1, binning_y=0), K, (1280, 720)),
+    ]:
+        cal = dec.camera_info_to_calibration(dataclasses.replace(full, **fields), "/cam/image_raw")
+        np.testing.assert_allclose(cal.K, want_K)
+        assert (cal.width, cal.height) == size and cal.rectification is None
+    # with distortion, the binned window is undistorted with the window's own K (normalised coordinates agree)
+    D = np.array([-0.2, 0.05, 0.0, 0.0, 0.0])
+    binned = dataclasses.replace(full, binning_x=2, binning_y=2, **{"D" if ros1 else "d": D})
+    rect = dec.camera_info_to_calibration(binned, "/cam/image_raw").rectification
+    np.testing.assert_allclose(rect.K_raw, [[400, 0, 320], [0, 390, 180], [0, 0, 1]])
+    assert (rect.width, rect.height) == (640, 360)
+    u = np.array([[[600.0, 300.0]]])
+    at_full = cv2.undistortPoints(u * 2, K, D, P=K).reshape(2) / 2
+    np.testing.assert_allclose(cv2.undistortPoints(u, rect.K_raw, D, P=rect.K_rect).reshape(2), at_full, atol=1e-9)
+
+
 def _cloud(fields, point_step, rows, width, height=1, row_step=None, big=False):
     """Build a PointCloud2 from per-point byte rows (bytes of length point_step each)."""
     PF = ROS2.types["sensor_msgs/msg/PointField"]
