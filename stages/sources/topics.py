@@ -100,11 +100,15 @@ def select_roles(topics: list[TopicInfo], config, log_name: str, need_lidar: boo
     infos = by_type.get(CAMERA_INFO, [])
     info_choice = getattr(config, "camera_info_topic", None)
     if info_choice is None and len(infos) > 1:
-        # Prefer the camera_info in the camera's namespace (/cam_left/image_raw -> /cam_left/camera_info).
-        ns = camera.rsplit("/", 1)[0] + "/"
-        same = [i for i in infos if i.startswith(ns)]
-        if len(same) == 1:
-            info_choice = same[0]
+        # Prefer the camera_info in the camera's namespace (/cam_left/image_raw -> /cam_left/camera_info),
+        # the nearest one up: an image_transport topic (/cam_left/image_raw/compressed) is one level deeper
+        ns = camera
+        while "/" in ns.strip("/"):
+            ns = ns.rstrip("/").rsplit("/", 1)[0]
+            same = [i for i in infos if i.startswith(ns + "/")]
+            if same:
+                info_choice = same[0] if len(same) == 1 else None
+                break
     camera_info = _pick(infos, info_choice, "camera_info", "--camera-info-topic", "sensor_msgs/CameraInfo",
                         topics, log_name, False)
 

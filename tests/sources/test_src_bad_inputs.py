@@ -303,3 +303,27 @@ def test_camera_infos_before_the_calibration_loads_are_skipped(tmp_path, kind):
     (tmp_path / "none").mkdir()
     with pytest.raises(CalibrationError, match=rf"{fx.CAMERA_INFO_TOPIC} has no usable intrinsics \(K=\[0.0, 0.0"):
         fx.index_log(WRITE[kind](tmp_path / "none", _uncalibrated_first(ros1, 3, calibrated=False)))
+
+
+@pytest.mark.parametrize("camera, info", [
+    ("/cam_left/image_raw", "/cam_left/camera_info"),
+    ("/cam_right/image_raw/compressed", "/cam_right/camera_info"),  # image_transport: one level deeper
+    ("/stereo/left/image_rect_color/compressed", "/stereo/left/camera_info"),
+    ("/image_raw", None),  # no namespace: which CameraInfo is the user's choice
+])
+def test_each_camera_takes_the_camera_info_of_its_namespace(camera, info):
+    from stages.sources import topics as tp
+    from stages.sources.records import TopicInfo
+
+    names = ["/cam_left/image_raw", "/cam_right/image_raw/compressed", "/stereo/left/image_rect_color/compressed",
+             "/image_raw"]
+    logged = [TopicInfo(t, tp.COMPRESSED_IMAGE if t.endswith("compressed") else tp.IMAGE, 3) for t in names]
+    logged += [TopicInfo(t, tp.CAMERA_INFO, 3) for t in ("/cam_left/camera_info", "/cam_right/camera_info",
+                                                           "/stereo/left/camera_info", "/stereo/right/camera_info")]
+    logged += [TopicInfo("/points", "sensor_msgs/msg/PointCloud2", 3), TopicInfo("/odom", "nav_msgs/msg/Odometry", 3)]
+    cfg = SourceConfig(camera_topic=camera)
+    if info is None:
+        with pytest.raises(InputError, match="several camera_info topics: .*; choose one with --camera-info-topic"):
+            tp.select_roles(logged, cfg, "s.mcap")
+        return
+    assert tp.select_roles(logged, cfg, "s.mcap").camera_info == info
