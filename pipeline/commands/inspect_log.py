@@ -7,6 +7,7 @@ import click
 import numpy as np
 
 from pipeline.config import config_from_options, config_options, with_section
+from schemas.errors import InputError
 
 
 def _matrix_lines(M: np.ndarray, indent: str = "    ") -> list[str]:
@@ -133,6 +134,14 @@ def command(ui, log_path: Path, camera_topic, camera_info_topic, lidar_topic, po
             ui.info(f"  skipped {k}: {v}")
         for w in idx.warnings:
             ui.warn(w)
+        # one camera image read as ingest reads it: an encoding or size that ingest refuses stops here too
+        from stages.sources.rectify import rectified_images
+
+        try:
+            for _ref, _rgb in rectified_images(log.read_images(idx.camera[:1]), cal, idx.camera_topic):
+                pass
+        except InputError as exc:
+            raise InputError(f"{log_path}: {exc}") from None
         if preview_path is not None:
             import cv2
 

@@ -15,18 +15,33 @@ from schemas.errors import InputError
 from stages.sources.records import CameraCalibration
 
 # bytes per pixel and the channel order of each supported raw encoding
-IMAGE_ENCODINGS: dict[str, tuple[int, str]] = {
+IMAGE_ENCODINGS: dict[str, tuple[int, str]] = {  # encoding -> (bytes per pixel, channel order)
     "rgb8": (3, "rgb"),
     "bgr8": (3, "bgr"),
     "rgba8": (4, "rgba"),
     "bgra8": (4, "bgra"),
     "mono8": (1, "mono"),
+    # cv_bridge's OpenCV type names: 3 and 4 channels are its BGR(A) order
+    "8uc1": (1, "mono"),
+    "8uc3": (3, "bgr"),
+    "8uc4": (4, "bgra"),
     # raw colour-filter mosaics (camera drivers' unprocessed output), demosaiced with OpenCV
     "bayer_rggb8": (1, "bayer_rggb"),
     "bayer_bggr8": (1, "bayer_bggr"),
     "bayer_gbrg8": (1, "bayer_gbrg"),
     "bayer_grbg8": (1, "bayer_grbg"),
+    # packed 4:2:2 (usb_cam, v4l2_camera): ROS "yuv422" is UYVY, "yuv422_yuy2" YUYV
+    "yuv422": (2, "uyvy"),
+    "uyvy": (2, "uyvy"),
+    "yuv422_yuy2": (2, "yuyv"),
+    "yuyv": (2, "yuyv"),
 }
+# 16 bits per channel (machine-vision cameras): the high byte of each sample, as cv_bridge's 16 -> 8 bit
+IMAGE_ENCODINGS.update({f"{name}16": (2 * bpp, f"{order}16") for name, (bpp, order) in [
+    ("rgb", (3, "rgb")), ("bgr", (3, "bgr")), ("rgba", (4, "rgba")), ("bgra", (4, "bgra")), ("mono", (1, "mono")),
+    ("bayer_rggb", (1, "bayer_rggb")), ("bayer_bggr", (1, "bayer_bggr")), ("bayer_gbrg", (1, "bayer_gbrg")),
+    ("bayer_grbg", (1, "bayer_grbg"))]})
+_YUV422_TO_RGB = {"uyvy": "COLOR_YUV2RGB_UYVY", "yuyv": "COLOR_YUV2RGB_YUY2"}
 # OpenCV names a Bayer pattern by the second row's second and third pixels, so ROS rggb is its "BG"
 _BAYER_TO_RGB = {"bayer_rggb": "COLOR_BayerBG2RGB", "bayer_bggr": "COLOR_BayerRG2RGB",
                  "bayer_gbrg": "COLOR_BayerGR2RGB", "bayer_grbg": "COLOR_BayerGB2RGB"}
@@ -140,6 +155,12 @@ def decode_image(msg, topic: str = "", stamp_ns: int = 0) -> np.ndarray:
             f"{step} x {h} = {step * h}; the message is truncated or malformed")
     # A strided view skips the row padding without copying it.
     view = np.lib.stride_tricks.as_strided(data, shape=(h, w, bpp), strides=(step, bpp, 1), writeable=False)
+    if order.endswith("16"):  # keep each sample's high byte (the second of a little-endian pair)
+        view, order = view[:, :, (0 if getattr(msg, "is_bigendian", 0) else 1)::2], order[:-2]
+    if order in _YUV422_TO_RGB:
+        import cv2
+
+        return cv2.cvtColor(np.ascontiguousarray(view), getattr(cv2, _YUV422_TO_RGB[order]))
     if order == "rgb":
         return np.ascontiguousarray(view)
     if order == "bgr":

@@ -82,6 +82,10 @@ def test_frame_decode_error_of_a_single_log_names_the_file(run_cli, tmp_path):
     assert code == 2 and err.count("\n") == 1
     assert err.startswith(f"modalink: error: {log.resolve()}: /camera/image_raw at ")
     assert "unsupported image encoding 'yuv9'" in err
+    # inspect reads one image as ingest does: the same line, after the roles and the calibration
+    code, out, err = run_cli("inspect", log)
+    assert code == 2 and err.count("\n") == 1 and "roles:" in out and "K =" in out
+    assert err.startswith(f"modalink: error: {log}: /camera/image_raw at ") and "unsupported image encoding 'yuv9'" in err
 
 
 def test_temp_cleaner_keeps_live_writers_files_in_shard_and_map_folders(tmp_path):

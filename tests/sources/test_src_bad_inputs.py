@@ -134,11 +134,11 @@ def test_topic_ambiguity_and_choice(tmp_path):
 
 
 def test_unknown_encoding_and_short_data_in_a_log(tmp_path):
-    p = write_mcap_drive(tmp_path / "yuv.mcap", n_frames=2, encoding="yuv422")
+    p = write_mcap_drive(tmp_path / "yuv.mcap", n_frames=2, encoding="yuv420")
     log = open_log(p)
     idx = log.index(SourceConfig())
     with pytest.raises(InputError, match=rf"/camera/image_raw at stamp {idx.camera[0].stamp_ns} ns: unsupported image "
-                                         r"encoding 'yuv422'; supported: rgb8, bgr8, rgba8, bgra8, mono8"):
+                                         r"encoding 'yuv420'; supported: rgb8, bgr8, rgba8, bgra8, mono8"):
         list(log.read_images(idx.camera))
     log.close()
     msgs = drive_messages(n_frames=2)

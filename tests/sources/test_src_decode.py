@@ -65,6 +65,51 @@ def test_compressed_image(fmt):
         dec.decode_compressed_image(msg, "/cam/compressed", 1)
 
 
+def _raw_image(encoding: str, px: np.ndarray, big: bool = False, pad: int = 0):
+    """sensor_msgs/Image of the raw (H, W, bytes per pixel) uint8 ``px`` with ``pad`` bytes per row."""
+    h, w = px.shape[:2]
+    rows = px.reshape(h, -1)
+    buf = np.zeros((h, rows.shape[1] + pad), np.uint8)
+    buf[:, :rows.shape[1]] = rows
+    hdr = ROS2.types["std_msgs/msg/Header"](stamp=ROS2.types["builtin_interfaces/msg/Time"](sec=0, nanosec=0), frame_id="c")
+    return ROS2.types["sensor_msgs/msg/Image"](header=hdr, height=h, width=w, encoding=encoding, is_bigendian=int(big),
+                                               step=buf.shape[1], data=buf.reshape(-1))
+
+
+def _sixteen_bits(px8: np.ndarray, big: bool) -> np.ndarray:
+    """(H, W, C) 8-bit samples as 16-bit ones (v * 256 + a low byte that must not matter), as bytes."""
+    v = px8.astype(np.uint16) * 256 + 77
+    return v.astype(">u2" if big else "<u2").view(np.uint8).reshape(*px8.shape[:2], -1)
+
+
+@pytest.mark.parametrize("big", [False, True])
+def test_sixteen_bit_and_opencv_type_encodings(big):
+    rgb = expected_image(3, width=8, height=6)
+    gray = rgb[:, :, :1]
+    cases = {"8UC3": rgb[:, :, ::-1], "8UC1": gray, "8UC4": np.concatenate([rgb[:, :, ::-1], gray], axis=2),
+             "rgb16": _sixteen_bits(rgb, big), "bgr16": _sixteen_bits(rgb[:, :, ::-1], big),
+             "bgra16": _sixteen_bits(np.concatenate([rgb[:, :, ::-1], gray], axis=2), big),
+             "mono16": _sixteen_bits(gray, big)}
+    for enc, px in cases.items():
+        out = dec.decode_image(_raw_image(enc, px, big, pad=3), "/cam", 1)
+        want = np.repeat(gray, 3, axis=2) if px.shape[2] in (1, 2) else rgb
+        np.testing.assert_array_equal(out, want, err_msg=enc)
+
+
+def test_packed_yuv422_in_both_byte_orders():
+    import cv2
+
+    # colour pairs (4:2:2 shares one U and V between two pixels): red, blue, green, grey
+    rgb = np.repeat(np.array([[[200, 30, 10], [10, 60, 220], [40, 180, 50], [128, 128, 128]]], np.uint8), 2, axis=1)
+    rgb = np.repeat(rgb, 3, axis=0)
+    yuyv = cv2.cvtColor(rgb, cv2.COLOR_RGB2YUV_YUY2)  # (H, W, 2): Y0 U, Y1 V
+    uyvy = np.ascontiguousarray(yuyv[:, :, ::-1])  # U Y0, V Y1
+    a = dec.decode_image(_raw_image("yuv422_yuy2", yuyv, pad=2), "/cam", 1)
+    b = dec.decode_image(_raw_image("yuv422", uyvy), "/cam", 1)
+    np.testing.assert_array_equal(a, b)
+    assert np.abs(a.astype(int) - rgb).max() <= 6  # swapped U and V would turn red into blue
+
+
 def test_camera_info_ros1_and_ros2_field_names():
     from fixtures_logs import camera_info_msg
 
