@@ -72,6 +72,10 @@ class SourceConfig:
     # MCAP: "auto" stamps unread images/clouds of compressed chunks from their log times (confirmed when a
     # keyframe is read); "header" reads every header (decompresses every chunk) for logs whose offset drifts
     heavy_stamps: Literal["auto", "header"] = "auto"
+    # "auto": a raw camera topic is undistorted by its CameraInfo's D (stages/sources/rectify.py);
+    # "rectified": the images are used as read in P[:3, :3], for converters (e.g. kitti2bag) that store the
+    # raw camera's calibration beside images rectified already
+    camera_images: Literal["auto", "rectified"] = "auto"
 
     def __post_init__(self):
         check_non_negative("source.sync_tolerance_ms", self.sync_tolerance_ms, "a pairing window", " ms")

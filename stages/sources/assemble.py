@@ -291,7 +291,8 @@ class IndexBuilder:
             self.warnings.append(f"{r.camera_info}: the first {self.uncalibrated_infos} CameraInfo message(s) had no "
                                  "usable intrinsics (K zero or a zero image size): the first calibrated one is used")
         info = self.camera_info if self.camera_info is not None else self.uncalibrated_info
-        calib = dec.camera_info_to_calibration(info, r.camera or "", f"{self.log_name}: {r.camera_info}")
+        calib = dec.camera_info_to_calibration(info, r.camera or "", f"{self.log_name}: {r.camera_info}",
+                                               rectified=getattr(config, "camera_images", "auto") == "rectified")
         if calib.width <= 0 or calib.height <= 0 or not np.isfinite(calib.K).all() or calib.K[0, 0] <= 0:
             raise CalibrationError(
                 f"{self.log_name}: {r.camera_info} has no usable intrinsics (K={calib.K.reshape(-1).tolist()}, "

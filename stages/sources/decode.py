@@ -189,13 +189,14 @@ def decode_compressed_image(msg, topic: str = "", stamp_ns: int = 0) -> np.ndarr
     return np.ascontiguousarray(img[:, :, ::-1])
 
 
-def camera_info_to_calibration(msg, topic: str = "", where: str = "") -> CameraCalibration:
+def camera_info_to_calibration(msg, topic: str = "", where: str = "", rectified: bool = False) -> CameraCalibration:
     """sensor_msgs/CameraInfo of the camera ``topic`` -> CameraCalibration in the pinhole the images are
     used in: ``P[:3, :3]`` for a rectified topic, the raw pinhole or a rectification of raw images
     otherwise (stages/sources/rectify.py).
 
     Accepts ROS 2 (``k``, ``d``, ``r``, ``p``) and ROS 1 (``K``, ``D``, ``R``, ``P``) field names.
-    ``where`` names the log and CameraInfo topic in errors.
+    ``where`` names the log and CameraInfo topic in errors. ``rectified``: the images are used as read
+    in ``P[:3, :3]`` whatever the topic, ``D`` and ``R`` say (``source.camera_images = "rectified"``).
     """
     from stages.sources.rectify import plan_rectification
 
@@ -209,7 +210,7 @@ def camera_info_to_calibration(msg, topic: str = "", where: str = "") -> CameraC
     width, height = int(msg.width), int(msg.height)
     k, p, width, height = binned_window(msg, k, p, width, height)
     K, rect = plan_rectification(k, dist, model, None if r is None else np.asarray(r, np.float64), p, width, height,
-                                 topic, where or topic or "camera_info")
+                                 topic, where or topic or "camera_info", rectified)
     return CameraCalibration(K=K, width=width, height=height, frame_id=frame, distortion=dist,
                              distortion_model=model, rectification=rect)
 

@@ -63,7 +63,8 @@ class Rectification:
             angle = np.degrees(np.arccos(np.clip((np.trace(self.R) - 1.0) / 2.0, -1.0, 1.0)))
             return f"rectified stereo images, turned back {angle:.2f} deg by R into the camera's frame when read"
         return (f"raw images, rectified when read ({self.model or 'plumb_bob'} distortion "
-                f"{np.round(self.D, 5).tolist()}) into the pinhole K below")
+                f"{np.round(self.D, 5).tolist()}) into the pinhole K below (images rectified already beside a raw "
+                "calibration, as some converters write: --set source.camera_images=rectified)")
 
     def apply(self, rgb: np.ndarray) -> np.ndarray:
         """The rectified (H, W, 3) uint8 image of a raw one (bilinear; pixels from outside the raw image black)."""
@@ -74,8 +75,11 @@ class Rectification:
 
 
 def plan_rectification(K: np.ndarray, D: np.ndarray | None, model: str, R: np.ndarray | None, P: np.ndarray | None,
-                       width: int, height: int, topic: str, where: str) -> tuple[np.ndarray, Rectification | None]:
+                       width: int, height: int, topic: str, where: str,
+                       rectified: bool = False) -> tuple[np.ndarray, Rectification | None]:
     """(pinhole K of the images as used, the remap for raw images or None) from a CameraInfo's fields.
+
+    ``rectified``: the images are used as read in ``P[:3, :3]`` whatever ``topic``, ``D`` and ``R`` say.
 
     Raises:
         CalibrationError: a distortion model OpenCV cannot rectify with a non-zero ``D``, or a camera
@@ -88,6 +92,8 @@ def plan_rectification(K: np.ndarray, D: np.ndarray | None, model: str, R: np.nd
         if Pm[0, 0] > 0 and Pm[1, 1] > 0:
             P3 = Pm[:, :3].copy()
     R = np.eye(3) if R is None or not np.any(R) else np.asarray(R, np.float64).reshape(3, 3)
+    if rectified:  # the user's word: used as read, in the frame /tf gives the camera
+        return (P3 if P3 is not None else K), None
     if "rect" in topic.lower():
         K_used = P3 if P3 is not None else K
         if np.allclose(R, np.eye(3), atol=1e-9):

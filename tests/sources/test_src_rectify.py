@@ -182,3 +182,22 @@ def test_inspect_says_the_images_are_rectified(tmp_path, run_cli):
     code, out, err = run_cli("inspect", str(write_messages_mcap(tmp_path / "d.mcap", msgs)))
     assert code == 0, err
     assert "raw images, rectified when read (plumb_bob distortion [-0.3, 0.1, 0.0, 0.0, 0.0])" in out
+    assert "--set source.camera_images=rectified" in out
+
+
+def test_images_said_to_be_rectified_are_used_as_read(tmp_path):
+    # a converter that stores the raw camera's D beside rectified images (kitti2bag): the user says so
+    msgs = _with_camera_info(drive_messages(n_frames=6, width=64, height=32), d=np.array([-0.3, 0.1, 0, 0, 0]))
+    path = write_messages_mcap(tmp_path / "converted.mcap", msgs)
+    idx = index_log(path, camera_images="rectified")
+    assert idx.camera_calibration.rectification is None
+    with open_log(path) as log:
+        raw = list(log.read_images(idx.camera[:2]))
+        got = list(rectified_images(iter(raw), idx.camera_calibration))
+    for (_, r), (_, g) in zip(raw, got):
+        np.testing.assert_array_equal(g, r)
+    P = np.hstack([K * 0.9, np.zeros((3, 1))])
+    P[2, 2] = 1.0
+    K_used, rect = plan_rectification(K, np.array([-0.3, 0.1, 0, 0, 0]), "plumb_bob", np.diag([1.0, -1, -1]), P, W, H,
+                                      "/cam/image_raw", "t", rectified=True)
+    assert rect is None and np.array_equal(K_used, P[:, :3])
