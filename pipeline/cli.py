@@ -85,7 +85,10 @@ _OS_REFUSALS = {errno.EACCES: "check its permissions", errno.EPERM: "check its p
                 errno.ENOSPC: "the disk is full; free space or write somewhere else",
                 errno.EDQUOT: "the disk quota is used up; free space or write somewhere else",
                 errno.ENOTDIR: "a part of the path is a file, not a folder",
-                errno.EISDIR: "it is a folder; give a file's path"}
+                errno.EISDIR: "it is a folder; give a file's path",
+                errno.ELOOP: "a symbolic link on the path points back at itself; fix or remove it",
+                errno.EFBIG: "the file is larger than this system lets a process write (ulimit -f); raise the limit "
+                             "or write somewhere else"}
 
 
 def _os_where(filename) -> str:

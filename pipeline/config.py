@@ -79,6 +79,9 @@ def load_toml(path: Path) -> dict[str, Any]:
         raise ConfigError(f"config file {path} not found") from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: invalid TOML ({exc}); fix the file or pass --set overrides instead") from None
+    except UnicodeDecodeError as exc:  # a binary or damaged file: TOML is UTF-8 text
+        raise ConfigError(f"{path}: invalid TOML (not UTF-8 text: byte {exc.start}); give a TOML config file or "
+                          "pass --set overrides instead") from None
 
 
 def parse_overrides(items: Iterable[str]) -> dict[str, Any]:

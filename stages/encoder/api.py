@@ -8,6 +8,8 @@ Inputs of any HxW are resized to the model's input size here (RGB INTER_AREA, de
 """
 from __future__ import annotations
 
+import io
+
 import json
 import platform
 from collections import deque
@@ -80,8 +82,10 @@ def check_weights(path: Path, state_dict: Any) -> None:
 def save_checkpoint(path: Path, ckpt: dict[str, Any]) -> str:
     """Atomically ``torch.save`` a checkpoint dict; returns the file's sha256."""
     path = Path(path)
+    buf = io.BytesIO()
+    torch.save(ckpt, buf)  # in memory first: torch's zip writer reports a full disk as a RuntimeError
     with atomic_path(path) as tmp:
-        torch.save(ckpt, tmp)
+        tmp.write_bytes(buf.getbuffer())
     return sha256_file(path)
 
 

@@ -30,7 +30,7 @@ from schemas.map import (
 )
 from schemas.versioning import SEAL_KEY, seal
 from stages.index.locks import publish_lock
-from stages.io.atomic import fsync_dir, remove_stale_temps, temp_prefix, write_bytes_atomic
+from stages.io.atomic import fsync_dir, remove_stale_temps, temp_prefix, with_path, write_bytes_atomic
 
 
 _MAP_NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")  # as the workspace's names
@@ -263,8 +263,11 @@ def publish_version(map_dir: Path, fp: str, write: Callable[[Path, str], None], 
             os.rename(tmp, map_dir / ver)
             fsync_dir(map_dir)
             set_current(map_dir, ver)
-    except BaseException:
+    except BaseException as exc:
         shutil.rmtree(tmp, ignore_errors=True)
+        named = with_path(exc, map_dir / planned)
+        if named is not exc:
+            raise named from exc
         raise
     return PublishResult(ver, created=True, switched=True)
 

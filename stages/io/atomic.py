@@ -43,10 +43,21 @@ def atomic_path(final: Path) -> Iterator[Path]:
             os.fsync(fh.fileno())
         os.replace(tmp, final)
         fsync_dir(final.parent)
-    except BaseException:
+    except BaseException as exc:
         with contextlib.suppress(FileNotFoundError):
             tmp.unlink()
+        named = with_path(exc, final)
+        if named is not exc:
+            raise named from exc
         raise
+
+
+def with_path(exc: BaseException, path: Path) -> BaseException:
+    """An OSError that names no file (pyarrow's and matplotlib's writers raise such) as one naming ``path``,
+    the file or folder being written; any other exception as it is."""
+    if isinstance(exc, OSError) and exc.errno and exc.filename is None:
+        return OSError(exc.errno, exc.strerror or os.strerror(exc.errno), str(path))
+    return exc
 
 
 def write_bytes_atomic(final: Path, data: bytes) -> None:

@@ -167,3 +167,69 @@ def test_an_output_folder_under_a_file_is_one_line(run_cli, tmp_path):
     assert code == 74, err
     assert err.strip().splitlines() == [f"modalink: error: {tmp_path / 'afile' / 'ev'}: Not a directory; a part of "
                                         "the path is a file, not a folder"]
+
+
+def test_writers_that_raise_without_a_path_are_named_by_the_file_or_version_written(tmp_path, run_cli):
+    import errno
+
+    from stages.index.store import publish_version
+    from stages.io.atomic import atomic_path
+
+    # pyarrow and matplotlib raise "[Errno 28] ... No space left on device" with no filename
+    with pytest.raises(OSError) as caught, atomic_path(tmp_path / "poses.parquet") as tmp:
+        tmp.write_bytes(b"half")
+        raise OSError(errno.ENOSPC, "Error writing bytes to file")
+    assert (caught.value.errno, caught.value.filename) == (errno.ENOSPC, str(tmp_path / "poses.parquet"))
+    assert not list(tmp_path.iterdir())  # nothing partial left
+
+    def write(_tmp, _name):
+        raise OSError(errno.ENOSPC, "Error writing bytes to file")
+
+    with pytest.raises(OSError) as caught:
+        publish_version(tmp_path / "maps" / "k", {"inputs": 1}, write, parent=None)
+    assert caught.value.filename == str(tmp_path / "maps" / "k" / "v0001")
+    assert [p.name for p in (tmp_path / "maps" / "k").iterdir() if not p.name.startswith(".")] == []
+    # a CURRENT that is a symbolic link to itself
+    ws = tmp_path / "ws"
+    write_drive(ws / "shards", "d", list(range(6)))
+    model = tiny_model(ws / "models" / "m" / "model.pt")
+    from stages.encoder.api import load_encoder
+
+    build_map([open_shard_set("d", ws / "shards" / "d")], load_encoder(model), ws / "maps" / "k", map_name="k",
+              model_name="m")
+    current = ws / "maps" / "k" / "CURRENT"
+    current.unlink()
+    current.symlink_to("CURRENT")
+    code, _out, err = run_cli("maps", "show", "k")
+    assert code == 74 and err == (f"modalink: error: {current}: Too many levels of symbolic links; a symbolic link on "
+                                  "the path points back at itself; fix or remove it\n")
+
+
+def test_a_config_file_that_is_not_text_is_one_line(tmp_path, run_cli):
+    bad = tmp_path / "model.pt"
+    bad.write_bytes(b"PK\x03\x04\x14\x00\x00\x00\x08\x00\x9c\xff\xfe")
+    code, _out, err = run_cli("train", "--config", str(bad), "--epochs", "1")
+    assert code == 5 and err == (f"modalink: error: {bad}: invalid TOML (not UTF-8 text: byte 10); give a TOML config "
+                                 "file or pass --set overrides instead\n")
+
+
+def test_a_checkpoint_that_cannot_be_written_whole_is_an_os_refusal_naming_it(tmp_path):
+    # torch's zip writer reports a short write as "RuntimeError: [enforce fail at inline_container.cc] unexpected
+    # pos"; the checkpoint is serialised in memory and written as one file, so the OS's own error names it.
+    # A file-size limit stands in for a full disk (no mount needed).
+    code = (
+        "import resource, signal, sys, torch\n"
+        "signal.signal(signal.SIGXFSZ, signal.SIG_IGN)\n"
+        "resource.setrlimit(resource.RLIMIT_FSIZE, (200_000, 200_000))\n"
+        "from stages.encoder.api import save_checkpoint\n"
+        "try:\n"
+        "    save_checkpoint(sys.argv[1], {'w': torch.zeros(200_000)})\n"
+        "except BaseException as e:\n"
+        "    print(type(e).__name__, getattr(e, 'errno', None), getattr(e, 'filename', None))\n")
+    target = tmp_path / "models" / "t" / "model.pt"
+    out = subprocess.run([sys.executable, "-c", code, str(target)], capture_output=True, text=True,
+                         cwd=Path(__file__).resolve().parents[2], timeout=120)
+    import errno
+
+    assert out.stdout.split() == ["OSError", str(errno.EFBIG), str(target)], out.stderr
+    assert not list(target.parent.iterdir())  # no partial checkpoint, no temp
