@@ -5,6 +5,9 @@ from pathlib import Path
 
 import click
 
+from pipeline.outputs import check_outputs
+from pipeline.workspace import Workspace
+
 
 
 def _pct(v) -> str:
@@ -21,7 +24,9 @@ def command(ui, poses: Path, out_dir: Path | None, threshold_m: float) -> None:
     """recall@1/5/10/1% within --threshold-m, a 5-50 m sweep, metrics.json, recall curve and trajectory PNGs."""
     from stages.evaluate.api import EvaluatePaths, evaluate
 
-    res = evaluate(EvaluatePaths(poses, out_dir or poses.with_name(poses.stem + "-eval")), threshold_m)
+    out_dir = out_dir or poses.with_name(poses.stem + "-eval")
+    check_outputs([("--out", out_dir)], [("the poses file", poses)], Workspace.resolve(None))
+    res = evaluate(EvaluatePaths(poses, out_dir), threshold_m)
     metrics = res.metrics
     ui.info(f"map {metrics['map_name']} {metrics['map_version']} ({metrics['map_keyframes']} keyframes), "
             f"threshold {threshold_m:g} m")

@@ -5,6 +5,8 @@ from pathlib import Path
 
 import click
 
+from pipeline.outputs import check_outputs
+from pipeline.workspace import Workspace
 from schemas.errors import ConfigError
 
 
@@ -27,6 +29,8 @@ def command(ui, poses: Path, tum: Path | None, gt_tum: Path | None, mcap_out: Pa
 
     if not (tum or gt_tum or mcap_out):
         raise ConfigError("nothing to export: give --tum FILE, --gt-tum FILE and/or --mcap FILE")
+    check_outputs([("--tum", tum), ("--gt-tum", gt_tum), ("--mcap", mcap_out)], [("the poses file", poses)],
+                  Workspace.resolve(None))
     table = read_poses(poses)
     stamps = table.column("stamp_ns").to_numpy()
     est = np.stack([np.asarray(table.column(c).to_numpy(), dtype=np.float64) for c in POSE_COLS], axis=1)

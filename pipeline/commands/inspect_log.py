@@ -7,6 +7,7 @@ import click
 import numpy as np
 
 from pipeline.config import config_from_options, config_options, with_section
+from pipeline.outputs import check_outputs
 from schemas.errors import InputError
 
 
@@ -89,6 +90,7 @@ def command(ui, log_path: Path, camera_topic, camera_info_topic, lidar_topic, po
 
     cfg = with_section(config_from_options(preset, config_path, overrides), "source", camera_topic=camera_topic,
                        camera_info_topic=camera_info_topic, lidar_topic=lidar_topic, pose_topic=pose_topic)
+    check_outputs([("--preview", preview_path)], [("the log", log_path)])
     log = open_log(log_path)
     try:
         size = sum(f.stat().st_size for f in log_path.rglob("*") if f.is_file()) if log_path.is_dir() \

@@ -7,6 +7,7 @@ import click
 
 from pipeline.config import config_from_options, config_options, workspace_option
 from pipeline.executors.cli_options import executor_options
+from pipeline.outputs import check_outputs
 from pipeline.workspace import Workspace, foreign_map_note
 from schemas.errors import ConfigError, WorkspaceError
 
@@ -109,6 +110,7 @@ def command(ui, logs, workspace, map_ref, out, every, keyframes, top_k, sequence
                           sequence_mode, prior, camera_topic)
     ws = Workspace.resolve(workspace)
     folder, m = resolve(ws.maps_dir, map_ref)  # CURRENT read once: later switches do not affect this run
+    check_outputs([("--out", out)], [("the log", log) for log in logs], ws, sealed=[folder.parent])
     if (note := foreign_map_note(folder, m.name)) is not None:
         ui.warn(note)
     if model is None:

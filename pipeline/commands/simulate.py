@@ -6,6 +6,8 @@ from pathlib import Path
 
 import click
 
+from pipeline.outputs import check_outputs
+
 
 def _default_workers() -> int:
     return max(1, min(2, os.cpu_count() or 1))
@@ -62,6 +64,7 @@ def command(ui, town, drive, out_path, seconds, length_m, speed_mps, rate_hz, od
     import numpy as np
 
     log_format(out_path)
+    check_outputs([("--out", out_path), ("--preview", preview_path)])
     if compression == "zstd" and out_path.suffix.lower() == ".bag":
         compression = "none"
     cfg = SimulateConfig(town=town, drive=drive, seconds=seconds, length_m=length_m, speed_mps=speed_mps,

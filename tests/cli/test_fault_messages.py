@@ -233,3 +233,37 @@ def test_a_checkpoint_that_cannot_be_written_whole_is_an_os_refusal_naming_it(tm
 
     assert out.stdout.split() == ["OSError", str(errno.EFBIG), str(target)], out.stderr
     assert not list(target.parent.iterdir())  # no partial checkpoint, no temp
+
+
+def test_outputs_that_would_replace_an_input_or_a_sealed_file_are_refused(tmp_path, run_cli):
+    from stages.encoder.api import load_encoder
+    from stages.localize.poses_io import write_poses
+    from tests.evaluate.poses_fixtures import HAND_MADE, make_table
+
+    ws = tmp_path / "ws"
+    write_drive(ws / "shards", "d", list(range(6)))
+    model = tiny_model(ws / "models" / "m" / "model.pt")
+    build_map([open_shard_set("d", ws / "shards" / "d")], load_encoder(model), ws / "maps" / "k", map_name="k",
+              model_name="m")
+    log = fx.write_mcap_drive(tmp_path / "q.mcap", n_frames=4)
+    size = log.stat().st_size
+    poses = tmp_path / "p.parquet"
+    write_poses(make_table(HAND_MADE, map_keyframes=100), poses)
+    rows = next((ws / "maps" / "k" / "v0001").glob("rows-*.parquet"))
+    cases = [
+        (["localize", log, "--map", "k", "--out", log], f"--out {log} is the log this command reads"),
+        (["localize", log, "--map", "k", "--out", tmp_path / "." / "q.mcap"], "is the log this command reads"),
+        (["localize", log, "--map", "k", "--out", rows], f"--out {rows} lies inside {ws / 'maps'}, whose files"),
+        (["export", poses, "--tum", poses], f"--tum {poses} is the poses file this command reads"),
+        (["export", poses, "--tum", tmp_path / "x.txt", "--gt-tum", tmp_path / "x.txt"],
+         f"--tum and --gt-tum are the same file {tmp_path / 'x.txt'}; give each its own path"),
+        (["evaluate", poses, "--out", ws / "maps" / "k" / "ev"], f"lies inside {ws / 'maps'}, whose files"),
+        (["inspect", log, "--preview", log], f"--preview {log} is the log this command reads"),
+        (["simulate", "--out", tmp_path / "s.mcap", "--preview", tmp_path / "s.mcap", "--seconds", "1"],
+         "--out and --preview are the same file"),
+    ]
+    for args, message in cases:
+        code, _out, err = run_cli(*[str(a) for a in args])
+        assert code == 5 and err.count("\n") == 1 and message in err, (args, err)
+    assert log.stat().st_size == size and not (tmp_path / "x.txt").exists() and not (tmp_path / "s.mcap").exists()
+    assert run_cli("maps", "verify", "k")[0] == 0
