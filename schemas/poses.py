@@ -42,6 +42,9 @@ Version history:
            ``score``), and ``image_margin`` the same for the image's own ranking (null when the estimate
            is the image's). ``evaluate`` ranks queries by them for its precision-recall figures. Both
            nullable, absent in older files (which then have no precision-recall figures).
+    1.5 -- ``modalink.content_sha256``: the SHA-256 of the other ``modalink.*`` metadata and the column
+           names and types (Parquet has no checksum for its footer, where a flipped bit could rename a
+           column or change the map's name unseen). Required from 1.5 on; older files still read unsealed.
 """
 from __future__ import annotations
 
@@ -49,7 +52,7 @@ import pyarrow as pa
 
 from schemas.versioning import ContractVersion
 
-POSES_CONTRACT = ContractVersion("modalink.poses", 1, 4)
+POSES_CONTRACT = ContractVersion("modalink.poses", 1, 5)
 
 PROTOCOL_REVISIT = "revisit"
 PROTOCOL_SAME = "same-traversal"

@@ -48,10 +48,11 @@ class ContractVersion:
 def read_metadata_version(metadata: dict[bytes, bytes] | None, contract: ContractVersion, where: str) -> tuple[int, int]:
     """Check the contract name and version stored in Arrow metadata against ``contract``."""
     metadata = metadata or {}
-    name = metadata.get(b"modalink.schema", b"").decode()
+    name = metadata.get(b"modalink.schema", b"").decode(errors="replace")  # a damaged name is no contract's
     if name != contract.name:
-        raise InputError(f"{where}: not a {contract.name} file (schema {name or 'missing'}); point at a file modalink wrote")
-    return contract.check(metadata.get(b"modalink.schema_version", b"").decode(), where)
+        raise InputError(f"{where}: not a {contract.name} file (schema {name[:40] or 'missing'}); point at a file "
+                         "modalink wrote")
+    return contract.check(metadata.get(b"modalink.schema_version", b"").decode(errors="replace"), where)
 
 
 SEAL_KEY = "content_sha256"

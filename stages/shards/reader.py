@@ -27,8 +27,9 @@ def open_part(path: Path) -> pq.ParquetFile:
     """Open a part and check its contract version; its pages' CRCs are verified as they are read."""
     try:
         pf = pq.ParquetFile(path, page_checksum_verification=True)
-    except (pa.ArrowException, OSError) as exc:
-        raise InputError(f"{path}: not a readable Parquet shard ({exc}); re-run ingest for this drive") from None
+    except (pa.ArrowException, OSError, ValueError) as exc:  # UnicodeDecodeError: a damaged footer string
+        raise InputError(f"{path}: not a readable Parquet shard ({type(exc).__name__}: {exc}); re-run ingest for "
+                         "this drive") from None
     major, minor = read_metadata_version(pf.schema_arrow.metadata, SHARD_CONTRACT, str(path))
     if major < SHARD_CONTRACT.major:
         # Older shards lack what this modalink needs (the full scan for virtual views): never guess.

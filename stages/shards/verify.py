@@ -74,8 +74,9 @@ def part_rows(path: Path) -> int:
     """Row count of a Parquet part from its footer (InputError naming the file when unreadable)."""
     try:
         return pq.read_metadata(path).num_rows
-    except (pa.ArrowException, OSError) as exc:
-        raise InputError(f"{path}: not a readable Parquet shard ({exc}); re-run ingest for this drive") from None
+    except (pa.ArrowException, OSError, ValueError) as exc:  # UnicodeDecodeError: a damaged footer string
+        raise InputError(f"{path}: not a readable Parquet shard ({type(exc).__name__}: {exc}); re-run ingest for "
+                         "this drive") from None
 
 
 def verify_shard_set(folder: Path, drive: str | None = None, check_sha256: bool = True) -> VerifiedShardSet:

@@ -5,8 +5,8 @@ from __future__ import annotations
 import pyarrow.parquet as pq
 import pytest
 
-from schemas.errors import InputError
-from stages.localize.poses_io import read_poses, write_poses
+from schemas.errors import InputError, SchemaVersionError
+from stages.localize.poses_io import poses_metadata, read_poses, write_poses
 from tests.evaluate.poses_fixtures import HAND_MADE, make_table
 
 
@@ -57,5 +57,45 @@ def test_a_flipped_value_is_one_line_for_evaluate_and_export(tmp_path, run_cli):
 
 def test_a_file_without_page_crcs_still_reads(tmp_path):
     path = tmp_path / "old.parquet"
-    pq.write_table(make_table(HAND_MADE, map_keyframes=150), path, compression="zstd")
+    table = make_table(HAND_MADE, map_keyframes=150)  # as 1.4 wrote it: no footer seal either
+    pq.write_table(table.replace_schema_metadata({**table.schema.metadata, b"modalink.schema_version": b"1.4"}), path,
+                   compression="zstd")
     assert read_poses(path).num_rows == len(HAND_MADE)
+
+
+def test_the_footer_is_sealed(tmp_path, run_cli):
+    # Parquet has no checksum for its footer: a flipped bit there renames a column or changes the map's name
+    path = tmp_path / "poses.parquet"
+    write_poses(make_table(HAND_MADE, map_keyframes=150), path)
+    good = path.read_bytes()
+    assert read_poses(path).num_rows == len(HAND_MADE)
+    footer = len(good) - 8 - int.from_bytes(good[-8:-4], "little")
+    at = good.index(b"heading_error_deg", footer)  # the first copy in the footer: the one pyarrow reads
+    renamed = good[:at] + b"heading_error_deh" + good[at + len(b"heading_error_deg"):]
+    sealed = read_poses(path)
+    edited = {**sealed.schema.metadata, b"modalink.map_version": b"v0002"}  # the seal copied over unchanged
+    for damage in (lambda: path.write_bytes(renamed), lambda: pq.write_table(sealed.replace_schema_metadata(edited), path)):
+        damage()
+        code, _out, err = run_cli("evaluate", str(path), "--out", str(tmp_path / "ev"))
+        assert code == 2 and err == (f"modalink: error: {path}: its metadata or column names do not match its "
+                                     "modalink.content_sha256 (the footer is damaged or was edited); re-run "
+                                     "`modalink localize`\n"), err
+    assert not (tmp_path / "ev").exists()
+
+
+def test_no_flipped_byte_of_the_footer_escapes_as_an_internal_error(tmp_path):
+    path = tmp_path / "poses.parquet"
+    write_poses(make_table(HAND_MADE, map_keyframes=150), path)
+    good, want = path.read_bytes(), read_poses(path)
+    footer = int.from_bytes(good[-8:-4], "little")
+    bad = tmp_path / "bad.parquet"
+    for at in range(len(good) - 8 - footer, len(good) - 8, 5):
+        data = bytearray(good)
+        data[at] ^= 0xFF
+        bad.write_bytes(bytes(data))
+        try:
+            got = read_poses(bad)
+        except (InputError, SchemaVersionError):
+            continue
+        # read: the same columns, values and modalink metadata (a flip in statistics or Arrow's own keys)
+        assert got.equals(want) and poses_metadata(got) == poses_metadata(want), at

@@ -69,6 +69,10 @@ def test_an_edited_estimate_or_a_retyped_column_is_refused(tmp_path):
         evaluate(EvaluatePaths(tmp_path / "shifted.parquet", tmp_path / "ev"))
     i = table.column_names.index("error_m")
     retyped = table.set_column(i, pa.field("error_m", pa.string()), pa.array(["a"] * table.num_rows))
-    pq.write_table(retyped.replace_schema_metadata(table.schema.metadata), tmp_path / "retyped.parquet")
+    unsealed = {**table.schema.metadata, b"modalink.schema_version": b"1.4"}  # before the footer seal
+    pq.write_table(retyped.replace_schema_metadata(unsealed), tmp_path / "retyped.parquet")
     with pytest.raises(InputError, match=r"retyped.parquet: column error_m is string, the poses contract has double"):
+        evaluate(EvaluatePaths(tmp_path / "retyped.parquet", tmp_path / "ev"))
+    pq.write_table(retyped.replace_schema_metadata(table.schema.metadata), tmp_path / "retyped.parquet")
+    with pytest.raises(InputError, match=r"retyped.parquet: its metadata or column names do not match"):
         evaluate(EvaluatePaths(tmp_path / "retyped.parquet", tmp_path / "ev"))

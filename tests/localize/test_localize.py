@@ -56,7 +56,7 @@ def test_build_map_cli_then_localize_revisit(env, run_cli):
     assert np.all(np.asarray(t.column("score").to_pylist()) > 0.99)
     meta = poses_metadata(t)
     assert (meta["map_name"], meta["map_version"], meta["map_keyframes"], meta["top_k"]) == ("default", "v0001", "12", "3")
-    assert pq.ParquetFile(poses).schema_arrow.metadata[b"modalink.schema_version"] == b"1.4"
+    assert pq.ParquetFile(poses).schema_arrow.metadata[b"modalink.schema_version"] == b"1.5"
     # margin: best score minus the best listed score more than 20 m away (the stored list is the whole one here)
     for margin, scores, xs, ys in zip(*(t.column(c).to_pylist() for c in ("margin", "topk_scores", "topk_x", "topk_y"))):
         far = [s for s, x, y in zip(scores, xs, ys) if np.hypot(x - xs[0], y - ys[0]) > 20.0]

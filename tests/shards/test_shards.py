@@ -114,6 +114,22 @@ def test_newer_major_refused_and_foreign_file_rejected(tmp_path):
         read_meta(list_parts(other))
 
 
+def test_a_footer_string_that_is_not_utf8_is_one_line(tmp_path):
+    import pyarrow as pa
+
+    from stages.shards.verify import part_rows
+
+    pq.write_table(pa.Table.from_pylist([], schema=SHARD_SCHEMA), tmp_path / "part-00000.parquet")
+    part = tmp_path / "part-00000.parquet"
+    data = bytearray(part.read_bytes())
+    at = data.index(b"source_height")  # its column name in the footer's Thrift schema
+    data[at + 4] ^= 0xFF  # no longer UTF-8: pyarrow raises UnicodeDecodeError, no ArrowException
+    part.write_bytes(bytes(data))
+    for read in (lambda: read_meta(list_parts(tmp_path)), lambda: part_rows(part)):
+        with pytest.raises(InputError, match=r"part-00000.parquet: not a readable Parquet shard \(UnicodeDecodeError"):
+            read()
+
+
 def test_older_major_refused_naming_the_drive(tmp_path):
     import pyarrow as pa
 
