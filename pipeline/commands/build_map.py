@@ -41,7 +41,8 @@ def resolve_model(ws: Workspace, given: str | None) -> tuple[Path, str]:
 @click.option("--index", "index_kind", type=click.Choice(["flat", "compact"]), default=None,
               help="flat: exact inner product; compact: PCA-reduced + IVF/PQ as size demands (default: config map.index).")
 @click.option("--no-verify", "no_verify", is_flag=True,
-              help="Check shard parts' names, row counts and sizes only, not their sha256 (huge shard sets).")
+              help="Check shard parts' names, row counts and sizes only, not their sha256 (huge shard sets), and "
+                   "use CURRENT's files without hashing them.")
 @click.option("--add-drives", "add_drives", multiple=True, metavar="ID[,ID]", help="Next version = CURRENT's drives plus these.")
 @click.option("--remove-drives", "remove_drives", multiple=True, metavar="ID[,ID]", help="Next version = CURRENT's drives minus these.")
 @click.option("--rebuild", is_flag=True, help="Encode every drive again (no rows copied from CURRENT) and publish a new version.")
@@ -80,7 +81,8 @@ def command(ui, workspace, drives, model, map_name, index_kind, no_verify, add_d
                            fov=asdict(cfg.fov), on_progress=update, view_yaws_deg=views,
                            view_jitter_deg=cfg.map.view_jitter_deg,
                            view_empty_warn_excess=cfg.map.view_empty_warn_excess, rebuild=rebuild,
-                           retrain_index=retrain_index, parent_version=inputs.base_name)
+                           retrain_index=retrain_index, parent_version=inputs.base_name,
+                           verify_reused=not no_verify)
     for line in result.warnings:
         ui.warn(line)
     if not result.created and not result.switched:

@@ -17,7 +17,9 @@ from stages.index.faiss_index import plan_index, spec_dict
 from stages.index.georef import map_georef
 from stages.index.incremental import drive_added, drive_reuse_key, plan_reuse, plan_trained_index
 from stages.index.version_writer import Reservoir, write_compact, write_rows
-from stages.index.store import ANY_PARENT, PublishResult, base_or_damaged, fingerprint, publish_version
+from stages.index.layout import verify_files
+from stages.index.store import (ANY_PARENT, PublishResult, base_or_damaged, find_version, fingerprint,
+                                publish_version, read_manifest)
 from stages.index.view_jitter import pooled_descriptors, render_offsets
 from stages.index.view_render import EmptyShare, empty_view_warnings, fov_config, iter_view_batches
 from stages.shards.reader import open_part
@@ -123,6 +125,22 @@ def _version_manifest(version: str, sets: list[ShardSet], files, trained, reuse,
     )
 
 
+def _verify_kept(map_dir: Path, fp: str, reuse, rebuild: bool, keeps_index: bool) -> None:
+    """sha256-check the versions a build would use as they are: the one with the same inputs (a no-op or a
+    switch) and CURRENT when its rows or trained index are copied (InputError naming the file)."""
+    kept = []
+    same = None if rebuild else find_version(map_dir, fp)
+    if same is not None:
+        kept.append(map_dir / same)
+    if reuse.parent is not None and (reuse.drives or keeps_index):
+        kept.append(Path(reuse.parent_dir))
+    for folder in dict.fromkeys(kept):
+        try:
+            verify_files(folder, read_manifest(folder))
+        except InputError as exc:
+            raise InputError(f"{exc}; `modalink build-map --rebuild` encodes every drive afresh") from None
+
+
 def build_map(
     sets: list[ShardSet],
     encoder: DescriptorModel,
@@ -141,6 +159,7 @@ def build_map(
     rebuild: bool = False,
     retrain_index: bool = False,
     parent_version: Any = ANY_PARENT,
+    verify_reused: bool = True,
 ) -> PublishResult:
     """Encode the depth images of every view of every keyframe of ``sets``; publish ``map_dir/vNNNN`` (or reuse one).
 
@@ -156,6 +175,8 @@ def build_map(
         retrain_index: train the compact index afresh instead of keeping CURRENT's PCA / IVF.
         parent_version: the version CURRENT named when the caller chose ``sets`` (default: read it now);
             the publish fails with "map NAME moved to vM while this build ran; run again" once it has moved.
+        verify_reused: check the sha256 of every file of a version this build keeps (an up-to-date
+            version) or copies rows or a trained index from (CURRENT) before using it.
 
     Returns:
         The version, whether it was created (False: same inputs as an existing version) and ``warnings``
@@ -184,6 +205,12 @@ def build_map(
     parent, parent_name = base_or_damaged(Path(map_dir), parent_version, rebuild)
     keys = {s.drive: drive_reuse_key(encoder.checksum, s.sha256, render) for s in sets}
     reuse = plan_reuse(*parent, keys, enabled=not rebuild)
+    if verify_reused:
+        try:
+            _verify_kept(Path(map_dir), fp, reuse, rebuild, spec.kind == "compact" and not retrain_index)
+        except BaseException:
+            reuse.close()
+            raise
 
     def write(tmp: Path, version: str) -> None:
         # Bounded memory and cost of what changed: drives' rows files are linked from the parent or

@@ -267,3 +267,43 @@ def test_diff_and_show_list_drives_counts_and_dates(ws, capsys):
     row_c = next(ln for ln in out.splitlines() if ln.startswith("c "))
     assert row_a.split()[1:3] == ["10", "10"] and "1970-01-01T00:00:01+00:00" in row_a and "v0001" in row_a
     assert row_c.split()[1:3] == ["8", "8"] and "1970-01-01T00:00:08+00:00" in row_c and "v0002" in row_c
+
+
+def test_damaged_files_of_a_kept_version_are_refused_not_reused(ws):
+    import shutil
+
+    enc = _enc(ws)
+    for kind in ("flat", "compact"):
+        name = f"rot-{kind}"
+        kw = {"index_kind": kind, "compact_dim": 4}
+        v1 = ws / "maps" / name / _build(ws, name, ["a"], enc, **kw).version
+        m1 = read_manifest(v1)
+        rows = v1 / m1.drive_files["a"]
+        good = rows.read_bytes()
+        data = bytearray(good)
+        data[len(data) // 2] ^= 0x10  # bit rot in CURRENT's rows
+        rows.write_bytes(bytes(data))
+        # the same inputs again ("up to date") and a version that would copy drive a's rows: both refused
+        for drives in (["a"], ["a", "b"]):
+            with pytest.raises(InputError, match=rf"{rows.name}: content does not match the map manifest \(sha256\); the "
+                                                 r"map is corrupt, rebuild it; `modalink build-map --rebuild`"):
+                _build(ws, name, drives, enc, **kw)
+        assert list_versions(ws / "maps" / name) == ["v0001"]
+        if kind == "compact":  # a trained index kept from CURRENT (16 rows <= 2 x 10) is checked too
+            index = v1 / m1.files["index"]
+            rows.write_bytes(good)
+            index_good = index.read_bytes()
+            flipped = bytearray(index_good)
+            flipped[len(flipped) // 2] ^= 0x10
+            index.write_bytes(bytes(flipped))
+            with pytest.raises(InputError, match=rf"{index.name}: content does not match the map manifest"):
+                _build(ws, name, ["a", "b"], enc, **kw)
+            index.write_bytes(index_good)
+            rows.write_bytes(bytes(data))
+        # without the check (--no-verify) the damaged rows are linked into the next version as they are
+        v2 = ws / "maps" / name / _build(ws, name, ["a", "b"], enc, verify_reused=False, **kw).version
+        assert (v2 / m1.drive_files["a"]).read_bytes() == bytes(data)
+        shutil.rmtree(v2)
+        (ws / "maps" / name / "CURRENT").write_text("v0001\n")
+        rebuilt = _build(ws, name, ["a", "b"], enc, rebuild=True, **kw)  # the remedy the line names
+        assert rebuilt.created and open_map(ws / "maps" / name / rebuilt.version).index.ntotal == 16
