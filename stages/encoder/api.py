@@ -38,6 +38,10 @@ def read_checkpoint(path: Path) -> dict[str, Any]:
     path = Path(path)
     if not path.is_file():
         raise InputError(f"model checkpoint {path} not found; train one with `modalink train`")
+    bad_member = _damaged_member(path)
+    if bad_member is not None:
+        raise InputError(f"{path}: damaged model checkpoint (its {bad_member} fails its CRC-32); retrain or copy it "
+                         "again")
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # noqa: BLE001 - foreign bytes make the safe unpickler raise anything (KeyError, ...)
@@ -51,6 +55,21 @@ def read_checkpoint(path: Path) -> dict[str, Any]:
     check_model_config(path, ckpt["model_config"])
     check_weights(path, ckpt["state_dict"])
     return ckpt
+
+
+def _damaged_member(path: Path) -> str | None:
+    """The first member of a zip checkpoint whose bytes fail their CRC-32 (torch.load does not check them), or
+    None; a file that is not a zip at all is left to torch.load to judge."""
+    import zipfile
+
+    try:
+        with zipfile.ZipFile(path) as zf:
+            bad = zf.testzip()
+        return None if bad is None else bad.split("/", 1)[-1]  # without the archive's own folder name
+    except (zipfile.BadZipFile, OSError, EOFError, ValueError):
+        return None
+    except Exception:  # noqa: BLE001 - a damaged header makes zipfile raise what it meets (struct.error, ...)
+        return "zip directory"
 
 
 def check_model_config(path: Path, model_config: Any) -> ModelConfig:
@@ -198,13 +217,19 @@ class Encoder:
 MANIFEST_FIELDS = ("format", "version", "model_config", "train_config", "epoch", "metrics", "shard_sets")
 
 
+def stopped_before_manifest(ckpt: dict[str, Any], manifest: dict) -> bool:
+    """The checkpoint holds a later epoch than its manifest: a training stopped between writing the two."""
+    epochs = ckpt.get("epoch"), manifest.get("epoch")
+    return all(isinstance(e, int) and not isinstance(e, bool) for e in epochs) and epochs[0] > epochs[1]
+
+
 def checksum_mismatch(path: Path, ckpt: dict[str, Any], manifest: dict, checksum: str) -> str:
     """The line for a model.pt whose sha256 is not the one its manifest records. Training writes model.pt, then
     the manifest: a run killed between the two leaves a newer checkpoint than the manifest, which resuming
     repairs; any other difference is a damaged or replaced file."""
     head = f"{path}: sha256 {checksum[:12]} is not the {str(manifest.get('checksum'))[:12]} its manifest records"
     epochs = ckpt.get("epoch"), manifest.get("epoch")
-    if all(isinstance(e, int) for e in epochs) and epochs[0] > epochs[1]:
+    if stopped_before_manifest(ckpt, manifest):
         return (f"{head} (a training stopped after saving epoch {epochs[0]}, before its manifest); finish it with "
                 "`modalink train --resume` and the same options")
     return f"{head}: the file was damaged or replaced after training; retrain or copy the model and its manifest again"
@@ -246,12 +271,15 @@ def load_encoder(path: Path, device: str = "cpu", precision: str = "fp32") -> En
     return Encoder(net, cfg, checksum, manifest, device=pick_device(device), precision=precision)
 
 
-def model_manifest(path: Path, ckpt: dict[str, Any], checksum: str) -> dict:
+def model_manifest(path: Path, ckpt: dict[str, Any], checksum: str, resuming: bool = False) -> dict:
     """The ``manifest.json`` beside ``path`` (with ``checksum`` added), checked to describe this very file.
 
     Training writes the checkpoint's sha256 into it, so a model.pt that was damaged, replaced or retrained
     apart from its manifest is refused here, before a map is built from it. Without a manifest (a model file
     copied on its own) the checkpoint's own metadata stands in.
+
+    ``resuming``: the one mismatch ``train --resume`` repairs (a checkpoint newer than its manifest) is let
+    through, as the checkpoint's own metadata with ``manifest_behind`` True.
 
     Raises:
         InputError: the manifest is unreadable, or it names this file with another sha256.
@@ -271,6 +299,8 @@ def model_manifest(path: Path, ckpt: dict[str, Any], checksum: str) -> dict:
     if manifest.get("format") != MODEL_CONTRACT.name or manifest.get("file", Path(path).name) != Path(path).name:
         return own  # another file's manifest (a model.pt copied into a foreign folder)
     if manifest.get("checksum") != checksum:
+        if resuming and stopped_before_manifest(ckpt, manifest):
+            return dict(own, manifest_behind=True)
         raise InputError(checksum_mismatch(path, ckpt, manifest, checksum))
     return dict(manifest, checksum=checksum)
 

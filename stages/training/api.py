@@ -79,11 +79,10 @@ def train(cfg: ModalinkConfig, paths: TrainPaths, resume: bool = False, verify_s
     trainer = Trainer(parts, cfg, out, resume=resume, backbone_weights=paths.backbone_weights, shard_sets=sets)
     result = TrainResult(out, out.parent / MANIFEST_FILE, trainer.epoch, list(trainer.history),
                          len(trainer.train_idx), len(trainer.val_idx), warnings=warnings)
-    if trainer.epoch >= cfg.train.epochs:
-        result.nothing_to_do = "trained"
-        return result
-    if trainer.budget_spent:
-        result.nothing_to_do = "budget"
+    if trainer.epoch >= cfg.train.epochs or trainer.budget_spent:
+        result.nothing_to_do = "trained" if trainer.epoch >= cfg.train.epochs else "budget"
+        if trainer.manifest_behind:  # a stopped run saved its last epoch but not the manifest: write the pair
+            trainer.save()
         return result
     if on_start:
         on_start(TrainStart(len(trainer.train_idx), len(trainer.val_idx), str(trainer.device),

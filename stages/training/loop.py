@@ -18,7 +18,8 @@ import torch
 from schemas.config import ModalinkConfig, TrainConfig
 from schemas.config_validation import revalidated
 from schemas.errors import ConfigError, InputError, WorkspaceError
-from stages.encoder.api import cpu_has_bf16, pick_device, read_checkpoint, wants_channels_last
+from stages.encoder.api import cpu_has_bf16, model_manifest, pick_device, read_checkpoint, wants_channels_last
+from stages.io.atomic import sha256_file
 from stages.encoder.model import DEPTH, RGB, ModaLinkNet, model_config_from_dict
 from stages.encoder.preprocess import depth_to_input, rgb_to_input
 from stages.encoder.resnet import load_backbone_weights
@@ -76,8 +77,12 @@ class Trainer:
         torch.manual_seed(self.tc.seed)
         self.net = ModaLinkNet(self.mc)
         resumed = resume and self.out_path.is_file()
+        self.manifest_behind = False  # resumed from a checkpoint saved after its manifest: rewrite them together
         if resumed:
             ckpt = read_checkpoint(self.out_path)
+            # the checkpoint its manifest describes (or one a stopped run saved after it): never a damaged one
+            seen = model_manifest(self.out_path, ckpt, sha256_file(self.out_path), resuming=True)
+            self.manifest_behind = bool(seen.get("manifest_behind"))
             if model_config_from_dict(ckpt["model_config"]) != self.mc:
                 raise ConfigError(f"{self.out_path}: --resume with a different model config; use the same preset/overrides or a new --name")
             self.net.load_state_dict(ckpt["state_dict"])
@@ -331,6 +336,7 @@ class Trainer:
 
     def save(self) -> str:
         """Write model.pt and manifest.json (both atomic); returns the checkpoint sha256."""
+        self.manifest_behind = False
         return save_model(self.out_path, self.checkpoint(), int(self.net.descriptor_dim),
                           {"train": int(len(self.train_idx)), "val": int(len(self.val_idx))})
 

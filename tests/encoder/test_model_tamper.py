@@ -63,9 +63,22 @@ def _refused(run_cli, ws: Path, fragment: str) -> None:
     assert not (ws / "maps" / "x").exists() or not any((ws / "maps" / "x").glob("v*"))
 
 
-def test_a_bit_flipped_model_is_refused_by_its_manifest_checksum(run_cli, ws):
+def test_a_bit_flipped_model_is_refused_by_its_crc_with_or_without_its_manifest(run_cli, ws):
     path = ws / "models" / "m" / "model.pt"
     _flip_in_weights(path)  # torch still loads it; the descriptors would be wrong
+    with zipfile.ZipFile(path) as z:
+        member = max(z.infolist(), key=lambda i: i.file_size).filename.split("/", 1)[1]
+    line = f"{path}: damaged model checkpoint (its {member} fails its CRC-32); retrain or copy it again"
+    _refused(run_cli, ws, line)
+    (ws / "models" / "m" / "manifest.json").unlink()  # a model file used on its own (--model FILE)
+    _refused(run_cli, ws, line)
+
+
+def test_a_model_whose_bytes_are_sound_but_not_its_manifests_is_refused(run_cli, ws):
+    path = ws / "models" / "m" / "model.pt"
+    ckpt = torch.load(path, weights_only=True)
+    next(iter(ckpt["state_dict"].values())).add_(0.05)  # edited weights, saved whole (CRCs agree)
+    torch.save(ckpt, path)
     _refused(run_cli, ws, f"{path}: sha256 ")
     _refused(run_cli, ws, "its manifest records: the file was damaged or replaced after training; retrain or copy "
                           "the model and its manifest again")

@@ -42,6 +42,29 @@ def test_train_command_writes_model_and_resumes(run_cli, tmp_path):
     assert code == 5 and "give either --name or --out, not both" in err
 
 
+def test_resume_refuses_a_checkpoint_its_manifest_does_not_describe(run_cli, tmp_path):
+    import torch
+
+    write_drives(tmp_path / "ws" / "shards", {"a": 0.0, "b": 2.5}, count=12, width=64, height=32)
+    assert run_cli("train", *SMALL, "--epochs", "1")[0] == 0
+    model = tmp_path / "ws" / "models" / "tiny" / "model.pt"
+    good = model.read_bytes()
+    ckpt = torch.load(model, weights_only=True)
+    next(iter(ckpt["state_dict"].values())).add_(1.0)  # replaced weights, same epoch
+    torch.save(ckpt, model)
+    code, _out, err = run_cli("train", *SMALL, "--epochs", "2", "--resume")
+    assert code == 2 and "its manifest records: the file was damaged or replaced after training" in err, err
+    assert json.loads((model.parent / "manifest.json").read_text())["epoch"] == 1  # nothing rewritten
+    # a checkpoint a stopped run saved after its manifest (a later epoch): the case --resume repairs
+    model.write_bytes(good)
+    ckpt = torch.load(model, weights_only=True)
+    ckpt["epoch"] = 2
+    torch.save(ckpt, model)
+    code, out, err = run_cli("train", *SMALL, "--epochs", "2", "--resume")
+    assert code == 0 and "already trained for 2 epochs (asked 2); nothing to do" in out, err
+    assert load_encoder(model).manifest["epoch"] == 2  # the manifest is repaired: the model is usable again
+
+
 def test_train_from_python_names_what_it_wrote(tmp_path):
     """The stage API: config and paths in, a result naming the model, the manifest and the epochs."""
     from pipeline.config import build_config
