@@ -7,6 +7,8 @@ trajectory plot. Never prints.
 """
 from __future__ import annotations
 
+import contextlib
+
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -37,7 +39,7 @@ def evaluate(paths: EvaluatePaths, threshold_m: float = 10.0) -> EvaluateResult:
 
     from stages.evaluate.plots import plot_recall_curve, plot_trajectory
     from stages.evaluate.run import correct_mask, evaluate_table, query_arrays
-    from stages.io.atomic import write_json_atomic
+    from stages.io.atomic import atomic_path, write_json_atomic
     from stages.localize.poses_io import read_poses
 
     if not threshold_m > 0:
@@ -47,10 +49,16 @@ def evaluate(paths: EvaluatePaths, threshold_m: float = 10.0) -> EvaluateResult:
     metrics = evaluate_table(table, threshold_m, where=str(poses))
     out_dir.mkdir(parents=True, exist_ok=True)
     res = EvaluateResult(metrics, out_dir / "metrics.json", out_dir / "recall_at_n.png", out_dir / "trajectory.png")
-    write_json_atomic(res.metrics_json, metrics)
-    plot_recall_curve(metrics, res.recall_plot)
     a = query_arrays(table)
     correct, evaluable = correct_mask(table, threshold_m)
     have = np.isfinite(a["gt"][:, 0])
-    plot_trajectory(a["gt"][have][:, :2], correct[have], evaluable[have], a["est"][:, :2], res.trajectory_plot, threshold_m)
+    # the three files as one set: each is rendered into its own temp file, and they replace the folder's
+    # files only once all three are whole (a failure leaves the previous run's set as it was)
+    with contextlib.ExitStack() as files:
+        metrics_tmp, recall_tmp, trajectory_tmp = (files.enter_context(atomic_path(p)) for p in
+                                                   (res.metrics_json, res.recall_plot, res.trajectory_plot))
+        write_json_atomic(metrics_tmp, metrics)
+        plot_recall_curve(metrics, recall_tmp)
+        plot_trajectory(a["gt"][have][:, :2], correct[have], evaluable[have], a["est"][:, :2], trajectory_tmp,
+                        threshold_m)
     return res

@@ -99,3 +99,30 @@ def test_no_flipped_byte_of_the_footer_escapes_as_an_internal_error(tmp_path):
             continue
         # read: the same columns, values and modalink metadata (a flip in statistics or Arrow's own keys)
         assert got.equals(want) and poses_metadata(got) == poses_metadata(want), at
+
+
+def test_an_evaluation_that_fails_leaves_the_previous_set_whole(tmp_path, monkeypatch):
+    import errno
+    import json
+
+    import stages.evaluate.plots as plots
+    from stages.evaluate.api import EvaluatePaths, evaluate
+
+    first, second = tmp_path / "a.parquet", tmp_path / "b.parquet"
+    write_poses(make_table(HAND_MADE, map_keyframes=150), first)
+    write_poses(make_table(HAND_MADE[:3], map_keyframes=150), second)
+    out = tmp_path / "ev"
+    evaluate(EvaluatePaths(first, out))
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    assert sorted(before) == ["metrics.json", "recall_at_n.png", "trajectory.png"]
+
+    def full_disk(*_a, **_k):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(plots, "plot_trajectory", full_disk)  # the last of the three fails
+    with pytest.raises(OSError):
+        evaluate(EvaluatePaths(second, out))
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before  # no new metrics beside old plots, no temps
+    monkeypatch.undo()
+    evaluate(EvaluatePaths(second, out))
+    assert json.loads((out / "metrics.json").read_text())["protocols"] != json.loads(before["metrics.json"])["protocols"]
