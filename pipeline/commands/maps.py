@@ -136,7 +136,8 @@ def prune_cmd(ui, workspace, name: str, keep: int, dry_run: bool) -> None:
         raise WorkspaceError(f"no map named {name!r} in {ws.maps_dir} (have: {', '.join(ws.map_names()) or 'none'}); see `modalink maps list`")
     r = prune_versions(ws.map_dir(name), keep, dry_run=dry_run)
     verb = "would remove" if dry_run else "removed"
-    ui.info(f"map {name}: {verb} {', '.join(r.removed) or 'nothing'}; CURRENT {r.kept_current}"
+    removed = [f"{v} (damaged)" if v in r.damaged else v for v in r.removed]
+    ui.info(f"map {name}: {verb} {', '.join(removed) or 'nothing'}; CURRENT {r.kept_current}"
             + (f"; kept in use: {', '.join(r.kept_in_use)}" if r.kept_in_use else ""))
 
 

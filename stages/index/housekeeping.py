@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 
 from schemas.errors import InputError
-from schemas.map import MapManifest
+from schemas.map import MANIFEST_NAME, MapManifest
 from stages.index.locks import publish_lock, try_exclusive
 from stages.index.store import current_version, list_versions, read_manifest
 from stages.io.atomic import fsync_dir, temp_prefix
@@ -101,6 +101,7 @@ class PruneResult:
     removed: list[str] = field(default_factory=list)
     kept_current: str | None = None
     kept_in_use: list[str] = field(default_factory=list)  # a reader (localize, a build's parent) holds them
+    damaged: list[str] = field(default_factory=list)  # among ``removed``: their manifest.json did not read
 
 
 def prune_versions(map_dir: Path, keep: int, dry_run: bool = False) -> PruneResult:
@@ -125,8 +126,13 @@ def prune_versions(map_dir: Path, keep: int, dry_run: bool = False) -> PruneResu
                 out.kept_in_use.append(ver)
                 continue
             try:
+                try:
+                    read_manifest(map_dir / ver)
+                except InputError:
+                    if not (map_dir / ver / MANIFEST_NAME).is_file():
+                        raise  # a folder without a map manifest is not ours: left alone
+                    out.damaged.append(ver)  # ours, damaged (what `build-map --rebuild` replaced): removed too
                 if not dry_run:
-                    read_manifest(map_dir / ver)  # a folder that is not ours is left alone (raises)
                     gone = map_dir / (temp_prefix(f"pruned-{ver}") + "x")
                     os.rename(map_dir / ver, gone)
                     fsync_dir(map_dir)

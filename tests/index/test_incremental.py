@@ -307,3 +307,21 @@ def test_damaged_files_of_a_kept_version_are_refused_not_reused(ws):
         (ws / "maps" / name / "CURRENT").write_text("v0001\n")
         rebuilt = _build(ws, name, ["a", "b"], enc, rebuild=True, **kw)  # the remedy the line names
         assert rebuilt.created and open_map(ws / "maps" / name / rebuilt.version).index.ntotal == 16
+
+
+def test_prune_removes_a_damaged_version_but_not_a_folder_that_is_not_a_version(ws, capsys):
+    enc = _enc(ws)
+    for drives in (["a"], ["a", "b"]):
+        _build(ws, "prd", drives, enc)
+    maps = ws / "maps" / "prd"
+    (maps / "v0001" / "manifest.json").write_text("{ not json")  # what `build-map --rebuild` replaced
+    code, out, err = _cli(ws, "maps", "prune", "prd", "--keep", "1", "--dry-run", "--workspace", str(ws), capsys=capsys)
+    assert code == 0 and "would remove v0001 (damaged); CURRENT v0002" in out, err
+    code, out, err = _cli(ws, "maps", "prune", "prd", "--keep", "1", "--workspace", str(ws), capsys=capsys)
+    assert code == 0 and "removed v0001 (damaged); CURRENT v0002" in out, err
+    assert list_versions(maps) == ["v0002"]
+    stray = maps / "v0000"  # a folder named like a version, without a map manifest: not ours to delete
+    stray.mkdir()
+    (stray / "notes.txt").write_text("keep me")
+    assert prune_versions(maps, keep=1).removed == []
+    assert (stray / "notes.txt").read_text() == "keep me"
