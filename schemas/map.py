@@ -51,6 +51,8 @@ Version history:
 """
 from __future__ import annotations
 
+import math
+
 import re
 from pathlib import PurePath
 from dataclasses import asdict, dataclass, field
@@ -192,6 +194,7 @@ class MapManifest:
         if missing:
             raise InputError(f"{where}: map manifest lacks {', '.join(missing)}; rebuild the map with `modalink build-map`")
         m = cls(**{k: v for k, v in data.items() if k in known})
+        _check_values(m, where)
         version_number(m.version, where)
         if not isinstance(m.files, dict):
             raise InputError(f"{where}: 'files' must be a table of file names; rebuild the map")
@@ -201,6 +204,54 @@ class MapManifest:
         for name in [*m.files.values(), *m.drive_files.values(), *m.code_files.values(), *m.sha256.keys()]:
             check_member_name(name, where)
         return m
+
+
+def _real(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+# the georef's numbers (stages.index.georef.Georef); a map of an older contract is not sealed, so a value of
+# the wrong type would reach the code that uses it
+_GEOREF_REALS = ("origin_lat_deg", "origin_lon_deg", "origin_alt_m", "yaw_deg", "rms_m", "max_m")
+
+
+def _check_values(m: "MapManifest", where: str) -> None:
+    """Each value the readers use has its type (and the descriptor size agrees with the index's); InputError."""
+    def refuse(what: str) -> None:
+        raise InputError(f"{where}: {what}; the manifest is damaged, rebuild the map with `modalink build-map --rebuild`")
+
+    for f in ("name", "version", "model_checksum", "model_name", "world_frame", "fingerprint"):
+        if not isinstance(getattr(m, f), str):
+            refuse(f"{f} is {type(getattr(m, f)).__name__}, not text")
+    for f, least in (("descriptor_dim", 1), ("keyframe_count", 0)):
+        v = getattr(m, f)
+        if not (isinstance(v, int) and not isinstance(v, bool) and v >= least):
+            refuse(f"{f} {v!r} is not a whole number >= {least}")
+    for f in ("model_config", "index", "fov", "shard_sets", "shard_set_sha256", "georef", "view_empty_fraction",
+              "drive_reuse_keys", "drive_added"):
+        if not isinstance(getattr(m, f), dict):
+            refuse(f"{f} is {type(getattr(m, f)).__name__}, not a table")
+    if not (isinstance(m.drives, list) and all(isinstance(d, str) for d in m.drives)):
+        refuse("drives is not a list of drive names")
+    if not (isinstance(m.view_yaws_deg, list) and m.view_yaws_deg and all(_real(y) for y in m.view_yaws_deg)):
+        refuse(f"view_yaws_deg {m.view_yaws_deg!r} is not a list of angles")
+    if not _real(m.view_jitter_deg):
+        refuse(f"view_jitter_deg {m.view_jitter_deg!r} is not an angle")
+    if not isinstance(m.index.get("kind"), str):
+        refuse("index has no kind")
+    for f in ("input_dim", "dim"):
+        v = m.index.get(f, 0)
+        if not (isinstance(v, int) and not isinstance(v, bool) and v >= 0):
+            refuse(f"index {f} {v!r} is not a whole number")
+    if m.index.get("input_dim") and m.index["input_dim"] != m.descriptor_dim:
+        refuse(f"index input_dim {m.index['input_dim']} is not descriptor_dim {m.descriptor_dim}")
+    if m.georef.get("georeferenced"):
+        for f in _GEOREF_REALS:
+            if f in m.georef and not _real(m.georef[f]):
+                refuse(f"georef {f} {m.georef[f]!r} is not a finite number")
+        t = m.georef.get("t_enu_map_m", [0.0, 0.0, 0.0])
+        if not (isinstance(t, list) and len(t) == 3 and all(_real(x) for x in t)):
+            refuse(f"georef t_enu_map_m {t!r} is not three finite numbers")
 
 
 def descriptors_schema(dim: int) -> pa.Schema:

@@ -51,3 +51,27 @@ def test_a_version_manifest_that_is_not_text_is_one_line(run_cli, ws):
     assert err.startswith(f"modalink: error: {manifest}: not valid JSON (") and err.endswith("the map is corrupt, rebuild it\n")
     code, out, err = run_cli("maps", "list")
     assert code == 0 and "broken" in out, err
+
+
+@pytest.mark.parametrize("edit, why", [
+    (lambda m: m.update(version=1), "version is int, not text"),
+    (lambda m: m["index"].update(input_dim=7, dim=7), "index input_dim 7 is not descriptor_dim"),
+    (lambda m: m.update(keyframe_count="8"), "keyframe_count '8' is not a whole number >= 0"),
+    (lambda m: m.update(view_yaws_deg=[0, "180"]), "view_yaws_deg [0, '180'] is not a list of angles"),
+    (lambda m: m.update(georef={"georeferenced": True, "origin_lat_deg": float("nan"), "yaw_deg": 0.0}),
+     "georef origin_lat_deg nan is not a finite number"),
+    (lambda m: m.update(georef={"georeferenced": True, "origin_lat_deg": 49.0, "yaw_deg": "x"}),
+     "georef yaw_deg 'x' is not a finite number"),
+], ids=["version", "dim", "count", "yaws", "lat", "yaw"])
+def test_an_unsealed_manifest_with_a_value_of_the_wrong_type_is_one_line(run_cli, ws, edit, why):
+    import json
+
+    manifest = ws / "maps" / "a" / "v0001" / "manifest.json"
+    m = json.loads(manifest.read_text())
+    m.pop("content_sha256")
+    m["schema_version"] = "3.1"  # a manifest from before the seal: read without one
+    edit(m)
+    manifest.write_text(json.dumps(m))
+    code, _, err = run_cli("maps", "show", "a")
+    assert code == 2 and err.count("\n") == 1 and err.startswith(f"modalink: error: {manifest}: {why}"), err
+    assert err.endswith("; the manifest is damaged, rebuild the map with `modalink build-map --rebuild`\n"), err
