@@ -95,10 +95,11 @@ class Workspace:
         return [p.name for p in sorted(done, key=lambda p: (p / "model.pt").stat().st_mtime, reverse=True)]
 
     def map_names(self) -> list[str]:
-        """Maps with at least one complete version."""
+        """Maps with a CURRENT (the versions it may name are checked where they are read)."""
         if not self.maps_dir.is_dir():
             return []
-        return sorted(p.name for p in self.maps_dir.iterdir() if (p / "CURRENT").is_file())
+        # any CURRENT entry: a damaged one (a folder, a looping link) is then named, not left out
+        return sorted(p.name for p in self.maps_dir.iterdir() if os.path.lexists(p / "CURRENT"))
 
 
 def foreign_map_note(folder: Path, manifest_name: str) -> str | None:

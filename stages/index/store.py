@@ -13,6 +13,7 @@ concurrent build never shows them a half version.
 from __future__ import annotations
 
 import contextlib
+import errno
 import hashlib
 import json
 import os
@@ -59,11 +60,16 @@ def current_version(map_dir: Path) -> str | None:
             ``build-map --rebuild`` replaces it.
     """
     path = Path(map_dir) / CURRENT_NAME
+    repair = f"rebuild the map: `modalink build-map --name {Path(map_dir).name} --drives {_drives_of(map_dir)} --rebuild`"
     try:
         raw = path.read_bytes()
     except FileNotFoundError:
         return None
-    repair = f"rebuild the map: `modalink build-map --name {Path(map_dir).name} --drives DRIVES --rebuild`"
+    except OSError as exc:
+        if exc.errno not in (errno.EISDIR, errno.ELOOP):
+            raise
+        what = "a folder" if exc.errno == errno.EISDIR else "a symbolic link that points back at itself"
+        raise InputError(f"{path}: {what}, not a file naming the version; {repair}") from None
     try:
         name = raw.decode("ascii").strip()
     except UnicodeDecodeError:
@@ -73,6 +79,14 @@ def current_version(map_dir: Path) -> str | None:
     if not (Path(map_dir) / name / MANIFEST_NAME).is_file():
         raise InputError(f"{path}: names {name}, which is not a complete version; {repair}")
     return name
+
+
+def _drives_of(map_dir: Path) -> str:
+    """The drives of the newest version whose manifest reads (for a repair line), else 'DRIVES'."""
+    for ver in reversed(list_versions(map_dir)):
+        with contextlib.suppress(InputError, OSError):
+            return ",".join(read_manifest(Path(map_dir) / ver).drives) or "DRIVES"
+    return "DRIVES"
 
 
 class _Any:  # a sentinel
@@ -159,7 +173,7 @@ def resolve(maps_dir: Path, ref: str | None) -> tuple[Path, MapManifest]:
         WorkspaceError: no map, several maps and no name, unknown name or version.
     """
     maps_dir = Path(maps_dir)
-    names = sorted(p.name for p in maps_dir.iterdir() if (p / CURRENT_NAME).is_file()) if maps_dir.is_dir() else []
+    names = sorted(p.name for p in maps_dir.iterdir() if os.path.lexists(p / CURRENT_NAME)) if maps_dir.is_dir() else []
     if ref is None:
         if not names:
             raise WorkspaceError(f"no map in {maps_dir}; build one with `modalink build-map`")

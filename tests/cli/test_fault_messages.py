@@ -200,9 +200,13 @@ def test_writers_that_raise_without_a_path_are_named_by_the_file_or_version_writ
     current = ws / "maps" / "k" / "CURRENT"
     current.unlink()
     current.symlink_to("CURRENT")
-    code, _out, err = run_cli("maps", "show", "k")
-    assert code == 74 and err == (f"modalink: error: {current}: Too many levels of symbolic links; a symbolic link on "
-                                  "the path points back at itself; fix or remove it\n")
+    line = (f"{current}: a symbolic link that points back at itself, not a file naming the version; rebuild the "
+            "map: `modalink build-map --name k --drives d --rebuild`")
+    assert run_cli("maps", "show", "k")[::2] == (2, f"modalink: error: {line}\n")
+    assert run_cli("maps", "list")[::2] == (0, f"modalink: warning: map k: {line}\n")  # named, not left out
+    current.unlink()
+    current.mkdir()
+    assert run_cli("maps", "show", "k")[::2] == (2, f"modalink: error: {line.replace('a symbolic link that points back at itself', 'a folder')}\n")
 
 
 def test_a_config_file_that_is_not_text_is_one_line(tmp_path, run_cli):

@@ -30,7 +30,7 @@ def ws(tmp_path, run_cli) -> Path:
 def test_a_damaged_current_is_one_line_and_rebuild_repairs_it(run_cli, ws, content, why):
     current = ws / "maps" / "a" / "CURRENT"
     current.write_bytes(content)
-    line = f"modalink: error: {current}: {why}; rebuild the map: `modalink build-map --name a --drives DRIVES --rebuild`\n"
+    line = f"modalink: error: {current}: {why}; rebuild the map: `modalink build-map --name a --drives d --rebuild`\n"
     for args in (("maps", "show", "a"), ("build-map", "--model", "m0", "--name", "a", "--drives", "d")):
         code, _, err = run_cli(*args)
         assert (code, err) == (2, line)
