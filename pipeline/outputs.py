@@ -54,3 +54,17 @@ def check_outputs(outputs: Sequence[tuple[str, Path | None]], inputs: Sequence[t
                 raise ConfigError(f"{flag} {out} lies inside {folder}, whose files modalink writes and seals "
                                   "itself; give a path outside it")
         seen.append((flag, out))
+
+
+def probe_writable(path: Path) -> None:
+    """Create and remove a temp file beside ``path`` (its folder made if missing), so a read-only or full place
+    is the OS's one line before any work, not after it (the temp file carries the writer's prefix)."""
+    import tempfile
+
+    from stages.io.atomic import make_folder, temp_prefix
+
+    parent = Path(path).parent
+    make_folder(parent)
+    fd, name = tempfile.mkstemp(prefix=temp_prefix(Path(path).name), dir=parent)
+    os.close(fd)
+    os.unlink(name)

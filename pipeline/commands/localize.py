@@ -7,7 +7,7 @@ import click
 
 from pipeline.config import config_from_options, config_options, workspace_option
 from pipeline.executors.cli_options import executor_options
-from pipeline.outputs import check_outputs
+from pipeline.outputs import check_outputs, probe_writable
 from pipeline.workspace import Workspace, foreign_map_note
 from schemas.errors import ConfigError, WorkspaceError
 
@@ -111,6 +111,7 @@ def command(ui, logs, workspace, map_ref, out, every, keyframes, top_k, sequence
     ws = Workspace.resolve(workspace)
     folder, m = resolve(ws.maps_dir, map_ref)  # CURRENT read once: later switches do not affect this run
     check_outputs([("--out", out)], [("the log", log) for log in logs], ws, sealed=[folder.parent])
+    probe_writable(out)
     if (note := foreign_map_note(folder, m.name)) is not None:
         ui.warn(note)
     if model is None:

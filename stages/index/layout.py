@@ -110,7 +110,9 @@ def verify_files(version_dir: Path, manifest: MapManifest) -> int:
     checked = 0
     for name, want in sorted(manifest.sha256.items()):
         p = version_dir / check_member_name(name, str(version_dir / "manifest.json"))
-        if not p.is_file() or sha256_file(p) != want:
+        if not p.is_file():
+            raise InputError(f"{p}: missing (the map manifest lists it); the map is corrupt, rebuild it")
+        if sha256_file(p) != want:
             raise InputError(f"{p}: content does not match the map manifest (sha256); the map is corrupt, rebuild it")
         checked += 1
     return checked

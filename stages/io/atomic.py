@@ -7,6 +7,7 @@ shard folders and the map store alike.
 from __future__ import annotations
 
 import contextlib
+import errno
 import hashlib
 import json
 import os
@@ -33,7 +34,7 @@ def atomic_path(final: Path) -> Iterator[Path]:
     On any exception the temp file is removed and ``final`` is untouched.
     """
     final = Path(final)
-    final.parent.mkdir(parents=True, exist_ok=True)
+    make_folder(final.parent)
     fd, tmp_name = tempfile.mkstemp(prefix=temp_prefix(final.name), dir=final.parent)
     os.close(fd)
     tmp = Path(tmp_name)
@@ -58,6 +59,16 @@ def with_path(exc: BaseException, path: Path) -> BaseException:
     if isinstance(exc, OSError) and exc.errno and exc.filename is None:
         return OSError(exc.errno, exc.strerror or os.strerror(exc.errno), str(path))
     return exc
+
+
+def make_folder(folder: Path) -> None:
+    """``mkdir -p``; a file in the way is the OS's "Not a directory" naming it (mkdir says "File exists")."""
+    folder = Path(folder)
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except FileExistsError:
+        blocker = next((p for p in (folder, *folder.parents) if p.exists() and not p.is_dir()), folder)
+        raise NotADirectoryError(errno.ENOTDIR, os.strerror(errno.ENOTDIR), str(blocker)) from None
 
 
 def write_bytes_atomic(final: Path, data: bytes) -> None:

@@ -109,7 +109,9 @@ def verify_shard_set(folder: Path, drive: str | None = None, check_sha256: bool 
         if not path.is_file():
             raise _fail(drive, folder, f"{name} is listed in the manifest but missing")
         if "rows" in entry and (rows := part_rows(path)) != entry["rows"]:
-            raise _fail(drive, folder, f"{name} has {rows} rows, the manifest says {entry['rows']}")
+            said = entry["rows"]
+            said = said if isinstance(said, int) and not isinstance(said, bool) else f"{said!r} (not a row count)"
+            raise _fail(drive, folder, f"{name} has {rows} rows, the manifest says {said}")
         size = path.stat().st_size
         if size != entry.get("size"):
             raise _fail(drive, folder, f"{name} is {size} bytes, the manifest says {entry.get('size')}")

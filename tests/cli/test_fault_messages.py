@@ -271,3 +271,7 @@ def test_outputs_that_would_replace_an_input_or_a_sealed_file_are_refused(tmp_pa
         assert code == 5 and err.count("\n") == 1 and message in err, (args, err)
     assert log.stat().st_size == size and not (tmp_path / "x.txt").exists() and not (tmp_path / "s.mcap").exists()
     assert run_cli("maps", "verify", "k")[0] == 0
+    # a place that cannot be written is said before the drive is read and localized
+    (tmp_path / "afile").write_text("x")
+    code, out, err = run_cli("localize", str(log), "--map", "k", "--out", str(tmp_path / "afile" / "p.parquet"))
+    assert code == 74 and "localizing" not in out and err.startswith(f"modalink: error: {tmp_path / 'afile'}"), err

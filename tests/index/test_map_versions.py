@@ -181,3 +181,6 @@ def test_manifests_cannot_point_outside_their_folder(ws, tmp_path):
     (good / "v0001" / "rows-d0.parquet").write_bytes((good / "v0001" / "rows-d0.parquet").read_bytes()[:-8] + b"\0" * 8)
     with pytest.raises(InputError, match=r"content does not match the map manifest \(sha256\)"):
         open_map(good / "v0001")
+    (good / "v0001" / "rows-d0.parquet").unlink()  # a deleted file is said to be missing
+    with pytest.raises(InputError, match=r"rows-d0.parquet: missing \(the map manifest lists it\); the map is corrupt"):
+        open_map(good / "v0001")
