@@ -31,7 +31,7 @@ from schemas.map import (
 )
 from schemas.versioning import SEAL_KEY, seal
 from stages.index.locks import publish_lock
-from stages.io.atomic import fsync_dir, remove_stale_temps, temp_prefix, with_path, write_bytes_atomic
+from stages.io.atomic import as_created, fsync_dir, remove_stale_temps, temp_prefix, with_path, write_bytes_atomic
 
 
 _MAP_NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")  # as the workspace's names
@@ -259,6 +259,7 @@ def publish_version(map_dir: Path, fp: str, write: Callable[[Path, str], None], 
     have = [version_number(v, str(map_dir)) for v in list_versions(map_dir)]
     planned = version_name((max(have) if have else 0) + 1)
     tmp = Path(tempfile.mkdtemp(prefix=temp_prefix(planned), dir=map_dir))
+    as_created(tmp, folder=True)
     try:
         write(tmp, planned)
         if not (tmp / MANIFEST_NAME).is_file():

@@ -27,6 +27,21 @@ def fsync_dir(path: Path) -> None:
         os.close(fd)
 
 
+def _process_umask() -> int:
+    mask = os.umask(0o022)  # the only way to read it is to set it: once, at import, before any thread writes
+    os.umask(mask)
+    return mask
+
+
+_UMASK = _process_umask()
+
+
+def as_created(path: Path, folder: bool = False) -> None:
+    """Give a temp file or folder the mode a plain ``open`` / ``mkdir`` would (0666 / 0777 less the umask):
+    mkstemp and mkdtemp make them private (0600 / 0700), which a rename would carry onto the published file."""
+    os.chmod(path, (0o777 if folder else 0o666) & ~_UMASK)
+
+
 @contextlib.contextmanager
 def atomic_path(final: Path) -> Iterator[Path]:
     """Yield a temp path beside ``final``; on success fsync it and rename it onto ``final``.
@@ -38,6 +53,7 @@ def atomic_path(final: Path) -> Iterator[Path]:
     fd, tmp_name = tempfile.mkstemp(prefix=temp_prefix(final.name), dir=final.parent)
     os.close(fd)
     tmp = Path(tmp_name)
+    as_created(tmp)
     try:
         yield tmp
         with open(tmp, "rb+") as fh:

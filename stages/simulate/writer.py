@@ -6,7 +6,6 @@ with fixed writer options and no wall-clock metadata, so the same drive gives by
 from __future__ import annotations
 
 import contextlib
-import os
 from pathlib import Path
 from typing import Iterator, Protocol
 
@@ -116,7 +115,6 @@ def open_sink(path: Path, compression: str = "zstd") -> Iterator[LogSink]:
     """A sink for ``path`` (.mcap or .bag) that appears only when the block finishes without error."""
     fmt = log_format(path)
     with atomic_path(Path(path)) as tmp:
-        os.chmod(tmp, 0o644)  # a log is a normal readable file, not a private temp
         if fmt == "mcap":
             with open(tmp, "wb") as fh:
                 sink = McapSink(fh, compression=compression)
