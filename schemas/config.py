@@ -426,8 +426,10 @@ class LocalizeConfig:
         check_count("localize.every", self.every)
         check_non_negative("localize.keyframes_m", self.keyframes_m, "a distance", " m", "0: every Nth frame")
         check_count("localize.batch_size", self.batch_size)
-        if not self.sequence_window >= -1:
-            _refuse("localize.sequence_window", self.sequence_window, "give -1 (derived per drive), 0 (each image alone) or >= 1 frames")
+        if not (self.sequence_window >= -1 and self.sequence_window != 1):
+            # one frame leaves the filter no memory (its decay is 1 - 1/window = 0): that is each image alone
+            _refuse("localize.sequence_window", self.sequence_window,
+                    "give -1 (derived per drive), 0 (each image alone) or >= 2 frames")
         check_positive("localize.sequence_window_keyframes", self.sequence_window_keyframes, "a number of keyframe spacings")
         check_positive("localize.sequence_typical_speed_mps", self.sequence_typical_speed_mps, "a speed", " m/s")
         # a view at least this empty on average gives no evidence: 0 would leave every view out; above 1, none

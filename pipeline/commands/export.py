@@ -18,10 +18,16 @@ from schemas.errors import ConfigError
               help="MCAP with /modalink/pose (PoseStamped) and /modalink/matches (MarkerArray).")
 @click.option("--threshold-m", type=float, default=10.0, show_default=True, help="Marker colour: match within this of the truth is green.")
 @click.option("--frame-id", default=None, help="frame_id of the exported messages (default: map).")
+@click.option("--drive", "drive", default=None, metavar="ID",
+              help="The drive to export, for a poses file of several (one trajectory per file).")
 @click.pass_obj
-def command(ui, poses: Path, tum: Path | None, gt_tum: Path | None, mcap_out: Path | None, threshold_m: float, frame_id: str | None) -> None:
+def command(ui, poses: Path, tum: Path | None, gt_tum: Path | None, mcap_out: Path | None, threshold_m: float,
+            frame_id: str | None, drive: str | None) -> None:
     """Export estimated (and ground-truth) poses for evo and Foxglove."""
+    import math
+
     import numpy as np
+    import pyarrow.compute as pc
 
     from schemas.poses import GT_COLS, POSE_COLS
     from stages.export.tum import write_tum
@@ -31,7 +37,18 @@ def command(ui, poses: Path, tum: Path | None, gt_tum: Path | None, mcap_out: Pa
         raise ConfigError("nothing to export: give --tum FILE, --gt-tum FILE and/or --mcap FILE")
     check_outputs([("--tum", tum), ("--gt-tum", gt_tum), ("--mcap", mcap_out)], [("the poses file", poses)],
                   Workspace.resolve(None))
+    if not (math.isfinite(threshold_m) and threshold_m > 0):
+        raise ConfigError(f"--threshold-m must be a finite distance > 0 m, got {threshold_m}")
     table = read_poses(poses)
+    drives = sorted(set(table.column("drive").to_pylist()))
+    if drive is not None:
+        if drive not in drives:
+            raise ConfigError(f"--drive {drive}: not in {poses} (drives: {', '.join(drives) or 'none'})")
+        table = table.filter(pc.equal(table["drive"], drive))
+    elif len(drives) > 1:
+        # one TUM trajectory or pose stream per drive: interleaved drives would go back in time
+        raise ConfigError(f"{poses} holds {len(drives)} drives ({', '.join(drives)}); export one at a time with "
+                          "--drive ID")
     stamps = table.column("stamp_ns").to_numpy()
     est = np.stack([np.asarray(table.column(c).to_numpy(), dtype=np.float64) for c in POSE_COLS], axis=1)
     gt = np.stack([np.asarray(table.column(c).to_pylist(), dtype=np.float64) for c in GT_COLS], axis=1)

@@ -39,9 +39,11 @@ def parse_window(value: str | None) -> int | None:
 
 
 def check_window(window: int, where: str) -> int:
-    """A window is 'auto' (-1) or >= 0 frames."""
+    """A window is 'auto' (-1), 0 (each image alone) or >= 2 frames (one frame would be each image alone)."""
     if window < -1:
         raise ConfigError(f"{where} must be >= 0 frames or 'auto' (-1), got {window}")
+    if window == 1:
+        raise ConfigError(f"{where} 1: a one-frame window smooths nothing; give 0 (each image alone) or >= 2 frames")
     return window
 
 

@@ -8,6 +8,7 @@ trajectory plot. Never prints.
 from __future__ import annotations
 
 import contextlib
+import math
 
 from dataclasses import dataclass
 from pathlib import Path
@@ -42,8 +43,8 @@ def evaluate(paths: EvaluatePaths, threshold_m: float = 10.0) -> EvaluateResult:
     from stages.io.atomic import atomic_path, write_json_atomic
     from stages.localize.poses_io import read_poses
 
-    if not threshold_m > 0:
-        raise ConfigError(f"--threshold-m must be > 0, got {threshold_m}")
+    if not (math.isfinite(threshold_m) and threshold_m > 0):
+        raise ConfigError(f"--threshold-m must be a finite distance > 0 m, got {threshold_m}")
     poses, out_dir = Path(paths.poses), Path(paths.out_dir)
     table = read_poses(poses)
     metrics = evaluate_table(table, threshold_m, where=str(poses))

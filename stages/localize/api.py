@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from schemas.config import ModalinkConfig
+from schemas.errors import ConfigError
 from stages.localize.centring import CentringChoice
 from stages.localize.window import WindowChoice
 
@@ -75,6 +76,17 @@ def localize(cfg: ModalinkConfig, paths: LocalizePaths, encoder: Any | None = No
     from stages.localize.run import build_poses_table, check_compatible, concat_columns, localize_log
     from stages.localize.window import sequence_params
 
+    from stages.sources.open import drive_id_for
+
+    # each log is one drive of the poses file, named by its file: two logs of one name would be merged
+    by_id: dict[str, list[str]] = {}
+    for log in paths.logs:
+        by_id.setdefault(drive_id_for(Path(log)), []).append(str(log))
+    dupes = {d: logs for d, logs in by_id.items() if len(logs) > 1}
+    if dupes:
+        d, logs = next(iter(sorted(dupes.items())))
+        raise ConfigError(f"several logs map to drive id {d} ({', '.join(logs)}); their rows would be one drive: "
+                          "localize them in separate calls (--out each its own file)")
     lc = cfg.localize
     lmap = open_map(Path(paths.map_version))
     encoder = encoder if encoder is not None else load_encoder(Path(paths.model))

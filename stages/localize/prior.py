@@ -239,7 +239,8 @@ def plan_prior(index, stamps_ns: np.ndarray, lmap, mode: str, params: PriorParam
         return None, []
     fixes = getattr(index, "gnss", None)
     if fixes is None or len(fixes) == 0:
-        return None, [f"{where}: no GNSS fixes (NavSatFix / OXTS); searching the whole map"] if mode == "gnss" else []
+        return None, [f"{where}: no usable GNSS fixes (NavSatFix / OXTS; the reader's warnings say why any were "
+                      "dropped); searching the whole map"] if mode == "gnss" else []
     prior = query_prior(fixes, stamps_ns, georef, lmap.positions, params, where, m.name)
     return (prior if prior.usable.any() else None), prior.warnings
 

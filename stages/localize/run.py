@@ -179,6 +179,11 @@ def localize_log(
             raise CalibrationError(f"{log_path}: no camera intrinsics (CameraInfo or KITTI calib_cam_to_cam.txt); "
                                    "localize needs them for the FoV crop")
         plan = plan_queries(index, lmap, every, keyframes_m)
+        # what the reader dropped or doubted (GNSS fixes not used, duplicated frames, ...): said as ingest says it
+        plan.warnings[:0] = list(index.warnings)
+        if index.skipped:
+            plan.warnings.insert(len(index.warnings), f"{Path(log_path).name}: skipped while reading: " + ", ".join(
+                f"{k} {v}" for k, v in sorted(index.skipped.items())))
         prior_params = prior_params or PriorParams()
         qprior, prior_warnings = plan_prior(index, plan.stamps_ns, lmap, prior, prior_params)
         plan.warnings.extend(prior_warnings)

@@ -95,8 +95,9 @@ def test_evaluate_from_python_names_what_it_wrote(tmp_path):
     assert res.metrics_json == tmp_path / "ev" / "metrics.json" and json.loads(res.metrics_json.read_text()) == res.metrics
     assert res.metrics["protocols"]["revisit"]["recall@1"] == pytest.approx(1 / 3)
     assert res.recall_plot.is_file() and res.trajectory_plot.is_file()
-    with pytest.raises(ConfigError, match=r"--threshold-m must be > 0, got 0"):
-        evaluate(EvaluatePaths(path, tmp_path / "ev2"), threshold_m=0)
+    for bad in (0, -1.0, float("inf"), float("nan")):  # inf counted every query in and wrote Infinity into JSON
+        with pytest.raises(ConfigError, match=r"--threshold-m must be a finite distance > 0 m, got "):
+            evaluate(EvaluatePaths(path, tmp_path / "ev2"), threshold_m=bad)
     assert not (tmp_path / "ev2").exists()
 
 

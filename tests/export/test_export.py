@@ -88,3 +88,23 @@ def test_mcap_reads_in_rosbags_anyreader_with_the_poses(poses_file, tmp_path, ru
 def test_nothing_to_export_is_a_clear_error(poses_file, run_cli):
     code, out, err = run_cli("export", str(poses_file))
     assert code == 5 and "nothing to export: give --tum FILE, --gt-tum FILE and/or --mcap FILE" in err
+
+
+def test_a_poses_file_of_several_drives_is_exported_one_drive_at_a_time(tmp_path, run_cli):
+    queries = [dict(q, drive="a") for q in HAND_MADE] + [dict(q, drive="b") for q in HAND_MADE]
+    path = tmp_path / "two.parquet"
+    write_poses(make_table(queries, map_keyframes=150), path)
+    tum = tmp_path / "x.tum"
+    code, _out, err = run_cli("export", str(path), "--tum", str(tum))
+    assert code == 5 and err == (f"modalink: error: {path} holds 2 drives (a, b); export one at a time with --drive "
+                                 "ID\n") and not tum.exists()
+    code, out, err = run_cli("export", str(path), "--tum", str(tum), "--drive", "b")
+    assert code == 0, err
+    stamps = read_tum(tum)[0]
+    assert len(stamps) == len(HAND_MADE) and np.all(np.diff(stamps) > 0)  # one drive: time only goes forward
+    assert run_cli("export", str(path), "--tum", str(tum), "--drive", "c")[2] == (
+        f"modalink: error: --drive c: not in {path} (drives: a, b)\n")
+    for bad in ("0", "-1", "nan", "inf"):
+        code, _out, err = run_cli("export", str(path), "--mcap", str(tmp_path / "p.mcap"), "--drive", "a",
+                                  "--threshold-m", bad)
+        assert code == 5 and "--threshold-m must be a finite distance > 0 m" in err, bad

@@ -16,10 +16,12 @@ SPACING_M = 5.0
 RATE_HZ = 2.0  # 10 m/s at 2 Hz: one frame per 5 m, frame k at x = 5 k (base_link)
 
 
-def write_query_mcap(path: Path, places: list[int], world: str = "odom", reverse: bool = False) -> Path:
+def write_query_mcap(path: Path, places: list[int], world: str = "odom", reverse: bool = False,
+                     duplicated: tuple[int, ...] = ()) -> Path:
     """Frame k shows place ``places[k]``; the body is at x = 5 k in ``world``, facing +x.
 
     ``reverse``: the body drives the other way, from x = 5 (len(places) - 1) down to 0, facing -x (yaw 180 deg).
+    ``duplicated``: frames whose image message is recorded twice (a recorder's duplicate).
     """
     store = store_for(False)
     dt = int(1e9 / RATE_HZ)
@@ -36,6 +38,8 @@ def write_query_mcap(path: Path, places: list[int], world: str = "odom", reverse
         msgs.append((ODOM_TOPIC, "nav_msgs/msg/Odometry", s + 2, odometry_msg(store, False, s, T, parent=world)))
     for k, p in enumerate(places):
         s = T0_NS + k * dt
-        msgs.append((CAMERA_TOPIC, "sensor_msgs/msg/Image", s + 3, image_msg(store, False, s, depth_as_rgb(place_depth(p)))))
+        for copy in range(2 if k in duplicated else 1):
+            msgs.append((CAMERA_TOPIC, "sensor_msgs/msg/Image", s + 3 + copy,
+                         image_msg(store, False, s, depth_as_rgb(place_depth(p)))))
     msgs.sort(key=lambda m: m[2])
     return write_messages_mcap(Path(path), msgs)

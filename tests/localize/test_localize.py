@@ -107,7 +107,14 @@ def test_build_map_cli_then_localize_revisit(env, run_cli):
     code, out, err = run_cli("localize", str(log), "--workspace", str(ws), "--out", str(seq),
                              "--set", "localize.sequence_window=-5")
     assert code == 5 and err.strip().splitlines() == [
-        "modalink: error: localize.sequence_window -5: give -1 (derived per drive), 0 (each image alone) or >= 1 frames"]
+        "modalink: error: localize.sequence_window -5: give -1 (derived per drive), 0 (each image alone) or >= 2 frames"]
+    # one frame: the filter's decay 1 - 1/window is 0 (a division by zero before this was refused)
+    code, out, err = run_cli("localize", str(log), "--workspace", str(ws), "--out", str(seq), "--sequence", "1")
+    assert code == 5 and err == ("modalink: error: --sequence 1: a one-frame window smooths nothing; give 0 (each "
+                                 "image alone) or >= 2 frames\n")
+    code, out, err = run_cli("localize", str(log), "--workspace", str(ws), "--out", str(seq),
+                             "--set", "localize.sequence_window=1")
+    assert code == 5 and "localize.sequence_window 1: give -1 (derived per drive), 0 (each image alone) or >= 2" in err
 
 
 def test_localize_smooths_by_default_with_a_window_from_the_frame_rate(env, run_cli):
@@ -193,3 +200,27 @@ def test_refusals(env, run_cli):
     code, out, err = run_cli("build-map", "--workspace", str(root / "empty"))
     assert code == 6 and "no ingested drives" in err
     assert not out_p.exists()
+
+
+def test_logs_of_one_drive_id_are_refused_and_reader_warnings_are_said(env, run_cli, tmp_path):
+    import shutil
+
+    root, ws, log = env
+    one_view = ("--set", "map.view_yaws_deg=[0]")
+    assert run_cli("build-map", "--workspace", str(ws), "--drives", "d0", "--model", "m0", *one_view)[0] == 0
+    days = [tmp_path / f"day{i}" / "q1.mcap" for i in (1, 2)]  # per-day folders of the same file name
+    for d in days:
+        d.parent.mkdir()
+        shutil.copyfile(log, d)
+    out_file = tmp_path / "p.parquet"
+    code, out, err = run_cli("localize", *map(str, days), "--workspace", str(ws), "--out", str(out_file))
+    assert code == 5 and err == (f"modalink: error: several logs map to drive id q1 ({days[0]}, {days[1]}); their rows "
+                                 "would be one drive: localize them in separate calls (--out each its own file)\n")
+    assert not out_file.exists()
+    (tmp_path / "dup").mkdir()
+    dup = write_query_mcap(tmp_path / "dup" / "q1.mcap", list(range(12)), duplicated=(3, 7))
+    code, out, err = run_cli("localize", str(dup), "--workspace", str(ws), "--out", str(out_file))
+    assert code == 0, err
+    assert "/camera/image_raw: 2 message(s) with a duplicate stamp dropped" in err
+    assert "q1.mcap: skipped while reading: camera_duplicate_stamp 2" in err
+    assert read_poses(out_file).num_rows == 12
