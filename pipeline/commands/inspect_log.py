@@ -53,8 +53,13 @@ def _index_or_candidates(ui, log, topics, source_cfg, log_path: Path):
                                                 unresolved_roles)
 
     cands = role_candidates(topics)
+    # a camera-only log (no PointCloud2 at all) is what localize reads: shown, with what it cannot do
+    need_lidar = bool(cands.get("lidar")) or getattr(source_cfg, "lidar_topic", None) is not None
+    if not need_lidar:
+        ui.warn(f"{log_path.name}: no LiDAR topic (sensor_msgs/PointCloud2): enough for `modalink localize`, not for "
+                "`modalink ingest`, which maps the LiDAR")
     try:
-        idx = log.index(source_cfg, need_lidar=True)
+        idx = log.index(source_cfg, need_lidar=need_lidar)
     except InputError:
         open_roles = unresolved_roles(cands, source_cfg)
         if not open_roles:
@@ -109,7 +114,10 @@ def command(ui, log_path: Path, camera_topic, camera_info_topic, lidar_topic, po
         types = {t.topic: t.msgtype for t in topics}
         ui.info("roles:")
         ui.info(f"  camera       {idx.camera_topic} ({types.get(idx.camera_topic, '?')}), {len(idx.camera)} frames")
-        ui.info(f"  lidar        {idx.lidar_topic} ({types.get(idx.lidar_topic, '?')}), {len(idx.lidar)} scans")
+        if idx.lidar_topic:
+            ui.info(f"  lidar        {idx.lidar_topic} ({types.get(idx.lidar_topic, '?')}), {len(idx.lidar)} scans")
+        else:
+            ui.info("  lidar        none")
         if idx.poses is not None:
             p = idx.poses
             travelled = float(np.linalg.norm(np.diff(p.T_world_body[:, :3, 3], axis=0), axis=1).sum())

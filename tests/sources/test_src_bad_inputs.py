@@ -327,3 +327,14 @@ def test_each_camera_takes_the_camera_info_of_its_namespace(camera, info):
             tp.select_roles(logged, cfg, "s.mcap")
         return
     assert tp.select_roles(logged, cfg, "s.mcap").camera_info == info
+
+
+def test_inspect_shows_a_camera_only_log_and_ingest_refuses_it(tmp_path, run_cli):
+    log = write_mcap_drive(tmp_path / "nolidar.mcap", n_frames=3, lidar_topics=())
+    code, out, err = run_cli("inspect", str(log))
+    assert code == 0, err
+    assert err == ("modalink: warning: nolidar.mcap: no LiDAR topic (sensor_msgs/PointCloud2): enough for `modalink "
+                   "localize`, not for `modalink ingest`, which maps the LiDAR\n")
+    assert "  lidar        none" in out and "camera       /camera/image_raw" in out and "K =" in out
+    code, out, err = run_cli("ingest", str(log))
+    assert code == 2 and "no lidar topic (sensor_msgs/PointCloud2) in the log" in err
