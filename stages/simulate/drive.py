@@ -34,8 +34,22 @@ T0_NS = 1_700_000_000_000_000_000  # 2023-11-14; drive N starts N days later
 # ROS time keeps seconds in an int32: a drive must start early enough to end before 2038-01-19, so town and
 # drive numbers are bounded (the last ~11 days stay free for the drive itself)
 _LAST_START_S = 2**31 - 1 - 1_000_000
-GPS_ORIGIN_DEG = (49.0110, 8.4160)  # lat, lon of the map origin (a plausible city, KITTI's)
+GPS_ORIGIN_DEG = (49.0110, 8.4160)  # lat, lon of town 0's map origin (a plausible city, KITTI's)
 GPS_ORIGIN_ALT_M = 115.0  # ellipsoidal altitude of the map origin
+
+
+def town_world_frame(town: int) -> str:
+    """The world frame of a town's poses: each town is its own place, so a drive of one town is never taken
+    for a revisit of another's map (town 0 keeps the plain 'map')."""
+    return "map" if town == 0 else f"map_town{town}"
+
+
+def town_gps_origin_deg(town: int) -> tuple[float, float]:
+    """Lat, lon of a town's map origin: towns lie on a grid 0.05 deg (5.6 km) north and 0.08 deg (5.8 km)
+    east apart, so a drive's GNSS fixes are outside every other town's map."""
+    row, col = town % 400, (town // 400) % 400
+    return GPS_ORIGIN_DEG[0] + 0.05 * row, GPS_ORIGIN_DEG[1] + 0.08 * col
+
 
 # Mounting, KITTI-like: LiDAR 1.73 m up, camera 1.65 m up and 0.27 m ahead of it, pitched down 1 deg.
 T_BASE_LIDAR = np.eye(4)
@@ -49,7 +63,8 @@ TOPICS = {
     "image": "/camera/image_raw", "compressed": "/camera/image_raw/compressed", "info": "/camera/camera_info",
     "lidar": "/velodyne_points", "odom": "/odom", "tf": "/tf", "tf_static": "/tf_static", "gps": "/gps/fix",
 }
-FRAMES = {"world": "map", "base": "base_link", "lidar": "velodyne", "camera": "camera_optical", "gps": "gps"}
+FRAMES = {"world": "map",  # town 0's; town_world_frame(town) for the others
+          "base": "base_link", "lidar": "velodyne", "camera": "camera_optical", "gps": "gps"}
 
 
 @dataclass(frozen=True)
@@ -295,14 +310,14 @@ def write_drive(world: DriveWorld, sink, workers: int = 1,
         elif kind == 1:
             T, q, v, yaw_rate = odom.T[i], odom.quat_xyzw[i], float(odom.speed_mps[i]), float(odom.yaw_rate[i])
             put(TOPICS["odom"], M.ODOMETRY, stamp,
-                b.odometry(stamp, T, np.array([v, 0.0, 0.0]), np.array([0.0, 0.0, yaw_rate]), FRAMES["world"], FRAMES["base"],
+                b.odometry(stamp, T, np.array([v, 0.0, 0.0]), np.array([0.0, 0.0, yaw_rate]), town_world_frame(c.town), FRAMES["base"],
                            quat_xyzw=q))
-            put(TOPICS["tf"], M.TF, stamp, b.tf([b.transform(stamp, FRAMES["world"], FRAMES["base"], T, quat_xyzw=q)]))
+            put(TOPICS["tf"], M.TF, stamp, b.tf([b.transform(stamp, town_world_frame(c.town), FRAMES["base"], T, quat_xyzw=q)]))
         elif kind == 2:
             T = world.T_world_base(stamp)[0]
             err, sigma_m = gnss.step(world.t_s(stamp))
-            # the map frame's x is East, y North, about GPS_ORIGIN_DEG (exact WGS84, not a sphere)
-            lat, lon, alt = enu_to_geodetic(T[:3, 3] + err, (*GPS_ORIGIN_DEG, GPS_ORIGIN_ALT_M))
+            # the map frame's x is East, y North, about the town's origin (exact WGS84, not a sphere)
+            lat, lon, alt = enu_to_geodetic(T[:3, 3] + err, (*town_gps_origin_deg(c.town), GPS_ORIGIN_ALT_M))
             put(TOPICS["gps"], M.NAVSATFIX, stamp, b.navsat(stamp, float(lat[0]), float(lon[0]), float(alt[0]), sigma_m, FRAMES["gps"]))
         elif kind == 3:
             _rgb, xyz, inten = frame(i)

@@ -138,3 +138,30 @@ def test_cli_simulate_errors(tmp_path, run_cli, args, message):
     assert code != 0
     assert re.search("modalink: error: .*" + message, err), err
     assert not list(tmp_path.glob("x.*"))
+
+
+def test_each_town_is_its_own_place(tmp_path, run_cli):
+    # a drive of town 3 against town 0's map: another world frame (no ground truth) and GNSS fixes kilometres off
+    from mcap_ros2.decoder import DecoderFactory
+    from mcap.reader import make_reader
+
+    from stages.simulate.drive import town_gps_origin_deg, town_world_frame
+
+    assert town_world_frame(0) == "map" and town_world_frame(3) == "map_town3"
+    assert town_gps_origin_deg(0) == (49.0110, 8.4160)
+    origins = np.array([town_gps_origin_deg(t) for t in range(0, 1200, 7)])
+    gaps = np.abs(origins[:, None] - origins[None])
+    assert ((gaps[..., 0] >= 0.05 - 1e-9) | (gaps[..., 1] >= 0.08 - 1e-9) | np.eye(len(origins), dtype=bool)).all()
+    log = tmp_path / "t3.mcap"
+    code, _out, err = run_cli("simulate", "--town", "3", "--drive", "0", "--seconds", "0.3", "--width", "32",
+                              "--height", "16", "--azimuth-res", "2", "--no-shadows", "--out", str(log))
+    assert code == 0, err
+    with open(log, "rb") as f:
+        frames, lats = set(), []
+        for _s, _c, _m, msg in make_reader(f, decoder_factories=[DecoderFactory()]).iter_decoded_messages(
+                topics=["/odom", "/gps/fix"]):
+            if hasattr(msg, "latitude"):
+                lats.append(msg.latitude)
+            else:
+                frames.add(msg.header.frame_id)
+    assert frames == {"map_town3"} and lats and abs(np.mean(lats) - (49.0110 + 0.15)) < 0.01
