@@ -5,6 +5,8 @@ from __future__ import annotations
 import errno
 import importlib
 import logging
+import os
+import signal
 import sys
 import traceback
 
@@ -109,9 +111,13 @@ def main(argv: list[str] | None = None) -> int:
     """Console entry point: run the CLI, map ModalinkError to one stderr line and its exit code."""
     from schemas.errors import ModalinkError
 
-    debug = "--debug" in (argv if argv is not None else sys.argv[1:])
+    args = list(argv if argv is not None else sys.argv[1:])
+    debug = "--debug" in args
+    if debug:  # accepted anywhere on the line (the error lines say "rerun with --debug"), given to the group
+        args = ["--debug"] + [a for a in args if a != "--debug"]
+    previous = _terminate_as_interrupt()
     try:
-        cli.main(args=argv, prog_name="modalink", standalone_mode=False)
+        cli.main(args=args, prog_name="modalink", standalone_mode=False)
     except click.exceptions.Exit as exc:
         return int(exc.exit_code or 0)
     except click.UsageError as exc:  # a mistyped command line; InputError (bad data) keeps 2
@@ -120,8 +126,8 @@ def main(argv: list[str] | None = None) -> int:
     except click.ClickException as exc:
         exc.show()
         return exc.exit_code
-    except click.exceptions.Abort:
-        click.echo("modalink: aborted", err=True)
+    except click.exceptions.Abort:  # click's name for a KeyboardInterrupt (Ctrl-C, SIGTERM) inside a command
+        click.echo("modalink: interrupted; rerun the same command to resume", err=True)
         return 130
     except ModalinkError as exc:
         if debug:  # the traceback, then the same line and exit status as without --debug
@@ -140,7 +146,33 @@ def main(argv: list[str] | None = None) -> int:
         hint = "" if debug else " (rerun with --debug for a traceback)"
         click.echo(f"modalink: internal error: {type(exc).__name__}: {exc}{hint}", err=True)
         return EXIT_INTERNAL
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
     return 0
+
+
+_MAIN_PID: list[int] = []  # the process that installed the handler
+
+
+def _interrupt(signum, _frame) -> None:
+    if os.getpid() not in _MAIN_PID:  # a forked worker inherited the handler: it ends as SIGTERM ends it
+        signal.signal(signum, signal.SIG_DFL)
+        os.kill(os.getpid(), signum)
+        return
+    raise KeyboardInterrupt
+
+
+def _terminate_as_interrupt():
+    """SIGTERM (a scheduler or `kill`) ends a command as Ctrl-C does: outputs stay whole, worker processes are
+    stopped, the rerun resumes. Returns the handler it replaced (None off the main thread, where Python
+    installs none)."""
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        return None
+    _MAIN_PID[:] = [os.getpid()]
+    return signal.signal(signal.SIGTERM, _interrupt)
 
 
 if __name__ == "__main__":  # pragma: no cover

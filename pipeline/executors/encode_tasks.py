@@ -107,9 +107,14 @@ class EncodeProcesses:
         """Wait for one batch's descriptors."""
         return handle.result()
 
-    def close(self) -> None:
-        """Stop the worker processes."""
-        self._pool.shutdown()
+    def close(self, interrupted: bool = False) -> None:
+        """Stop the worker processes (``interrupted``: at once, dropping the batches not done)."""
+        if interrupted:
+            from pipeline.executors.local import stop_workers
+
+            stop_workers(self._pool)
+        else:
+            self._pool.shutdown()
 
 
 class PooledEncoder:
@@ -169,17 +174,20 @@ class PooledEncoder:
         pool = self._workers
         yield from in_order(batches, lambda b: pool.submit(modality, b), pool.result, 2 * self.workers)
 
-    def close(self) -> None:
-        """Stop the workers (actors or processes)."""
+    def close(self, interrupted: bool = False) -> None:
+        """Stop the workers (actors or processes; ``interrupted``: local processes at once)."""
         if self._workers is not None:
-            self._workers.close()
+            if isinstance(self._workers, EncodeProcesses):
+                self._workers.close(interrupted)
+            else:
+                self._workers.close()
             self._workers = None
 
     def __enter__(self) -> "PooledEncoder":
         return self
 
-    def __exit__(self, *exc) -> None:
-        self.close()
+    def __exit__(self, exc_type, *_exc) -> None:
+        self.close(interrupted=exc_type is not None and issubclass(exc_type, KeyboardInterrupt))
 
 
 @contextlib.contextmanager

@@ -44,9 +44,13 @@ class LocalExecutor(Executor):
                              Future.result, on_result, limit=1)
         n = min(len(items), self._workers or default_workers(len(items)))
         with ProcessPoolExecutor(max_workers=n, mp_context=multiprocessing.get_context("spawn")) as pool:
-            return run_items(items, retries, lambda payload: pool.submit(fn, payload),
-                             lambda pending: wait(pending, return_when=FIRST_COMPLETED)[0], Future.result,
-                             on_result, failure=_pool_failure)
+            try:
+                return run_items(items, retries, lambda payload: pool.submit(fn, payload),
+                                 lambda pending: wait(pending, return_when=FIRST_COMPLETED)[0], Future.result,
+                                 on_result, failure=_pool_failure)
+            except BaseException:  # Ctrl-C, SIGTERM (pipeline/cli.py): no worker may outlive the command
+                stop_workers(pool)
+                raise
 
     def start_encoders(self, model_path: str, device: str = "auto", workers: int | None = None):
         """A process pool of encoder workers (see :class:`EncodeProcesses`), or None for in-process encoding."""
@@ -54,6 +58,15 @@ class LocalExecutor(Executor):
 
         n = workers or self._workers or 1
         return EncodeProcesses(model_path, n) if n > 1 else None
+
+
+def stop_workers(pool: ProcessPoolExecutor) -> None:
+    """Terminate a pool's worker processes and drop its queued tasks. A worker left running would go on
+    writing (and holding a drive's lock) after the command is gone; the pool has no public way to stop
+    its processes, so they are reached through its process table."""
+    for proc in list(getattr(pool, "_processes", {}).values()):
+        proc.terminate()
+    pool.shutdown(wait=True, cancel_futures=True)
 
 
 def _run_here(fn: Callable[[Any], Any], payload: Any) -> Future:

@@ -84,3 +84,58 @@ def test_inline_run_does_not_retry_input_errors(tmp_path):
     ex = get_executor("local", workers=1)
     res = ex.map_tasks(task_fns.count_and_fail, [("x", (str(tmp_path), "InputError"))], retries=1)
     assert res[0].attempts == 1 and len(list(tmp_path.iterdir())) == 1
+
+
+def _sleep_and_say(path: str) -> str:
+    import os
+    import time
+
+    with open(path, "w") as f:
+        f.write(str(os.getpid()))
+    time.sleep(120)
+    return path
+
+
+def test_an_interrupted_pool_leaves_no_worker_running(tmp_path):
+    import multiprocessing
+    import os
+    import time
+    from concurrent.futures import ProcessPoolExecutor
+
+    from pipeline.executors.local import stop_workers
+
+    pool = ProcessPoolExecutor(2, mp_context=multiprocessing.get_context("spawn"))
+    marks = [tmp_path / f"w{i}" for i in range(2)]
+    futures = [pool.submit(_sleep_and_say, str(m)) for m in marks] + [pool.submit(_sleep_and_say, str(tmp_path / "q"))]
+    deadline = time.monotonic() + 60
+    while not all(m.exists() and m.read_text() for m in marks) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    pids = [int(m.read_text()) for m in marks]
+    t0 = time.monotonic()
+    stop_workers(pool)  # what Ctrl-C or SIGTERM does to a running map_tasks
+    assert time.monotonic() - t0 < 10  # not the 120 s the tasks would take
+    for pid in pids:
+        with pytest.raises(ProcessLookupError):
+            os.kill(pid, 0)
+    assert not (tmp_path / "q").exists() and futures[2].done()  # the queued task never ran
+
+
+def test_sigterm_ends_a_command_as_ctrl_c_does(tmp_path):
+    import signal
+    import subprocess
+    import sys
+    import time
+    from pathlib import Path
+
+    out = tmp_path / "long.mcap"
+    repo = Path(__file__).resolve().parents[2]
+    proc = subprocess.Popen([sys.executable, "-c", "import sys; from pipeline.cli import main; sys.exit(main())",
+                             "simulate", "--seconds", "600", "--rate", "2", "--width", "32", "--height", "16",
+                             "--azimuth-res", "2", "--no-shadows", "--out", str(out)],
+                            cwd=repo, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    time.sleep(6)  # past the town build, into the frames
+    proc.send_signal(signal.SIGTERM)
+    _stdout, stderr = proc.communicate(timeout=60)
+    assert proc.returncode == 130 and stderr.strip().splitlines()[-1] == (
+        "modalink: interrupted; rerun the same command to resume"), stderr
+    assert not out.exists() and not [p for p in tmp_path.iterdir() if p.name.startswith(".tmp-")]
