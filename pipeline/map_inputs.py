@@ -27,18 +27,19 @@ def _split(items: tuple[str, ...]) -> list[str]:
 
 
 def map_inputs(ws: Workspace, map_name: str, drives: tuple[str, ...], add: tuple[str, ...], remove: tuple[str, ...],
-               model: str | None, index_kind: str | None, rebuild: bool = False) -> MapInputs:
+               model: str | None, index_kind: str | None, rebuild: bool = False,
+               retrain_index: bool = False) -> MapInputs:
     """Drives of the next version: ``--drives`` (default all ingested), or CURRENT's +``add`` -``remove``.
 
-    An incremental change (and ``--rebuild`` without ``--drives``: a rebuild of CURRENT) keeps CURRENT's
-    drives, model and index kind unless ``--model`` / ``--index`` say otherwise.
+    An incremental change (and ``--rebuild`` or ``--retrain-index`` without ``--drives``: CURRENT made
+    again) keeps CURRENT's drives, model and index kind unless ``--model`` / ``--index`` say otherwise.
     """
     from stages.index.store import base_or_damaged
 
     wanted, add_l, remove_l = _split(drives), _split(add), _split(remove)
     # --rebuild --drives ...: a CURRENT whose manifest is refused is replaced, not read
     (_folder, base), base_name = base_or_damaged(ws.map_dir(map_name), rebuild=rebuild and bool(wanted))
-    if not (add_l or remove_l or (rebuild and base is not None and not wanted)):
+    if not (add_l or remove_l or ((rebuild or retrain_index) and base is not None and not wanted)):
         return MapInputs(ws.require_drives(wanted), model, index_kind, base, base_name)
     if wanted:
         raise ConfigError("use either --drives (the whole drive list) or --add-drives / --remove-drives (changes to CURRENT), not both")

@@ -26,7 +26,7 @@ def _inside(path: Path, folder: Path) -> bool:
 
 
 def check_outputs(outputs: Sequence[tuple[str, Path | None]], inputs: Sequence[tuple[str, Path]] = (),
-                  workspace: Workspace | None = None, sealed: Sequence[Path] = ()) -> None:
+                  workspace: Workspace | None = None, sealed: Sequence[Path] = (), folders: bool = False) -> None:
     """Raise ConfigError (one line: which flag, which path, what to do) for an output that would replace an
     input, repeat another output, or write into the workspace's shards/, maps/ or models/ folders.
 
@@ -35,12 +35,17 @@ def check_outputs(outputs: Sequence[tuple[str, Path | None]], inputs: Sequence[t
         inputs: (what, path) of each file or folder the command reads (e.g. ("the log", drive.mcap)).
         workspace: the workspace the command uses, if any.
         sealed: more folders modalink keeps (e.g. a map given by its path, outside the workspace).
+        folders: the outputs are folders (evaluate's), not files.
     """
     seen: list[tuple[str, Path]] = []
     for flag, out in outputs:
         if out is None:
             continue
+        if not str(out).strip():  # click makes '' the path '.'; the shell's empty variable, never meant
+            raise ConfigError(f"{flag} '': give a {'folder' if folders else 'file'} path")
         out = Path(out)
+        if not folders and (out.name in ("", ".", "..") or out.is_dir()):
+            raise ConfigError(f"{flag} {out}: a folder; give a file path")
         for what, given in inputs:
             if _same(out, Path(given)):
                 raise ConfigError(f"{flag} {out} is {what} this command reads; writing it would replace it: give "

@@ -38,7 +38,7 @@ def command() -> None:
 
 
 @command.command(name="ingest")
-@click.option("--size-gb", type=float, default=1.0, show_default=True, help="Size of the MCAP the bench writes.")
+@click.option("--size-gb", type=click.FloatRange(min=0.001, max=1e4), default=1.0, show_default=True, help="Size of the MCAP the bench writes.")
 @click.option("--work-dir", type=click.Path(file_okay=False, path_type=Path), default=Path("bench-out"), show_default=True)
 @click.option("--repeats", type=int, default=1, show_default=True)
 @click.option("--keep", is_flag=True, help="Keep the written MCAP.")
@@ -172,7 +172,7 @@ def localize_bench(work_dir: Path, workspace, map_ref, seconds: float, quick: bo
 @command.command(name="encode")
 @click.option("--preset", "preset_name", type=click.Choice(["paper", "tiny"]), default="paper", show_default=True,
               help="Preset whose encode speed is measured (training images/s is measured for both).")
-@click.option("--batch", type=int, default=8, show_default=True, help="Images per encode batch.")
+@click.option("--batch", type=click.IntRange(min=1), default=8, show_default=True, help="Images per encode batch.")
 @click.option("--repeats", type=int, default=5, show_default=True, help="Timed repeats (median reported).")
 @click.option("--threads", type=int, default=None, help="torch threads (default: torch's choice).")
 @click.option("--no-train", is_flag=True, help="Skip the training images/s figures.")

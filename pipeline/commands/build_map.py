@@ -61,7 +61,7 @@ def command(ui, workspace, drives, model, map_name, index_kind, no_verify, add_d
     check_name(map_name, "map")
     from pipeline.map_inputs import describe_result, map_inputs, open_input_sets
 
-    inputs = map_inputs(ws, map_name, drives, add_drives, remove_drives, model, index_kind, rebuild)
+    inputs = map_inputs(ws, map_name, drives, add_drives, remove_drives, model, index_kind, rebuild, retrain_index)
     model_path, model_name = resolve_model(ws, inputs.model)
     sets = open_input_sets(ws, inputs, model_path, not no_verify, rebuild)
     for w in (w for s in sets for w in s.warnings):

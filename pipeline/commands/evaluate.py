@@ -25,7 +25,7 @@ def command(ui, poses: Path, out_dir: Path | None, threshold_m: float) -> None:
     from stages.evaluate.api import EvaluatePaths, evaluate
 
     out_dir = out_dir or poses.with_name(poses.stem + "-eval")
-    check_outputs([("--out", out_dir)], [("the poses file", poses)], Workspace.resolve(None))
+    check_outputs([("--out", out_dir)], [("the poses file", poses)], Workspace.resolve(None), folders=True)
     res = evaluate(EvaluatePaths(poses, out_dir), threshold_m)
     metrics = res.metrics
     ui.info(f"map {metrics['map_name']} {metrics['map_version']} ({metrics['map_keyframes']} keyframes), "

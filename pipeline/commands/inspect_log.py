@@ -85,7 +85,7 @@ def _index_or_candidates(ui, log, topics, source_cfg, log_path: Path):
 @click.option("--pose-topic", default=None, help="Pose topic (Odometry, PoseStamped, /tf or NavSatFix).")
 @click.option("--preview", "preview_path", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="Also write a PNG of a few keyframes as ingest would make them (RGB, depth over RGB, depth, mask).")
-@click.option("--preview-frames", type=int, default=3, show_default=True, help="Keyframes in the preview.")
+@click.option("--preview-frames", type=click.IntRange(min=1), default=3, show_default=True, help="Keyframes in the preview.")
 @config_options
 @click.pass_obj
 def command(ui, log_path: Path, camera_topic, camera_info_topic, lidar_topic, pose_topic, preview_path,

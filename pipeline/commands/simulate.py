@@ -39,10 +39,10 @@ def _default_workers() -> int:
 @click.option("--no-gps", is_flag=True, help="Do not write the noisy /gps/fix NavSatFix topic.")
 @click.option("--gnss-noise-m", type=click.FloatRange(min=0.0), default=0.0, show_default=True,
               help="GNSS error model: slow bias of this RMS (m, Gauss-Markov) plus multipath jumps; 0 = ~1 m.")
-@click.option("--workers", type=int, default=None, help="Render processes (default: min(2, CPUs)).")
+@click.option("--workers", type=click.IntRange(min=1), default=None, help="Render processes (default: min(2, CPUs)).")
 @click.option("--preview", "preview_path", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="Also save a contact sheet PNG: a few frames with the LiDAR projected, coloured by range.")
-@click.option("--preview-frames", type=int, default=6, show_default=True)
+@click.option("--preview-frames", type=click.IntRange(min=1), default=6, show_default=True)
 @click.pass_obj
 def command(ui, town, drive, out_path, seconds, length_m, speed_mps, rate_hz, odom_rate_hz, width, height,
             azimuth_res_deg, compressed, jpeg_quality, compression, no_shadows, no_gps, workers, preview_path,

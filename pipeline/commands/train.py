@@ -89,5 +89,8 @@ def command(ui, workspace, drives, name, out_path, epochs, resume, backbone_weig
                 "(raise train.max_minutes to train on)")
         return
     h = result.history[-1]
+    recall = result.last_recall_at_1
+    # validation runs after the warm-up (and every train.val_every_epochs): a run that ends before it has none
+    said = f"{recall:.3f}" if recall == recall else "- (not validated yet: the warm-up or val_every_epochs)"
     ui.info(f"epoch {h['epoch']}: loss {h['loss']:.4f}, validation recall@1 ({cfg.train.val_threshold_m:g} m) "
-            f"{result.last_recall_at_1:.3f}, {h['images_per_s']:.1f} images/s -> {out_path}")
+            f"{said}, {h['images_per_s']:.1f} images/s -> {out_path}")

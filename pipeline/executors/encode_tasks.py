@@ -205,6 +205,8 @@ def executor_encoder(model_path, executor: str = "local", ray_address: str | Non
     from pipeline.executors.base import get_executor
     from stages.encoder.api import load_encoder
 
+    if workers is not None and workers < 1:
+        raise ConfigError(f"--workers must be >= 1, got {workers}")
     if executor == "local" and not ray_address and (workers or 1) == 1:
         yield load_encoder(model_path), 1
         return

@@ -19,7 +19,7 @@ import shutil
 from pathlib import Path
 from typing import Iterator
 
-from schemas.errors import InputError
+from schemas.errors import WorkspaceError
 from stages.io.atomic import fsync_dir
 
 STAGING = ".staging"
@@ -55,7 +55,7 @@ def drive_lock(final: Path) -> Iterator[None]:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
             os.close(fd)
-            raise InputError(f"drive {Path(final).name}: another ingest is writing it now ({lock_path}); "
+            raise WorkspaceError(f"drive {Path(final).name}: another ingest is writing it now ({lock_path}); "
                              f"wait for it to finish, then run again") from None
         try:
             same = os.stat(lock_path).st_ino == os.fstat(fd).st_ino

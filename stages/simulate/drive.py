@@ -8,6 +8,7 @@ and the file is still byte-identical.
 """
 from __future__ import annotations
 
+import math
 import multiprocessing as mp
 import time
 from dataclasses import asdict, dataclass, field
@@ -101,10 +102,12 @@ class SimulateConfig:
             (self.odom_rate_hz >= self.rate_hz, f"odometry rate {self.odom_rate_hz} Hz must be >= the sensor rate"),
             (self.speed_mps > 0 and self.speed_mps <= 30, f"--speed {self.speed_mps}: must be in (0, 30] m/s"),
             (16 <= self.width <= 4096 and 16 <= self.height <= 4096, f"--width/--height {self.width}x{self.height}: 16..4096"),
-            (self.seconds is None or self.seconds > 0, f"--seconds {self.seconds}: must be > 0"),
-            (self.length_m is None or self.length_m > 0, f"--length-m {self.length_m}: must be > 0"),
+            (self.seconds is None or 0 < self.seconds < 1e7, f"--seconds {self.seconds}: must be in (0, 1e7) s"),
+            (self.length_m is None or 0 < self.length_m < 1e8, f"--length-m {self.length_m}: must be in (0, 1e8) m"),
             (0.05 <= self.azimuth_res_deg <= 5, f"--azimuth-res {self.azimuth_res_deg}: must be in [0.05, 5] deg"),
             (self.compression in ("none", "lz4", "zstd"), f"--compression {self.compression}: none, lz4 or zstd"),
+            (1 <= self.jpeg_quality <= 100, f"--jpeg-quality {self.jpeg_quality}: must be in [1, 100]"),
+            (math.isfinite(self.gnss_noise_m) and self.gnss_noise_m >= 0, f"--gnss-noise-m {self.gnss_noise_m}: must be >= 0"),
             (self.town >= 0 and self.drive >= 0, "--town and --drive must be >= 0"),
             (self.start_s() <= _LAST_START_S,
              f"--town {self.town} --drive {self.drive}: the drive would start past ROS time's int32 seconds "

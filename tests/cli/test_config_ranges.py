@@ -209,3 +209,23 @@ def test_a_command_refuses_it_before_any_work(run_cli, tmp_path):
     code, out, err = run_cli("train", "--epochs", "0")
     assert code == 5 and err.strip().splitlines() == ["modalink: error: train.epochs 0: give an integer >= 1"]
     assert not (tmp_path / "ws").exists()
+
+
+@pytest.mark.parametrize("args", [
+    ["inspect", "x.mcap", "--preview-frames", "0"], ["simulate", "--out", "x.mcap", "--workers", "0"],
+    ["bench", "ingest", "--size-gb", "0"], ["bench", "encode", "--batch", "0"],
+])
+def test_counts_out_of_range_are_usage_errors(run_cli, args):
+    # these reached max() of nothing, a torch RuntimeError or a failed subprocess (internal errors)
+    code, _out, err = run_cli(*args)
+    assert code == 64 and "is not in the range" in err and "internal error" not in err, err
+
+
+def test_encoder_workers_zero_is_refused(tmp_path):
+    # build-map / localize --workers 0 ran on one in-process encoder without a word
+    from pipeline.executors.encode_tasks import executor_encoder
+    from schemas.errors import ConfigError
+
+    with pytest.raises(ConfigError, match=r"--workers must be >= 1, got 0"):
+        with executor_encoder(tmp_path / "model.pt", "local", None, 0):
+            pass

@@ -325,3 +325,15 @@ def test_prune_removes_a_damaged_version_but_not_a_folder_that_is_not_a_version(
     (stray / "notes.txt").write_text("keep me")
     assert prune_versions(maps, keep=1).removed == []
     assert (stray / "notes.txt").read_text() == "keep me"
+
+
+def test_retrain_index_remakes_current_with_its_drives_model_and_index(ws, capsys):
+    code, out, err = _cli(ws, "--name", "rt", "--drives", "a", "--model", "m0", "--index", "compact",
+                          "--set", "map.compact_dim=4", capsys=capsys)
+    assert code == 0, err
+    # the workspace holds drives a, b, c and models m0, m1: --retrain-index alone must not take them all
+    code, out, err = _cli(ws, "--name", "rt", "--retrain-index", "--set", "map.compact_dim=4", capsys=capsys)
+    assert code == 0, err
+    v = read_manifest(ws / "maps" / "rt" / current_version(ws / "maps" / "rt"))
+    assert (v.version, v.drives, v.model_name, v.index["kind"]) == ("v0002", ["a"], "m0", "compact")
+    assert (v.index_trained_by, v.reused_drives) == ("v0002", ["a"])

@@ -86,3 +86,25 @@ def test_a_progress_file_of_an_older_ingest_without_part_hashes_starts_over(inte
     progress.write_text(json.dumps(saved))
     assert _rerun_decodes(log, target) == 7
     _same_as_clean(clean, target)
+
+
+def test_a_second_ingest_of_a_drive_being_written_is_a_workspace_problem(tmp_path, run_cli):
+    # exit 6 (the README's "a concurrent writer"), not 2 (bad input data)
+    import fcntl
+    import os
+
+    small = ["--preset", "tiny", "--set", "fov.out_width=16", "--set", "fov.out_height=8",
+             "--set", "fov.lidar_max_elevation_deg=60"]
+    log = fx.write_mcap_drive(tmp_path / "d.mcap", n_frames=6)
+    final = tmp_path / "ws" / "shards" / "d"
+    lock = staging_dir(final).with_name("d.lock")
+    lock.parent.mkdir(parents=True)
+    fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o644)
+    fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)  # another ingest holds the drive
+    try:
+        code, _out, err = run_cli("ingest", str(log), *small)
+    finally:
+        os.close(fd)
+    assert code == 6 and err == (f"modalink: error: drive d: another ingest is writing it now ({lock}); wait for it "
+                                 "to finish, then run again\n"), err
+    assert run_cli("ingest", str(log), *small)[0] == 0

@@ -129,6 +129,8 @@ def test_cli_simulate_writes_log_and_contact_sheet(tmp_path, run_cli):
      r"simulate: --town 4294967296 --drive 0: the drive would start past ROS time's int32 seconds "
      r"\(town \+ 86400 x drive must be <= 446,483,647\)"),
     (["--out", "x.mcap", "--drive", "5168"], r"--town 0 --drive 5168: the drive would start past ROS time"),
+    (["--out", "x.mcap", "--seconds", "inf"], r"simulate: --seconds inf: must be in \(0, 1e7\) s"),
+    (["--out", "x.mcap", "--jpeg-quality", "500"], r"simulate: --jpeg-quality 500: must be in \[1, 100\]"),
 ])
 def test_cli_simulate_errors(tmp_path, run_cli, args, message):
     import re
