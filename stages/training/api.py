@@ -6,11 +6,15 @@ beside it after every epoch (stages/training/loop.py). Reports through callbacks
 """
 from __future__ import annotations
 
+import contextlib
+import fcntl
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Iterator
 
 from schemas.config import ModalinkConfig
+from schemas.errors import WorkspaceError
 from schemas.model import MANIFEST_FILE
 
 Callback = Callable[[dict], None]
@@ -67,7 +71,6 @@ def train(cfg: ModalinkConfig, paths: TrainPaths, resume: bool = False, verify_s
     ``on_step`` / ``on_epoch`` receive the loop's per-step and per-epoch records (stages/training/loop.py).
     """
     from stages.shards.verify import verify_shard_set
-    from stages.training.loop import Trainer
 
     parts, sets, warnings = [], [], []
     for drive, folder in paths.shard_sets:
@@ -76,6 +79,34 @@ def train(cfg: ModalinkConfig, paths: TrainPaths, resume: bool = False, verify_s
         parts.extend(v.parts)
         sets.append({"drive_id": drive, "parts": len(v.parts), "manifest_sha256": v.manifest_sha256})
     out = Path(paths.out)
+    with model_writer_lock(out):
+        return _train_locked(cfg, out, parts, sets, warnings, paths, resume, on_start, on_step, on_epoch)
+
+
+@contextlib.contextmanager
+def model_writer_lock(out: Path) -> Iterator[None]:
+    """Hold the exclusive lock of the model ``out`` for one training (released by the OS if it dies).
+
+    Two trainings into one model would interleave their checkpoints and manifests, and each would say it
+    wrote the model; the second is refused (WorkspaceError, exit 6).
+    """
+    out.parent.mkdir(parents=True, exist_ok=True)
+    lock = out.parent / f".{out.name}.lock"
+    fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise WorkspaceError(f"{out}: another train is writing this model now ({lock}); wait for it to finish, "
+                                 "or train into another --name") from None
+        yield
+    finally:
+        os.close(fd)
+
+
+def _train_locked(cfg, out, parts, sets, warnings, paths, resume, on_start, on_step, on_epoch) -> TrainResult:
+    from stages.training.loop import Trainer
+
     trainer = Trainer(parts, cfg, out, resume=resume, backbone_weights=paths.backbone_weights, shard_sets=sets)
     result = TrainResult(out, out.parent / MANIFEST_FILE, trainer.epoch, list(trainer.history),
                          len(trainer.train_idx), len(trainer.val_idx), warnings=warnings)

@@ -101,3 +101,23 @@ def test_augmentation_reprojects_the_cloud():
     moved = augmented_depth(rec.scan_xyz, rec.T_cam_lidar, rec.K, 160, 32, rng, 5.0, 0.1, fov)
     assert moved.shape == (32, 160) and not np.allclose(moved, same)
     assert augmented_depth(np.zeros((0, 3), np.float32), rec.T_cam_lidar, rec.K, 160, 32, rng, 5.0, 0.1, fov) is None
+
+
+def test_a_second_train_into_the_same_model_is_refused_while_the_first_runs(run_cli, tmp_path):
+    import fcntl
+    import os
+
+    write_drives(tmp_path / "ws" / "shards", {"a": 0.0, "b": 2.5}, count=12, width=64, height=32)
+    model_dir = tmp_path / "ws" / "models" / "tiny"
+    model_dir.mkdir(parents=True)
+    lock = model_dir / ".model.pt.lock"
+    fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o644)
+    fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)  # what a running train holds
+    try:
+        code, _out, err = run_cli("train", *SMALL, "--epochs", "1")
+    finally:
+        os.close(fd)
+    assert code == 6 and err == (f"modalink: error: {model_dir / 'model.pt'}: another train is writing this model now "
+                                 f"({lock}); wait for it to finish, or train into another --name\n"), err
+    assert not (model_dir / "model.pt").exists()
+    assert run_cli("train", *SMALL, "--epochs", "1")[0] == 0
