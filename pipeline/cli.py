@@ -152,15 +152,18 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-_MAIN_PID: list[int] = []  # the process that installed the handler
-
-
-def _interrupt(signum, _frame) -> None:
-    if os.getpid() not in _MAIN_PID:  # a forked worker inherited the handler: it ends as SIGTERM ends it
-        signal.signal(signum, signal.SIG_DFL)
-        os.kill(os.getpid(), signum)
-        return
+def _interrupt(_signum, _frame) -> None:
     raise KeyboardInterrupt
+
+
+def _default_sigterm_in_child() -> None:
+    # A forked worker must die on SIGTERM as workers do (a pool's terminate), even where it is stuck in a
+    # lock it inherited mid-use: a Python-level handler would only run between bytecodes, never there.
+    if signal.getsignal(signal.SIGTERM) is _interrupt:
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
+
+
+os.register_at_fork(after_in_child=_default_sigterm_in_child)
 
 
 def _terminate_as_interrupt():
@@ -171,7 +174,6 @@ def _terminate_as_interrupt():
 
     if threading.current_thread() is not threading.main_thread():
         return None
-    _MAIN_PID[:] = [os.getpid()]
     return signal.signal(signal.SIGTERM, _interrupt)
 
 
