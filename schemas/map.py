@@ -52,7 +52,6 @@ Version history:
 from __future__ import annotations
 
 import math
-
 import re
 from pathlib import PurePath
 from dataclasses import asdict, dataclass, field

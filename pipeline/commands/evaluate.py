@@ -9,7 +9,6 @@ from pipeline.outputs import check_outputs
 from pipeline.workspace import Workspace
 
 
-
 def _pct(v) -> str:
     return "-" if v is None else f"{100 * v:.1f}%"
 

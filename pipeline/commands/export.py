@@ -24,12 +24,11 @@ from schemas.errors import ConfigError
 def command(ui, poses: Path, tum: Path | None, gt_tum: Path | None, mcap_out: Path | None, threshold_m: float,
             frame_id: str | None, drive: str | None) -> None:
     """Export estimated (and ground-truth) poses for evo and Foxglove."""
-    import math
-
     import numpy as np
     import pyarrow.compute as pc
 
     from schemas.poses import GT_COLS, POSE_COLS
+    from stages.evaluate.api import check_threshold_m
     from stages.export.tum import write_tum
     from stages.localize.poses_io import read_poses
 
@@ -37,8 +36,7 @@ def command(ui, poses: Path, tum: Path | None, gt_tum: Path | None, mcap_out: Pa
         raise ConfigError("nothing to export: give --tum FILE, --gt-tum FILE and/or --mcap FILE")
     check_outputs([("--tum", tum), ("--gt-tum", gt_tum), ("--mcap", mcap_out)], [("the poses file", poses)],
                   Workspace.resolve(None))
-    if not (math.isfinite(threshold_m) and threshold_m > 0):
-        raise ConfigError(f"--threshold-m must be a finite distance > 0 m, got {threshold_m}")
+    check_threshold_m(threshold_m)
     table = read_poses(poses)
     drives = sorted(set(table.column("drive").to_pylist()))
     if drive is not None:

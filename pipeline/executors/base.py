@@ -169,6 +169,12 @@ def default_workers(n_items: int) -> int:
     return max(1, min(n_items, os.cpu_count() or 1))
 
 
+def check_workers(workers: int | None) -> None:
+    """``--workers`` is unset or >= 1 (ConfigError)."""
+    if workers is not None and workers < 1:
+        raise ConfigError(f"--workers must be >= 1, got {workers}")
+
+
 def get_executor(name: str = "local", ray_address: str | None = None, workers: int | None = None) -> Executor:
     """The executor called ``name``: 'local' (process pool) or 'ray' (``ray_address`` or a local cluster).
 
@@ -177,8 +183,7 @@ def get_executor(name: str = "local", ray_address: str | None = None, workers: i
         ray_address: an existing cluster ('auto', 'ray://host:10001', 'host:6379'); None starts a local one.
         workers: local processes / local Ray CPUs (default: the CPU count; local also caps it at the items).
     """
-    if workers is not None and workers < 1:
-        raise ConfigError(f"--workers must be >= 1, got {workers}")
+    check_workers(workers)
     if name == "local":
         if ray_address:
             raise ConfigError("--ray-address needs --executor ray")

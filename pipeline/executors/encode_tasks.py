@@ -202,11 +202,10 @@ def executor_encoder(model_path, executor: str = "local", ray_address: str | Non
         with executor_encoder(model_path, executor, ray_address, workers) as (encoder, n):
             build_map(..., encoder=encoder, batch_size=cfg.map.batch_size * n)
     """
-    from pipeline.executors.base import get_executor
+    from pipeline.executors.base import check_workers, get_executor
     from stages.encoder.api import load_encoder
 
-    if workers is not None and workers < 1:
-        raise ConfigError(f"--workers must be >= 1, got {workers}")
+    check_workers(workers)
     if executor == "local" and not ray_address and (workers or 1) == 1:
         yield load_encoder(model_path), 1
         return

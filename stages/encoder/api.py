@@ -9,7 +9,6 @@ Inputs of any HxW are resized to the model's input size here (RGB INTER_AREA, de
 from __future__ import annotations
 
 import io
-
 import json
 import platform
 from collections import deque

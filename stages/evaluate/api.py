@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import contextlib
 import math
-
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -34,6 +33,12 @@ class EvaluateResult:
     trajectory_plot: Path
 
 
+def check_threshold_m(threshold_m: float) -> None:
+    """A match threshold is a finite distance > 0 m (inf would count every query in; ConfigError)."""
+    if not (math.isfinite(threshold_m) and threshold_m > 0):
+        raise ConfigError(f"--threshold-m must be a finite distance > 0 m, got {threshold_m}")
+
+
 def evaluate(paths: EvaluatePaths, threshold_m: float = 10.0) -> EvaluateResult:
     """Evaluate ``paths.poses`` against its ground truth into ``paths.out_dir``."""
     import numpy as np
@@ -43,8 +48,7 @@ def evaluate(paths: EvaluatePaths, threshold_m: float = 10.0) -> EvaluateResult:
     from stages.io.atomic import atomic_path, write_json_atomic
     from stages.localize.poses_io import read_poses
 
-    if not (math.isfinite(threshold_m) and threshold_m > 0):
-        raise ConfigError(f"--threshold-m must be a finite distance > 0 m, got {threshold_m}")
+    check_threshold_m(threshold_m)
     poses, out_dir = Path(paths.poses), Path(paths.out_dir)
     table = read_poses(poses)
     metrics = evaluate_table(table, threshold_m, where=str(poses))

@@ -31,7 +31,7 @@ from schemas.map import (
 )
 from schemas.versioning import SEAL_KEY, seal
 from stages.index.locks import publish_lock
-from stages.io.atomic import as_created, fsync_dir, remove_stale_temps, temp_prefix, with_path, write_bytes_atomic
+from stages.io.atomic import as_created, fsync_dir, naming_os_errors, remove_stale_temps, temp_prefix, write_bytes_atomic
 
 
 _MAP_NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")  # as the workspace's names
@@ -60,7 +60,11 @@ def current_version(map_dir: Path) -> str | None:
             ``build-map --rebuild`` replaces it.
     """
     path = Path(map_dir) / CURRENT_NAME
-    repair = f"rebuild the map: `modalink build-map --name {Path(map_dir).name} --drives {_drives_of(map_dir)} --rebuild`"
+
+    def refuse(why: str) -> InputError:  # the repair line reads the versions' manifests: only when refusing
+        return InputError(f"{path}: {why}; rebuild the map: `modalink build-map --name {Path(map_dir).name} "
+                          f"--drives {_drives_of(map_dir)} --rebuild`")
+
     try:
         raw = path.read_bytes()
     except FileNotFoundError:
@@ -69,15 +73,15 @@ def current_version(map_dir: Path) -> str | None:
         if exc.errno not in (errno.EISDIR, errno.ELOOP):
             raise
         what = "a folder" if exc.errno == errno.EISDIR else "a symbolic link that points back at itself"
-        raise InputError(f"{path}: {what}, not a file naming the version; {repair}") from None
+        raise refuse(f"{what}, not a file naming the version") from None
     try:
         name = raw.decode("ascii").strip()
     except UnicodeDecodeError:
-        raise InputError(f"{path}: not a version name ({len(raw)} bytes that are not text); {repair}") from None
+        raise refuse(f"not a version name ({len(raw)} bytes that are not text)") from None
     if not VERSION_RE.match(name):
-        raise InputError(f"{path}: {name[:40]!r} is not a map version (expected vNNNN, e.g. v0001); {repair}")
+        raise refuse(f"{name[:40]!r} is not a map version (expected vNNNN, e.g. v0001)")
     if not (Path(map_dir) / name / MANIFEST_NAME).is_file():
-        raise InputError(f"{path}: names {name}, which is not a complete version; {repair}")
+        raise refuse(f"names {name}, which is not a complete version")
     return name
 
 
@@ -260,30 +264,28 @@ def publish_version(map_dir: Path, fp: str, write: Callable[[Path, str], None], 
     planned = version_name((max(have) if have else 0) + 1)
     tmp = Path(tempfile.mkdtemp(prefix=temp_prefix(planned), dir=map_dir))
     as_created(tmp, folder=True)
-    try:
-        write(tmp, planned)
-        if not (tmp / MANIFEST_NAME).is_file():
-            raise InputError(f"{map_dir}: the map writer produced no {MANIFEST_NAME}; nothing was published")
-        fsync_tree(tmp)
-        with publish_lock(map_dir):
-            done = None if force else _reuse_existing(map_dir, fp, parent)
-            if done is not None:
-                shutil.rmtree(tmp, ignore_errors=True)
-                return done
-            _check_parent(map_dir, parent)
-            have = [version_number(v, str(map_dir)) for v in list_versions(map_dir)]
-            ver = version_name((max(have) if have else 0) + 1)
-            if ver != planned:  # a killed build left a complete version under our number
-                _restamp_manifest(tmp, planned, ver)
-            os.rename(tmp, map_dir / ver)
-            fsync_dir(map_dir)
-            set_current(map_dir, ver)
-    except BaseException as exc:
-        shutil.rmtree(tmp, ignore_errors=True)
-        named = with_path(exc, map_dir / planned)
-        if named is not exc:
-            raise named from exc
-        raise
+    with naming_os_errors(map_dir / planned):  # a writer's OSError without a path: the version being written
+        try:
+            write(tmp, planned)
+            if not (tmp / MANIFEST_NAME).is_file():
+                raise InputError(f"{map_dir}: the map writer produced no {MANIFEST_NAME}; nothing was published")
+            fsync_tree(tmp)
+            with publish_lock(map_dir):
+                done = None if force else _reuse_existing(map_dir, fp, parent)
+                if done is not None:
+                    shutil.rmtree(tmp, ignore_errors=True)
+                    return done
+                _check_parent(map_dir, parent)
+                have = [version_number(v, str(map_dir)) for v in list_versions(map_dir)]
+                ver = version_name((max(have) if have else 0) + 1)
+                if ver != planned:  # a killed build left a complete version under our number
+                    _restamp_manifest(tmp, planned, ver)
+                os.rename(tmp, map_dir / ver)
+                fsync_dir(map_dir)
+                set_current(map_dir, ver)
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
     return PublishResult(ver, created=True, switched=True)
 
 

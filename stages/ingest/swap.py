@@ -56,7 +56,7 @@ def drive_lock(final: Path) -> Iterator[None]:
         except BlockingIOError:
             os.close(fd)
             raise WorkspaceError(f"drive {Path(final).name}: another ingest is writing it now ({lock_path}); "
-                             f"wait for it to finish, then run again") from None
+                                 f"wait for it to finish, then run again") from None
         try:
             same = os.stat(lock_path).st_ino == os.fstat(fd).st_ino
         except FileNotFoundError:

@@ -54,27 +54,29 @@ def atomic_path(final: Path) -> Iterator[Path]:
     os.close(fd)
     tmp = Path(tmp_name)
     as_created(tmp)
+    with naming_os_errors(final):
+        try:
+            yield tmp
+            with open(tmp, "rb+") as fh:
+                os.fsync(fh.fileno())
+            os.replace(tmp, final)
+            fsync_dir(final.parent)
+        except BaseException:
+            with contextlib.suppress(FileNotFoundError):
+                tmp.unlink()
+            raise
+
+
+@contextlib.contextmanager
+def naming_os_errors(path: Path) -> Iterator[None]:
+    """An OSError that names no file (pyarrow's and matplotlib's writers raise such) leaves the block as one
+    naming ``path``, the file or folder being written; anything else passes as it is."""
     try:
-        yield tmp
-        with open(tmp, "rb+") as fh:
-            os.fsync(fh.fileno())
-        os.replace(tmp, final)
-        fsync_dir(final.parent)
-    except BaseException as exc:
-        with contextlib.suppress(FileNotFoundError):
-            tmp.unlink()
-        named = with_path(exc, final)
-        if named is not exc:
-            raise named from exc
+        yield
+    except OSError as exc:
+        if exc.errno and exc.filename is None:
+            raise OSError(exc.errno, exc.strerror or os.strerror(exc.errno), str(path)) from exc
         raise
-
-
-def with_path(exc: BaseException, path: Path) -> BaseException:
-    """An OSError that names no file (pyarrow's and matplotlib's writers raise such) as one naming ``path``,
-    the file or folder being written; any other exception as it is."""
-    if isinstance(exc, OSError) and exc.errno and exc.filename is None:
-        return OSError(exc.errno, exc.strerror or os.strerror(exc.errno), str(path))
-    return exc
 
 
 def make_folder(folder: Path) -> None:

@@ -75,7 +75,6 @@ def localize(cfg: ModalinkConfig, paths: LocalizePaths, encoder: Any | None = No
     from stages.localize.prior import prior_params
     from stages.localize.run import build_poses_table, check_compatible, concat_columns, localize_log
     from stages.localize.window import sequence_params
-
     from stages.sources.open import drive_id_for
 
     # each log is one drive of the poses file, named by its file: two logs of one name would be merged

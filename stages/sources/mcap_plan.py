@@ -5,12 +5,11 @@ from __future__ import annotations
 import struct
 from dataclasses import dataclass
 
-from mcap.exceptions import McapError
 from mcap.opcode import Opcode
 from mcap.records import Channel, Message, Schema
 
 from stages.sources.assemble import IndexBuilder
-from stages.sources.mcap_reader import _MSG_HEAD, _PREFIX, ChunkMessage, McapDriveLog, _messages_in
+from stages.sources.mcap_reader import _MSG_HEAD, _PREFIX, ChunkMessage, McapDriveLog
 
 
 @dataclass
@@ -106,7 +105,7 @@ class IndexPass:
         data = log._chunk(ci, *why)
         if ci in self.keep:
             log._cache[ci] = data  # the first (and often the last) frame is a keyframe: read its chunk once
-        for off, rec in self._records(ci, data):
+        for off, rec in self.log.chunk_records(ci, data):
             if isinstance(rec, (Schema, Channel)):
                 (log.schemas if isinstance(rec, Schema) else log.channels).setdefault(rec.id, rec)
                 continue
@@ -133,13 +132,6 @@ class IndexPass:
             self.light.append((log_time, len(self.light), topic, msg))
             if camera_info_is_calibrated(msg):
                 return
-
-    def _records(self, ci: int, data: bytes):
-        try:
-            yield from _messages_in(data)
-        except (McapError, ValueError, struct.error, UnicodeDecodeError) as exc:
-            raise self.log._corrupt(f"unreadable records inside an MCAP chunk ({exc})",
-                                    self.log.chunks[ci].chunk_start_offset) from None
 
     def _from_prefix(self, cid: int, ci: int, off: int, log_time: int, data: bytes) -> _Heavy:
         """A heavy message stamped from its data (whole, or the prefix of an unread chunk)."""
@@ -185,6 +177,6 @@ class IndexPass:
             for ci in irregular:
                 data = self.log._chunk(ci, self.log.channels[min(c for c in self.heavy_ids if c in idxs[ci])].topic,
                                        self.log.chunks[ci].message_start_time)
-                for off, rec in self._records(ci, data):
+                for off, rec in self.log.chunk_records(ci, data):
                     if isinstance(rec, Message) and rec.channel_id in self.heavy_ids:
                         self.heavy.append(self._from_prefix(rec.channel_id, ci, off, rec.log_time, rec.data))

@@ -187,17 +187,23 @@ class McapDriveLog(McapTypes, ClosingReader):
 
     def _index_chunk(self, ci: int) -> dict[int, list[tuple[int, int]]]:
         """channel -> [(log_time, record offset)] of chunk ``ci``, from its own records (read and CRC-checked)."""
-        c = self.chunks[ci]
         out: dict[int, list[tuple[int, int]]] = {}
-        try:
-            for off, rec in _messages_in(self._chunk(ci, "(a chunk without message index)", c.message_start_time)):
-                if isinstance(rec, Message):
-                    out.setdefault(rec.channel_id, []).append((rec.log_time, off))
-                else:
-                    (self.schemas if isinstance(rec, Schema) else self.channels).setdefault(rec.id, rec)
-        except (McapError, ValueError, struct.error, UnicodeDecodeError) as exc:
-            raise self._corrupt(f"unreadable records inside an MCAP chunk ({exc})", c.chunk_start_offset) from None
+        data = self._chunk(ci, "(a chunk without message index)", self.chunks[ci].message_start_time)
+        for off, rec in self.chunk_records(ci, data):
+            if isinstance(rec, Message):
+                out.setdefault(rec.channel_id, []).append((rec.log_time, off))
+            else:
+                (self.schemas if isinstance(rec, Schema) else self.channels).setdefault(rec.id, rec)
         return out
+
+    def chunk_records(self, ci: int, data: bytes) -> Iterator[tuple[int, Message | Schema | Channel]]:
+        """(offset, record) of chunk ``ci``'s decompressed ``data`` (``_messages_in``); a record that does not
+        parse is the file's corruption, named at the chunk."""
+        try:
+            yield from _messages_in(data)
+        except (McapError, ValueError, struct.error, UnicodeDecodeError) as exc:
+            raise self._corrupt(f"unreadable records inside an MCAP chunk ({exc})",
+                                self.chunks[ci].chunk_start_offset) from None
 
     # ---- chunks ---------------------------------------------------------------------------------
 
